@@ -1,0 +1,76 @@
+"""Cameras: RGB, depth in metres and a segmentation mask of body ids from PyBullet's renderer."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as p
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    """One rendered frame.
+
+    Attributes:
+        rgb: (H, W, 3) uint8.
+        depth_m: (H, W) float32, distance along the optical axis in metres (``far_m`` where empty).
+        segmentation: (H, W) int32 body id per pixel, -1 for background.
+    """
+
+    rgb: np.ndarray
+    depth_m: np.ndarray
+    segmentation: np.ndarray
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera orbiting ``target_m`` (PyBullet's yaw/pitch/distance convention, degrees)."""
+
+    target_m: tuple[float, float, float]
+    distance_m: float
+    yaw_deg: float
+    pitch_deg: float
+    width: int = 640
+    height: int = 480
+    fov_deg: float = 45.0
+    near_m: float = 0.05
+    far_m: float = 4.0
+    view_matrix: tuple[float, ...] = field(init=False, repr=False, compare=False)
+    projection_matrix: tuple[float, ...] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"camera size must be positive, got {self.width}x{self.height}")
+        view = p.computeViewMatrixFromYawPitchRoll(
+            list(self.target_m), self.distance_m, self.yaw_deg, self.pitch_deg, 0.0, 2
+        )
+        projection = p.computeProjectionMatrixFOV(
+            self.fov_deg, self.width / self.height, self.near_m, self.far_m
+        )
+        object.__setattr__(self, "view_matrix", tuple(view))
+        object.__setattr__(self, "projection_matrix", tuple(projection))
+
+    def resized(self, width: int, height: int) -> Camera:
+        """The same pose at another resolution."""
+        return Camera(self.target_m, self.distance_m, self.yaw_deg, self.pitch_deg, width, height,
+                      self.fov_deg, self.near_m, self.far_m)
+
+    def render(self, client_id: int) -> CameraFrame:
+        """Render with the TinyRenderer (CPU, works headless)."""
+        _, _, rgba, depth_buffer, segmentation = p.getCameraImage(
+            self.width, self.height, self.view_matrix, self.projection_matrix,
+            renderer=p.ER_TINY_RENDERER, physicsClientId=client_id,
+        )
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(self.height, self.width, 4)[..., :3]
+        depth_buffer = np.asarray(depth_buffer, dtype=np.float64).reshape(self.height, self.width)
+        near, far = self.near_m, self.far_m
+        depth_m = (far * near / (far - (far - near) * depth_buffer)).astype(np.float32)
+        seg = np.asarray(segmentation, dtype=np.int32).reshape(self.height, self.width)
+        return CameraFrame(rgb=np.ascontiguousarray(rgb), depth_m=depth_m, segmentation=seg)
+
+
+#: Looks down on the tray from above the robot's side: the detector's view (seed: 640x480, FOV 45).
+DETECTOR_CAMERA = Camera(target_m=(0.64, 0.075, -0.19), distance_m=0.9, yaw_deg=90.0, pitch_deg=-65.0)
+#: Sees the whole arm from 45 degrees above the table, for SA-Net.
+OBSERVER_CAMERA = Camera(target_m=(0.3, 0.0, 0.0), distance_m=1.9, yaw_deg=45.0, pitch_deg=-45.0)
