@@ -1,0 +1,33 @@
+import numpy as np
+import pytest
+
+from kukapick.envs import DETECTOR_CAMERA, OBSERVER_CAMERA, Camera
+
+
+def camera_eye_and_forward(camera):
+    view = np.array(camera.view_matrix).reshape(4, 4, order="F")
+    rotation, translation = view[:3, :3], view[:3, 3]
+    eye = -rotation.T @ translation
+    forward = -rotation[2]  # OpenGL cameras look down their -z axis
+    return eye, forward
+
+
+@pytest.mark.parametrize("camera", [DETECTOR_CAMERA, OBSERVER_CAMERA], ids=["detector", "observer"])
+def test_segmentation_contains_target_and_depth_is_metres(make_env, camera):
+    env = make_env()
+    _, info = env.reset(seed=0)
+    small = camera.resized(160, 120)
+    frame = env.unwrapped.render_camera_frame(small)
+    target_id = env.unwrapped.task.target_id
+    mask = frame.segmentation == target_id
+    assert mask.sum() > 5
+    eye, forward = camera_eye_and_forward(small)
+    expected_depth = float(np.dot(info["target_position"] - eye, forward))
+    # The visible surface is nearer than the centre of mass by at most the object's size.
+    assert expected_depth - 0.08 < np.median(frame.depth_m[mask]) < expected_depth + 0.01
+    assert frame.depth_m.min() >= small.near_m - 1e-4 and frame.depth_m.max() <= small.far_m + 1e-3
+
+
+def test_camera_rejects_bad_size():
+    with pytest.raises(ValueError, match="size"):
+        Camera(target_m=(0, 0, 0), distance_m=1.0, yaw_deg=0, pitch_deg=-30, width=0, height=10)

@@ -1,0 +1,109 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+from kukapick.envs import KukaPickEnv
+
+
+@pytest.mark.parametrize("obs_mode", ["state", "seed"])
+def test_checkers_pass_for_vector_observations(make_env, obs_mode):
+    env = make_env(obs_mode=obs_mode)
+    gym_check_env(env.unwrapped, skip_render_check=True)
+    sb3_check_env(env.unwrapped, warn=False)
+
+
+def test_checkers_pass_for_rgbd_observations(make_env):
+    env = make_env(obs_mode="rgbd", image_size=(36, 48))
+    gym_check_env(env.unwrapped, skip_render_check=True)
+    sb3_check_env(env.unwrapped, warn=False)
+    obs, _ = env.reset(seed=0)
+    assert obs["rgb"].shape == (36, 48, 3) and obs["rgb"].dtype == np.uint8
+    assert obs["depth"].shape == (36, 48, 1) and obs["depth"].dtype == np.float32
+
+
+def test_make_registers_time_limit_of_50(make_env):
+    env = make_env()
+    assert env.spec.max_episode_steps == 50
+    env.reset(seed=3)
+    for step in range(50):
+        _, _, terminated, truncated, _ = env.step(0)  # "stop" never grasps
+        assert not terminated
+    assert truncated and step == 49
+
+
+def test_info_has_documented_fields(make_env):
+    env = make_env()
+    _, info = env.reset(seed=1)
+    assert set(info) >= {"is_success", "distance_m", "ee_position", "target_position", "target_class",
+                         "target_scale"}
+    assert info["target_class"] in ("duck", "ball")
+    assert np.linalg.norm(info["ee_position"] - info["target_position"]) == pytest.approx(info["distance_m"])
+
+
+def test_state_observation_layout(make_env):
+    env = make_env()
+    obs, info = env.reset(seed=2)
+    np.testing.assert_allclose(obs[:3], info["ee_position"], atol=1e-6)
+    np.testing.assert_allclose(obs[4:7], info["target_position"], atol=1e-6)
+    np.testing.assert_allclose(obs[7:10], obs[4:7] - obs[:3], atol=1e-6)
+    assert 0.1 < obs[3] < 0.14  # fingertips open about 0.12 m
+
+
+@pytest.mark.parametrize("bad_action", [7, -1, 1.5, float("nan"), np.array([1, 2]), "up"])
+def test_bad_action_is_a_value_error(make_env, bad_action):
+    env = make_env()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(bad_action)
+
+
+def test_numpy_integer_actions_are_accepted(make_env):
+    env = make_env()
+    env.reset(seed=0)
+    env.step(np.int64(6))
+    env.step(np.array(6))
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [({"obs_mode": "pixels"}, "obs_mode"), ({"target": "cat"}, "target"), ({"render_mode": "x"}, "render_mode"),
+     ({"scale_range": (1.2, 0.8)}, "scale_range"), ({"ik_step_m": 0.003}, "ik_step_m")],
+)
+def test_bad_constructor_option_names_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        KukaPickEnv(**kwargs)
+
+
+def test_bad_reset_option_names_it(make_env):
+    env = make_env()
+    with pytest.raises(ValueError, match="target"):
+        env.reset(seed=0, options={"target": "cat"})
+    with pytest.raises(ValueError, match="colour"):
+        env.reset(seed=0, options={"colour": "red"})
+
+
+def test_fixed_target_by_option(make_env):
+    env = make_env()
+    for seed in range(4):
+        assert env.reset(seed=seed, options={"target": "ball"})[1]["target_class"] == "ball"
+    env = make_env(target="duck")
+    assert all(env.reset(seed=s)[1]["target_class"] == "duck" for s in range(4))
+
+
+def test_render_rgb_array(make_env):
+    env = make_env(render_mode="rgb_array", render_size=(60, 80))
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (60, 80, 3) and frame.dtype == np.uint8 and frame.std() > 0
+
+
+def test_close_frees_the_client():
+    import pybullet as p
+
+    env = gym.make("KukaPick-v0")
+    client = env.unwrapped.sim.client_id
+    env.close()
+    assert not p.isConnected(client)
+    env.close()  # twice is harmless
