@@ -42,6 +42,9 @@ class ArmConfig:
     #: and, in this model, 0.0217 m off it sideways (measured from the fingertip links' bounding boxes).
     tcp_in_flange_m: tuple[float, float, float] = (0.0, 0.0217, 0.245)
     arm_force_n: float = 200.0
+    #: Position gain of PyBullet's joint motors. Its default, 0.1, trails a moving target by about nine
+    #: sub-steps (9 mm at the default IK step); 0.6 trails by under 1 mm and still holds still at rest.
+    position_gain: float = 0.6
     #: Finger joint angle when open (rad); 0 is closed. The fingertips are then about 0.12 m apart.
     finger_open_rad: float = 0.3
     finger_force_n: float = 10.0
@@ -187,5 +190,6 @@ class KukaArm:
             p.POSITION_CONTROL,
             targetPositions=list(arm_joints_rad) + list(gripper.values()),
             forces=forces,
+            positionGains=[cfg.position_gain] * len(forces),
             physicsClientId=self.sim.client_id,
         )
