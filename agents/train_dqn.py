@@ -1,0 +1,221 @@
+"""Train a stable-baselines3 DQN on KukaPick-v0 (``kukapick train``), top to bottom in one function.
+
+Hyperparameters come from ``hyperparams/dqn.yml`` (rl-baselines3-zoo's format: one block per env id,
+``policy_kwargs`` as a Python dict literal), overridable with ``--hp key=value``. ``--policy seed``
+reproduces the original network instead: the 3-d "gripper to target" observation and a tanh MLP of
+three hidden layers of 10 units (the report's Table 4.1). The default policy reads the 10-d ``state``
+observation through a [64, 64] ReLU MLP; with the seed net and observation the agent cannot see its
+own height or the gripper, so it learns slower (see docs/RESULTS.md).
+
+The run folder holds ``config.yml`` (the resolved settings), ``model.zip`` (final), ``best_model.zip``
+(best periodic evaluation), ``checkpoints/last.zip`` + ``last_replay_buffer.pkl`` (written atomically,
+for ``--resume``), ``evaluations.npz``, ``learning_curve.png`` and ``tensorboard/``.
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+import yaml
+from stable_baselines3 import DQN
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+import kukapick  # noqa: F401  (registers KukaPick-v0)
+from kukapick.agents.perception import PerceivedTargetWrapper, make_perception
+from kukapick.io import write_bytes_atomic
+
+ENV_ID = "KukaPick-v0"
+DEFAULT_HYPERPARAMS = Path(__file__).resolve().parent.parent / "hyperparams" / "dqn.yml"
+SEED_POLICY = {"obs_mode": "seed", "policy_kwargs": {"net_arch": [10, 10, 10], "activation_fn": torch.nn.Tanh}}
+#: Keys of the zoo format that are not DQN constructor arguments.
+_ZOO_ONLY_KEYS = ("n_timesteps", "policy", "env_wrapper", "normalize", "frame_stack", "callback", "n_envs")
+
+
+@dataclass
+class TrainSettings:
+    out_dir: Path
+    policy: str = "default"  # or "seed"
+    n_envs: int = 1
+    seed: int = 0
+    timesteps: int | None = None
+    resume: bool = False
+    hyperparams_file: Path = DEFAULT_HYPERPARAMS
+    overrides: tuple[str, ...] = ()
+    eval_every_steps: int = 10_000
+    eval_episodes: int = 20
+    checkpoint_every_steps: int = 10_000
+    device: str = "auto"
+    progress: bool = True
+
+
+def load_hyperparams(path: Path, overrides: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The ``KukaPick-v0`` block of a zoo-format YAML file with ``key=value`` overrides applied."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"hyperparameter file not found: {path}")
+    document = yaml.safe_load(path.read_text()) or {}
+    if ENV_ID not in document:
+        raise ValueError(f"{path} has no block for {ENV_ID} (found {sorted(document)})")
+    params = dict(document[ENV_ID])
+    for override in overrides:
+        key, sep, value = override.partition("=")
+        if not sep or not key:
+            raise ValueError(f"override must look like key=value, got {override!r}")
+        params[key] = yaml.safe_load(value)
+    if isinstance(params.get("policy_kwargs"), str):
+        params["policy_kwargs"] = _parse_policy_kwargs(params["policy_kwargs"])
+    return params
+
+
+def _parse_policy_kwargs(text: str) -> dict[str, Any]:
+    """Parse the zoo's ``"dict(net_arch=[64, 64])"`` without evaluating code."""
+    tree = ast.parse(text, mode="eval").body
+    if not (isinstance(tree, ast.Call) and isinstance(tree.func, ast.Name) and tree.func.id == "dict" and not tree.args):
+        raise ValueError(f"policy_kwargs must be dict(key=literal, ...), got {text!r}")
+    parsed = {}
+    for keyword in tree.keywords:
+        value = keyword.value
+        if isinstance(value, ast.Attribute) and ast.unparse(value) in ("nn.Tanh", "nn.ReLU", "th.nn.Tanh", "th.nn.ReLU"):
+            parsed[keyword.arg] = getattr(torch.nn, value.attr)
+        else:
+            parsed[keyword.arg] = ast.literal_eval(value)
+    return parsed
+
+
+def make_env(obs_mode: str, perception: str = "oracle", **env_kwargs: Any) -> gym.Env:
+    """KukaPick-v0 whose observed target comes from ``perception`` (picklable for SubprocVecEnv)."""
+    env = gym.make(ENV_ID, obs_mode=obs_mode, **env_kwargs)
+    return PerceivedTargetWrapper(env, make_perception(perception))
+
+
+class AtomicCheckpoint(BaseCallback):
+    """Every ``every_steps``: the model and its replay buffer, written to temp files then renamed."""
+
+    def __init__(self, folder: Path, every_steps: int) -> None:
+        super().__init__()
+        self.folder = Path(folder)
+        self.every_steps = every_steps
+        self._last_saved = 0
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps - self._last_saved >= self.every_steps:
+            self.save()
+        return True
+
+    def save(self) -> None:
+        save_run_state(self.model, self.folder)
+        self._last_saved = self.num_timesteps
+
+
+def save_run_state(model: DQN, folder: Path) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, saver in (("last.zip", model.save), ("last_replay_buffer.pkl", model.save_replay_buffer)):
+        temporary = folder / f".{name}.tmp"
+        saver(temporary)
+        # SB3 appends ".zip" to a model path without that suffix.
+        written = temporary if temporary.exists() else temporary.with_name(temporary.name + ".zip")
+        os.replace(written, folder / name)
+
+
+def train(settings: TrainSettings) -> Path:
+    """Train (or resume) a run in ``settings.out_dir``; returns the path of the final model."""
+    out = Path(settings.out_dir)
+    checkpoints = out / "checkpoints"
+    if settings.policy not in ("default", "seed"):
+        raise ValueError(f"policy must be 'default' or 'seed', got {settings.policy!r}")
+    if settings.n_envs <= 0:
+        raise ValueError(f"n_envs must be positive, got {settings.n_envs}")
+    if settings.resume and not (checkpoints / "last.zip").is_file():
+        raise FileNotFoundError(f"nothing to resume: {checkpoints / 'last.zip'} does not exist")
+    if not settings.resume and (out / "config.yml").exists():
+        raise FileExistsError(f"{out} already holds a run; pass --resume or choose another --out")
+
+    # 1. Settings: zoo hyperparameters, then the seed policy's net and observation if asked.
+    params = load_hyperparams(settings.hyperparams_file, settings.overrides)
+    total_steps = int(settings.timesteps or params["n_timesteps"])
+    obs_mode = "state"
+    if settings.policy == "seed":
+        obs_mode = SEED_POLICY["obs_mode"]
+        params["policy_kwargs"] = SEED_POLICY["policy_kwargs"]
+    dqn_kwargs = {k: v for k, v in params.items() if k not in _ZOO_ONLY_KEYS}
+    config = {"env_id": ENV_ID, "obs_mode": obs_mode, "policy": settings.policy, "n_envs": settings.n_envs,
+              "seed": settings.seed, "total_timesteps": total_steps,
+              "hyperparams": {**params, "policy_kwargs": _describe(params.get("policy_kwargs", {}))}}
+    out.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(out / "config.yml", yaml.safe_dump(config, sort_keys=False).encode())
+
+    # 2. Environments: N training envs, one evaluation env on seeds of its own.
+    vec_cls = SubprocVecEnv if settings.n_envs > 1 else DummyVecEnv
+    envs = make_vec_env(make_env, n_envs=settings.n_envs, seed=settings.seed, vec_env_cls=vec_cls,
+                        env_kwargs={"obs_mode": obs_mode})
+    eval_env = make_vec_env(make_env, n_envs=1, seed=settings.seed + 10_000, env_kwargs={"obs_mode": obs_mode})
+
+    # 3. The model: fresh, or the last checkpoint with its replay buffer.
+    if settings.resume:
+        model = DQN.load(checkpoints / "last.zip", env=envs, device=settings.device)
+        model.load_replay_buffer(checkpoints / "last_replay_buffer.pkl")
+    else:
+        model = DQN(params.get("policy", "MlpPolicy"), envs, seed=settings.seed, device=settings.device,
+                    tensorboard_log=str(out / "tensorboard"), verbose=0, **dqn_kwargs)
+
+    # 4. Learn, with periodic evaluation (best model kept) and atomic checkpoints; Ctrl-C keeps both.
+    checkpoint = AtomicCheckpoint(checkpoints, max(settings.checkpoint_every_steps // settings.n_envs, 1) * settings.n_envs)
+    evaluation = EvalCallback(eval_env, n_eval_episodes=settings.eval_episodes, best_model_save_path=str(out),
+                              log_path=str(out), eval_freq=max(settings.eval_every_steps // settings.n_envs, 1),
+                              deterministic=True, verbose=0)
+    remaining = total_steps - model.num_timesteps
+    try:
+        if remaining > 0:
+            model.learn(remaining, callback=CallbackList([evaluation, checkpoint]), progress_bar=settings.progress,
+                        reset_num_timesteps=not settings.resume, tb_log_name="dqn")
+    except KeyboardInterrupt:
+        print(f"interrupted at step {model.num_timesteps}: saving the model and a checkpoint")
+    finally:
+        checkpoint.save()
+        final = out / "model.zip"
+        model.save(out / ".model.tmp.zip")
+        os.replace(out / ".model.tmp.zip", final)
+        envs.close()
+        eval_env.close()
+    plot_learning_curve(out / "evaluations.npz", out / "learning_curve.png")
+    return final
+
+
+def _describe(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``policy_kwargs`` with classes written by name, for config.yml."""
+    return {k: (v.__name__ if isinstance(v, type) else v) for k, v in policy_kwargs.items()}
+
+
+def plot_learning_curve(evaluations: Path, png: Path) -> None:
+    """Success rate and mean return of the periodic evaluations against training steps."""
+    if not Path(evaluations).is_file():
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = np.load(evaluations)
+    steps = data["timesteps"]
+    figure, (success_axis, return_axis) = plt.subplots(1, 2, figsize=(10, 3.6))
+    if "successes" in data and data["successes"].size:
+        success_axis.plot(steps, data["successes"].mean(axis=1), "o-")
+    success_axis.set(xlabel="training steps", ylabel="success rate", ylim=(-0.02, 1.02), title="evaluation success")
+    return_axis.plot(steps, data["results"].mean(axis=1), "o-")
+    return_axis.set(xlabel="training steps", ylabel="mean episode return", title="evaluation return")
+    for axis in (success_axis, return_axis):
+        axis.grid(alpha=0.3)
+    figure.tight_layout()
+    temporary = png.with_name(f".{png.name}.tmp.png")
+    figure.savefig(temporary, dpi=100)
+    os.replace(temporary, png)
+    plt.close(figure)
