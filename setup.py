@@ -34,6 +34,8 @@ setup(
         "matplotlib>=3.8,<4",
         "tqdm>=4.66,<5",
         "pyyaml>=6,<7",
+        "tensorboard>=2.15,<3",
+        "rich>=13,<16",
     ],
     extras_require={
         "dev": ["pytest>=8,<10", "pytest-timeout>=2.3"],

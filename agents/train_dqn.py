@@ -180,9 +180,9 @@ def train(settings: TrainSettings) -> Path:
     except KeyboardInterrupt:
         print(f"interrupted at step {model.num_timesteps}: saving the model and a checkpoint")
     finally:
-        checkpoint.save()
+        save_run_state(model, checkpoints)
         final = out / "model.zip"
-        model.save(out / ".model.tmp.zip")
+        model.save(out / ".model.tmp.zip")  # SB3 keeps a path that already ends in .zip as it is
         os.replace(out / ".model.tmp.zip", final)
         envs.close()
         eval_env.close()

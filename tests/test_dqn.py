@@ -1,0 +1,125 @@
+import json
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import DQN
+
+from kukapick.agents.evaluate import evaluate, load_policy, wilson_interval
+from kukapick.agents.perception import OraclePerception, PerceivedTargetWrapper
+from kukapick.agents.train_dqn import DEFAULT_HYPERPARAMS, TrainSettings, load_hyperparams, train
+from kukapick.cli import main
+
+TINY = ("learning_starts=50", "buffer_size=500", "batch_size=16")
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    train(TrainSettings(out_dir=out, timesteps=200, overrides=TINY, eval_every_steps=100, eval_episodes=1,
+                        checkpoint_every_steps=100, progress=False, device="cpu"))
+    return out
+
+
+def test_tiny_training_writes_model_checkpoint_config_that_load_and_act(tiny_run):
+    for name in ("model.zip", "best_model.zip", "config.yml", "learning_curve.png",
+                 "checkpoints/last.zip", "checkpoints/last_replay_buffer.pkl"):
+        assert (tiny_run / name).is_file(), name
+    model, obs_mode = load_policy(tiny_run / "model.zip")
+    assert obs_mode == "state" and model.num_timesteps == 200
+    env = gym.make("KukaPick-v0")
+    obs, _ = env.reset(seed=0)
+    action, _ = model.predict(obs, deterministic=True)
+    assert 0 <= int(action) < 7
+    env.close()
+
+
+def test_resume_continues_the_step_count(tiny_run):
+    train(TrainSettings(out_dir=tiny_run, timesteps=300, overrides=TINY, resume=True, eval_every_steps=1000,
+                        eval_episodes=1, progress=False, device="cpu"))
+    assert DQN.load(tiny_run / "model.zip").num_timesteps == 300
+
+
+def test_a_second_run_into_the_same_folder_is_refused(tiny_run):
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(TrainSettings(out_dir=tiny_run, timesteps=10, progress=False))
+
+
+def test_seed_policy_uses_the_original_net(tmp_path):
+    train(TrainSettings(out_dir=tmp_path / "seed", policy="seed", timesteps=60, overrides=TINY,
+                        eval_every_steps=1000, progress=False, device="cpu"))
+    model, obs_mode = load_policy(tmp_path / "seed" / "model.zip")
+    assert obs_mode == "seed"
+    layers = [m for m in model.q_net.q_net if isinstance(m, torch.nn.Linear)]
+    assert [layer.out_features for layer in layers] == [10, 10, 10, 7]
+    assert any(isinstance(m, torch.nn.Tanh) for m in model.q_net.q_net)
+
+
+def test_evaluation_is_deterministic_and_parallel_equals_serial(tiny_run):
+    serial, serial_rows = evaluate(tiny_run / "model.zip", episodes=4)
+    again, again_rows = evaluate(tiny_run / "model.zip", episodes=4)
+    parallel, parallel_rows = evaluate(tiny_run / "model.zip", episodes=4, workers=2)
+    strip = lambda rows: [{k: v for k, v in r.items() if not k.endswith("_ms")} for r in rows]  # noqa: E731
+    assert strip(serial_rows) == strip(again_rows) == strip(parallel_rows)
+    assert serial["episodes"] == 4 == sum(c["episodes"] for c in serial["per_class"].values())
+    assert serial["successes"] == sum(c["successes"] for c in serial["per_class"].values())
+    assert sum(b["episodes"] for b in serial["per_size"].values()) == 4
+
+
+def test_evaluate_cli_writes_json_and_csv(tiny_run, tmp_path):
+    report, table = tmp_path / "report.json", tmp_path / "episodes.csv"
+    assert main(["evaluate", "--model", str(tiny_run / "model.zip"), "--episodes", "2",
+                 "--json", str(report), "--csv", str(table)]) == 0
+    data = json.loads(report.read_text())
+    assert {"episodes", "successes", "success_rate", "ci95", "mean_step_ms", "per_class"} <= set(data)
+    assert len(table.read_text().strip().splitlines()) == 3
+
+
+def test_wilson_interval_matches_hand_computation():
+    # 85 of 100, z = 1.96: centre (0.85 + 1.9208/100) / 1.038415, half-width 1.96 sqrt(0.1275/100 + 0.00009604) / 1.038415
+    low, high = wilson_interval(85, 100)
+    centre = (0.85 + 1.959964**2 / 200) / (1 + 1.959964**2 / 100)
+    half = 1.959964 * math.sqrt(0.85 * 0.15 / 100 + 1.959964**2 / 40000) / (1 + 1.959964**2 / 100)
+    assert (low, high) == pytest.approx((centre - half, centre + half))
+    assert (low, high) == pytest.approx((0.7672, 0.9069), abs=1e-4)
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
+
+
+def test_bad_inputs_get_clear_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="model not found"):
+        load_policy(tmp_path / "missing.zip")
+    (tmp_path / "junk.zip").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="junk.zip"):
+        load_policy(tmp_path / "junk.zip")
+    other = DQN("MlpPolicy", gym.make("CartPole-v1"))
+    other.save(tmp_path / "cartpole.zip")
+    with pytest.raises(ValueError, match=r"shape \(4,\)"):
+        load_policy(tmp_path / "cartpole.zip")
+    with pytest.raises(ValueError, match="episodes"):
+        evaluate(tmp_path / "cartpole.zip", episodes=-1)
+
+
+def test_hyperparams_file_and_overrides():
+    params = load_hyperparams(DEFAULT_HYPERPARAMS, ("batch_size=32", "gamma=0.9"))
+    assert params["batch_size"] == 32 and params["gamma"] == 0.9
+    assert params["policy_kwargs"] == {"net_arch": [64, 64]}
+    with pytest.raises(ValueError, match="key=value"):
+        load_hyperparams(DEFAULT_HYPERPARAMS, ("batch_size",))
+
+
+def test_policy_kwargs_are_parsed_not_executed(tmp_path):
+    conf = tmp_path / "bad.yml"
+    conf.write_text("KukaPick-v0:\n  policy_kwargs: \"__import__('os').getcwd()\"\n")
+    with pytest.raises(ValueError, match="policy_kwargs"):
+        load_hyperparams(conf)
+
+
+def test_oracle_perception_leaves_the_observation_unchanged():
+    env = PerceivedTargetWrapper(gym.make("KukaPick-v0"), OraclePerception())
+    raw = gym.make("KukaPick-v0")
+    wrapped_obs, info = env.reset(seed=5)
+    raw_obs, _ = raw.reset(seed=5)
+    np.testing.assert_allclose(wrapped_obs, raw_obs, atol=1e-6)
+    assert np.array_equal(info["perceived_target_position"], info["target_position"])
