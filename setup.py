@@ -36,9 +36,10 @@ setup(
         "pyyaml>=6,<7",
         "tensorboard>=2.15,<3",
         "rich>=13,<16",
+        "imageio>=2.30,<3",
     ],
     extras_require={
-        "dev": ["pytest>=8,<10", "pytest-timeout>=2.3"],
+        "dev": ["pytest>=8,<10", "pytest-timeout>=2.3", "rl_zoo3>=2.4,<3"],
         "bench": ["panda-gym>=3.0.7,<3.1", "gym==0.26.2"],
         "notebooks": ["nbclient>=0.10", "ipykernel>=6.29", "nbformat>=5.10"],
     },

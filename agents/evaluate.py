@@ -53,15 +53,22 @@ def load_policy(model_path: Path):
     return model, OBS_MODE_BY_SHAPE[shape]
 
 
-def run_episodes(model_path: str, seeds: list[int], perception: str) -> list[dict[str, Any]]:
-    """One row per seeded episode: outcome, target, steps and wall-clock timings."""
+def run_episodes(model_path: str, seeds: list[int], perception: str,
+                 video_dir: str | None = None, video_episodes: int = 0) -> list[dict[str, Any]]:
+    """One row per seeded episode: outcome, target, steps and wall-clock timings.
+
+    With ``video_dir``, the first ``video_episodes`` seeds are also saved as ``seed_<seed>.gif``
+    (observer camera); rendering is left out of the timings.
+    """
     from kukapick.agents.train_dqn import make_env
 
     model, obs_mode = load_policy(Path(model_path))
-    env = make_env(obs_mode, perception)
+    env = make_env(obs_mode, perception, render_mode="rgb_array" if video_dir else None)
     rows = []
-    for seed in seeds:
+    for index, seed in enumerate(seeds):
         obs, info = env.reset(seed=seed)
+        recording = video_dir is not None and index < video_episodes
+        frames = [env.render()] if recording else []
         done, steps, step_seconds = False, 0, 0.0
         episode_started = time.perf_counter()
         while not done:
@@ -71,6 +78,12 @@ def run_episodes(model_path: str, seeds: list[int], perception: str) -> list[dic
             step_seconds += time.perf_counter() - started
             steps += 1
             done = terminated or truncated
+            if recording:
+                render_started = time.perf_counter()
+                frames.append(env.render())
+                episode_started += time.perf_counter() - render_started
+        if recording:
+            save_gif(Path(video_dir) / f"seed_{seed}.gif", frames)
         rows.append({"seed": seed, "success": bool(info["is_success"]), "steps": steps,
                      "target_class": info["target_class"], "target_scale": round(float(info["target_scale"]), 4),
                      "final_distance_m": round(float(info["distance_m"]), 5),
@@ -80,8 +93,18 @@ def run_episodes(model_path: str, seeds: list[int], perception: str) -> list[dic
     return rows
 
 
+def save_gif(path: Path, frames: list[np.ndarray], fps: int = 12) -> None:
+    """Write RGB frames as an animated GIF, atomically."""
+    import imageio.v3 as iio
+
+    from kukapick.io import write_bytes_atomic
+
+    write_bytes_atomic(path, iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=1000 / fps, loop=0))
+
+
 def evaluate(model_path: Path, episodes: int = 100, perception: str = "oracle",
-             first_seed: int = EVAL_FIRST_SEED, workers: int = 1) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+             first_seed: int = EVAL_FIRST_SEED, workers: int = 1, video_dir: Path | None = None,
+             video_episodes: int = 3) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Run the episodes and summarise them; returns (report, per-episode rows)."""
     if episodes <= 0:
         raise ValueError(f"episodes must be positive, got {episodes}")
@@ -89,12 +112,17 @@ def evaluate(model_path: Path, episodes: int = 100, perception: str = "oracle",
         raise ValueError(f"workers must be positive, got {workers}")
     load_policy(model_path)  # fail early, before any worker starts
     seeds = list(range(first_seed, first_seed + episodes))
+    video = str(video_dir) if video_dir else None
     if workers == 1:
-        rows = run_episodes(str(model_path), seeds, perception)
+        rows = run_episodes(str(model_path), seeds, perception, video, video_episodes)
     else:
+        # Round-robin chunks: worker 0 holds the first seeds, so it records the videos.
         chunks = [seeds[i::workers] for i in range(workers)]
+        videos = [video] + [None] * (workers - 1)
+        episodes_to_record = [-(-video_episodes // workers)] * workers
         with ProcessPoolExecutor(workers) as pool:
-            parts = pool.map(run_episodes, [str(model_path)] * workers, chunks, [perception] * workers)
+            parts = pool.map(run_episodes, [str(model_path)] * workers, chunks, [perception] * workers,
+                             videos, episodes_to_record)
         rows = sorted((row for part in parts for row in part), key=lambda row: row["seed"])
     return summarise(rows, model_path, perception), rows
 

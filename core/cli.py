@@ -70,7 +70,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     from kukapick.io import write_bytes_atomic
 
     report, rows = evaluate(Path(args.model), episodes=args.episodes, perception=args.perception,
-                            first_seed=args.seed, workers=args.workers)
+                            first_seed=args.seed, workers=args.workers,
+                            video_dir=Path(args.video) if args.video else None, video_episodes=args.video_episodes)
     low, high = report["ci95"]
     classes = ", ".join(f"{name} {c['successes']}/{c['episodes']}" for name, c in report["per_class"].items())
     print(f"picked {report['successes']}/{report['episodes']} (95% CI {100 * low:.1f}-{100 * high:.1f}%; {classes}); "
@@ -129,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--workers", type=_positive_int, default=1, help="parallel processes")
     evaluate.add_argument("--json", metavar="PATH", help="write the report as JSON")
     evaluate.add_argument("--csv", metavar="PATH", help="write one row per episode as CSV")
+    evaluate.add_argument("--video", metavar="DIR", help="save the first episodes as GIFs (observer camera)")
+    evaluate.add_argument("--video-episodes", type=_positive_int, default=3)
     evaluate.set_defaults(func=_evaluate)
     return parser
 

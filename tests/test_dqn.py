@@ -123,3 +123,26 @@ def test_oracle_perception_leaves_the_observation_unchanged():
     raw_obs, _ = raw.reset(seed=5)
     np.testing.assert_allclose(wrapped_obs, raw_obs, atol=1e-6)
     assert np.array_equal(info["perceived_target_position"], info["target_position"])
+
+
+def test_evaluation_video_is_a_gif_per_recorded_episode(tiny_run, tmp_path):
+    import imageio.v3 as iio
+
+    evaluate(tiny_run / "model.zip", episodes=3, video_dir=tmp_path, video_episodes=2)
+    gifs = sorted(tmp_path.glob("seed_*.gif"))
+    assert [g.name for g in gifs] == ["seed_1000000.gif", "seed_1000001.gif"]
+    frames = iio.imread(gifs[0], index=None)
+    assert frames.ndim == 4 and frames.shape[0] >= 2
+
+
+def test_rl_zoo3_trains_our_env_with_our_yaml(tmp_path):
+    import subprocess
+    import sys
+
+    command = [sys.executable, "-m", "rl_zoo3.train", "--algo", "dqn", "--env", "KukaPick-v0",
+               "--gym-packages", "kukapick", "--conf-file", str(DEFAULT_HYPERPARAMS), "-n", "300",
+               "-f", str(tmp_path), "--seed", "0", "--eval-freq", "-1",
+               "--hyperparams", "learning_starts:100", "buffer_size:1000"]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert list(tmp_path.glob("dqn/KukaPick-v0_1/KukaPick-v0.zip"))
