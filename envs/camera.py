@@ -24,6 +24,18 @@ class CameraFrame:
 
 
 @dataclass(frozen=True)
+class Lighting:
+    """TinyRenderer light: direction (world, towards the light), colour and shading coefficients."""
+
+    direction: tuple[float, float, float] = (0.5, 0.3, 1.0)
+    color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    ambient: float = 0.6
+    diffuse: float = 0.35
+    specular: float = 0.05
+    shadow: bool = False
+
+
+@dataclass(frozen=True)
 class Camera:
     """A pinhole camera orbiting ``target_m`` (PyBullet's yaw/pitch/distance convention, degrees)."""
 
@@ -56,11 +68,16 @@ class Camera:
         return Camera(self.target_m, self.distance_m, self.yaw_deg, self.pitch_deg, width, height,
                       self.fov_deg, self.near_m, self.far_m)
 
-    def render(self, client_id: int) -> CameraFrame:
-        """Render with the TinyRenderer (CPU, works headless)."""
+    def render(self, client_id: int, lighting: Lighting | None = None) -> CameraFrame:
+        """Render with the TinyRenderer (CPU, works headless); PyBullet's default light if ``lighting`` is None."""
+        light = {} if lighting is None else {
+            "lightDirection": list(lighting.direction), "lightColor": list(lighting.color),
+            "lightAmbientCoeff": lighting.ambient, "lightDiffuseCoeff": lighting.diffuse,
+            "lightSpecularCoeff": lighting.specular, "shadow": int(lighting.shadow),
+        }
         _, _, rgba, depth_buffer, segmentation = p.getCameraImage(
             self.width, self.height, self.view_matrix, self.projection_matrix,
-            renderer=p.ER_TINY_RENDERER, physicsClientId=client_id,
+            renderer=p.ER_TINY_RENDERER, physicsClientId=client_id, **light,
         )
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(self.height, self.width, 4)[..., :3]
         depth_buffer = np.asarray(depth_buffer, dtype=np.float64).reshape(self.height, self.width)

@@ -26,7 +26,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from kukapick.envs.camera import DETECTOR_CAMERA, OBSERVER_CAMERA, Camera, CameraFrame
+from kukapick.envs.camera import DETECTOR_CAMERA, OBSERVER_CAMERA, Camera, CameraFrame, Lighting
 from kukapick.envs.robot import KukaArm
 from kukapick.envs.sim import TIME_STEP_S, Simulation
 from kukapick.envs.task import OBJECT_CLASSES, PickTask, TaskConfig
@@ -175,9 +175,9 @@ class KukaPickEnv(gym.Env):
         self.sim.close()
 
     # --- cameras -----------------------------------------------------------------------------
-    def render_camera_frame(self, camera: Camera) -> CameraFrame:
+    def render_camera_frame(self, camera: Camera, lighting: Lighting | None = None) -> CameraFrame:
         """Render any camera (e.g. :data:`~kukapick.envs.camera.DETECTOR_CAMERA`) in this env's world."""
-        return camera.render(self.sim.client_id)
+        return camera.render(self.sim.client_id, lighting)
 
     # --- internals ---------------------------------------------------------------------------
     def _scripted_grasp(self) -> bool:

@@ -1,0 +1,223 @@
+"""Detector datasets in LabelImg's format: render them, find and validate them, read them for torch.
+
+Reading works on any LabelImg folder, rendered or annotated by a person: XML files beside the images
+or in a folder of their own, ``.jpg``/``.jpeg``/``.png`` images, float coordinates, ``difficult``
+objects. The XML is the index: each file names its image (``filename``), looked up in the image
+folder. Files are always taken in sorted order. Box coordinates are pixel coordinates as LabelImg
+stores them (0-based canvas positions), used as they are.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from kukapick.detection.labelimg import AnnotationError, BoxAnnotation, ImageAnnotation, read_xml, to_xml
+from kukapick.io import write_bytes_atomic
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+SPLITS = ("train", "val", "test")
+#: Objects with fewer visible pixels than this in the rendered frame are left out of the annotation.
+MIN_VISIBLE_PIXELS = 80
+#: pybullet_data objects that may stand in the tray as distractors (never annotated).
+DISTRACTOR_URDFS = ("cube_small.urdf", "teddy_vhacd.urdf", "lego/lego.urdf", "jenga/jenga.urdf",
+                    "random_urdfs/000/000.urdf", "random_urdfs/001/001.urdf", "random_urdfs/002/002.urdf")
+
+
+@dataclass(frozen=True)
+class Sample:
+    """An annotation file and the image it names."""
+
+    xml_path: Path
+    image_path: Path
+    annotation: ImageAnnotation
+
+
+# --- finding and validating ---------------------------------------------------------------------
+def find_samples(data_dir: Path, annotations_dir: Path | None = None) -> tuple[list[Sample], list[tuple[str, str]]]:
+    """All usable samples of a LabelImg folder, and ``(file, reason)`` for every file that is not.
+
+    ``annotations_dir`` defaults to ``data_dir``: XML beside the images.
+    """
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise FileNotFoundError(f"dataset folder not found: {data_dir}")
+    xml_dir = Path(annotations_dir) if annotations_dir else data_dir
+    xml_files = sorted(xml_dir.glob("*.xml"))
+    if not xml_files:
+        raise FileNotFoundError(f"no LabelImg .xml files in {xml_dir}")
+    samples, bad = [], []
+    for xml_path in xml_files:
+        try:
+            annotation = read_xml(xml_path)
+        except AnnotationError as error:
+            bad.append((str(xml_path), str(error)))
+            continue
+        image_path = data_dir / Path(annotation.filename).name
+        if image_path.suffix.lower() not in IMAGE_SUFFIXES:
+            bad.append((str(xml_path), f"{xml_path}: filename {annotation.filename!r} is not a .jpg/.jpeg/.png"))
+            continue
+        samples.append(Sample(xml_path, image_path, annotation))
+    return samples, bad
+
+
+def validate(sample: Sample, classes: list[str] | None) -> list[str]:
+    """Everything wrong with one sample (empty when it is usable); reads the image."""
+    where = str(sample.xml_path)
+    if not sample.image_path.is_file():
+        return [f"{where}: image {sample.image_path} is missing"]
+    image = cv2.imread(str(sample.image_path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        return [f"{where}: image {sample.image_path} cannot be read"]
+    problems = []
+    height, width = image.shape[:2]
+    annotation = sample.annotation
+    if (annotation.width, annotation.height) != (width, height):
+        problems.append(f"{where}: <size> says {annotation.width}x{annotation.height}, "
+                        f"image {sample.image_path.name} is {width}x{height}")
+    for index, box in enumerate(annotation.objects):
+        label = f"{where}: object {index + 1} ({box.name})"
+        if classes is not None and box.name not in classes:
+            problems.append(f"{label}: unknown class, expected one of {classes}")
+        if box.xmax <= box.xmin or box.ymax <= box.ymin:
+            problems.append(f"{label}: box {box.xyxy} has zero area")
+        elif box.xmin < 0 or box.ymin < 0 or box.xmax > width or box.ymax > height:
+            problems.append(f"{label}: box {box.xyxy} lies outside the {width}x{height} image")
+    return problems
+
+
+def check_dataset(data_dir: Path, classes: list[str] | None = None,
+                  annotations_dir: Path | None = None) -> dict[str, Any]:
+    """The report of ``kukapick detector check``: counts, box statistics and every bad file."""
+    samples, bad = find_samples(data_dir, annotations_dir)
+    good = []
+    for sample in samples:
+        problems = validate(sample, classes)
+        if problems:
+            bad.extend((str(sample.xml_path), problem) for problem in problems)
+        else:
+            good.append(sample)
+    per_class = Counter(box.name for s in good for box in s.annotation.objects)
+    sides = {name: [] for name in per_class}
+    for sample in good:
+        for box in sample.annotation.objects:
+            sides[box.name].append(math.sqrt((box.xmax - box.xmin) * (box.ymax - box.ymin)))
+    return {
+        "data": str(data_dir), "images": len(good), "objects_per_class": dict(sorted(per_class.items())),
+        "images_without_objects": sum(not s.annotation.objects for s in good),
+        "verified_images": sum(s.annotation.verified for s in good),
+        "difficult_objects": sum(b.difficult for s in good for b in s.annotation.objects),
+        "box_side_px": {name: {"min": float(np.min(v)), "median": float(np.median(v)), "max": float(np.max(v))}
+                        for name, v in sorted(sides.items())},
+        "bad_files": [{"file": file, "reason": reason} for file, reason in bad],
+    }
+
+
+def load_samples(data_dir: Path, classes: list[str] | None, annotations_dir: Path | None = None,
+                 skip_bad: bool = False) -> tuple[list[Sample], list[str]]:
+    """Valid samples; a bad one raises :class:`AnnotationError` unless ``skip_bad`` (then it is listed)."""
+    samples, bad = find_samples(data_dir, annotations_dir)
+    problems = [reason for _, reason in bad]
+    usable = []
+    for sample in samples:
+        found = validate(sample, classes)
+        problems.extend(found)
+        if not found:
+            usable.append(sample)
+    if problems and not skip_bad:
+        raise AnnotationError(f"{len(problems)} problem(s) in {data_dir} (use --skip-bad to leave those "
+                              f"files out):\n  " + "\n  ".join(problems))
+    return usable, problems
+
+
+def collect_classes(samples: list[Sample]) -> list[str]:
+    """Class names found in the data, sorted."""
+    return sorted({box.name for s in samples for box in s.annotation.objects})
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """An image file as (H, W, 3) uint8 RGB."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise AnnotationError(f"image {path} cannot be read")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+# --- rendering ----------------------------------------------------------------------------------
+def boxes_from_segmentation(segmentation: np.ndarray, body_ids: dict[str, int],
+                            min_pixels: int = MIN_VISIBLE_PIXELS) -> list[BoxAnnotation]:
+    """Tight pixel boxes (xmin, ymin, xmax exclusive, ymax exclusive) of each visible body."""
+    boxes = []
+    for name, body_id in body_ids.items():
+        rows, cols = np.nonzero(segmentation == body_id)
+        if rows.size < min_pixels:
+            continue
+        boxes.append(BoxAnnotation(name, int(cols.min()), int(rows.min()), int(cols.max()) + 1, int(rows.max()) + 1))
+    return boxes
+
+
+def render_dataset(out_dir: Path, n_images: int, seed: int = 0, distractors: bool = True,
+                   split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1), progress: bool = True) -> dict:
+    """Render ``n_images`` detector-camera scenes into ``out_dir/{train,val,test}`` with LabelImg XML.
+
+    Each image: a seeded KukaPick-v0 reset (object sizes, positions, yaw), the arm at a random pose
+    (it occludes sometimes), random light, and with ``distractors`` up to two unannotated objects from
+    ``pybullet_data`` in the tray. Refuses to write into a folder that already holds a dataset.
+    """
+    import gymnasium as gym
+    import pybullet as p
+    from tqdm import tqdm
+
+    from kukapick.envs import DETECTOR_CAMERA, Lighting
+
+    out_dir = Path(out_dir)
+    if n_images <= 0:
+        raise ValueError(f"images must be positive, got {n_images}")
+    if any(next((out_dir / split).glob("*.xml"), None) for split in SPLITS):
+        raise FileExistsError(f"{out_dir} already holds a dataset; choose another --out")
+    counts = [int(round(f * n_images)) for f in split_fractions[1:]]
+    split_of = ["train"] * (n_images - sum(counts)) + ["val"] * counts[0] + ["test"] * counts[1]
+    rng = np.random.default_rng(seed)
+    env = gym.make("KukaPick-v0")
+    base = env.unwrapped
+    floor = base.sim.layout.tray_floor_z_m
+    per_class: Counter = Counter()
+    for index in tqdm(range(n_images), desc="rendering", disable=not progress):
+        base.reset(seed=int(rng.integers(1 << 31)))
+        low, high = base.workspace_low_m + [0, 0, 0.05], base.workspace_high_m
+        base.arm.reset_to(rng.uniform(low, high) + [0, 0, floor])
+        placed = []
+        if distractors:
+            for _ in range(int(rng.integers(0, 3))):
+                xy = rng.uniform([0.48, -0.09], [0.80, 0.25])
+                placed.append(base.sim.load_urdf(DISTRACTOR_URDFS[int(rng.integers(len(DISTRACTOR_URDFS)))],
+                                                 (xy[0], xy[1], floor + 0.05),
+                                                 p.getQuaternionFromEuler((0, 0, rng.uniform(-math.pi, math.pi))),
+                                                 scale=float(rng.uniform(0.7, 1.2))))
+            base.sim.step(30)
+        lighting = Lighting(direction=tuple(rng.uniform([-1, -1, 0.5], [1, 1, 1.5])),
+                            color=tuple(rng.uniform(0.75, 1.0, size=3)), ambient=float(rng.uniform(0.4, 0.8)),
+                            diffuse=float(rng.uniform(0.2, 0.5)), specular=float(rng.uniform(0.0, 0.2)))
+        frame = base.render_camera_frame(DETECTOR_CAMERA, lighting)
+        for body in placed:
+            base.sim.remove_body(body)
+        boxes = boxes_from_segmentation(frame.segmentation, base.task.body_ids)
+        per_class.update(box.name for box in boxes)
+        folder = out_dir / split_of[index]
+        name = f"{index:06d}"
+        ok, encoded = cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise RuntimeError(f"could not encode image {index}")
+        write_bytes_atomic(folder / f"{name}.png", encoded.tobytes())
+        annotation = ImageAnnotation(filename=f"{name}.png", width=DETECTOR_CAMERA.width,
+                                     height=DETECTOR_CAMERA.height, objects=tuple(boxes),
+                                     folder=str(folder.resolve()), path=str((folder / f"{name}.png").resolve()))
+        write_bytes_atomic(folder / f"{name}.xml", to_xml(annotation).encode())
+    env.close()
+    return {"images": n_images, "splits": dict(Counter(split_of)), "objects_per_class": dict(per_class)}

@@ -1,0 +1,273 @@
+"""Faster R-CNN detectors (torchvision), their weights, checkpoints and the prediction API.
+
+Why torchvision directly and not detecto: detecto 1.2.2 is used only as a *format*. Its model is
+torchvision's Faster R-CNN with a replaced box predictor and ``["__background__"] + classes`` as
+labels, and ``Model.save`` writes the plain ``state_dict``; we keep exactly that layout, so a
+``model.pth`` saved by detecto loads here (``Detector.load(path, classes=[...])``) and ours loads in
+``detecto.core.Model.load``. Everything else of detecto is left out because of its defects on
+today's stack: building its model downloads weights even with ``pretrained=False`` (it never passes
+``weights_backbone``), its ``Dataset`` breaks under pandas 3 and drops images without objects, file
+order is unsorted, images are normalised twice (its ImageNet ``Normalize`` and then torchvision's),
+and validation runs in train mode. Our checkpoints record how inputs are normalised: a bare detecto
+file is assumed to want detecto's double normalisation, which we reproduce for it alone.
+
+Weights never come from the network: ``none`` trains from scratch; ``coco`` / ``imagenet`` load
+torchvision's own files from the local torch hub cache (``torch.hub.get_dir()/checkpoints``), with an
+error naming the expected file when it is absent; a path loads a checkpoint of ours, a detecto file or
+a torchvision state dict. Every file is read with ``torch.load(..., weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torchvision.models.detection import FasterRCNN
+from torchvision.models.detection.anchor_utils import AnchorGenerator
+from torchvision.models.detection.backbone_utils import mobilenet_backbone, resnet_fpn_backbone
+from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
+from torchvision.ops.misc import FrozenBatchNorm2d
+
+BACKBONES = ("resnet50", "mobilenet_v3")
+#: torchvision's file names in the hub cache, by (backbone, weights).
+HUB_FILES = {
+    ("resnet50", "coco"): "fasterrcnn_resnet50_fpn_coco-258fb6c6.pth",
+    ("resnet50", "imagenet"): "resnet50-0676ba61.pth",
+    ("mobilenet_v3", "coco"): "fasterrcnn_mobilenet_v3_large_fpn-fb6a3cc7.pth",
+    ("mobilenet_v3", "imagenet"): "mobilenet_v3_large-8738ca79.pth",
+}
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class DetectorConfig:
+    """What it takes to rebuild a detector: stored as ``model.json`` beside ``model.pth``."""
+
+    classes: list[str]
+    backbone: str = "resnet50"
+    #: Image rescaling inside the model (torchvision's GeneralizedRCNNTransform), pixels.
+    min_size: int = 480
+    max_size: int = 640
+    #: "frozen" (FrozenBatchNorm2d, as pretrained torchvision and detecto models) or "batch".
+    norm: str = "batch"
+    #: "torchvision" (inputs in [0, 1]) or "detecto" (ImageNet-normalised before torchvision's own).
+    input_normalisation: str = "torchvision"
+    rpn_post_nms_top_n_train: int = 1000
+    box_batch_size_per_image: int = 256
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"backbone must be one of {BACKBONES}, got {self.backbone!r}")
+        if not self.classes:
+            raise ValueError("a detector needs at least one class")
+        if len(set(self.classes)) != len(self.classes) or "__background__" in self.classes:
+            raise ValueError(f"classes must be distinct names other than __background__, got {self.classes}")
+
+
+def build_model(config: DetectorConfig, num_classes: int | None = None) -> FasterRCNN:
+    """An untrained Faster R-CNN for ``config`` (``num_classes`` includes the background)."""
+    frozen = config.norm == "frozen"
+    norm_layer = FrozenBatchNorm2d if frozen else nn.BatchNorm2d
+    kwargs = {"min_size": config.min_size, "max_size": config.max_size,
+              "rpn_post_nms_top_n_train": config.rpn_post_nms_top_n_train,
+              "box_batch_size_per_image": config.box_batch_size_per_image}
+    num_classes = num_classes or len(config.classes) + 1
+    if config.backbone == "resnet50":
+        features = resnet_fpn_backbone(backbone_name="resnet50", weights=None, norm_layer=norm_layer,
+                                       trainable_layers=3 if frozen else 5)
+        return FasterRCNN(features, num_classes, **kwargs)
+    features = mobilenet_backbone(backbone_name="mobilenet_v3_large", weights=None, fpn=True,
+                                  norm_layer=norm_layer, trainable_layers=3 if frozen else 6)
+    anchors = AnchorGenerator(((32, 64, 128, 256, 512),) * 3, ((0.5, 1.0, 2.0),) * 3)
+    return FasterRCNN(features, num_classes, rpn_anchor_generator=anchors, **kwargs)
+
+
+def hub_weights_path(backbone: str, weights: str) -> Path:
+    """Where torchvision keeps (and we look for) a pretrained file; an error names it if absent."""
+    path = Path(torch.hub.get_dir()) / "checkpoints" / HUB_FILES[(backbone, weights)]
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"--weights {weights} needs torchvision's file {path.name} in {path.parent} (it is never "
+            f"downloaded here); copy it there, set TORCH_HOME, or use --weights none"
+        )
+    return path
+
+
+def load_state_dict_file(path: Path) -> dict[str, torch.Tensor]:
+    """A state dict from a .pth file, unpickled safely; our resume checkpoints hold it under 'model'."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"weights file not found: {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:
+        raise ValueError(f"{path} is not a torch weights file: {error}") from error
+    if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
+        state = state["model"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"{path} does not hold a state dict of tensors")
+    return state
+
+
+def initial_model(config: DetectorConfig, weights: str) -> FasterRCNN:
+    """The model training starts from: ``none``, ``coco``, ``imagenet`` or a weights file path."""
+    if weights == "none":
+        return build_model(config)
+    if weights == "coco":
+        config.norm = "frozen"
+        model = build_model(config, num_classes=91)
+        model.load_state_dict(load_state_dict_file(hub_weights_path(config.backbone, "coco")))
+        in_features = model.roi_heads.box_predictor.cls_score.in_features
+        model.roi_heads.box_predictor = FastRCNNPredictor(in_features, len(config.classes) + 1)
+        return model
+    if weights == "imagenet":
+        config.norm = "frozen"
+        model = build_model(config)
+        state = load_state_dict_file(hub_weights_path(config.backbone, "imagenet"))
+        if config.backbone == "mobilenet_v3":  # the detector's body is the classifier's .features
+            state = {k.removeprefix("features."): v for k, v in state.items() if k.startswith("features.")}
+        missing, _ = model.backbone.body.load_state_dict(state, strict=False)
+        if missing:
+            raise ValueError(f"ImageNet weights do not fit the {config.backbone} backbone: missing {missing[:5]}")
+        return model
+    state = load_state_dict_file(Path(weights))
+    config.norm = "batch" if any(k.endswith("num_batches_tracked") for k in state) else "frozen"
+    model = build_model(config)
+    _load_matching(model, state, Path(weights))
+    return model
+
+
+def load_weights(model: nn.Module, state: dict[str, torch.Tensor], source: Path) -> None:
+    """Load a full state dict; only BatchNorm's step counters (never saved, see :func:`save_model`) may lack."""
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not k.endswith("num_batches_tracked")]
+    if missing or unexpected:
+        raise ValueError(f"{source} does not fit this detector: missing {missing[:3]}, unexpected {unexpected[:3]}")
+
+
+def _load_matching(model: nn.Module, state: dict[str, torch.Tensor], source: Path) -> None:
+    """Load ``state``; a box predictor for other classes is left at its fresh initialisation."""
+    own = model.state_dict()
+    head = ("roi_heads.box_predictor.",)
+    usable = {k: v for k, v in state.items() if k in own and (own[k].shape == v.shape or not k.startswith(head))}
+    skipped_head = [k for k in state if k.startswith(head) and k in own and own[k].shape != state[k].shape]
+    missing = [k for k in own if k not in usable and not k.startswith(head)]
+    if missing:
+        raise ValueError(f"{source} does not fit a {model.__class__.__name__} of this backbone: "
+                         f"missing {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+    model.load_state_dict({**own, **usable})
+    if skipped_head:
+        print(f"note: {source} predicts other classes; its box predictor was not loaded")
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Detections in one image: boxes (N, 4) xyxy pixels, class names, scores in [0, 1]."""
+
+    boxes_xyxy: np.ndarray
+    labels: list[str]
+    scores: np.ndarray
+
+    def best(self, name: str) -> np.ndarray | None:
+        """The highest-scoring box of class ``name``, or None."""
+        for box, label in zip(self.boxes_xyxy, self.labels):  # torchvision sorts by score
+            if label == name:
+                return box
+        return None
+
+    def to_json(self) -> list[dict[str, Any]]:
+        return [{"label": label, "score": round(float(score), 4), "box_xyxy": [round(float(v), 1) for v in box]}
+                for box, label, score in zip(self.boxes_xyxy, self.labels, self.scores)]
+
+
+class Detector:
+    """A trained detector: ``Detector.load(run_dir)`` then ``detector.predict(rgb)``."""
+
+    def __init__(self, model: FasterRCNN, config: DetectorConfig, device: str = "cpu") -> None:
+        self.model = model.to(device).eval()
+        self.config = config
+        self.device = torch.device(device)
+
+    @classmethod
+    def load(cls, path: Path, classes: list[str] | None = None, device: str = "cpu") -> Detector:
+        """From a run folder or ``model.pth`` (with ``model.json`` beside it), or a bare detecto file.
+
+        A bare file has no ``model.json``: pass ``classes`` (in detecto's order); it is taken to be
+        detecto's ResNet-50 with its double input normalisation.
+        """
+        path = Path(path)
+        weights = path / "model.pth" if path.is_dir() else path
+        meta = weights.with_suffix(".json")
+        state = load_state_dict_file(weights)
+        if meta.is_file():
+            config = DetectorConfig(**json.loads(meta.read_text()))
+            if classes and classes != config.classes:
+                raise ValueError(f"{weights} was trained for {config.classes}, not {classes}")
+        elif classes:
+            norm = "batch" if any(k.endswith("num_batches_tracked") for k in state) else "frozen"
+            config = DetectorConfig(classes=list(classes), norm=norm, input_normalisation="detecto",
+                                    min_size=800, max_size=1333)
+        else:
+            raise ValueError(f"{weights} has no {meta.name} beside it; pass the classes it was trained on")
+        model = build_model(config)
+        expected = model.roi_heads.box_predictor.cls_score.out_features
+        found = state.get("roi_heads.box_predictor.cls_score.weight")
+        if found is not None and found.shape[0] != expected:
+            raise ValueError(f"{weights} predicts {found.shape[0] - 1} classes, not the {len(config.classes)} "
+                             f"given ({config.classes})")
+        load_weights(model, state, weights)
+        return cls(model, config, device)
+
+    def to_tensor(self, rgb: np.ndarray) -> torch.Tensor:
+        """(H, W, 3) uint8 RGB -> the (3, H, W) float tensor this model was trained on."""
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+        tensor = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
+        if self.config.input_normalisation == "detecto":
+            mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+            std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+            tensor = (tensor - mean) / std
+        return tensor
+
+    @torch.no_grad()
+    def predict(self, rgb: np.ndarray, score_threshold: float = 0.5) -> Detections:
+        """Detections in one RGB image above ``score_threshold``, best first."""
+        self.model.eval()  # the training loop shares this model and switches it back to train()
+        output = self.model([self.to_tensor(rgb).to(self.device)])[0]
+        keep = output["scores"] >= score_threshold
+        labels = [self.config.classes[int(i) - 1] for i in output["labels"][keep]]
+        return Detections(output["boxes"][keep].cpu().numpy(), labels, output["scores"][keep].cpu().numpy())
+
+    def save(self, run_dir: Path) -> None:
+        """``model.pth`` (plain state dict, detecto-compatible) and ``model.json``, both atomically."""
+        save_model(self.model, self.config, Path(run_dir) / "model.pth")
+
+
+def save_model(model: nn.Module, config: DetectorConfig, weights_path: Path) -> None:
+    """Write the state dict and its config; BatchNorm's step counters are left out so detecto loads it."""
+    from kukapick.io import write_json_atomic
+
+    weights_path = Path(weights_path)
+    weights_path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
+    temporary = weights_path.with_name(f".{weights_path.name}.tmp")
+    torch.save(state, temporary)
+    os.replace(temporary, weights_path)
+    write_json_atomic(weights_path.with_suffix(".json"), asdict(config))
+
+
+def time_inference_ms(detector: Detector, images: list[np.ndarray]) -> float:
+    """Mean wall-clock ms per image of :meth:`Detector.predict`."""
+    started = time.perf_counter()
+    for image in images:
+        detector.predict(image)
+    return 1000 * (time.perf_counter() - started) / len(images)

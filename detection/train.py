@@ -1,0 +1,176 @@
+"""Fine-tune a Faster R-CNN on LabelImg folders (``kukapick detector train``), top to bottom.
+
+Data: ``DATA/train`` and ``DATA/val`` (or ``--val``), each a LabelImg folder. Augmentations for the
+sim: colour jitter and horizontal flips (boxes flipped with the image). SGD with momentum, linear
+warm-up then cosine decay, a progress bar with the losses, validation mAP each epoch *in eval mode*,
+the best epoch kept as ``model.pth`` + ``model.json``, ``last.pth`` (weights, optimiser, scheduler,
+epoch) for ``--resume``; all written atomically.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from kukapick.detection.dataset import Sample, collect_classes, load_samples, read_rgb
+from kukapick.detection.evaluate import compute_map
+from kukapick.detection.model import Detector, DetectorConfig, initial_model, save_model
+from kukapick.io import write_json_atomic
+
+
+@dataclass
+class DetectorTrainSettings:
+    data_dir: Path
+    out_dir: Path
+    classes: list[str] | None = None
+    backbone: str = "resnet50"
+    weights: str = "none"
+    epochs: int = 10
+    batch_size: int = 2
+    learning_rate: float = 0.01
+    min_size: int = 480
+    max_size: int = 640
+    val_dir: Path | None = None
+    annotations_dir: Path | None = None
+    skip_bad: bool = False
+    resume: bool = False
+    max_train_images: int | None = None
+    seed: int = 0
+    device: str = "cpu"
+    workers: int = 0
+    progress: bool = True
+
+
+class DetectionDataset(Dataset):
+    """LabelImg samples as (image tensor in [0, 1], torchvision target dict); optional augmentation."""
+
+    def __init__(self, samples: list[Sample], classes: list[str], augment: bool = False, seed: int = 0) -> None:
+        self.samples = samples
+        self.class_index = {name: i + 1 for i, name in enumerate(classes)}  # 0 is the background
+        self.augment = augment
+        self.rng = random.Random(seed)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        sample = self.samples[index]
+        image = torch.from_numpy(read_rgb(sample.image_path)).permute(2, 0, 1).float().div_(255.0)
+        objects = sample.annotation.objects
+        boxes = torch.tensor([b.xyxy for b in objects], dtype=torch.float32).reshape(-1, 4)
+        labels = torch.tensor([self.class_index[b.name] for b in objects], dtype=torch.int64)
+        if self.augment:
+            image, boxes = self._augment(image, boxes)
+        return image, {"boxes": boxes, "labels": labels,
+                       "iscrowd": torch.tensor([b.difficult for b in objects], dtype=torch.int64)}
+
+    def _augment(self, image: torch.Tensor, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        brightness, contrast = self.rng.uniform(0.75, 1.25), self.rng.uniform(0.8, 1.2)
+        mean = image.mean()
+        image = ((image - mean) * contrast + mean) * brightness
+        image = image * torch.tensor([self.rng.uniform(0.9, 1.1) for _ in range(3)]).view(3, 1, 1)
+        if self.rng.random() < 0.5:
+            width = image.shape[2]
+            image = image.flip(2)
+            boxes = torch.stack([width - boxes[:, 2], boxes[:, 1], width - boxes[:, 0], boxes[:, 3]], dim=1)
+        return image.clamp_(0.0, 1.0), boxes
+
+
+def collate(batch: list) -> tuple[list, list]:
+    return [item[0] for item in batch], [item[1] for item in batch]
+
+
+def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
+    """Train; returns the summary also written to ``RUN/train_summary.json``."""
+    out = Path(settings.out_dir)
+    last = out / "last.pth"
+    if settings.resume and not last.is_file():
+        raise FileNotFoundError(f"nothing to resume: {last} does not exist")
+    if not settings.resume and (out / "model.pth").exists():
+        raise FileExistsError(f"{out} already holds a detector; pass --resume or choose another --out")
+    torch.manual_seed(settings.seed)
+
+    # 1. Data: the train and val folders, validated (a bad file stops the run unless --skip-bad).
+    data = Path(settings.data_dir)
+    train_dir = data / "train" if (data / "train").is_dir() else data
+    val_dir = Path(settings.val_dir) if settings.val_dir else data / "val"
+    train_samples, skipped = load_samples(train_dir, settings.classes, settings.annotations_dir, settings.skip_bad)
+    val_samples, val_skipped = load_samples(val_dir, settings.classes, settings.annotations_dir, settings.skip_bad)
+    for problem in skipped + val_skipped:
+        print(f"skipped: {problem}")
+    if settings.max_train_images:
+        train_samples = train_samples[: settings.max_train_images]
+    classes = settings.classes or collect_classes(train_samples)
+    if not train_samples or not val_samples:
+        raise ValueError(f"need training and validation images: found {len(train_samples)} in {train_dir} "
+                         f"and {len(val_samples)} in {val_dir}")
+    loader = DataLoader(DetectionDataset(train_samples, classes, augment=True, seed=settings.seed),
+                        batch_size=settings.batch_size, shuffle=True, collate_fn=collate,
+                        num_workers=settings.workers, generator=torch.Generator().manual_seed(settings.seed))
+
+    # 2. Model and optimiser: fresh from --weights, or the last epoch's state.
+    config = DetectorConfig(classes=classes, backbone=settings.backbone, min_size=settings.min_size,
+                            max_size=settings.max_size)
+    model = initial_model(config, "none" if settings.resume else settings.weights).to(settings.device)
+    parameters = [p for p in model.parameters() if p.requires_grad]
+    optimiser = torch.optim.SGD(parameters, lr=settings.learning_rate, momentum=0.9, weight_decay=1e-4)
+    total_iterations = settings.epochs * len(loader)
+    warmup = min(200, max(total_iterations // 10, 1))
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda i: min(1.0, (i + 1) / warmup) * 0.5 * (
+        1 + math.cos(math.pi * min(i, total_iterations) / max(total_iterations, 1))))
+    start_epoch, best_map, history = 0, -1.0, []
+    if settings.resume:
+        state = torch.load(last, map_location=settings.device, weights_only=True)
+        model.load_state_dict(state["model"])
+        optimiser.load_state_dict(state["optimiser"])
+        schedule.load_state_dict(state["schedule"])
+        start_epoch, best_map = int(state["epoch"]) + 1, float(state["best_map"])
+        history = list(state.get("history", []))
+
+    # 3. Epochs: train with a progress bar, validate in eval mode, keep the best and the last.
+    validator = Detector(model, config, settings.device)
+    for epoch in range(start_epoch, settings.epochs):
+        model.train()
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{settings.epochs}", disable=not settings.progress)
+        losses = []
+        for images, targets in bar:
+            images = [image.to(settings.device) for image in images]
+            targets = [{k: v.to(settings.device) for k, v in t.items() if k != "iscrowd"} for t in targets]
+            loss_parts = model(images, targets)
+            loss = sum(loss_parts.values())
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+            losses.append(loss.item())
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}",
+                            cls=f"{float(loss_parts['loss_classifier']):.3f}",
+                            box=f"{float(loss_parts['loss_box_reg']):.3f}")
+        metrics = compute_map(validator, val_samples, classes)
+        history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_map": metrics["map"],
+                        "val_ap_80": metrics["ap"]["0.8"]})
+        print(f"epoch {epoch + 1}: loss {np.mean(losses):.3f}, val mAP {metrics['map']:.3f}, "
+              f"AP@0.8 {metrics['ap']['0.8']:.3f}")
+        if metrics["map"] > best_map:
+            best_map = metrics["map"]
+            save_model(model, config, out / "model.pth")
+        state = {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "schedule": schedule.state_dict(),
+                 "epoch": epoch, "best_map": best_map, "history": history}
+        temporary = out / ".last.pth.tmp"
+        torch.save(state, temporary)
+        os.replace(temporary, last)
+    summary = {"settings": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(settings).items()},
+               "classes": classes, "train_images": len(train_samples), "val_images": len(val_samples),
+               "best_val_map": best_map, "history": history}
+    write_json_atomic(out / "train_summary.json", summary)
+    return summary
+
