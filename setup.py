@@ -10,7 +10,7 @@ with a half-populated folder of the same name.
 
 from setuptools import setup
 
-SUBPACKAGES = ("envs", "agents", "detection", "mapping", "sanet")
+SUBPACKAGES = ("envs", "agents", "agents.hyperparams", "detection", "mapping", "sanet")
 
 setup(
     name="kukapick",
@@ -21,8 +21,8 @@ setup(
     license="MIT",
     python_requires=">=3.10,<3.13",
     packages=["kukapick"] + [f"kukapick.{name}" for name in SUBPACKAGES],
-    package_dir={"kukapick": "core", **{f"kukapick.{name}": name for name in SUBPACKAGES}},
-    package_data={"kukapick": ["presets/*.yml"]},
+    package_dir={"kukapick": "core", **{f"kukapick.{name}": name.replace(".", "/") for name in SUBPACKAGES}},
+    package_data={"kukapick.agents.hyperparams": ["*.yml"]},
     install_requires=[
         "numpy>=1.26,<3",
         "pybullet>=3.2.6,<3.3",
@@ -37,9 +37,14 @@ setup(
         "tensorboard>=2.15,<3",
         "rich>=13,<16",
         "imageio>=2.30,<3",
+        "defusedxml>=0.7,<1",
+        "torchmetrics>=1.4,<2",
+        "faster-coco-eval>=1.6,<2",
     ],
     extras_require={
-        "dev": ["pytest>=8,<10", "pytest-timeout>=2.3", "rl_zoo3>=2.4,<3"],
+        # detecto itself is installed by ./run with --no-deps (its opencv-python would shadow the
+        # headless build); pandas is the one dependency of it that we lack.
+        "dev": ["pytest>=8,<10", "pytest-timeout>=2.3", "rl_zoo3>=2.4,<3", "pandas>=2"],
         "bench": ["panda-gym>=3.0.7,<3.1", "gym==0.26.2"],
         "notebooks": ["nbclient>=0.10", "ipykernel>=6.29", "nbformat>=5.10"],
     },

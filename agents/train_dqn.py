@@ -1,6 +1,6 @@
 """Train a stable-baselines3 DQN on KukaPick-v0 (``kukapick train``), top to bottom in one function.
 
-Hyperparameters come from ``hyperparams/dqn.yml`` (rl-baselines3-zoo's format: one block per env id,
+Hyperparameters come from ``agents/hyperparams/dqn.yml`` (rl-baselines3-zoo's format: one block per env id,
 ``policy_kwargs`` as a Python dict literal), overridable with ``--hp key=value``. ``--policy seed``
 reproduces the original network instead: the 3-d "gripper to target" observation and a tanh MLP of
 three hidden layers of 10 units (the report's Table 4.1). The default policy reads the 10-d ``state``
@@ -34,7 +34,7 @@ from kukapick.agents.perception import PerceivedTargetWrapper, make_perception
 from kukapick.io import write_bytes_atomic
 
 ENV_ID = "KukaPick-v0"
-DEFAULT_HYPERPARAMS = Path(__file__).resolve().parent.parent / "hyperparams" / "dqn.yml"
+from kukapick.agents.hyperparams import DEFAULT_HYPERPARAMS  # noqa: E402
 SEED_POLICY = {"obs_mode": "seed", "policy_kwargs": {"net_arch": [10, 10, 10], "activation_fn": torch.nn.Tanh}}
 #: Keys of the zoo format that are not DQN constructor arguments.
 _ZOO_ONLY_KEYS = ("n_timesteps", "policy", "env_wrapper", "normalize", "frame_stack", "callback", "n_envs")

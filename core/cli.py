@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -83,6 +84,77 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _detector_dataset(args: argparse.Namespace) -> int:
+    from kukapick.detection.dataset import render_dataset
+
+    summary = render_dataset(Path(args.out), args.images, seed=args.seed, distractors=not args.no_distractors)
+    print(f"wrote {summary['images']} images {summary['splits']} to {args.out}; objects {summary['objects_per_class']}")
+    return 0
+
+
+def _detector_check(args: argparse.Namespace) -> int:
+    from kukapick.detection.dataset import check_dataset
+
+    report = check_dataset(Path(args.data), args.classes, Path(args.annotations) if args.annotations else None)
+    print(f"{report['images']} good images; objects per class {report['objects_per_class']}; "
+          f"{report['images_without_objects']} without objects")
+    for name, stats in report["box_side_px"].items():
+        print(f"  {name}: box side {stats['min']:.0f}-{stats['max']:.0f} px (median {stats['median']:.0f})")
+    for bad in report["bad_files"]:
+        print(f"BAD {bad['reason']}")
+    if args.json:
+        write_json_atomic(Path(args.json), report)
+    return 1 if report["bad_files"] else 0
+
+
+def _detector_train(args: argparse.Namespace) -> int:
+    from kukapick.detection.presets import PRESETS
+    from kukapick.detection.train import DetectorTrainSettings, train_detector
+
+    chosen = {**PRESETS[args.preset], **{k: v for k, v in vars(args).items() if k in PRESETS[args.preset]
+                                         and v is not None}}
+    summary = train_detector(DetectorTrainSettings(
+        data_dir=Path(args.data), out_dir=Path(args.out), classes=args.classes, weights=args.weights,
+        val_dir=Path(args.val) if args.val else None,
+        annotations_dir=Path(args.annotations) if args.annotations else None, skip_bad=args.skip_bad,
+        resume=args.resume, device=args.device, seed=args.seed, **chosen,
+    ))
+    print(f"best validation mAP {summary['best_val_map']:.3f}; model in {args.out}/model.pth")
+    return 0
+
+
+def _detector_eval(args: argparse.Namespace) -> int:
+    from kukapick.detection.dataset import load_samples
+    from kukapick.detection.evaluate import evaluate_detector, plot_pr_curves
+    from kukapick.detection.model import Detector
+
+    detector = Detector.load(Path(args.model), classes=args.classes, device=args.device)
+    samples, _ = load_samples(Path(args.data), detector.config.classes,
+                              Path(args.annotations) if args.annotations else None, args.skip_bad)
+    report = evaluate_detector(detector, samples)
+    print(f"{report['images']} images: mAP@[.5:.95] {report['map']:.3f}, "
+          + ", ".join(f"AP@{iou} {ap:.3f}" for iou, ap in report["ap"].items())
+          + f"; {report['mean_inference_ms']:.0f} ms per image")
+    for name, row in report["per_class"].items():
+        counts = report["counts_score_0.95_iou_0.8"][name]
+        print(f"  {name}: AP@0.8 {row['ap_0.8']:.3f}, TP {counts['tp']} FN {counts['fn']} FP {counts['fp']}"
+              " (score > 0.95, IoU > 0.8)")
+    if args.pr_png:
+        plot_pr_curves(report, Path(args.pr_png))
+    if args.json:
+        write_json_atomic(Path(args.json), {k: v for k, v in report.items() if k != "pr_curves"})
+    return 0
+
+
+def _detector_predict(args: argparse.Namespace) -> int:
+    from kukapick.detection.predict import predict_files
+
+    for path, detections in predict_files(Path(args.model), [Path(i) for i in args.images], Path(args.out),
+                                          score_threshold=args.score, classes=args.classes, device=args.device):
+        print(json.dumps({"image": str(path), "detections": detections.to_json()}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="kukapick", description=__doc__)
     groups = parser.add_subparsers(dest="group", required=True, metavar="GROUP")
@@ -103,7 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     check.set_defaults(func=_env_check)
 
     from kukapick.agents.evaluate import EVAL_FIRST_SEED
-    from kukapick.agents.train_dqn import DEFAULT_HYPERPARAMS
+    from kukapick.agents.hyperparams import DEFAULT_HYPERPARAMS
 
     train = groups.add_parser("train", help="train a DQN reacher on KukaPick-v0")
     train.add_argument("--out", required=True, metavar="RUN", help="run folder (model, config, checkpoints, plots)")
@@ -133,6 +205,62 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--video", metavar="DIR", help="save the first episodes as GIFs (observer camera)")
     evaluate.add_argument("--video-episodes", type=_positive_int, default=3)
     evaluate.set_defaults(func=_evaluate)
+
+    from kukapick.detection.presets import PRESETS
+
+    detector = groups.add_parser("detector", help="Faster R-CNN: LabelImg datasets, training, mAP").add_subparsers(
+        dest="command", required=True, metavar="COMMAND")
+    dataset = detector.add_parser("dataset", help="render a LabelImg dataset from the detector camera")
+    dataset.add_argument("--out", required=True, metavar="DIR")
+    dataset.add_argument("--images", type=_positive_int, default=1000)
+    dataset.add_argument("--seed", type=int, default=0)
+    dataset.add_argument("--no-distractors", action="store_true", help="only the duck and the ball in the tray")
+    dataset.set_defaults(func=_detector_dataset)
+    check = detector.add_parser("check", help="validate a LabelImg folder; non-zero exit when a file is bad")
+    check.add_argument("--data", required=True, metavar="DIR", help="folder of images (and XML)")
+    check.add_argument("--annotations", metavar="DIR", help="folder of the XML files, if not beside the images")
+    check.add_argument("--classes", nargs="+", help="known classes (default: whatever the data holds)")
+    check.add_argument("--json", metavar="PATH")
+    check.set_defaults(func=_detector_check)
+    dtrain = detector.add_parser("train", help="fine-tune Faster R-CNN (ResNet-50 FPN by default)")
+    dtrain.add_argument("--data", required=True, metavar="DIR", help="holds train/ and val/ LabelImg folders")
+    dtrain.add_argument("--out", required=True, metavar="RUN")
+    dtrain.add_argument("--classes", nargs="+", help="class names (default: collected from the data)")
+    dtrain.add_argument("--preset", choices=sorted(PRESETS), default="full",
+                        help="quick: MobileNetV3 for a CPU; full: ResNet-50 FPN (default)")
+    dtrain.add_argument("--backbone", choices=("resnet50", "mobilenet_v3"), help="overrides the preset")
+    dtrain.add_argument("--weights", default="none", help="none, coco, imagenet (local torch hub cache) or a .pth")
+    dtrain.add_argument("--epochs", type=_positive_int)
+    dtrain.add_argument("--batch-size", type=_positive_int)
+    dtrain.add_argument("--learning-rate", type=float)
+    dtrain.add_argument("--min-size", type=_positive_int, help="shorter image side inside the model (px)")
+    dtrain.add_argument("--max-size", type=_positive_int, help="longer image side inside the model (px)")
+    dtrain.add_argument("--max-train-images", type=_positive_int)
+    dtrain.add_argument("--val", metavar="DIR", help="validation folder (default DATA/val)")
+    dtrain.add_argument("--annotations", metavar="DIR", help="XML folder, if not beside the images")
+    dtrain.add_argument("--skip-bad", action="store_true", help="leave bad files out (each is listed)")
+    dtrain.add_argument("--resume", action="store_true", help="continue from RUN/last.pth")
+    dtrain.add_argument("--seed", type=int, default=0)
+    dtrain.add_argument("--device", default="cpu")
+    dtrain.set_defaults(func=_detector_train)
+    deval = detector.add_parser("eval", help="mAP, AP at IoU 0.5/0.8/0.85/0.9 per class, PR plot, speed")
+    deval.add_argument("--model", required=True, metavar="RUN", help="run folder, model.pth or a detecto .pth")
+    deval.add_argument("--data", required=True, metavar="DIR")
+    deval.add_argument("--classes", nargs="+", help="needed for a bare detecto file")
+    deval.add_argument("--annotations", metavar="DIR")
+    deval.add_argument("--skip-bad", action="store_true")
+    deval.add_argument("--json", metavar="PATH")
+    deval.add_argument("--pr-png", metavar="PATH", help="precision-recall plot")
+    deval.add_argument("--device", default="cpu")
+    deval.set_defaults(func=_detector_eval)
+    predict = detector.add_parser("predict", help="draw boxes on images and print them as JSON")
+    predict.add_argument("images", nargs="+", metavar="IMAGE")
+    predict.add_argument("--model", required=True, metavar="RUN")
+    predict.add_argument("--out", default="predictions", metavar="DIR", help="where the drawn images go")
+    predict.add_argument("--score", type=float, default=0.5, help="minimum score")
+    predict.add_argument("--classes", nargs="+", help="needed for a bare detecto file")
+    predict.add_argument("--device", default="cpu")
+    predict.set_defaults(func=_detector_predict)
     return parser
 
 

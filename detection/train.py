@@ -153,8 +153,8 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
             schedule.step()
             losses.append(loss.item())
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}",
-                            cls=f"{float(loss_parts['loss_classifier']):.3f}",
-                            box=f"{float(loss_parts['loss_box_reg']):.3f}")
+                            cls=f"{loss_parts['loss_classifier'].item():.3f}",
+                            box=f"{loss_parts['loss_box_reg'].item():.3f}")
         metrics = compute_map(validator, val_samples, classes)
         history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_map": metrics["map"],
                         "val_ap_80": metrics["ap"]["0.8"]})

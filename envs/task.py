@@ -3,13 +3,15 @@
 Reward (per action; ``d`` is the TCP-to-target distance in metres after the action, ``d_prev``
 before it):
 
-    r = 0.01 + 0.1 * exp(-d / 0.05)   if d < d_prev - 1e-4     (moved closer: more the closer it is)
-    r = -0.015                        otherwise                 (moved away, or did not move)
-    r = +1.0                          on the step whose scripted grasp lifts the target (success)
-    r = -0.5                          on the step whose scripted grasp fails
+    r = 0.005 + 0.008 * exp(-d / 0.05)   if d < d_prev - 1e-4     (moved closer: more the closer it is)
+    r = -0.015                           otherwise                 (moved away, or did not move)
+    r = +1.0                             on the step whose scripted grasp lifts the target (success)
+    r = -0.5                             on the step whose scripted grasp fails
 
-The constant and the exponential follow the seed design ("0.01 + exp(-d)/1000"), rescaled so the
-exponential is not a rounding error over the 0-0.5 m distances of this scene.
+The constant plus exponential follows the seed design ("0.01 + exp(-d)/1000"), with a distance scale
+that makes the exponential matter over this scene's 0-0.5 m. A move closer always earns less than a
+move away costs (at most 0.013 against 0.015), so stepping back and forth near the target loses
+reward: with a larger closeness bonus a DQN learns to hover and farm it instead of grasping.
 """
 
 from __future__ import annotations
@@ -54,8 +56,8 @@ class TaskConfig:
     clearance_m: float = 0.03
     #: The grasp is a success when the target's centre ends this far above the tray floor.
     lift_success_height_m: float = 0.10
-    closer_bonus: float = 0.01
-    closeness_gain: float = 0.1
+    closer_bonus: float = 0.005
+    closeness_gain: float = 0.008
     closeness_scale_m: float = 0.05
     away_penalty: float = -0.015
     success_reward: float = 1.0

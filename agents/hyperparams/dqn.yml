@@ -1,6 +1,6 @@
 # DQN hyperparameters in rl-baselines3-zoo's format (one block per env id); kukapick train reads the
 # same file, and `python -m rl_zoo3.train --algo dqn --env KukaPick-v0 --gym-packages kukapick
-# --conf-file hyperparams/dqn.yml` trains with it too.
+# --conf-file agents/hyperparams/dqn.yml` trains with it too.
 KukaPick-v0:
   n_timesteps: !!float 1.5e5
   policy: 'MlpPolicy'

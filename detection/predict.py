@@ -1,0 +1,42 @@
+"""``kukapick detector predict``: boxes, labels and scores drawn on images with OpenCV."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from kukapick.detection.dataset import read_rgb
+from kukapick.detection.model import Detections, Detector
+from kukapick.io import write_bytes_atomic
+
+COLOURS_BGR = ((0, 200, 255), (255, 80, 40), (60, 220, 60), (200, 60, 200))
+
+
+def draw(rgb: np.ndarray, detections: Detections, classes: list[str]) -> np.ndarray:
+    """A BGR copy of ``rgb`` with each box, its label and score."""
+    image = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    for box, label, score in zip(detections.boxes_xyxy, detections.labels, detections.scores):
+        colour = COLOURS_BGR[classes.index(label) % len(COLOURS_BGR)]
+        x0, y0, x1, y1 = (int(round(v)) for v in box)
+        cv2.rectangle(image, (x0, y0), (x1, y1), colour, 2)
+        cv2.putText(image, f"{label} {score:.2f}", (x0, max(y0 - 4, 10)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1,
+                    cv2.LINE_AA)
+    return image
+
+
+def predict_files(model: Path, images: list[Path], out_dir: Path, score_threshold: float = 0.5,
+                  classes: list[str] | None = None, device: str = "cpu") -> Iterator[tuple[Path, Detections]]:
+    """Detect in each image, write ``out_dir/<name>`` with the boxes drawn, yield the detections."""
+    detector = Detector.load(model, classes=classes, device=device)
+    for path in images:
+        rgb = read_rgb(path)
+        detections = detector.predict(rgb, score_threshold)
+        ok, encoded = cv2.imencode(path.suffix if path.suffix.lower() in (".jpg", ".jpeg", ".png") else ".png",
+                                   draw(rgb, detections, detector.config.classes))
+        if not ok:
+            raise ValueError(f"could not encode the drawn image for {path}")
+        write_bytes_atomic(Path(out_dir) / path.name, encoded.tobytes())
+        yield path, detections

@@ -1,0 +1,191 @@
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from kukapick.detection.dataset import boxes_from_segmentation, check_dataset, load_samples
+from kukapick.detection.evaluate import average_precision, count_matches
+from kukapick.detection.labelimg import AnnotationError, BoxAnnotation, ImageAnnotation, read_xml, to_xml
+from kukapick.detection.model import Detector, DetectorConfig, build_model, initial_model, save_model
+from kukapick.detection.train import DetectorTrainSettings, train_detector
+
+HAND_WRITTEN = """<annotation verified="yes">
+\t<folder>photos</folder>
+\t<filename>duck_photo.jpg</filename>
+\t<path>/home/me/photos/duck_photo.jpg</path>
+\t<source>
+\t\t<database>Unknown</database>
+\t</source>
+\t<size>
+\t\t<width>64</width>
+\t\t<height>48</height>
+\t\t<depth>3</depth>
+\t</size>
+\t<segmented>0</segmented>
+\t<object>
+\t\t<name>duck</name>
+\t\t<pose>Unspecified</pose>
+\t\t<truncated>1</truncated>
+\t\t<difficult>1</difficult>
+\t\t<bndbox>
+\t\t\t<xmin>10.6</xmin>
+\t\t\t<ymin>5.2</ymin>
+\t\t\t<xmax>30.9</xmax>
+\t\t\t<ymax>25</ymax>
+\t\t</bndbox>
+\t</object>
+</annotation>
+"""
+
+
+def write_sample(folder: Path, name: str, boxes: list[BoxAnnotation], size=(64, 48), colour_boxes=True) -> None:
+    """A synthetic image (grey, each box filled with its class colour) and its LabelImg XML."""
+    width, height = size
+    image = np.full((height, width, 3), 90, np.uint8)
+    if colour_boxes:
+        for box in boxes:
+            image[box.ymin:box.ymax, box.xmin:box.xmax] = (0, 220, 255) if box.name == "duck" else (240, 240, 240)
+    folder.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(folder / f"{name}.png"), image)
+    annotation = ImageAnnotation(filename=f"{name}.png", width=width, height=height, objects=tuple(boxes))
+    (folder / f"{name}.xml").write_text(to_xml(annotation))
+
+
+def tiny_dataset(root: Path, n: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        x, y = int(rng.integers(2, 20)), int(rng.integers(2, 14))
+        boxes = [BoxAnnotation("duck", x, y, x + 16, y + 16), BoxAnnotation("ball", x + 24, y + 18, x + 38, y + 32)]
+        write_sample(root, f"{i:03d}", boxes)
+
+
+def test_generated_xml_round_trips(tmp_path):
+    annotation = ImageAnnotation(filename="a.png", width=640, height=480, folder="/data", path="/data/a.png",
+                                 objects=(BoxAnnotation("duck", 1, 2, 30, 40), BoxAnnotation("ball", 5, 6, 7, 8)))
+    text = to_xml(annotation)
+    assert not text.startswith("<?xml") and "\n\t<folder>/data</folder>" in text
+    (tmp_path / "a.xml").write_text(text)
+    assert read_xml(tmp_path / "a.xml") == annotation
+
+
+def test_hand_written_labelimg_file_is_read(tmp_path):
+    (tmp_path / "duck_photo.xml").write_text(HAND_WRITTEN)
+    annotation = read_xml(tmp_path / "duck_photo.xml")
+    assert annotation.verified and annotation.filename == "duck_photo.jpg"
+    assert annotation.objects == (BoxAnnotation("duck", 10, 5, 30, 25, difficult=True, truncated=True),)
+
+
+def test_xml_in_a_separate_folder_and_jpg_images(tmp_path):
+    (tmp_path / "xml").mkdir()
+    (tmp_path / "xml" / "duck_photo.xml").write_text(HAND_WRITTEN)
+    (tmp_path / "images").mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "duck_photo.jpg"), np.zeros((48, 64, 3), np.uint8))
+    samples, problems = load_samples(tmp_path / "images", ["duck"], annotations_dir=tmp_path / "xml")
+    assert problems == [] and samples[0].image_path.name == "duck_photo.jpg"
+
+
+@pytest.mark.parametrize(
+    "break_it, message",
+    [
+        (lambda d: (d / "000.xml").write_text("<annotation><size>"), "malformed XML"),
+        (lambda d: (d / "000.png").unlink(), "is missing"),
+        (lambda d: (d / "000.png").write_bytes(b"not an image"), "cannot be read"),
+        (lambda d: write_sample(d, "000", [BoxAnnotation("duck", 50, 10, 70, 20)]), "outside"),
+        (lambda d: write_sample(d, "000", [BoxAnnotation("duck", 10, 10, 10, 20)]), "zero area"),
+        (lambda d: write_sample(d, "000", [BoxAnnotation("cat", 1, 1, 9, 9)]), "unknown class"),
+        (lambda d: (d / "000.xml").write_text((d / "000.xml").read_text().replace("<width>64", "<width>65")),
+         "<size> says 65x48"),
+    ],
+    ids=["malformed", "missing-image", "unreadable-image", "outside", "zero-area", "unknown-class", "size"],
+)
+def test_each_kind_of_bad_data_names_the_file(tmp_path, break_it, message):
+    tiny_dataset(tmp_path, 3, seed=0)
+    break_it(tmp_path)
+    with pytest.raises(AnnotationError, match=message) as error:
+        load_samples(tmp_path, ["duck", "ball"])
+    assert "000.xml" in str(error.value)
+    usable, skipped = load_samples(tmp_path, ["duck", "ball"], skip_bad=True)
+    assert len(usable) == 2 and len(skipped) == 1 and "000.xml" in skipped[0]
+
+
+def test_check_reports_counts_and_bad_files(tmp_path, capsys):
+    from kukapick.cli import main
+
+    tiny_dataset(tmp_path, 4, seed=1)
+    write_sample(tmp_path, "bad", [BoxAnnotation("duck", 10, 10, 10, 20)])
+    report = check_dataset(tmp_path, ["duck", "ball"])
+    assert report["images"] == 4 and report["objects_per_class"] == {"ball": 4, "duck": 4}
+    assert len(report["bad_files"]) == 1 and "bad.xml" in report["bad_files"][0]["file"]
+    assert main(["detector", "check", "--data", str(tmp_path), "--json", str(tmp_path / "r.json")]) == 1
+    assert set(json.loads((tmp_path / "r.json").read_text())) >= {"images", "objects_per_class", "bad_files"}
+
+
+def test_boxes_come_from_the_segmentation_mask():
+    mask = np.full((10, 12), -1, np.int32)
+    mask[2:5, 3:8] = 7
+    mask[9, 0] = 8  # one pixel: below the visibility threshold
+    assert boxes_from_segmentation(mask, {"duck": 7, "ball": 8}, min_pixels=2) == [BoxAnnotation("duck", 3, 2, 8, 5)]
+
+
+def test_map_of_hand_made_predictions_matches_hand_computation():
+    targets = [{"boxes": torch.tensor([[0.0, 0, 10, 10], [20, 20, 30, 30]]), "labels": torch.tensor([1, 1]),
+                "iscrowd": torch.tensor([0, 0])}]
+    predictions = [{"boxes": torch.tensor([[0.0, 0, 10, 10], [50, 50, 60, 60]]), "scores": torch.tensor([0.9, 0.8]),
+                    "labels": torch.tensor([1, 1])}]
+    report = average_precision(predictions, targets, ["duck"])
+    # One hit ranked first, one miss: precision 1 up to recall 0.5, then nothing. COCO's 101-point
+    # interpolation counts the recall points 0, 0.01, ..., 0.50: AP = 51 / 101 at every IoU threshold.
+    assert report["ap"]["0.5"] == pytest.approx(51 / 101)
+    assert report["per_class"]["duck"]["ap_0.8"] == pytest.approx(51 / 101)
+    assert report["map"] == pytest.approx(51 / 101)
+    counts = count_matches(predictions, targets, ["duck"], score_threshold=0.5, iou_threshold=0.8)
+    assert counts == {"duck": {"tp": 1, "fn": 1, "fp": 1}}
+
+
+def test_a_few_iterations_lower_the_loss_and_the_model_saves_loads_predicts(tmp_path):
+    tiny_dataset(tmp_path / "data" / "train", 8, seed=2)
+    tiny_dataset(tmp_path / "data" / "val", 2, seed=3)
+    summary = train_detector(DetectorTrainSettings(
+        data_dir=tmp_path / "data", out_dir=tmp_path / "run", classes=["duck", "ball"], backbone="mobilenet_v3",
+        epochs=4, batch_size=4, learning_rate=0.01, min_size=64, max_size=64, progress=False))
+    losses = [epoch["train_loss"] for epoch in summary["history"]]
+    assert losses[-1] < losses[0]
+    detector = Detector.load(tmp_path / "run")
+    assert detector.config.classes == ["duck", "ball"]
+    detections = detector.predict(cv2.cvtColor(cv2.imread(str(tmp_path / "data/val/000.png")), cv2.COLOR_BGR2RGB),
+                                  score_threshold=0.0)
+    assert detections.boxes_xyxy.shape[1] == 4 and set(detections.labels) <= {"duck", "ball"}
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_detector(DetectorTrainSettings(data_dir=tmp_path / "data", out_dir=tmp_path / "run", epochs=1))
+    resumed = train_detector(DetectorTrainSettings(
+        data_dir=tmp_path / "data", out_dir=tmp_path / "run", classes=["duck", "ball"], backbone="mobilenet_v3",
+        epochs=5, batch_size=4, min_size=64, max_size=64, resume=True, progress=False))
+    assert [e["epoch"] for e in resumed["history"]] == [1, 2, 3, 4, 5]
+
+
+def test_weights_loader_finds_a_file_in_the_torch_hub_cache(tmp_path, monkeypatch):
+    import torchvision
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    config = DetectorConfig(classes=["duck", "ball"], backbone="mobilenet_v3")
+    with pytest.raises(FileNotFoundError, match="mobilenet_v3_large-8738ca79.pth"):
+        initial_model(config, "imagenet")
+    classifier = torchvision.models.mobilenet_v3_large(weights=None)
+    (tmp_path / "hub" / "checkpoints").mkdir(parents=True)
+    torch.save(classifier.state_dict(), tmp_path / "hub" / "checkpoints" / "mobilenet_v3_large-8738ca79.pth")
+    model = initial_model(DetectorConfig(classes=["duck", "ball"], backbone="mobilenet_v3"), "imagenet")
+    first_conv = model.backbone.body["0"][0].weight
+    assert torch.equal(first_conv, classifier.features[0][0].weight)
+
+
+def test_bare_checkpoint_needs_classes_and_class_count_must_match(tmp_path):
+    config = DetectorConfig(classes=["duck", "ball"], backbone="mobilenet_v3")
+    save_model(build_model(config), config, tmp_path / "model.pth")
+    (tmp_path / "model.json").unlink()
+    with pytest.raises(ValueError, match="pass the classes"):
+        Detector.load(tmp_path / "model.pth")
+    with pytest.raises(ValueError, match="predicts 2 classes"):
+        Detector.load(tmp_path / "model.pth", classes=["duck", "ball", "cat"])
