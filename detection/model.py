@@ -23,6 +23,7 @@ import json
 import os
 import time
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +59,8 @@ class DetectorConfig:
     max_size: int = 640
     #: "frozen" (FrozenBatchNorm2d, as pretrained torchvision and detecto models) or "batch".
     norm: str = "batch"
+    #: FrozenBatchNorm2d's epsilon: torchvision sets 0 for its COCO weights, and detecto inherits that.
+    frozen_norm_eps: float = 1e-5
     #: "torchvision" (inputs in [0, 1]) or "detecto" (ImageNet-normalised before torchvision's own).
     input_normalisation: str = "torchvision"
     rpn_post_nms_top_n_train: int = 1000
@@ -76,7 +79,7 @@ class DetectorConfig:
 def build_model(config: DetectorConfig, num_classes: int | None = None) -> FasterRCNN:
     """An untrained Faster R-CNN for ``config`` (``num_classes`` includes the background)."""
     frozen = config.norm == "frozen"
-    norm_layer = FrozenBatchNorm2d if frozen else nn.BatchNorm2d
+    norm_layer = partial(FrozenBatchNorm2d, eps=config.frozen_norm_eps) if frozen else nn.BatchNorm2d
     kwargs = {"min_size": config.min_size, "max_size": config.max_size,
               "rpn_post_nms_top_n_train": config.rpn_post_nms_top_n_train,
               "box_batch_size_per_image": config.box_batch_size_per_image}
@@ -123,7 +126,7 @@ def initial_model(config: DetectorConfig, weights: str) -> FasterRCNN:
     if weights == "none":
         return build_model(config)
     if weights == "coco":
-        config.norm = "frozen"
+        config.norm, config.frozen_norm_eps = "frozen", 0.0
         model = build_model(config, num_classes=91)
         model.load_state_dict(load_state_dict_file(hub_weights_path(config.backbone, "coco")))
         in_features = model.roi_heads.box_predictor.cls_score.in_features
@@ -215,7 +218,7 @@ class Detector:
         elif classes:
             norm = "batch" if any(k.endswith("num_batches_tracked") for k in state) else "frozen"
             config = DetectorConfig(classes=list(classes), norm=norm, input_normalisation="detecto",
-                                    min_size=800, max_size=1333)
+                                    min_size=800, max_size=1333, frozen_norm_eps=0.0)
         else:
             raise ValueError(f"{weights} has no {meta.name} beside it; pass the classes it was trained on")
         model = build_model(config)

@@ -63,6 +63,41 @@ class Camera:
         object.__setattr__(self, "view_matrix", tuple(view))
         object.__setattr__(self, "projection_matrix", tuple(projection))
 
+    def _matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """View and projection as 4x4 arrays acting on column vectors (PyBullet stores them column-major)."""
+        return (np.array(self.view_matrix).reshape(4, 4, order="F"),
+                np.array(self.projection_matrix).reshape(4, 4, order="F"))
+
+    @property
+    def eye_m(self) -> np.ndarray:
+        """The camera's position in the world (m)."""
+        view, _ = self._matrices()
+        return -view[:3, :3].T @ view[:3, 3]
+
+    def project(self, point_m: np.ndarray) -> np.ndarray:
+        """Pixel (u, v) of a world point; u to the right, v down, (0, 0) the top-left pixel's corner."""
+        view, projection = self._matrices()
+        clip = projection @ view @ np.append(np.asarray(point_m, dtype=float), 1.0)
+        ndc = clip[:3] / clip[3]
+        return np.array([(ndc[0] + 1) * self.width / 2, (1 - ndc[1]) * self.height / 2])
+
+    def pixel_ray(self, u: float, v: float) -> np.ndarray:
+        """Unit direction (world) of the ray from :attr:`eye_m` through pixel position (u, v)."""
+        view, projection = self._matrices()
+        ndc = np.array([2 * u / self.width - 1, 1 - 2 * v / self.height, 1.0, 1.0])
+        camera_point = np.linalg.solve(projection, ndc)
+        world_point = np.linalg.solve(view, camera_point / camera_point[3])[:3]
+        direction = world_point - self.eye_m
+        return direction / np.linalg.norm(direction)
+
+    def back_project_to_plane(self, u: float, v: float, plane_z_m: float) -> np.ndarray:
+        """Where the ray through pixel (u, v) meets the horizontal plane ``z = plane_z_m`` (world, m)."""
+        direction = self.pixel_ray(u, v)
+        if abs(direction[2]) < 1e-9:
+            raise ValueError(f"pixel ({u}, {v}) looks parallel to the plane z = {plane_z_m}")
+        eye = self.eye_m
+        return eye + direction * ((plane_z_m - eye[2]) / direction[2])
+
     def resized(self, width: int, height: int) -> Camera:
         """The same pose at another resolution."""
         return Camera(self.target_m, self.distance_m, self.yaw_deg, self.pitch_deg, width, height,

@@ -6,10 +6,8 @@ from kukapick.envs import DETECTOR_CAMERA, OBSERVER_CAMERA, Camera
 
 def camera_eye_and_forward(camera):
     view = np.array(camera.view_matrix).reshape(4, 4, order="F")
-    rotation, translation = view[:3, :3], view[:3, 3]
-    eye = -rotation.T @ translation
-    forward = -rotation[2]  # OpenGL cameras look down their -z axis
-    return eye, forward
+    forward = -view[2, :3]  # OpenGL cameras look down their -z axis
+    return camera.eye_m, forward
 
 
 @pytest.mark.parametrize("camera", [DETECTOR_CAMERA, OBSERVER_CAMERA], ids=["detector", "observer"])
@@ -31,3 +29,19 @@ def test_segmentation_contains_target_and_depth_is_metres(make_env, camera):
 def test_camera_rejects_bad_size():
     with pytest.raises(ValueError, match="size"):
         Camera(target_m=(0, 0, 0), distance_m=1.0, yaw_deg=0, pitch_deg=-30, width=0, height=10)
+
+
+def test_back_projection_recovers_a_known_point_exactly():
+    point = np.array([0.61, 0.12, -0.15])
+    u, v = DETECTOR_CAMERA.project(point)
+    assert 0 < u < DETECTOR_CAMERA.width and 0 < v < DETECTOR_CAMERA.height
+    np.testing.assert_allclose(DETECTOR_CAMERA.back_project_to_plane(u, v, point[2]), point, atol=1e-9)
+
+
+def test_projection_matches_the_rendered_segmentation(make_env):
+    env = make_env()
+    _, info = env.reset(seed=0)
+    frame = env.unwrapped.render_camera_frame(DETECTOR_CAMERA)
+    rows, cols = np.nonzero(frame.segmentation == env.unwrapped.task.target_id)
+    u, v = DETECTOR_CAMERA.project(info["target_position"])
+    assert cols.min() <= u <= cols.max() + 1 and rows.min() <= v <= rows.max() + 1
