@@ -53,44 +53,73 @@ def load_policy(model_path: Path):
     return model, OBS_MODE_BY_SHAPE[shape]
 
 
-def run_episodes(model_path: str, seeds: list[int], perception: str,
+def run_episodes(model_path: str, seeds: list[int], perception: str, perception_options: dict | None = None,
                  video_dir: str | None = None, video_episodes: int = 0) -> list[dict[str, Any]]:
-    """One row per seeded episode: outcome, target, steps and wall-clock timings.
+    """One row per seeded episode: outcome, its cause, target, steps and per-stage wall-clock times.
 
     With ``video_dir``, the first ``video_episodes`` seeds are also saved as ``seed_<seed>.gif``
-    (observer camera); rendering is left out of the timings.
+    (observer camera); rendering the video is left out of the timings.
     """
     from kukapick.agents.train_dqn import make_env
 
     model, obs_mode = load_policy(Path(model_path))
-    env = make_env(obs_mode, perception, render_mode="rgb_array" if video_dir else None)
+    env = make_env(obs_mode, perception, perception_options, render_mode="rgb_array" if video_dir else None)
+    seer = env.perception
     rows = []
     for index, seed in enumerate(seeds):
+        stages_before = dict(getattr(seer, "stage_seconds", {}))
+        physics_before = env.physics_seconds
         obs, info = env.reset(seed=seed)
+        mapping_error_m = float(np.linalg.norm(info["perceived_target_position"][:2] - info["target_position"][:2]))
         recording = video_dir is not None and index < video_episodes
         frames = [env.render()] if recording else []
-        done, steps, step_seconds = False, 0, 0.0
+        done, steps, step_seconds, policy_seconds, video_seconds = False, 0, 0.0, 0.0, 0.0
         episode_started = time.perf_counter()
         while not done:
-            action, _ = model.predict(obs, deterministic=True)
             started = time.perf_counter()
+            action, _ = model.predict(obs, deterministic=True)
+            acted = time.perf_counter()
             obs, _, terminated, truncated, info = env.step(int(action))
-            step_seconds += time.perf_counter() - started
+            step_seconds += time.perf_counter() - acted
+            policy_seconds += acted - started
             steps += 1
             done = terminated or truncated
             if recording:
                 render_started = time.perf_counter()
                 frames.append(env.render())
-                episode_started += time.perf_counter() - render_started
+                video_seconds += time.perf_counter() - render_started
         if recording:
             save_gif(Path(video_dir) / f"seed_{seed}.gif", frames)
-        rows.append({"seed": seed, "success": bool(info["is_success"]), "steps": steps,
-                     "target_class": info["target_class"], "target_scale": round(float(info["target_scale"]), 4),
+        stage_ms = {name: 1000 * (value - stages_before.get(name, 0.0))
+                    for name, value in getattr(seer, "stage_seconds", {}).items()}
+        stage_ms.update(policy=1000 * policy_seconds, physics=1000 * (env.physics_seconds - physics_before))
+        rows.append({"seed": seed, "success": bool(info["is_success"]),
+                     "failure_cause": failure_cause(info, terminated, getattr(seer, "missed_detection", False),
+                                                    mapping_error_m),
+                     "steps": steps, "target_class": info["target_class"],
+                     "target_scale": round(float(info["target_scale"]), 4),
                      "final_distance_m": round(float(info["distance_m"]), 5),
+                     "mapping_error_m": round(mapping_error_m, 5),
                      "step_ms": 1000 * step_seconds / steps,
-                     "episode_ms": 1000 * (time.perf_counter() - episode_started)})
+                     "episode_ms": 1000 * (time.perf_counter() - episode_started - video_seconds),
+                     **{f"{name}_ms": round(ms, 3) for name, ms in stage_ms.items()}})
     env.close()
     return rows
+
+
+#: A perceived target further than this from the truth (xy, m) counts as a mapping failure.
+MAPPING_FAILURE_M = 0.02
+
+
+def failure_cause(info: dict[str, Any], terminated: bool, missed_detection: bool, mapping_error_m: float) -> str:
+    """"" for a success; else missed_detection, mapping_error, failed_grasp or timeout."""
+    if info["is_success"]:
+        return ""
+    if missed_detection:
+        return "missed_detection"
+    if mapping_error_m > MAPPING_FAILURE_M:
+        return "mapping_error"
+    return "failed_grasp" if terminated else "timeout"
 
 
 def save_gif(path: Path, frames: list[np.ndarray], fps: int = 12) -> None:
@@ -104,7 +133,8 @@ def save_gif(path: Path, frames: list[np.ndarray], fps: int = 12) -> None:
 
 def evaluate(model_path: Path, episodes: int = 100, perception: str = "oracle",
              first_seed: int = EVAL_FIRST_SEED, workers: int = 1, video_dir: Path | None = None,
-             video_episodes: int = 3) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+             video_episodes: int = 3, perception_options: dict | None = None,
+             ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Run the episodes and summarise them; returns (report, per-episode rows)."""
     if episodes <= 0:
         raise ValueError(f"episodes must be positive, got {episodes}")
@@ -114,7 +144,7 @@ def evaluate(model_path: Path, episodes: int = 100, perception: str = "oracle",
     seeds = list(range(first_seed, first_seed + episodes))
     video = str(video_dir) if video_dir else None
     if workers == 1:
-        rows = run_episodes(str(model_path), seeds, perception, video, video_episodes)
+        rows = run_episodes(str(model_path), seeds, perception, perception_options, video, video_episodes)
     else:
         # Round-robin chunks: worker 0 holds the first seeds, so it records the videos.
         chunks = [seeds[i::workers] for i in range(workers)]
@@ -122,7 +152,7 @@ def evaluate(model_path: Path, episodes: int = 100, perception: str = "oracle",
         episodes_to_record = [-(-video_episodes // workers)] * workers
         with ProcessPoolExecutor(workers) as pool:
             parts = pool.map(run_episodes, [str(model_path)] * workers, chunks, [perception] * workers,
-                             videos, episodes_to_record)
+                             [perception_options] * workers, videos, episodes_to_record)
         rows = sorted((row for part in parts for row in part), key=lambda row: row["seed"])
     return summarise(rows, model_path, perception), rows
 
@@ -148,6 +178,10 @@ def summarise(rows: list[dict[str, Any]], model_path: Path, perception: str) -> 
         "mean_steps_to_success": float(np.mean(succeeded)) if succeeded else None,
         "mean_step_ms": sum(row["step_ms"] * row["steps"] for row in rows) / total_steps,
         "mean_episode_ms": float(np.mean([row["episode_ms"] for row in rows])),
+        "stage_ms_per_step": {name.removesuffix("_ms"): sum(row[name] for row in rows) / total_steps
+                              for name in rows[0] if name.endswith("_ms") and name not in ("step_ms", "episode_ms")},
+        "failures": {cause: sum(row["failure_cause"] == cause for row in rows)
+                     for cause in ("missed_detection", "mapping_error", "failed_grasp", "timeout")},
     }
 
 

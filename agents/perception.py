@@ -8,6 +8,7 @@ box-to-XY mapping) plugs in as another ``Perception`` with the same two methods.
 
 from __future__ import annotations
 
+import time
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -38,13 +39,23 @@ class OraclePerception:
         return np.asarray(info["target_position"], dtype=float)
 
 
-PERCEPTIONS = {"oracle": OraclePerception}
+PERCEPTIONS = ("oracle", "detector")
 
 
-def make_perception(name: str) -> Perception:
-    if name not in PERCEPTIONS:
-        raise ValueError(f"unknown perception {name!r}; choose from {sorted(PERCEPTIONS)}")
-    return PERCEPTIONS[name]()
+def make_perception(name: str, options: dict[str, Any] | None = None) -> Perception:
+    """``oracle``, or ``detector`` with options ``detector`` and ``mapping`` (run folders) and
+    optionally ``redetect_every`` (steps)."""
+    options = dict(options or {})
+    if name == "oracle":
+        return OraclePerception()
+    if name == "detector":
+        from kukapick.mapping.pipeline import VisionPerception
+
+        missing = {"detector", "mapping"} - set(options)
+        if missing:
+            raise ValueError(f"--perception detector needs {' and '.join('--' + m for m in sorted(missing))}")
+        return VisionPerception(options.pop("detector"), options.pop("mapping"), **options)
+    raise ValueError(f"unknown perception {name!r}; choose from {PERCEPTIONS}")
 
 
 class PerceivedTargetWrapper(gym.Wrapper):
@@ -56,6 +67,7 @@ class PerceivedTargetWrapper(gym.Wrapper):
     def __init__(self, env: gym.Env, perception: Perception) -> None:
         super().__init__(env)
         self.perception = perception
+        self.physics_seconds = 0.0  # time inside the wrapped env.step, i.e. IK and physics
         self.obs_mode = env.unwrapped.obs_mode
         if self.obs_mode not in ("state", "seed"):
             raise ValueError(f"perception needs a vector observation (state or seed), got {self.obs_mode!r}")
@@ -66,7 +78,9 @@ class PerceivedTargetWrapper(gym.Wrapper):
         return self._rewrite(obs, info), info
 
     def step(self, action):
+        started = time.perf_counter()
         obs, reward, terminated, truncated, info = self.env.step(action)
+        self.physics_seconds += time.perf_counter() - started
         return self._rewrite(obs, info), reward, terminated, truncated, info
 
     def _rewrite(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:

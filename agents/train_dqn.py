@@ -91,10 +91,11 @@ def _parse_policy_kwargs(text: str) -> dict[str, Any]:
     return parsed
 
 
-def make_env(obs_mode: str, perception: str = "oracle", **env_kwargs: Any) -> gym.Env:
+def make_env(obs_mode: str, perception: str = "oracle", perception_options: dict[str, Any] | None = None,
+             **env_kwargs: Any) -> gym.Env:
     """KukaPick-v0 whose observed target comes from ``perception`` (picklable for SubprocVecEnv)."""
     env = gym.make(ENV_ID, obs_mode=obs_mode, **env_kwargs)
-    return PerceivedTargetWrapper(env, make_perception(perception))
+    return PerceivedTargetWrapper(env, make_perception(perception, perception_options))
 
 
 class AtomicCheckpoint(BaseCallback):

@@ -66,13 +66,22 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _perception_options(args: argparse.Namespace) -> dict | None:
+    if args.perception == "oracle":
+        return None
+    options = {"redetect_every": args.redetect_every}
+    options.update({k: v for k, v in (("detector", args.detector), ("mapping", args.mapping)) if v})
+    return options
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from kukapick.agents.evaluate import evaluate, rows_to_csv
     from kukapick.io import write_bytes_atomic
 
     report, rows = evaluate(Path(args.model), episodes=args.episodes, perception=args.perception,
                             first_seed=args.seed, workers=args.workers,
-                            video_dir=Path(args.video) if args.video else None, video_episodes=args.video_episodes)
+                            video_dir=Path(args.video) if args.video else None, video_episodes=args.video_episodes,
+                            perception_options=_perception_options(args))
     low, high = report["ci95"]
     classes = ", ".join(f"{name} {c['successes']}/{c['episodes']}" for name, c in report["per_class"].items())
     print(f"picked {report['successes']}/{report['episodes']} (95% CI {100 * low:.1f}-{100 * high:.1f}%; {classes}); "
@@ -197,7 +206,11 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate = groups.add_parser("evaluate", help="pick-success evaluation of a trained DQN")
     evaluate.add_argument("--model", required=True, metavar="PATH")
     evaluate.add_argument("--episodes", type=_positive_int, default=100)
-    evaluate.add_argument("--perception", choices=("oracle",), default="oracle")
+    evaluate.add_argument("--perception", choices=("oracle", "detector"), default="oracle",
+                          help="oracle: true positions; detector: camera -> detector -> box-to-XY MLP")
+    evaluate.add_argument("--detector", metavar="RUN", help="detector run folder (with --perception detector)")
+    evaluate.add_argument("--mapping", metavar="RUN", help="mapping run folder (with --perception detector)")
+    evaluate.add_argument("--redetect-every", type=_positive_int, default=10, metavar="STEPS")
     evaluate.add_argument("--seed", type=int, default=EVAL_FIRST_SEED, help="seed of the first episode")
     evaluate.add_argument("--workers", type=_positive_int, default=1, help="parallel processes")
     evaluate.add_argument("--json", metavar="PATH", help="write the report as JSON")
