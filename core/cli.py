@@ -96,7 +96,8 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _detector_dataset(args: argparse.Namespace) -> int:
     from kukapick.detection.dataset import render_dataset
 
-    summary = render_dataset(Path(args.out), args.images, seed=args.seed, distractors=not args.no_distractors)
+    summary = render_dataset(Path(args.out), args.images, seed=args.seed, distractors=not args.no_distractors,
+                             split_fractions=tuple(args.split))
     print(f"wrote {summary['images']} images {summary['splits']} to {args.out}; objects {summary['objects_per_class']}")
     return 0
 
@@ -228,6 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
     dataset.add_argument("--images", type=_positive_int, default=1000)
     dataset.add_argument("--seed", type=int, default=0)
     dataset.add_argument("--no-distractors", action="store_true", help="only the duck and the ball in the tray")
+    dataset.add_argument("--split", nargs=3, type=float, default=(0.8, 0.1, 0.1), metavar=("TRAIN", "VAL", "TEST"),
+                         help="fractions of the images for train/, val/ and test/")
     dataset.set_defaults(func=_detector_dataset)
     check = detector.add_parser("check", help="validate a LabelImg folder; non-zero exit when a file is bad")
     check.add_argument("--data", required=True, metavar="DIR", help="folder of images (and XML)")

@@ -179,6 +179,8 @@ def render_dataset(out_dir: Path, n_images: int, seed: int = 0, distractors: boo
     out_dir = Path(out_dir)
     if n_images <= 0:
         raise ValueError(f"images must be positive, got {n_images}")
+    if len(split_fractions) != 3 or min(split_fractions) < 0 or abs(sum(split_fractions) - 1) > 1e-6:
+        raise ValueError(f"split fractions must be three non-negative numbers summing to 1, got {split_fractions}")
     if any(next((out_dir / split).glob("*.xml"), None) for split in SPLITS):
         raise FileExistsError(f"{out_dir} already holds a dataset; choose another --out")
     counts = [int(round(f * n_images)) for f in split_fractions[1:]]

@@ -63,8 +63,11 @@ class DetectorConfig:
     frozen_norm_eps: float = 1e-5
     #: "torchvision" (inputs in [0, 1]) or "detecto" (ImageNet-normalised before torchvision's own).
     input_normalisation: str = "torchvision"
-    rpn_post_nms_top_n_train: int = 1000
-    box_batch_size_per_image: int = 256
+    #: Proposal and sampling counts, far below torchvision's (2000/1000 proposals, 512 samples): a
+    #: scene holds two objects and a few distractors, and the box head's cost grows with each count.
+    rpn_post_nms_top_n_train: int = 500
+    rpn_post_nms_top_n_test: int = 100
+    box_batch_size_per_image: int = 64
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -82,6 +85,8 @@ def build_model(config: DetectorConfig, num_classes: int | None = None) -> Faste
     norm_layer = partial(FrozenBatchNorm2d, eps=config.frozen_norm_eps) if frozen else nn.BatchNorm2d
     kwargs = {"min_size": config.min_size, "max_size": config.max_size,
               "rpn_post_nms_top_n_train": config.rpn_post_nms_top_n_train,
+              "rpn_pre_nms_top_n_test": 5 * config.rpn_post_nms_top_n_test,
+              "rpn_post_nms_top_n_test": config.rpn_post_nms_top_n_test,
               "box_batch_size_per_image": config.box_batch_size_per_image}
     num_classes = num_classes or len(config.classes) + 1
     if config.backbone == "resnet50":

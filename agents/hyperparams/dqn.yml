@@ -2,7 +2,7 @@
 # same file, and `python -m rl_zoo3.train --algo dqn --env KukaPick-v0 --gym-packages kukapick
 # --conf-file agents/hyperparams/dqn.yml` trains with it too.
 KukaPick-v0:
-  n_timesteps: !!float 1.5e5
+  n_timesteps: !!float 2.5e5
   policy: 'MlpPolicy'
   learning_rate: !!float 1e-3
   buffer_size: 100000
