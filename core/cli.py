@@ -165,6 +165,35 @@ def _detector_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mapping_dataset(args: argparse.Namespace) -> int:
+    from kukapick.mapping.box_to_xy import record_dataset
+
+    summary = record_dataset(Path(args.detector), args.samples, Path(args.out), seed=args.seed)
+    print(f"wrote {summary['samples']} samples to {summary['out']}; detections missed: {summary['missed_detections']}")
+    return 0
+
+
+def _mapping_train(args: argparse.Namespace) -> int:
+    from kukapick.mapping.box_to_xy import MappingTrainSettings, train_mapping
+
+    report = train_mapping(MappingTrainSettings(Path(args.data), Path(args.out), hidden=tuple(args.hidden),
+                                                seed=args.seed))
+    for name in ("mlp", "geometric_baseline"):
+        row = report[name]
+        print(f"{name}: median {1000 * row['median_m']:.1f} mm, p95 {1000 * row['p95_m']:.1f} mm, "
+              f"max {1000 * row['max_m']:.1f} mm on {row['n']} test samples")
+    return 0
+
+
+def _pipeline(args: argparse.Namespace) -> int:
+    from kukapick.mapping.run_pipeline import run_pipeline
+
+    report = run_pipeline(args.preset, Path(args.workdir), json_path=Path(args.json) if args.json else None)
+    print(f"pipeline ({args.preset}): picked {report['successes']}/{report['episodes']} with the detector and "
+          f"mapping in the loop; failures {report['failures']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="kukapick", description=__doc__)
     groups = parser.add_subparsers(dest="group", required=True, metavar="GROUP")
@@ -277,6 +306,27 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--classes", nargs="+", help="needed for a bare detecto file")
     predict.add_argument("--device", default="cpu")
     predict.set_defaults(func=_detector_predict)
+
+    mapping = groups.add_parser("mapping", help="box-to-table-XY model").add_subparsers(
+        dest="command", required=True, metavar="COMMAND")
+    mdata = mapping.add_parser("dataset", help="detector boxes of randomly placed objects beside their true XY")
+    mdata.add_argument("--detector", required=True, metavar="RUN")
+    mdata.add_argument("--samples", type=_positive_int, default=4000)
+    mdata.add_argument("--out", required=True, metavar="FILE", help=".npz to write (never overwritten)")
+    mdata.add_argument("--seed", type=int, default=0)
+    mdata.set_defaults(func=_mapping_dataset)
+    mtrain = mapping.add_parser("train", help="fit the 4-6-10-2 MLP; report errors beside the geometric baseline")
+    mtrain.add_argument("--data", required=True, metavar="FILE")
+    mtrain.add_argument("--out", required=True, metavar="RUN")
+    mtrain.add_argument("--hidden", type=_positive_int, nargs="+", default=[6, 10], help="hidden layer sizes")
+    mtrain.add_argument("--seed", type=int, default=0)
+    mtrain.set_defaults(func=_mapping_train)
+
+    pipeline = groups.add_parser("pipeline", help="everything from nothing: dataset, detector, mapping, DQN, evaluation")
+    pipeline.add_argument("--preset", choices=("quick", "full"), default="quick")
+    pipeline.add_argument("--workdir", default="runs/pipeline", metavar="DIR", help="finished stages here are reused")
+    pipeline.add_argument("--json", metavar="PATH", help="also write the evaluation report here")
+    pipeline.set_defaults(func=_pipeline)
     return parser
 
 

@@ -146,3 +146,19 @@ def test_rl_zoo3_trains_our_env_with_our_yaml(tmp_path):
     result = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert list(tmp_path.glob("dqn/KukaPick-v0_1/KukaPick-v0.zip"))
+
+
+def test_ctrl_c_keeps_a_usable_model_and_checkpoint(tmp_path, monkeypatch):
+    from kukapick.agents import train_dqn
+
+    def interrupt(self):
+        if self.num_timesteps >= 80:
+            raise KeyboardInterrupt
+        return True
+
+    monkeypatch.setattr(train_dqn.AtomicCheckpoint, "_on_step", interrupt)
+    final = train(TrainSettings(out_dir=tmp_path / "run", timesteps=10_000, overrides=TINY, eval_every_steps=1000,
+                                progress=False, device="cpu"))
+    model, _ = load_policy(final)
+    assert model.num_timesteps == 80
+    assert DQN.load(tmp_path / "run" / "checkpoints" / "last.zip").num_timesteps == 80

@@ -1,0 +1,65 @@
+"""``kukapick pipeline``: the whole chain from nothing, each finished stage reused on a re-run.
+
+1. render a LabelImg dataset from the detector camera;
+2. train the detector (the detector preset of the same name; an unfinished run resumes);
+3. record the box-to-XY dataset with that detector, and 4. fit the MLP;
+5. take the shipped DQN (``models/dqn_default.zip``);
+6. evaluate pick success over 100 seeded episodes with the detector and mapping in the loop, and, on
+   the same seeds, with oracle perception for comparison.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from kukapick.io import write_json_atomic
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+SHIPPED_DQN = REPO_ROOT / "models" / "dqn_default.zip"
+PRESETS: dict[str, dict[str, Any]] = {
+    "quick": {"images": 600, "detector_preset": "quick", "mapping_samples": 1000, "episodes": 100},
+    "full": {"images": 2000, "detector_preset": "full", "mapping_samples": 4000, "episodes": 100},
+}
+
+
+def run_pipeline(preset: str, workdir: Path, json_path: Path | None = None, dqn: Path = SHIPPED_DQN) -> dict[str, Any]:
+    from kukapick.agents.evaluate import evaluate
+    from kukapick.detection.dataset import render_dataset
+    from kukapick.detection.presets import PRESETS as DETECTOR_PRESETS
+    from kukapick.detection.train import DetectorTrainSettings, train_detector
+    from kukapick.mapping.box_to_xy import MappingTrainSettings, record_dataset, train_mapping
+
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    plan = PRESETS[preset]
+    workdir = Path(workdir)
+    data, detector, mapping_file, mapping = (workdir / "detector_data", workdir / "detector",
+                                             workdir / "mapping_data.npz", workdir / "mapping")
+    if not Path(dqn).is_file():
+        raise FileNotFoundError(f"DQN model not found: {dqn}")
+
+    if not (data / "test").is_dir():
+        print(f"[1/6] rendering {plan['images']} detector images into {data}")
+        render_dataset(data, plan["images"])
+    if not (detector / "train_summary.json").is_file():
+        print(f"[2/6] training the detector ({plan['detector_preset']} preset) in {detector}")
+        train_detector(DetectorTrainSettings(data_dir=data, out_dir=detector, classes=["duck", "ball"],
+                                             resume=(detector / "last.pth").is_file(),
+                                             **DETECTOR_PRESETS[plan["detector_preset"]]))
+    if not mapping_file.is_file():
+        print(f"[3/6] recording {plan['mapping_samples']} box-to-XY samples")
+        record_dataset(detector, plan["mapping_samples"], mapping_file)
+    if not (mapping / "mapping.pth").is_file():
+        print("[4/6] fitting the box-to-XY MLP")
+        train_mapping(MappingTrainSettings(mapping_file, mapping))
+    print(f"[5/6] DQN: {dqn}")
+    print(f"[6/6] evaluating {plan['episodes']} episodes with the vision pipeline, then with the oracle")
+    report, _ = evaluate(dqn, episodes=plan["episodes"], perception="detector",
+                         perception_options={"detector": str(detector), "mapping": str(mapping)})
+    oracle, _ = evaluate(dqn, episodes=plan["episodes"], perception="oracle")
+    report["oracle_successes_same_seeds"] = oracle["successes"]
+    report["preset"] = preset
+    for path in filter(None, (workdir / "pipeline_report.json", json_path)):
+        write_json_atomic(path, report)
+    return report

@@ -1,0 +1,50 @@
+import numpy as np
+import pytest
+
+from kukapick.agents.evaluate import evaluate
+from kukapick.agents.train_dqn import TrainSettings, train
+from kukapick.detection.model import DetectorConfig, build_model, save_model
+from kukapick.mapping.box_to_xy import BoxToXY
+
+
+@pytest.fixture(scope="module")
+def tiny_models(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    config = DetectorConfig(classes=["duck", "ball"], backbone="mobilenet_v3", min_size=64, max_size=96)
+    save_model(build_model(config), config, root / "detector" / "model.pth")
+    mapping = BoxToXY()
+    rng = np.random.default_rng(0)
+    mapping.fit_normalisation(rng.uniform(0, 640, (100, 4)).astype(np.float32),
+                              rng.uniform([0.5, -0.05], [0.75, 0.2], (100, 2)).astype(np.float32))
+    mapping.save(root / "mapping" / "mapping.pth")
+    train(TrainSettings(out_dir=root / "dqn", timesteps=60, overrides=("learning_starts=30", "buffer_size=200"),
+                        eval_every_steps=1000, progress=False, device="cpu"))
+    return root
+
+
+def run(tiny_models, **options):
+    return evaluate(tiny_models / "dqn" / "model.zip", episodes=2, perception="detector",
+                    perception_options={"detector": str(tiny_models / "detector"),
+                                        "mapping": str(tiny_models / "mapping"), "redetect_every": 5, **options})
+
+
+def test_pipeline_runs_end_to_end_and_reports_every_field(tiny_models):
+    report, rows = run(tiny_models, score_threshold=0.0)
+    assert report["episodes"] == 2 and len(rows) == 2
+    assert set(report["stage_ms_per_step"]) == {"render", "detect", "map", "policy", "physics"}
+    assert all(report["stage_ms_per_step"][stage] > 0 for stage in ("render", "detect", "policy", "physics"))
+    assert set(report["failures"]) == {"missed_detection", "mapping_error", "failed_grasp", "timeout"}
+    assert sum(report["failures"].values()) == 2 - report["successes"]
+    assert all(row["mapping_error_m"] >= 0 for row in rows)
+
+
+def test_a_missing_detection_is_reported_not_a_crash(tiny_models):
+    report, rows = run(tiny_models, score_threshold=1.01)  # no box can score above 1
+    assert report["failures"]["missed_detection"] == 2
+    assert all(row["failure_cause"] == "missed_detection" for row in rows)
+
+
+def test_detector_perception_needs_its_models(tiny_models):
+    with pytest.raises(ValueError, match="--mapping"):
+        evaluate(tiny_models / "dqn" / "model.zip", episodes=1, perception="detector",
+                 perception_options={"detector": str(tiny_models / "detector")})
