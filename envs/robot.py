@@ -28,6 +28,8 @@ GRIPPER_YAW_JOINT = 7
 LEFT_FINGER_JOINT, RIGHT_FINGER_JOINT = 8, 11
 LEFT_TIP_JOINT, RIGHT_TIP_JOINT = 10, 13
 ARM_LINK = 6  # lbr_iiwa_link_7, the flange the gripper hangs from
+#: Every motor we drive, in the order of :meth:`KukaArm._apply_motor_targets`' targets.
+MOTOR_JOINTS = (*ARM_JOINTS, GRIPPER_YAW_JOINT, LEFT_FINGER_JOINT, RIGHT_FINGER_JOINT, LEFT_TIP_JOINT, RIGHT_TIP_JOINT)
 #: Joint angles of pybullet's Kuka example: where every IK solve of :meth:`KukaArm.reset_to` starts.
 REST_POSE = (0.006418, 0.413184, -0.011401, -1.589317, 0.005379, 1.137684, -0.006539,
              0.000048, -0.299912, 0.0, -0.000043, 0.299960, 0.0, -0.000200)  # fmt: skip
@@ -73,6 +75,8 @@ class KukaArm:
         self.commanded_joints_rad = np.array(REST_POSE[:7])
         self.finger_rad = config.finger_open_rad
         self._grasp_constraint: int | None = None
+        self._motor_forces = [config.arm_force_n] * 8 + [config.finger_force_n] * 2 + [config.fingertip_force_n] * 2
+        self._motor_gains = [config.position_gain] * len(MOTOR_JOINTS)
 
     # --- state -------------------------------------------------------------------------------
     def joint_positions(self) -> np.ndarray:
@@ -181,15 +185,8 @@ class KukaArm:
                 RIGHT_FINGER_JOINT: self.finger_rad, LEFT_TIP_JOINT: 0.0, RIGHT_TIP_JOINT: 0.0}
 
     def _apply_motor_targets(self, arm_joints_rad: np.ndarray) -> None:
-        cfg = self.config
-        gripper = self._gripper_targets()
-        forces = [cfg.arm_force_n] * 8 + [cfg.finger_force_n] * 2 + [cfg.fingertip_force_n] * 2
         p.setJointMotorControlArray(
-            self.body_id,
-            list(ARM_JOINTS) + list(gripper),
-            p.POSITION_CONTROL,
-            targetPositions=list(arm_joints_rad) + list(gripper.values()),
-            forces=forces,
-            positionGains=[cfg.position_gain] * len(forces),
-            physicsClientId=self.sim.client_id,
+            self.body_id, MOTOR_JOINTS, p.POSITION_CONTROL,
+            targetPositions=[*arm_joints_rad, *self._gripper_targets().values()],
+            forces=self._motor_forces, positionGains=self._motor_gains, physicsClientId=self.sim.client_id,
         )
