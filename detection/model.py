@@ -95,7 +95,9 @@ def build_model(config: DetectorConfig, num_classes: int | None = None) -> Faste
         return FasterRCNN(features, num_classes, **kwargs)
     features = mobilenet_backbone(backbone_name="mobilenet_v3_large", weights=None, fpn=True,
                                   norm_layer=norm_layer, trainable_layers=3 if frozen else 6)
-    anchors = AnchorGenerator(((32, 64, 128, 256, 512),) * 3, ((0.5, 1.0, 2.0),) * 3)
+    # torchvision's MobileNet anchors start at 32 px; at the quick preset's 320 px rescale the objects
+    # are about 27 px across, too small to overlap a 32 px anchor by the RPN's 0.7 IoU.
+    anchors = AnchorGenerator(((16, 32, 64, 128, 256),) * 3, ((0.5, 1.0, 2.0),) * 3)
     return FasterRCNN(features, num_classes, rpn_anchor_generator=anchors, **kwargs)
 
 

@@ -165,6 +165,18 @@ def test_a_few_iterations_lower_the_loss_and_the_model_saves_loads_predicts(tmp_
         epochs=5, batch_size=4, min_size=64, max_size=64, resume=True, progress=False))
     assert [e["epoch"] for e in resumed["history"]] == [1, 2, 3, 4, 5]
 
+    from kukapick.cli import main
+
+    report = tmp_path / "eval.json"
+    assert main(["detector", "eval", "--model", str(tmp_path / "run"), "--data", str(tmp_path / "data/val"),
+                 "--json", str(report), "--pr-png", str(tmp_path / "pr.png")]) == 0
+    data = json.loads(report.read_text())
+    assert {"map", "map_50", "ap", "per_class", "counts_score_0.95_iou_0.8", "mean_inference_ms"} <= set(data)
+    assert set(data["ap"]) == {"0.5", "0.8", "0.85", "0.9"} and (tmp_path / "pr.png").is_file()
+    assert main(["detector", "predict", str(tmp_path / "data/val/000.png"), "--model", str(tmp_path / "run"),
+                 "--out", str(tmp_path / "drawn"), "--score", "0"]) == 0
+    assert cv2.imread(str(tmp_path / "drawn" / "000.png")).shape == (48, 64, 3)
+
 
 def test_weights_loader_finds_a_file_in_the_torch_hub_cache(tmp_path, monkeypatch):
     import torchvision
