@@ -31,7 +31,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import kukapick  # noqa: F401  (registers KukaPick-v0)
 from kukapick.agents.perception import PerceivedTargetWrapper, make_perception
-from kukapick.io import write_bytes_atomic
+from kukapick.io import save_figure_atomic, write_bytes_atomic
 
 ENV_ID = "KukaPick-v0"
 from kukapick.agents.hyperparams import DEFAULT_HYPERPARAMS  # noqa: E402
@@ -216,7 +216,4 @@ def plot_learning_curve(evaluations: Path, png: Path) -> None:
     for axis in (success_axis, return_axis):
         axis.grid(alpha=0.3)
     figure.tight_layout()
-    temporary = png.with_name(f".{png.name}.tmp.png")
-    figure.savefig(temporary, dpi=100)
-    os.replace(temporary, png)
-    plt.close(figure)
+    save_figure_atomic(figure, png)

@@ -25,7 +25,7 @@ import numpy as np
 
 from kukapick.envs.robot import KukaArm
 from kukapick.envs.sim import Simulation
-from kukapick.io import write_json_atomic
+from kukapick.io import save_figure_atomic, write_json_atomic
 
 IK_STEPS_M = (0.0005, 0.001, 0.002, 0.004, 0.005, 0.01, 0.02, 0.05)
 ACTION_STEP_M = 0.02
@@ -107,10 +107,7 @@ def main() -> None:
     figure.suptitle("Kuka iiwa TCP tracking error against IK step (benchmarks/ik_step_error.py)")
     figure.tight_layout()
     png = Path(args.png)
-    png.parent.mkdir(parents=True, exist_ok=True)
-    temporary = png.with_name(f".{png.name}.tmp.png")
-    figure.savefig(temporary, dpi=110)
-    temporary.replace(png)
+    save_figure_atomic(figure, png, dpi=110)
     write_json_atomic(Path(args.json), {"action_step_m": ACTION_STEP_M, "rows": rows})
     print(f"wrote {png} and {args.json}")
 

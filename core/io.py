@@ -24,6 +24,18 @@ def write_bytes_atomic(path: Path, data: bytes) -> None:
         raise
 
 
+def save_figure_atomic(figure: Any, path: Path, dpi: int = 100) -> None:
+    """Save a matplotlib figure as PNG through a temporary file, then close it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.tmp.png")
+    figure.savefig(temporary, dpi=dpi)
+    os.replace(temporary, path)
+    plt.close(figure)
+
+
 def write_json_atomic(path: Path, payload: Any) -> None:
     """Write ``payload`` as indented JSON, atomically."""
     write_bytes_atomic(path, (json.dumps(payload, indent=2, sort_keys=True) + "\n").encode())

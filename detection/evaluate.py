@@ -19,6 +19,7 @@ from torchvision.ops import box_iou
 
 from kukapick.detection.dataset import Sample, read_rgb
 from kukapick.detection.model import Detector
+from kukapick.io import save_figure_atomic
 
 REPORT_IOUS = (0.5, 0.8, 0.85, 0.9)
 
@@ -131,9 +132,4 @@ def plot_pr_curves(report: dict[str, Any], png: Path) -> None:
     axes[0].set_ylabel("precision")
     axes[0].legend()
     figure.tight_layout()
-    png = Path(png)
-    png.parent.mkdir(parents=True, exist_ok=True)
-    temporary = png.with_name(f".{png.name}.tmp.png")
-    figure.savefig(temporary, dpi=100)
-    temporary.replace(png)
-    plt.close(figure)
+    save_figure_atomic(figure, Path(png))

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from kukapick.io import write_bytes_atomic
+from kukapick.io import save_figure_atomic, write_bytes_atomic
 
 #: Height (m) of each class's centre above the tray floor at scale 1, for the geometric baseline.
 NOMINAL_CENTRE_HEIGHT_M = {"duck": 0.045, "ball": 0.03}
@@ -240,7 +240,4 @@ def plot_errors(mlp_error: np.ndarray, baseline_error: np.ndarray, png: Path) ->
     axis.legend()
     axis.grid(alpha=0.3)
     figure.tight_layout()
-    temporary = png.with_name(f".{png.name}.tmp.png")
-    figure.savefig(temporary, dpi=100)
-    os.replace(temporary, png)
-    plt.close(figure)
+    save_figure_atomic(figure, png)
