@@ -273,7 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     dtrain.add_argument("--classes", nargs="+", help="class names (default: collected from the data)")
     dtrain.add_argument("--preset", choices=sorted(PRESETS), default="full",
                         help="quick: MobileNetV3 for a CPU; full: ResNet-50 FPN (default)")
-    dtrain.add_argument("--backbone", choices=("resnet50", "mobilenet_v3"), help="overrides the preset")
+    dtrain.add_argument("--backbone", choices=("resnet50", "mobilenet_v3", "tiny"), help="overrides the preset")
     dtrain.add_argument("--weights", default="none", help="none, coco, imagenet (local torch hub cache) or a .pth")
     dtrain.add_argument("--epochs", type=_positive_int)
     dtrain.add_argument("--batch-size", type=_positive_int)

@@ -36,7 +36,7 @@ from torchvision.models.detection.backbone_utils import mobilenet_backbone, resn
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
 from torchvision.ops.misc import FrozenBatchNorm2d
 
-BACKBONES = ("resnet50", "mobilenet_v3")
+BACKBONES = ("resnet50", "mobilenet_v3", "tiny")
 #: torchvision's file names in the hub cache, by (backbone, weights).
 HUB_FILES = {
     ("resnet50", "coco"): "fasterrcnn_resnet50_fpn_coco-258fb6c6.pth",
@@ -93,6 +93,8 @@ def build_model(config: DetectorConfig, num_classes: int | None = None) -> Faste
         features = resnet_fpn_backbone(backbone_name="resnet50", weights=None, norm_layer=norm_layer,
                                        trainable_layers=3 if frozen else 5)
         return FasterRCNN(features, num_classes, **kwargs)
+    if config.backbone == "tiny":
+        return _tiny_faster_rcnn(num_classes, kwargs)
     features = mobilenet_backbone(backbone_name="mobilenet_v3_large", weights=None, fpn=True,
                                   norm_layer=norm_layer, trainable_layers=3 if frozen else 6)
     # torchvision's MobileNet anchors start at 32 px; at the quick preset's 320 px rescale the objects
@@ -101,8 +103,33 @@ def build_model(config: DetectorConfig, num_classes: int | None = None) -> Faste
     return FasterRCNN(features, num_classes, rpn_anchor_generator=anchors, **kwargs)
 
 
+def _tiny_faster_rcnn(num_classes: int, kwargs: dict[str, Any]) -> FasterRCNN:
+    """Faster R-CNN on a five-layer CNN (stride 8, 128 channels) with a 256-wide box head.
+
+    For training from scratch on a CPU: MobileNetV3-FPN from scratch reaches only mAP 0.37 after 15
+    minutes here, since a pretrained backbone is out of reach; this one does a step several times
+    faster on the simple rendered scenes. It has no pretrained weights (``--weights none`` only).
+    """
+    from torchvision.models.detection.faster_rcnn import TwoMLPHead
+    from torchvision.ops import MultiScaleRoIAlign
+
+    def block(c_in: int, c_out: int, stride: int) -> list[nn.Module]:
+        return [nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]
+
+    features = nn.Sequential(*block(3, 32, 2), *block(32, 64, 2), *block(64, 64, 1), *block(64, 128, 2),
+                             *block(128, 128, 1))
+    features.out_channels = 128
+    anchors = AnchorGenerator(((16, 32, 64),), ((0.5, 1.0, 2.0),))
+    roi_pool = MultiScaleRoIAlign(["0"], output_size=7, sampling_ratio=2)
+    return FasterRCNN(features, rpn_anchor_generator=anchors, box_roi_pool=roi_pool,
+                      box_head=TwoMLPHead(128 * 7 * 7, 256), box_predictor=FastRCNNPredictor(256, num_classes),
+                      **kwargs)
+
+
 def hub_weights_path(backbone: str, weights: str) -> Path:
     """Where torchvision keeps (and we look for) a pretrained file; an error names it if absent."""
+    if (backbone, weights) not in HUB_FILES:
+        raise ValueError(f"there are no {weights} weights for the {backbone} backbone; use --weights none")
     path = Path(torch.hub.get_dir()) / "checkpoints" / HUB_FILES[(backbone, weights)]
     if not path.is_file():
         raise FileNotFoundError(

@@ -149,7 +149,7 @@ def test_a_few_iterations_lower_the_loss_and_the_model_saves_loads_predicts(tmp_
     tiny_dataset(tmp_path / "data" / "train", 8, seed=2)
     tiny_dataset(tmp_path / "data" / "val", 2, seed=3)
     summary = train_detector(DetectorTrainSettings(
-        data_dir=tmp_path / "data", out_dir=tmp_path / "run", classes=["duck", "ball"], backbone="mobilenet_v3",
+        data_dir=tmp_path / "data", out_dir=tmp_path / "run", classes=["duck", "ball"], backbone="tiny",
         epochs=4, batch_size=4, learning_rate=0.01, min_size=64, max_size=64, progress=False))
     losses = [epoch["train_loss"] for epoch in summary["history"]]
     assert losses[-1] < losses[0]
@@ -161,7 +161,7 @@ def test_a_few_iterations_lower_the_loss_and_the_model_saves_loads_predicts(tmp_
     with pytest.raises(FileExistsError, match="--resume"):
         train_detector(DetectorTrainSettings(data_dir=tmp_path / "data", out_dir=tmp_path / "run", epochs=1))
     resumed = train_detector(DetectorTrainSettings(
-        data_dir=tmp_path / "data", out_dir=tmp_path / "run", classes=["duck", "ball"], backbone="mobilenet_v3",
+        data_dir=tmp_path / "data", out_dir=tmp_path / "run", classes=["duck", "ball"], backbone="tiny",
         epochs=5, batch_size=4, min_size=64, max_size=64, resume=True, progress=False))
     assert [e["epoch"] for e in resumed["history"]] == [1, 2, 3, 4, 5]
 
@@ -201,3 +201,11 @@ def test_bare_checkpoint_needs_classes_and_class_count_must_match(tmp_path):
         Detector.load(tmp_path / "model.pth")
     with pytest.raises(ValueError, match="predicts 2 classes"):
         Detector.load(tmp_path / "model.pth", classes=["duck", "ball", "cat"])
+
+
+def test_every_backbone_builds_and_the_tiny_one_has_no_pretrained_weights():
+    for backbone in ("resnet50", "mobilenet_v3", "tiny"):
+        model = build_model(DetectorConfig(classes=["duck", "ball"], backbone=backbone))
+        assert model.roi_heads.box_predictor.cls_score.out_features == 3
+    with pytest.raises(ValueError, match="no coco weights for the tiny backbone"):
+        initial_model(DetectorConfig(classes=["duck"], backbone="tiny"), "coco")

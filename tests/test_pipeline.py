@@ -10,7 +10,7 @@ from kukapick.mapping.box_to_xy import BoxToXY
 @pytest.fixture(scope="module")
 def tiny_models(tmp_path_factory):
     root = tmp_path_factory.mktemp("pipeline")
-    config = DetectorConfig(classes=["duck", "ball"], backbone="mobilenet_v3", min_size=64, max_size=96)
+    config = DetectorConfig(classes=["duck", "ball"], backbone="tiny", min_size=64, max_size=96)
     save_model(build_model(config), config, root / "detector" / "model.pth")
     mapping = BoxToXY()
     rng = np.random.default_rng(0)
