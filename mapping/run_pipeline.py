@@ -18,7 +18,7 @@ from kukapick.io import write_json_atomic
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_DQN = REPO_ROOT / "models" / "dqn_default.zip"
 PRESETS: dict[str, dict[str, Any]] = {
-    "quick": {"images": 600, "detector_preset": "quick", "mapping_samples": 1000, "episodes": 100},
+    "quick": {"images": 1000, "detector_preset": "quick", "mapping_samples": 1000, "episodes": 100},
     "full": {"images": 2000, "detector_preset": "full", "mapping_samples": 4000, "episodes": 100},
 }
 
