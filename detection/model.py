@@ -66,6 +66,7 @@ class DetectorConfig:
     #: Proposal and sampling counts, far below torchvision's (2000/1000 proposals, 512 samples): a
     #: scene holds two objects and a few distractors, and the box head's cost grows with each count.
     rpn_post_nms_top_n_train: int = 500
+    rpn_pre_nms_top_n_test: int = 500
     rpn_post_nms_top_n_test: int = 100
     box_batch_size_per_image: int = 64
     extra: dict[str, Any] = field(default_factory=dict)
@@ -85,7 +86,7 @@ def build_model(config: DetectorConfig, num_classes: int | None = None) -> Faste
     norm_layer = partial(FrozenBatchNorm2d, eps=config.frozen_norm_eps) if frozen else nn.BatchNorm2d
     kwargs = {"min_size": config.min_size, "max_size": config.max_size,
               "rpn_post_nms_top_n_train": config.rpn_post_nms_top_n_train,
-              "rpn_pre_nms_top_n_test": 5 * config.rpn_post_nms_top_n_test,
+              "rpn_pre_nms_top_n_test": config.rpn_pre_nms_top_n_test,
               "rpn_post_nms_top_n_test": config.rpn_post_nms_top_n_test,
               "box_batch_size_per_image": config.box_batch_size_per_image}
     num_classes = num_classes or len(config.classes) + 1
@@ -251,8 +252,11 @@ class Detector:
                 raise ValueError(f"{weights} was trained for {config.classes}, not {classes}")
         elif classes:
             norm = "batch" if any(k.endswith("num_batches_tracked") for k in state) else "frozen"
+            # detecto builds torchvision's model with all of torchvision's defaults: reproduce them.
             config = DetectorConfig(classes=list(classes), norm=norm, input_normalisation="detecto",
-                                    min_size=800, max_size=1333, frozen_norm_eps=0.0)
+                                    min_size=800, max_size=1333, frozen_norm_eps=0.0,
+                                    rpn_post_nms_top_n_train=2000, rpn_pre_nms_top_n_test=1000,
+                                    rpn_post_nms_top_n_test=1000, box_batch_size_per_image=512)
         else:
             raise ValueError(f"{weights} has no {meta.name} beside it; pass the classes it was trained on")
         model = build_model(config)
