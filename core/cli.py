@@ -1,4 +1,4 @@
-"""The ``kukapick`` command line: ``kukapick <group> <command> [options]``; ``--help`` on each."""
+"""The kukapick command line: kukapick GROUP COMMAND [options]; --help on each."""
 
 from __future__ import annotations
 
