@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import time
 from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
@@ -304,11 +303,3 @@ def save_model(model: nn.Module, config: DetectorConfig, weights_path: Path) -> 
     torch.save(state, temporary)
     os.replace(temporary, weights_path)
     write_json_atomic(weights_path.with_suffix(".json"), asdict(config))
-
-
-def time_inference_ms(detector: Detector, images: list[np.ndarray]) -> float:
-    """Mean wall-clock ms per image of :meth:`Detector.predict`."""
-    started = time.perf_counter()
-    for image in images:
-        detector.predict(image)
-    return 1000 * (time.perf_counter() - started) / len(images)

@@ -98,10 +98,6 @@ class KukaArm:
         right = p.getLinkState(self.body_id, RIGHT_TIP_JOINT, physicsClientId=cid)[4]
         return float(math.dist(left, right))
 
-    def touching(self, body_id: int) -> bool:
-        """Whether any link of the arm or gripper is in contact with ``body_id``."""
-        return bool(p.getContactPoints(self.body_id, body_id, physicsClientId=self.sim.client_id))
-
     def pinches(self, body_id: int) -> bool:
         """Whether both fingers (finger or fingertip link on each side) touch ``body_id``."""
         cid = self.sim.client_id
