@@ -163,6 +163,7 @@ class MappingTrainSettings:
 def train_mapping(settings: MappingTrainSettings) -> dict[str, Any]:
     """Fit the MLP; write ``mapping.pth``, ``report.json`` and ``error_histogram.png`` to the run."""
     from kukapick.envs import DETECTOR_CAMERA
+    from kukapick.envs.sim import SceneLayout
     from kukapick.io import write_json_atomic
 
     out = Path(settings.out_dir)
@@ -203,7 +204,7 @@ def train_mapping(settings: MappingTrainSettings) -> dict[str, Any]:
     with torch.no_grad():
         predicted = model(tensors["test"][0]).numpy()
     mlp_error = np.linalg.norm(predicted - xy[test], axis=1)
-    floor = -0.175
+    floor = SceneLayout().tray_floor_z_m
     baseline = np.array([DETECTOR_CAMERA.back_project_to_plane(
         (b[0] + b[2]) / 2, (b[1] + b[3]) / 2, floor + NOMINAL_CENTRE_HEIGHT_M.get(str(c), 0.04))[:2]
         for b, c in zip(boxes[test], classes[test])])
