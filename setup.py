@@ -40,11 +40,14 @@ setup(
         "defusedxml>=0.7,<1",
         "torchmetrics>=1.4,<2",
         "faster-coco-eval>=1.6,<2",
+        "scikit-learn>=1.4,<2",
     ],
     extras_require={
         # detecto itself is installed by ./run with --no-deps (its opencv-python would shadow the
         # headless build); pandas is the one dependency of it that we lack.
-        "dev": ["pytest>=8,<10", "pytest-timeout>=2.3", "rl_zoo3>=2.4,<3", "pandas>=2"],
+        # The notebook packages are in dev because the test suite executes every notebook.
+        "dev": ["pytest>=8,<10", "pytest-timeout>=2.3", "rl_zoo3>=2.4,<3", "pandas>=2",
+                "nbclient>=0.10", "ipykernel>=6.29", "nbformat>=5.10"],
         "bench": ["panda-gym>=3.0.7,<3.1", "gym==0.26.2"],
         "notebooks": ["nbclient>=0.10", "ipykernel>=6.29", "nbformat>=5.10"],
     },
