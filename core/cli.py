@@ -194,6 +194,29 @@ def _pipeline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report(args: argparse.Namespace) -> int:
+    from kukapick import report
+
+    root = Path(args.root)
+    if args.record_machine:
+        write_json_atomic(root / report.RESULTS_DIR / "machine.json", report.machine_info())
+    if args.summarise_run:
+        summary = report.summarise_run(Path(args.summarise_run))
+        if not args.json:
+            raise ValueError("--summarise-run needs --json PATH")
+        write_json_atomic(Path(args.json), summary)
+        print(f"{args.summarise_run}: {summary['files']} files over {summary['span_s']:.0f} s -> {args.json}")
+        return 0
+    if args.check:
+        stale = report.stale(root)
+        for path in stale:
+            print(f"{path} is out of date: run kukapick report")
+        return 1 if stale else 0
+    for path in report.write(root):
+        print(f"wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="kukapick", description=__doc__)
     groups = parser.add_subparsers(dest="group", required=True, metavar="GROUP")
@@ -327,6 +350,14 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline.add_argument("--workdir", default="runs/pipeline", metavar="DIR", help="finished stages here are reused")
     pipeline.add_argument("--json", metavar="PATH", help="also write the evaluation report here")
     pipeline.set_defaults(func=_pipeline)
+
+    report = groups.add_parser("report", help="regenerate docs/RESULTS.md and the README's results from docs/results")
+    report.add_argument("--check", action="store_true", help="exit 1 if a generated page is out of date")
+    report.add_argument("--root", default=".", metavar="DIR", help="repository root (default: here)")
+    report.add_argument("--record-machine", action="store_true", help="write docs/results/machine.json for this machine")
+    report.add_argument("--summarise-run", metavar="RUN", help="write what a run folder's files tell as JSON (--json)")
+    report.add_argument("--json", metavar="PATH")
+    report.set_defaults(func=_report)
     return parser
 
 

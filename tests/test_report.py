@@ -1,0 +1,96 @@
+"""`kukapick report`: docs/RESULTS.md and the README table come from docs/results/*.json alone."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kukapick import report
+from kukapick.cli import main
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture
+def root(tmp_path: Path) -> Path:
+    """A scratch repository root holding copies of docs/results and README.md."""
+    shutil.copytree(REPO / "docs" / "results", tmp_path / "docs" / "results")
+    shutil.copy(REPO / "README.md", tmp_path / "README.md")
+    return tmp_path
+
+
+def _edit(root: Path, name: str, change) -> None:
+    path = root / "docs" / "results" / name
+    data = json.loads(path.read_text())
+    change(data)
+    path.write_text(json.dumps(data))
+
+
+def test_committed_pages_are_current():
+    assert main(["report", "--check", "--root", str(REPO)]) == 0, "run `kukapick report` and commit the result"
+
+
+def test_a_changed_json_makes_the_pages_stale_and_write_carries_the_new_figure(root: Path, capsys):
+    assert main(["report", "--root", str(root)]) == 0
+    assert main(["report", "--check", "--root", str(root)]) == 0
+
+    def fewer_picks(data):
+        data["successes"] = 91
+
+    _edit(root, "dqn_oracle_100.json", fewer_picks)
+    capsys.readouterr()
+    assert main(["report", "--check", "--root", str(root)]) == 1
+    assert "RESULTS.md is out of date" in capsys.readouterr().out
+    assert main(["report", "--root", str(root)]) == 0
+    results = (root / "docs" / "RESULTS.md").read_text()
+    assert "**91/100**" in results and "with oracle perception: **not met** (91/100)" in results
+    assert "| DQN pick success, oracle perception | 91/100" in (root / "README.md").read_text()
+
+
+def test_mapping_and_pipeline_figures_are_read_at_report_time(root: Path):
+    def new_median(data):
+        data["mlp"]["median_m"] = 0.0031
+
+    _edit(root, "mapping_quick.json", new_median)
+    page = report.results_markdown(root)
+    assert "| 3.10 mm |" in page and "3.1 / " in report.readme_table(root)
+    (root / "docs" / "results" / "pipeline_quick.json").unlink()
+    (root / "docs" / "results" / "mapping_quick.json").unlink()
+    page = report.results_markdown(root)
+    assert "## Vision pipeline" not in page and "## Box-to-XY" not in page and "## Detector" in page
+
+
+def test_sanet_section_only_when_its_reports_exist(root: Path):
+    assert "## SA-Net" not in report.results_markdown(root)
+    (root / "docs" / "results" / "sanet_test.json").write_text(json.dumps({"accuracy": 0.875, "folds": 5}))
+    page = report.results_markdown(root)
+    assert "## SA-Net" in page and "0.875" in page and "sanet_test.json" in page
+
+
+def test_readme_without_markers_is_an_error(root: Path):
+    (root / "README.md").write_text("# no table here\n")
+    with pytest.raises(ValueError, match="results block"):
+        report.generated(root)
+
+
+def test_summarise_dqn_run_reads_times_and_evaluations(tmp_path: Path):
+    run = tmp_path / "dqn"
+    run.mkdir()
+    (run / "config.yml").write_text("seed: 0\n")
+    (run / "model.zip").write_bytes(b"zip")
+    np.savez(run / "evaluations.npz", timesteps=np.array([100, 200]), results=np.array([[1.0, 0.0], [0.5, 0.5]]),
+             ep_lengths=np.array([[10, 20], [15, 15]]), successes=np.array([[1, 0], [1, 1]]))
+    started = 1_700_000_000
+    os.utime(run / "config.yml", (started, started))
+    os.utime(run / "model.zip", (started + 125, started + 125))
+    out = tmp_path / "summary.json"
+    assert main(["report", "--summarise-run", str(run), "--json", str(out)]) == 0
+    summary = json.loads(out.read_text())
+    assert summary["kind"] == "dqn" and summary["span_s"] == pytest.approx(125)
+    assert summary["evaluations"]["success_rate"] == [0.5, 1.0] and summary["evaluations"]["every_steps"] == 100
+    assert report.minutes(summary["span_s"]) == "2 min 5 s"
