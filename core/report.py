@@ -388,7 +388,9 @@ def _mapping(results: Results) -> str:
     goals = results.need("reference.json")["goals"]
     original = results.need("reference.json")["original_work"]
     rows = []
-    for key, label in (("mlp", f"MLP {'-'.join(['4', *map(str, report.get('hidden', []))] + ['2'])} (ReLU)"),
+    mlp_label = f"MLP {'-'.join(['4', *map(str, report.get('hidden', []))] + ['2'])} (ReLU"
+    mlp_label += ", one per class)" if report.get("per_class_models") else ")"
+    for key, label in (("mlp", mlp_label),
                        ("geometric_baseline", "back-projection of the box centre (no learning)")):
         row = report[key]
         classes = row.get("per_class", {})
@@ -400,7 +402,9 @@ def _mapping(results: Results) -> str:
     details = "split " + " / ".join(f"{split[name]} {label}" for name, label in (
         ("train", "train"), ("test", "test"), ("val", "validation")) if name in split)
     if "epochs" in report:
-        details += f", early stopping after {report['epochs']} epochs"
+        details += f", early stopping after {'at most ' if report.get('fits') else ''}{report['epochs']} epochs"
+    if report.get("restarts"):
+        details += f", the best of {report['restarts']} seeds on validation"
     median_ok = 1000 * mlp["median_m"] <= goals["mapping_median_mm_max"]
     p95_ok = 1000 * mlp["p95_m"] <= goals["mapping_p95_mm_max"]
     notes = [f"- Goals median <= {goals['mapping_median_mm_max']} mm and p95 <= {goals['mapping_p95_mm_max']} mm: "
