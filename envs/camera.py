@@ -103,8 +103,12 @@ class Camera:
         return Camera(self.target_m, self.distance_m, self.yaw_deg, self.pitch_deg, width, height,
                       self.fov_deg, self.near_m, self.far_m)
 
-    def render(self, client_id: int, lighting: Lighting | None = None) -> CameraFrame:
-        """Render with the TinyRenderer (CPU, works headless); PyBullet's default light if ``lighting`` is None."""
+    def render(self, client_id: int, lighting: Lighting | None = None, link_segmentation: bool = False) -> CameraFrame:
+        """Render with the TinyRenderer (CPU, works headless); PyBullet's default light if ``lighting`` is None.
+
+        With ``link_segmentation`` the mask holds ``body_id + ((link_index + 1) << 24)`` per pixel
+        (PyBullet's encoding; base links have link index -1), so single links of a body can be told apart.
+        """
         light = {} if lighting is None else {
             "lightDirection": list(lighting.direction), "lightColor": list(lighting.color),
             "lightAmbientCoeff": lighting.ambient, "lightDiffuseCoeff": lighting.diffuse,
@@ -112,7 +116,8 @@ class Camera:
         }
         _, _, rgba, depth_buffer, segmentation = p.getCameraImage(
             self.width, self.height, self.view_matrix, self.projection_matrix,
-            renderer=p.ER_TINY_RENDERER, physicsClientId=client_id, **light,
+            renderer=p.ER_TINY_RENDERER, physicsClientId=client_id,
+            flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX if link_segmentation else 0, **light,
         )
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(self.height, self.width, 4)[..., :3]
         depth_buffer = np.asarray(depth_buffer, dtype=np.float64).reshape(self.height, self.width)

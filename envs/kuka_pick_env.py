@@ -152,6 +152,7 @@ class KukaPickEnv(gym.Env):
 
     def step(self, action):
         action = self._check_action(action)
+        grasp = self.starts_grasp(action)
         previous_distance = self._distance_m
         low, high = self.workspace_low_m + self._floor, self.workspace_high_m + self._floor
         self._commanded_tcp = np.clip(self._commanded_tcp + ACTION_DIRECTIONS[action] * self.action_step_m, low, high)
@@ -159,12 +160,17 @@ class KukaPickEnv(gym.Env):
         self._distance_m = self._current_distance()
         reward = self.task.shaped_reward(self._distance_m, previous_distance)
         terminated = is_success = False
-        if action == DOWN_ACTION and self._commanded_tcp[2] <= low[2] + 1e-9:
+        if grasp:
             is_success = self._scripted_grasp()
             reward = self.task.config.success_reward if is_success else self.task.config.failed_grasp_reward
             terminated = True
             self._distance_m = self._current_distance()
         return self._observation(), float(reward), terminated, False, self._info(is_success)
+
+    def starts_grasp(self, action: int) -> bool:
+        """Whether ``action`` would bring the commanded TCP to the grasp height (the step grasps)."""
+        floor_z = self._floor[2] + self.workspace_low_m[2]
+        return action == DOWN_ACTION and self._commanded_tcp[2] - self.action_step_m <= floor_z + 1e-9
 
     def render(self) -> np.ndarray | None:
         if self.render_mode == "rgb_array":

@@ -148,11 +148,45 @@ class KukaArm:
         self._set_joints(np.array(REST_POSE[:7]))
         for _ in range(ik_iterations):  # PyBullet's IK refines from the current pose: iterate
             self._set_joints(self.solve_ik(tcp_position_m))
-        self.finger_rad = self.config.finger_open_rad
-        cid = self.sim.client_id
-        for joint, angle in self._gripper_targets().items():
-            p.resetJointState(self.body_id, joint, angle, 0.0, physicsClientId=cid)
+        self.set_gripper_pose(self.config.finger_open_rad)
         self._apply_motor_targets(self.commanded_joints_rad)
+
+    def teleport_tcp_pose(self, tcp_position_m: np.ndarray, orientation_xyzw: tuple[float, ...],
+                          ik_iterations: int = 10) -> None:
+        """Teleport (no physics) to the pose with the TCP at ``tcp_position_m`` and the flange at
+        ``orientation_xyzw`` (any heading, unlike :meth:`reset_to`'s gripper-down pose).
+
+        IK refines from the current joints, so a sequence of nearby targets gives a smooth motion.
+        The pose reached may miss an unreachable target: read it back with :meth:`tcp_position`.
+        """
+        rotation = np.array(p.getMatrixFromQuaternion(orientation_xyzw)).reshape(3, 3)
+        flange_target = np.asarray(tcp_position_m, dtype=float) - rotation @ np.array(self.config.tcp_in_flange_m)
+        for _ in range(ik_iterations):
+            # The null-space variant keeps the joints inside their limits, which a pose pointing the
+            # gripper up or back towards the base needs; rest poses pull it towards the usual elbow-up shape.
+            solution = p.calculateInverseKinematics(
+                self.body_id, ARM_LINK, flange_target.tolist(), orientation_xyzw,
+                lowerLimits=self.joint_lower_rad.tolist(), upperLimits=self.joint_upper_rad.tolist(),
+                jointRanges=(self.joint_upper_rad - self.joint_lower_rad).tolist(), restPoses=list(REST_POSE[:7]),
+                maxNumIterations=100, residualThreshold=1e-5, physicsClientId=self.sim.client_id,
+            )
+            self._set_joints(np.clip(np.array(solution[:7]), self.joint_lower_rad, self.joint_upper_rad))
+
+    def teleport_joints(self, joints_rad: np.ndarray) -> None:
+        """Set the arm joints (rad, shape (7,)) directly, no physics."""
+        self._set_joints(np.asarray(joints_rad, dtype=float))
+
+    def approach_axis(self) -> np.ndarray:
+        """Unit vector (world) along which the gripper points: from the flange towards the fingertips."""
+        state = p.getLinkState(self.body_id, ARM_LINK, computeForwardKinematics=True,
+                               physicsClientId=self.sim.client_id)
+        return np.array(p.getMatrixFromQuaternion(state[5])).reshape(3, 3)[:, 2]
+
+    def set_gripper_pose(self, finger_rad: float) -> None:
+        """Teleport the fingers to ``finger_rad`` (0 closed, ``finger_open_rad`` open); no physics."""
+        self.finger_rad = finger_rad
+        for joint, angle in self._gripper_targets().items():
+            p.resetJointState(self.body_id, joint, angle, 0.0, physicsClientId=self.sim.client_id)
 
     def _set_joints(self, joints_rad: np.ndarray) -> None:
         cid = self.sim.client_id

@@ -1,0 +1,139 @@
+"""``kukapick sanet dataset|train|eval|observe``: registered on the main parser by :func:`add_sanet_commands`."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from kukapick.io import write_json_atomic
+
+
+def _dataset(args: argparse.Namespace) -> int:
+    from kukapick.sanet.recording import CONDITIONS, RecordingConfig, record_dataset
+
+    if args.condition not in CONDITIONS:
+        raise ValueError(f"--condition must be one of {CONDITIONS}")
+    config = RecordingConfig(frames_per_episode=args.frames, dqn_fraction=args.dqn_fraction, condition=args.condition)
+    dqn = None if args.dqn_fraction == 0 else Path(args.dqn)
+    manifest = record_dataset(Path(args.out), args.episodes, args.seed, config, dqn)
+    print(f"{args.out}: {manifest['episodes']} episodes, {manifest['frames']} frames; frames per action "
+          f"{manifest['frames_per_action']}, per heading {manifest['frames_per_theta']}")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from kukapick.sanet.evaluate import fold_table
+    from kukapick.sanet.train import train_sanet
+
+    report = train_sanet(Path(args.data), Path(args.out), folds=args.folds, preset=args.preset,
+                         ablation=args.ablation, seed=args.seed, device=args.device, max_epochs=args.max_epochs,
+                         only_folds=args.only_folds)
+    print(fold_table(report))
+    print(f"training time {report['train_seconds'] / 60:.1f} min over {report['folds_run']} fold(s)")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from kukapick.sanet.evaluate import fold_table, format_table, plot_confusions, read_report, robustness
+
+    reports = {run: read_report(Path(run)) for run in args.run}
+    first = args.run[0]
+    print(fold_table(reports[first]))
+    payload: dict = {"runs": {}}
+    for run, report in reports.items():
+        payload["runs"][run] = {key: report[key] for key in ("settings", "samples", "episodes", "folds_run",
+                                                             "per_fold_accuracy_percent", "mean_accuracy_percent",
+                                                             "sd_accuracy_percent", "train_seconds")}
+    if len(reports) > 1:
+        rows = {f"{report['settings']['ablation']} ({report['folds_run']} folds)": report["per_fold_accuracy_percent"]
+                for report in reports.values()}
+        print()
+        print(format_table(rows, "ablations: held-out accuracy (%), mean ± SD over folds"))
+    if args.confusion_dir:
+        for path in plot_confusions(Path(first), Path(args.confusion_dir)):
+            print(f"wrote {path}")
+    if args.test_data:
+        results = robustness(Path(first), [Path(path) for path in args.test_data], device=args.device)
+        payload["robustness"] = results
+        rows = {}
+        for name, result in results.items():
+            rows[f"SA-Net, {name} ({result['samples']} samples)"] = result["sanet"]
+            rows[f"centroid, {name}"] = result["centroid"]
+        print()
+        print(format_table(rows, f"robustness: accuracy (%) of {first}'s fold models and the centroid baseline"))
+    if args.json:
+        write_json_atomic(Path(args.json), payload)
+    return 0
+
+
+def _observe(args: argparse.Namespace) -> int:
+    from kukapick.sanet.observer import SANetObserver, rows_to_csv
+    from kukapick.sanet.recording import EpisodeRecorder, RecordingConfig, load_shard
+
+    observer = SANetObserver(Path(args.model), gap=args.gap, device=args.device)
+    if args.shard:
+        arrays = load_shard(Path(args.shard))
+    else:
+        recorder = EpisodeRecorder(RecordingConfig(frames_per_episode=args.frames, dqn_fraction=0.0))
+        arrays = recorder.record(args.seed)
+        recorder.close()
+    rows, summary = observer.observe(arrays)
+    rows_to_csv(rows, Path(args.out))
+    agreement = ", ".join(f"{name} {value:.3f}" for name, value in summary["agreement"].items() if value is not None)
+    print(f"{args.out}: {summary['steps']} steps; agreement with the simulator: {agreement}; "
+          f"{summary['mean_ms_per_observation']:.1f} ms per observation, peak memory {summary['peak_memory_mb']:.0f} MB")
+    if args.json:
+        write_json_atomic(Path(args.json), summary)
+    return 0
+
+
+def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
+    """Add the ``sanet`` group to the main parser's groups."""
+    from kukapick.sanet.model import ABLATIONS
+    from kukapick.sanet.recording import CONDITIONS
+    from kukapick.sanet.train import PRESETS
+
+    sanet = groups.add_parser("sanet", help="SA-Net: the arm's state and action from RGB-D frames").add_subparsers(
+        dest="command", required=True, metavar="COMMAND")
+
+    dataset = sanet.add_parser("dataset", help="record observer-camera episodes with simulator labels (NPZ shards)")
+    dataset.add_argument("--out", required=True, metavar="DIR")
+    dataset.add_argument("--episodes", type=int, required=True)
+    dataset.add_argument("--seed", type=int, default=0)
+    dataset.add_argument("--frames", type=int, default=40, help="frames per episode")
+    dataset.add_argument("--condition", choices=CONDITIONS, default="normal",
+                         help="robustness sets: a look-alike distractor, ~50%% occlusion, light halved")
+    dataset.add_argument("--dqn", default="models/dqn_default.zip", metavar="ZIP", help="DQN driving some episodes")
+    dataset.add_argument("--dqn-fraction", type=float, default=0.2, help="share of episodes the DQN drives")
+    dataset.set_defaults(func=_dataset)
+
+    train = sanet.add_parser("train", help="stratified k-fold training with early stopping")
+    train.add_argument("--data", required=True, metavar="DIR")
+    train.add_argument("--out", required=True, metavar="RUN", help="a finished or half-finished run here resumes")
+    train.add_argument("--folds", type=int, default=5)
+    train.add_argument("--only-folds", type=int, metavar="K", help="train only the first K folds (ablations)")
+    train.add_argument("--preset", choices=sorted(PRESETS), default="quick")
+    train.add_argument("--ablation", choices=ABLATIONS, default="none")
+    train.add_argument("--max-epochs", type=int, help="override the preset's epoch limit")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
+    train.set_defaults(func=_train)
+
+    evaluate = sanet.add_parser("eval", help="accuracy tables per fold, ablations, robustness, confusion PNGs")
+    evaluate.add_argument("--run", required=True, nargs="+", metavar="RUN", help="one run, or several for the ablation table")
+    evaluate.add_argument("--test-data", nargs="*", metavar="DIR", help="robustness sets (with the centroid baseline)")
+    evaluate.add_argument("--confusion-dir", metavar="DIR", help="write sanet_confusion_<head>.png here")
+    evaluate.add_argument("--json", metavar="PATH")
+    evaluate.add_argument("--device", default="cpu")
+    evaluate.set_defaults(func=_eval)
+
+    observe = sanet.add_parser("observe", help="estimated (state, action) per step of an episode beside the truth, as CSV")
+    observe.add_argument("--model", required=True, metavar="PT", help="a fold's model.pt")
+    observe.add_argument("--out", required=True, metavar="CSV")
+    observe.add_argument("--shard", metavar="NPZ", help="an episode shard; by default a new episode is recorded")
+    observe.add_argument("--seed", type=int, default=0)
+    observe.add_argument("--frames", type=int, default=40)
+    observe.add_argument("--gap", type=int, default=4)
+    observe.add_argument("--json", metavar="PATH")
+    observe.add_argument("--device", default="cpu")
+    observe.set_defaults(func=_observe)

@@ -1,0 +1,124 @@
+"""``kukapick sanet eval``: the thesis's tables for trained SA-Net runs.
+
+- Per-fold and mean +- SD held-out accuracy of X, Y, Z, theta, action (the shape of Table 4.3), and a
+  confusion-matrix PNG per head over all folds' held-out predictions.
+- Several runs (one per ``--ablation``) -> one table, as Tables 4.7-4.10.
+- Robustness sets (Tables 4.5 and 4.6): each fold's model on test sets recorded with
+  ``kukapick sanet dataset --condition ...``, beside the centroid-tracking baseline on the same sets.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from kukapick.io import save_figure_atomic
+from kukapick.sanet.centroid import CentroidTracker, centroid_predictions
+from kukapick.sanet.inputs import ShardStream, index_samples
+from kukapick.sanet.labels import HEAD_NAMES, HEADING_NAMES, NUM_CLASSES
+from kukapick.envs.kuka_pick_env import ACTION_NAMES
+from kukapick.sanet.recording import list_shards
+from kukapick.sanet.train import load_model, predict_stream
+
+CLASS_NAMES = {"theta": HEADING_NAMES, "action": ACTION_NAMES}
+#: Table 4.3 of the thesis (PhantomX arm, held-out folds), mean accuracy in percent.
+THESIS_ARM_PERCENT = {"x": 97.638, "y": 95.21, "z": 96.164, "theta": 98.172, "action": 99.132}
+
+
+def read_report(run: Path) -> dict:
+    path = Path(run) / "report.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: train first with `kukapick sanet train --out {run}`")
+    return json.loads(path.read_text())
+
+
+def accuracy_percent(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    return {name: float(100 * np.mean(predicted[:, i] == truth[:, i])) for i, name in enumerate(HEAD_NAMES)}
+
+
+def format_table(rows: dict[str, dict[str, list[float]]], title: str) -> str:
+    """Markdown table: one row per entry, ``mean +- SD`` per head from a list of per-fold values."""
+    lines = [f"**{title}**", "", "| | " + " | ".join(HEAD_NAMES) + " |", "|---" * (len(HEAD_NAMES) + 1) + "|"]
+    for label, values in rows.items():
+        cells = []
+        for name in HEAD_NAMES:
+            column = values[name]
+            sd = np.std(column, ddof=1) if len(column) > 1 else 0.0
+            cells.append(f"{np.mean(column):.2f} ± {sd:.2f}" if len(column) > 1 else f"{np.mean(column):.2f}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def fold_table(report: dict) -> str:
+    """Table 4.3's shape: a row per fold, then mean +- SD."""
+    table = report["per_fold_accuracy_percent"]
+    lines = ["| fold | " + " | ".join(HEAD_NAMES) + " |", "|---" * (len(HEAD_NAMES) + 1) + "|"]
+    for fold in range(report["folds_run"]):
+        lines.append(f"| {fold + 1} | " + " | ".join(f"{table[name][fold]:.2f}" for name in HEAD_NAMES) + " |")
+    mean, sd = report["mean_accuracy_percent"], report["sd_accuracy_percent"]
+    lines.append("| mean ± SD | " + " | ".join(f"{mean[name]:.2f} ± {sd[name]:.2f}" for name in HEAD_NAMES) + " |")
+    lines.append("| thesis (PhantomX arm) | " + " | ".join(f"{THESIS_ARM_PERCENT[name]:.2f}" for name in HEAD_NAMES) + " |")
+    return "\n".join(lines)
+
+
+def plot_confusions(run: Path, out_dir: Path) -> list[Path]:
+    """One confusion-matrix PNG per head, over every fold's held-out predictions (row-normalised)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from sklearn.metrics import ConfusionMatrixDisplay, confusion_matrix
+
+    predicted, truth = [], []
+    for path in sorted(Path(run).glob("fold_*/test_predictions.npz")):
+        with np.load(path) as archive:
+            predicted.append(archive["predicted"])
+            truth.append(archive["truth"])
+    if not predicted:
+        raise FileNotFoundError(f"{run}: no fold_*/test_predictions.npz; is the run trained?")
+    predicted, truth = np.concatenate(predicted), np.concatenate(truth)
+    written = []
+    for i, name in enumerate(HEAD_NAMES):
+        labels = list(range(NUM_CLASSES[name]))
+        matrix = confusion_matrix(truth[:, i], predicted[:, i], labels=labels, normalize="true")
+        figure, axes = plt.subplots(figsize=(5.5, 5))
+        display_labels = CLASS_NAMES.get(name, [str(label) for label in labels])
+        ConfusionMatrixDisplay(matrix, display_labels=display_labels).plot(
+            ax=axes, cmap="Blues", values_format=".2f", colorbar=False, xticks_rotation=45)
+        axes.set_title(f"SA-Net {name}: held-out folds, row-normalised")
+        figure.tight_layout()
+        path = Path(out_dir) / f"sanet_confusion_{name}.png"
+        save_figure_atomic(figure, path)
+        written.append(path)
+    return written
+
+
+def robustness(run: Path, test_sets: Sequence[Path], device: str = "cpu",
+               calibration_episodes: int = 30) -> dict[str, dict[str, dict[str, list[float]]]]:
+    """Per test set: each fold model's accuracy (``sanet``) and the centroid baseline's (``centroid``),
+    the baseline calibrated on the run's first training episodes."""
+    report = read_report(run)
+    settings = report["settings"]
+    train_shards = list_shards(Path(settings["data"]))
+    tracker = CentroidTracker.calibrate(train_shards[:calibration_episodes])
+    results = {}
+    for test_set in test_sets:
+        shards = list_shards(test_set)
+        samples = index_samples(shards, settings["seed"])
+        per_fold = []
+        for model_path in sorted(Path(run).glob("fold_*/model.pt")):
+            model, _ = load_model(model_path, device)
+            config = model.config
+            stream = ShardStream(shards, samples, 64, config.frame_hw, config.crop_hw, config.use_depth,
+                                 detection=settings["ablation"] != "no_detection", shuffle=False)
+            per_fold.append(accuracy_percent(*predict_stream(model, stream, device)))
+        baseline = accuracy_percent(*centroid_predictions(tracker, shards, samples))
+        results[Path(test_set).name] = {
+            "samples": len(samples),
+            "sanet": {name: [fold[name] for fold in per_fold] for name in HEAD_NAMES},
+            "centroid": {name: [baseline[name]] for name in HEAD_NAMES},
+        }
+    return results

@@ -1,0 +1,190 @@
+"""SA-Net's phase II in PyTorch: the two-stream network of the thesis (section 3.3.2, Tables 3.1, 3.2).
+
+Bottom stream: the masked full RGB-D frame at time t -> five convolutions and three average pools ->
+``fc_b_1`` (128) -> ``fc_b_2`` (64) -> ``fc_b_3`` (32), plus the *intercept branch* ``fc_b_4`` (64) ->
+``fc_b_5`` (32), which regresses the gripper's position relative to the camera in metres (an
+auxiliary target; the thesis: "learns the relative distance from the observer and the object for
+each of the coordinates and can be negative"). X, Y and Z are read from ``fc_b_3`` joined with
+``fc_b_5``.
+
+Top stream: the three RGB-D crops t-2, t-1, t -> time-distributed convolutions (CNN1, CNN2, pool,
+CNN3) -> two ConvLSTM layers (20 filters each) -> flattened -> action. A second time-distributed
+branch gives per-frame heading features; theta is read from those of all three frames (frame t
+only in the ``theta_frame_t_only`` ablation). The streams share features: the action and theta heads
+also see the bottom stream's ``fc_b_3``.
+
+Where the sizes differ from the thesis, and why: the thesis's frame is 640 x 480 and every layer
+strides by 3; our frame is 160 x 120 (a quarter in each direction, the observer renders at 320 x 240
+and SA-Net's input is half that), so the strides after the first layers are 2 or 1 and the later
+convolutions are padded, otherwise the map would vanish before CNN5. The crops are 150 x 100
+(height x width) as in the thesis; ``Timedistributed_CNN3`` keeps stride 1 and the ConvLSTMs stride 1
+for the same reason (the map is 12 x 8 by then). Depths (32 channels, 20 LSTM filters), kernel shapes
+((3, 9) and (3, 3)) and the fully connected widths are the thesis's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from kukapick.sanet.labels import NUM_CLASSES
+
+ABLATIONS = ("none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_detection")
+
+
+@dataclass(frozen=True)
+class SANetConfig:
+    """Input sizes (pixels) and the ablation switches of :class:`SANet`."""
+
+    frame_hw: tuple[int, int] = (120, 160)
+    crop_hw: tuple[int, int] = (150, 100)
+    use_depth: bool = True
+    relative_xy_branch: bool = True
+    temporal_theta: bool = True
+
+    @property
+    def in_channels(self) -> int:
+        return 4 if self.use_depth else 3
+
+    @classmethod
+    def for_ablation(cls, ablation: str, **sizes) -> SANetConfig:
+        """The configuration of one of :data:`ABLATIONS` (``no_detection`` changes the inputs, not the net)."""
+        if ablation not in ABLATIONS:
+            raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
+        return cls(**sizes, use_depth=ablation != "rgb_only",
+                   relative_xy_branch=ablation != "no_relative_xy",
+                   temporal_theta=ablation != "theta_frame_t_only")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class ConvLSTMCell(nn.Module):
+    """One ConvLSTM step (Shi et al. 2015): gates from a single convolution over ``[x, h]``.
+
+    ``i, f, o = sigmoid(.)``, ``g = tanh(.)``, ``c' = f * c + i * g``, ``h' = o * tanh(c')``.
+    The convolution's output channels are ordered i, f, o, g (``hidden_channels`` each).
+    """
+
+    def __init__(self, in_channels: int, hidden_channels: int, kernel_size: int = 3) -> None:
+        super().__init__()
+        self.hidden_channels = hidden_channels
+        self.gates = nn.Conv2d(in_channels + hidden_channels, 4 * hidden_channels, kernel_size,
+                               padding=kernel_size // 2)
+
+    def forward(self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        if state is None:
+            zeros = x.new_zeros(x.shape[0], self.hidden_channels, *x.shape[2:])
+            state = (zeros, zeros)
+        h, c = state
+        i, f, o, g = torch.split(self.gates(torch.cat([x, h], dim=1)), self.hidden_channels, dim=1)
+        c_next = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h_next = torch.sigmoid(o) * torch.tanh(c_next)
+        return h_next, c_next
+
+
+class ConvLSTM(nn.Module):
+    """A ConvLSTM layer over a sequence ``(batch, time, channels, H, W)``; returns every step's h."""
+
+    def __init__(self, in_channels: int, hidden_channels: int, kernel_size: int = 3) -> None:
+        super().__init__()
+        self.cell = ConvLSTMCell(in_channels, hidden_channels, kernel_size)
+
+    def forward(self, sequence: torch.Tensor) -> torch.Tensor:
+        state = None
+        outputs = []
+        for step in range(sequence.shape[1]):
+            state = self.cell(sequence[:, step], state)
+            outputs.append(state[0])
+        return torch.stack(outputs, dim=1)
+
+
+def _conv(in_channels: int, out_channels: int, kernel: tuple[int, int], stride: int) -> nn.Sequential:
+    padding = (kernel[0] // 2, kernel[1] // 2)
+    return nn.Sequential(nn.Conv2d(in_channels, out_channels, kernel, stride, padding),
+                         nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True))
+
+
+def _flat_size(module: nn.Module, channels: int, hw: tuple[int, int]) -> int:
+    with torch.no_grad():
+        return int(module(torch.zeros(1, channels, *hw)).flatten(1).shape[1])
+
+
+class SANet(nn.Module):
+    """Two-stream SA-Net. ``forward(frame, crops)`` with ``frame (B, C, H, W)`` and
+    ``crops (B, 3, C, h, w)`` (frames t-2, t-1, t) returns a dict of logits per head in
+    :data:`~kukapick.sanet.labels.HEAD_NAMES` and ``relative_xyz`` (B, 3) when the intercept branch is on.
+    """
+
+    def __init__(self, config: SANetConfig = SANetConfig()) -> None:
+        super().__init__()
+        self.config = config
+        channels = config.in_channels
+        k39 = (3, 9)
+        self.bottom = nn.Sequential(
+            _conv(channels, 32, k39, 2),           # state_CNN1
+            nn.AvgPool2d(4, 3),                    # state_pool1
+            _conv(32, 32, k39, 1),                 # state_CNN2
+            _conv(32, 32, k39, 2),                 # state_CNN3
+            nn.AvgPool2d(2, 2),                    # state_pool2
+            _conv(32, 32, k39, 1),                 # state_CNN4
+            _conv(32, 32, k39, 1),                 # state_CNN5
+            nn.AvgPool2d(2, 2),                    # state_pool3
+            nn.Flatten(),
+        )
+        bottom_flat = _flat_size(self.bottom, channels, config.frame_hw)
+        self.fc_b_1 = nn.Sequential(nn.Linear(bottom_flat, 128), nn.ReLU(inplace=True))
+        self.fc_b_23 = nn.Sequential(nn.Linear(128, 64), nn.ReLU(inplace=True), nn.Linear(64, 32), nn.ReLU(inplace=True))
+        state_width = 32
+        if config.relative_xy_branch:
+            self.fc_b_45 = nn.Sequential(nn.Linear(128, 64), nn.ReLU(inplace=True), nn.Linear(64, 32), nn.ReLU(inplace=True))
+            self.relative_xyz = nn.Linear(32, 3)
+            state_width += 32
+        self.state_heads = nn.ModuleDict({name: nn.Linear(state_width, NUM_CLASSES[name]) for name in ("x", "y", "z")})
+
+        self.time_distributed = nn.Sequential(
+            _conv(channels, 32, (3, 3), 2),        # Timedistributed_CNN1
+            _conv(32, 32, (3, 3), 2),              # Timedistributed_CNN2
+            nn.AvgPool2d(4, 3),                    # Timedistributed_pool1
+            _conv(32, 32, k39, 1),                 # Timedistributed_CNN3
+        )
+        with torch.no_grad():
+            td_shape = self.time_distributed(torch.zeros(1, channels, *config.crop_hw)).shape[1:]
+        self.conv_lstm1 = ConvLSTM(32, 20)
+        self.conv_lstm2 = ConvLSTM(20, 20)
+        lstm_flat = 20 * td_shape[1] * td_shape[2]
+        self.action_fc = nn.Sequential(nn.Linear(lstm_flat, 64), nn.ReLU(inplace=True))
+        self.action_head = nn.Linear(64 + 32, NUM_CLASSES["action"])
+        self.theta_branch = nn.Sequential(  # the second time-distributed branch, per frame
+            _conv(32, 16, (3, 3), 2), nn.AdaptiveAvgPool2d((2, 2)), nn.Flatten(),
+            nn.Linear(64, 32), nn.ReLU(inplace=True),
+        )
+        theta_frames = 3 if config.temporal_theta else 1
+        self.theta_head = nn.Linear(32 * theta_frames + 32, NUM_CLASSES["theta"])
+
+    def forward(self, frame: torch.Tensor, crops: torch.Tensor) -> dict[str, torch.Tensor]:
+        batch, steps = crops.shape[:2]
+        features = self.fc_b_1(self.bottom(frame))
+        shared = self.fc_b_23(features)
+        state_features = [shared]
+        out: dict[str, torch.Tensor] = {}
+        if self.config.relative_xy_branch:
+            intercept = self.fc_b_45(features)
+            out["relative_xyz"] = self.relative_xyz(intercept)
+            state_features.append(intercept)
+        state = torch.cat(state_features, dim=1)
+        for name, head in self.state_heads.items():
+            out[name] = head(state)
+
+        per_frame = self.time_distributed(crops.flatten(0, 1))                # (B*T, 32, h, w)
+        sequence = per_frame.unflatten(0, (batch, steps))
+        memory = self.conv_lstm2(self.conv_lstm1(sequence))[:, -1]            # h of the last step
+        out["action"] = self.action_head(torch.cat([self.action_fc(memory.flatten(1)), shared], dim=1))
+        theta_features = self.theta_branch(per_frame).unflatten(0, (batch, steps))
+        if not self.config.temporal_theta:
+            theta_features = theta_features[:, -1:]
+        out["theta"] = self.theta_head(torch.cat([theta_features.flatten(1), shared], dim=1))
+        return out

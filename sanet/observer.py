@@ -1,0 +1,105 @@
+"""``SANetObserver``: a trained SA-Net turning an episode's observer frames into (state, action) per step.
+
+This is SA-Net's purpose: a camera's view of a robot becomes a state-action trajectory, the input of
+inverse reinforcement learning. At step t the observer looks at frames t-2g, t-g and t with a fixed
+gap ``g`` (default 4, the middle of the thesis's 2-6), so the first ``2g`` steps get no estimate.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import resource
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kukapick.envs.kuka_pick_env import ACTION_NAMES
+from kukapick.io import write_bytes_atomic
+from kukapick.sanet.inputs import make_inputs
+from kukapick.sanet.labels import HEAD_NAMES, HEADING_NAMES
+from kukapick.sanet.train import load_model
+
+
+@dataclass(frozen=True)
+class StepEstimate:
+    """SA-Net's estimate at one step: grid cell, heading, action (class indices)."""
+
+    step: int
+    x: int
+    y: int
+    z: int
+    theta: int
+    action: int
+
+
+class SANetObserver:
+    """Wraps a trained SA-Net checkpoint (``fold_k/model.pt``) for whole episodes."""
+
+    def __init__(self, model_path: Path, gap: int = 4, device: str = "cpu") -> None:
+        if not 2 <= gap <= 6:
+            raise ValueError(f"gap must be in 2..6 (the thesis's range), got {gap}")
+        self.model, _ = load_model(model_path, device)
+        self.gap = gap
+        self.device = device
+        self.detection = True  # phase I: the buffered gripper box; see kukapick.sanet.inputs
+
+    def estimate(self, rgb: np.ndarray, depth_mm: np.ndarray, boxes_xyxy: np.ndarray, step: int) -> StepEstimate:
+        """The estimate at ``step`` from an episode's frames ``rgb (T, H, W, 3)``, ``depth_mm (T, H, W)``
+        and phase I's gripper boxes ``(T, 4)``."""
+        if step < 2 * self.gap or step >= len(rgb):
+            raise ValueError(f"step {step} needs frames {step - 2 * self.gap}..{step} of {len(rgb)}")
+        frames = (step - 2 * self.gap, step - self.gap, step)
+        config = self.model.config
+        frame, crops = make_inputs(rgb, depth_mm, frames, boxes_xyxy[step], config.frame_hw, config.crop_hw,
+                                   config.use_depth)
+        with torch.no_grad():
+            outputs = self.model(torch.from_numpy(frame)[None].to(self.device),
+                                 torch.from_numpy(crops)[None].to(self.device))
+        return StepEstimate(step, *(int(outputs[name].argmax(1)) for name in HEAD_NAMES))
+
+    def observe(self, arrays: dict[str, np.ndarray]) -> tuple[list[dict], dict]:
+        """Rows (estimate beside the simulator's truth, per step) and a summary for one episode's
+        shard arrays: agreement per head, ms per observation and the process's peak memory."""
+        rows, seconds = [], []
+        for step in range(2 * self.gap, len(arrays["rgb"])):
+            started = time.perf_counter()
+            estimate = self.estimate(arrays["rgb"], arrays["depth_mm"], arrays["gripper_box_xyxy"], step)
+            seconds.append(time.perf_counter() - started)
+            truth = dict(zip(("x", "y", "z"), (int(v) for v in arrays["cell_xyz"][step])))
+            truth |= {"theta": int(arrays["theta"][step]), "action": int(arrays["action"][step])}
+            row = {"step": step}
+            for name in HEAD_NAMES:
+                row[f"{name}_estimated"] = getattr(estimate, name)
+                row[f"{name}_true"] = truth[name]
+            row["theta_name"] = HEADING_NAMES[estimate.theta]
+            row["action_name"] = ACTION_NAMES[estimate.action]
+            rows.append(row)
+        agreement = {}
+        for name in HEAD_NAMES:
+            scored = [row for row in rows if row[f"{name}_true"] >= 0]  # action -1: no visible action
+            agreement[name] = float(np.mean([row[f"{name}_estimated"] == row[f"{name}_true"] for row in scored])) \
+                if scored else None
+        both = [row for row in rows if row["action_true"] >= 0]
+        summary = {
+            "steps": len(rows), "gap": self.gap, "agreement": agreement,
+            "state_action_agreement": float(np.mean([all(row[f"{n}_estimated"] == row[f"{n}_true"] for n in HEAD_NAMES)
+                                                     for row in both])) if both else None,
+            "mean_ms_per_observation": float(1000 * np.mean(seconds[1:] or seconds)) if seconds else None,
+            "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        }
+        return rows, summary
+
+
+def rows_to_csv(rows: list[dict], path: Path) -> None:
+    """Write the observer's rows as CSV, atomically."""
+    if not rows:
+        raise ValueError("no rows to write: the episode is shorter than the observer's frame span")
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    write_bytes_atomic(path, buffer.getvalue().encode())

@@ -1,0 +1,368 @@
+"""SA-Net's data: episodes of the arm seen by the 45-degree observer camera, with labels from the simulator.
+
+Two drivers move the arm (``kukapick sanet dataset``):
+
+- *random*: each episode draws a gripper heading (one of the six, tilted up to ``heading_jitter_deg``
+  in pitch and yaw, any roll) and a reachable start, then holds random actions for ``segment_steps``
+  frames each. The arm is posed kinematically (IK, joints set directly, no physics): SA-Net watches
+  the arm, it does not need contacts, and every heading, Up and South included, can be posed.
+- *dqn*: the trained DQN reacher drives the real environment (physics, gripper down) until it would
+  grasp, so the data also holds the motion SA-Net will observe in the pick task.
+
+A frame's action label is what the arm *visibly did* since the previous frame: the commanded action
+when the TCP moved at least half a step along its axis, ``stop`` (0) when it stayed within 5 mm, and
+-1 (unusable) otherwise, e.g. an unreachable target or the workspace edge.
+
+Each episode is one compressed NPZ shard (:data:`SHARD_FIELDS`), written atomically; an interrupted
+run resumes where it stopped. Conditions for the robustness sets: ``distractor`` (a look-alike WSG-50
+gripper on the table), ``occlusion`` (a cardboard-coloured patch over about half of the gripper,
+painted into the image in front of it) and ``dim`` (ambient and diffuse light halved).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import zipfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+from tqdm import tqdm
+
+from kukapick.io import write_bytes_atomic, write_json_atomic
+from kukapick.envs.camera import Camera, Lighting
+from kukapick.envs.kuka_pick_env import ACTION_DIRECTIONS, KukaPickEnv
+from kukapick.envs.robot import GRIPPER_YAW_JOINT, RIGHT_TIP_JOINT
+from kukapick.sanet.labels import GRID, HEADING_DIRECTIONS, heading_label
+
+CONDITIONS = ("normal", "distractor", "occlusion", "dim")
+#: The observer's 45-degree view (yaw 45, pitch -45, as the env's ``OBSERVER_CAMERA``), aimed at the
+#: SA-Net's workspace grid, so that all of it is in view; the gripper spans about 30 px of the 320 x 240 frame.
+SANET_CAMERA = Camera(target_m=(0.45, 0.0, 0.18), distance_m=1.6, yaw_deg=45.0, pitch_deg=-45.0,
+                      width=320, height=240)
+NORMAL_LIGHT = Lighting()
+DIM_LIGHT = Lighting(ambient=NORMAL_LIGHT.ambient / 2, diffuse=NORMAL_LIGHT.diffuse / 2,
+                     specular=NORMAL_LIGHT.specular / 2)
+GRIPPER_LINKS = tuple(range(GRIPPER_YAW_JOINT, RIGHT_TIP_JOINT + 1))
+#: Arrays in every shard: name -> (dtype, shape after the frame axis T; H, W are the frame's size).
+SHARD_FIELDS = {
+    "rgb": (np.uint8, ("H", "W", 3)),
+    "depth_mm": (np.uint16, ("H", "W")),
+    "gripper_mask": (np.bool_, ("H", "W")),
+    "gripper_box_xyxy": (np.float32, (4,)),
+    "tcp_m": (np.float32, (3,)),
+    "approach_axis": (np.float32, (3,)),
+    "relative_xyz_m": (np.float32, (3,)),
+    "action": (np.int8, ()),
+    "cell_xyz": (np.int8, (3,)),
+    "theta": (np.int8, ()),
+}
+OCCLUDER_RGB = (176, 136, 92)
+
+
+@dataclass(frozen=True)
+class RecordingConfig:
+    """How episodes are driven and rendered (metres, degrees, frames)."""
+
+    frames_per_episode: int = 40
+    segment_steps: tuple[int, int] = (8, 20)
+    heading_jitter_deg: float = 25.0
+    dqn_fraction: float = 0.2
+    condition: str = "normal"
+    action_step_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.condition not in CONDITIONS:
+            raise ValueError(f"condition must be one of {CONDITIONS}, got {self.condition!r}")
+        if not 0.0 <= self.dqn_fraction <= 1.0:
+            raise ValueError(f"dqn_fraction must be in [0, 1], got {self.dqn_fraction}")
+        if self.frames_per_episode < 3:
+            raise ValueError(f"frames_per_episode must be at least 3, got {self.frames_per_episode}")
+
+
+class SANetDataError(ValueError):
+    """A shard or dataset folder that cannot be read; the message names the file."""
+
+
+def orientation_for(direction: np.ndarray, roll_rad: float) -> tuple[float, float, float, float]:
+    """Flange quaternion (x, y, z, w) whose z axis (the gripper's approach axis) is ``direction``,
+    rolled by ``roll_rad`` about it."""
+    direction = np.asarray(direction, dtype=float) / np.linalg.norm(direction)
+    z_axis = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(z_axis, direction)
+    sin, cos = np.linalg.norm(axis), float(z_axis @ direction)
+    if sin < 1e-9:
+        swing = (0.0, 0.0, 0.0, 1.0) if cos > 0 else (1.0, 0.0, 0.0, 0.0)
+    else:
+        swing = p.getQuaternionFromAxisAngle((axis / sin).tolist(), math.atan2(sin, cos))
+    twist = p.getQuaternionFromAxisAngle((0.0, 0.0, 1.0), roll_rad)
+    return tuple(p.multiplyTransforms((0, 0, 0), swing, (0, 0, 0), twist)[1])
+
+
+def jittered_direction(heading: int, jitter_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """A heading's axis tilted by up to ``jitter_deg`` about each of the two axes across it."""
+    base = HEADING_DIRECTIONS[heading]
+    across = np.eye(3)[np.abs(base) < 0.5]
+    tilt = np.tan(np.radians(rng.uniform(-jitter_deg, jitter_deg, size=2)))
+    direction = base + tilt @ across
+    return direction / np.linalg.norm(direction)
+
+
+def visible_action(commanded: int, displacement_m: np.ndarray, step_m: float) -> int:
+    """The action label of a frame (see the module doc): ``commanded``, 0 (stop) or -1 (unusable)."""
+    if np.linalg.norm(displacement_m) < 0.005:
+        return 0
+    if commanded == 0:
+        return -1
+    along = float(displacement_m @ ACTION_DIRECTIONS[commanded])
+    across = np.linalg.norm(displacement_m - along * ACTION_DIRECTIONS[commanded])
+    return commanded if along >= step_m / 2 and across < step_m / 2 else -1
+
+
+def gripper_box_xyxy(env: KukaPickEnv, camera: Camera) -> np.ndarray:
+    """Phase I's documented fallback detector: the known gripper links' bounding boxes projected
+    into the image (x1, y1, x2, y2 in pixels, clipped to the frame). Occlusion does not shrink it."""
+    cid, body = env.sim.client_id, env.arm.body_id
+    corners = []
+    for link in GRIPPER_LINKS:
+        low, high = p.getAABB(body, link, physicsClientId=cid)
+        corners += [(x, y, z) for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])]
+    pixels = np.array([camera.project(np.array(corner)) for corner in corners])
+    x1, y1 = np.clip(pixels.min(axis=0), 0, [camera.width, camera.height])
+    x2, y2 = np.clip(pixels.max(axis=0), 0, [camera.width, camera.height])
+    return np.array([x1, y1, x2, y2], dtype=np.float32)
+
+
+class EpisodeRecorder:
+    """Records SA-Net episodes in one :class:`KukaPickEnv` (its own PyBullet client)."""
+
+    def __init__(self, config: RecordingConfig, dqn_model_path: Path | None = None,
+                 camera: Camera = SANET_CAMERA) -> None:
+        self.config = config
+        self.camera = camera
+        self.env = KukaPickEnv(obs_mode="state")
+        self.lighting = DIM_LIGHT if config.condition == "dim" else NORMAL_LIGHT
+        self._policy = None
+        if config.dqn_fraction > 0:
+            if dqn_model_path is None:
+                raise ValueError("dqn_fraction > 0 needs a DQN model (--dqn PATH), or set --dqn-fraction 0")
+            from kukapick.agents.evaluate import load_policy
+
+            self._policy, obs_mode = load_policy(Path(dqn_model_path))
+            if obs_mode != "state":
+                raise ValueError(f"{dqn_model_path}: SA-Net's DQN driver needs a 'state' policy, not {obs_mode!r}")
+        self._distractor_id: int | None = None
+
+    def close(self) -> None:
+        self.env.close()
+
+    def record(self, seed: int) -> dict[str, np.ndarray]:
+        """One episode's arrays (:data:`SHARD_FIELDS`), reproducible from ``seed``."""
+        rng = np.random.default_rng(seed)
+        observation, _ = self.env.reset(seed=seed)
+        self._place_distractor(rng)
+        occluder_side = int(rng.integers(4))
+        if rng.random() < self.config.dqn_fraction:
+            poses = self._dqn_motion(observation, rng)
+        else:
+            poses = self._random_motion(rng)
+        frames: list[dict[str, np.ndarray]] = []
+        previous_tcp = None
+        for commanded in poses:  # each yield leaves the arm in the frame's pose
+            tcp = self.env.arm.tcp_position()
+            action = -1 if previous_tcp is None else visible_action(commanded, tcp - previous_tcp,
+                                                                     self.config.action_step_m)
+            previous_tcp = tcp
+            frames.append(self._frame(tcp, action, occluder_side))
+        return {name: np.stack([frame[name] for frame in frames]).astype(dtype)
+                for name, (dtype, _) in SHARD_FIELDS.items()}
+
+    # --- drivers: generators that pose the arm, then yield the commanded action ------------
+    def _random_motion(self, rng: np.random.Generator):
+        arm, config = self.env.arm, self.config
+        heading = int(rng.integers(len(HEADING_DIRECTIONS)))
+        low, high = np.array(GRID.low_m) + 0.02, np.array(GRID.high_m) - 0.02
+        for attempt in range(100):  # a reachable start (South, back at the base, is the hardest heading)
+            if attempt == 99:
+                heading = len(HEADING_DIRECTIONS) - 1  # down: reachable all over the grid
+            orientation = orientation_for(jittered_direction(heading, config.heading_jitter_deg, rng),
+                                          rng.uniform(0, 2 * math.pi))
+            target = rng.uniform(low, high)
+            arm.reset_to(self.env.home_tcp_m + (0.0, 0.0, self.env.sim.layout.tray_floor_z_m))
+            arm.teleport_tcp_pose(target, orientation, ik_iterations=20)
+            if np.linalg.norm(arm.tcp_position() - target) < 0.005:
+                break
+        arm.set_gripper_pose(rng.uniform(0.0, arm.config.finger_open_rad))
+        yield -1
+        action, remaining = 0, 0
+        for _ in range(config.frames_per_episode - 1):
+            if remaining == 0:
+                action = int(rng.integers(len(ACTION_DIRECTIONS)))
+                remaining = int(rng.integers(config.segment_steps[0], config.segment_steps[1] + 1))
+            next_target = target + ACTION_DIRECTIONS[action] * config.action_step_m
+            joints = arm.joint_positions()
+            if GRID.contains(next_target):
+                arm.teleport_tcp_pose(next_target, orientation)
+            if GRID.contains(next_target) and np.linalg.norm(arm.tcp_position() - next_target) < 0.008:
+                target = next_target
+                remaining -= 1
+            else:  # the grid's edge or out of reach for this heading: stay (labelled stop), draw anew
+                arm.teleport_joints(joints)
+                remaining = 0
+            yield action
+
+    def _dqn_motion(self, observation: np.ndarray, rng: np.random.Generator):
+        env = self.env
+        yield -1
+        for _ in range(self.config.frames_per_episode - 1):
+            action = int(self._policy.predict(observation, deterministic=rng.random() > 0.1)[0])
+            if env.starts_grasp(action):
+                return  # SA-Net records the reach, not the scripted grasp: the episode ends here
+            observation, *_ = env.step(action)
+            yield action
+
+    # --- rendering -------------------------------------------------------------------------
+    def _frame(self, tcp: np.ndarray, action: int, occluder_side: int) -> dict[str, np.ndarray]:
+        frame = self.camera.render(self.env.sim.client_id, self.lighting, link_segmentation=True)
+        body = frame.segmentation & ((1 << 24) - 1)
+        link = (frame.segmentation >> 24) - 1
+        gripper_mask = (body == self.env.arm.body_id) & np.isin(link, GRIPPER_LINKS) & (frame.segmentation >= 0)
+        box = gripper_box_xyxy(self.env, self.camera)
+        rgb, depth_m = frame.rgb.copy(), np.clip(frame.depth_m, 0.0, 65.0)
+        if self.config.condition == "occlusion":
+            self._occlude(rgb, depth_m, gripper_mask, box, occluder_side)
+        cell = GRID.cell(tcp)
+        axis = self.env.arm.approach_axis()
+        return {
+            "rgb": rgb, "depth_mm": np.round(depth_m * 1000).astype(np.uint16), "gripper_mask": gripper_mask,
+            "gripper_box_xyxy": box, "tcp_m": tcp, "approach_axis": axis,
+            "relative_xyz_m": tcp - self.camera.eye_m, "action": np.int8(action),
+            "cell_xyz": np.array(cell), "theta": np.int8(heading_label(axis)),
+        }
+
+    @staticmethod
+    def _occlude(rgb: np.ndarray, depth_m: np.ndarray, gripper_mask: np.ndarray, box: np.ndarray, side: int) -> None:
+        """Paint a patch over half the gripper's box (left, right, top or bottom half), in front of it."""
+        x1, y1, x2, y2 = np.round(box).astype(int)
+        if x2 <= x1 or y2 <= y1:
+            return
+        xm, ym = (x1 + x2) // 2, (y1 + y2) // 2
+        x1, x2, y1, y2 = [(x1, xm, y1, y2), (xm, x2, y1, y2), (x1, x2, y1, ym), (x1, x2, ym, y2)][side]
+        region = (slice(y1, y2), slice(x1, x2))
+        if gripper_mask[region].any():
+            front_m = float(depth_m[region][gripper_mask[region]].min()) - 0.05
+        else:
+            front_m = float(depth_m[region].min()) - 0.05
+        rgb[region] = OCCLUDER_RGB
+        depth_m[region] = np.minimum(depth_m[region], front_m)
+        gripper_mask[region] = False
+
+    def _place_distractor(self, rng: np.random.Generator) -> None:
+        """The look-alike: a loose WSG-50 gripper (the arm's own gripper model) lying on the table."""
+        if self.config.condition != "distractor":
+            return
+        sim = self.env.sim
+        if self._distractor_id is None:
+            self._distractor_id = sim.load_sdf("gripper/wsg50_one_motor_gripper_new_free_base.sdf")
+        position = (rng.uniform(0.45, 0.8), rng.uniform(-0.25, 0.35), -0.1 + rng.uniform(0.0, 0.25))
+        orientation = p.getQuaternionFromEuler(tuple(rng.uniform(-math.pi, math.pi, size=3)))
+        sim.set_body_pose(self._distractor_id, np.array(position), np.array(orientation))
+
+
+# --- shards ----------------------------------------------------------------------------------
+def shard_path(root: Path, index: int) -> Path:
+    return Path(root) / f"episode_{index:05d}.npz"
+
+
+def write_shard(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    write_bytes_atomic(path, buffer.getvalue())
+
+
+def load_shard(path: Path) -> dict[str, np.ndarray]:
+    """Read and check one shard; :class:`SANetDataError` naming the file on anything wrong."""
+    path = Path(path)
+    try:
+        with np.load(path) as archive:
+            arrays = {name: archive[name] for name in archive.files}
+    except FileNotFoundError:
+        raise SANetDataError(f"{path}: shard not found") from None
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as error:
+        raise SANetDataError(f"{path}: truncated or not an NPZ shard ({error})") from None
+    missing = sorted(set(SHARD_FIELDS) - set(arrays))
+    if missing:
+        raise SANetDataError(f"{path}: missing array(s) {missing}")
+    frames = len(arrays["action"])
+    height, width = arrays["rgb"].shape[1:3] if arrays["rgb"].ndim == 4 else (0, 0)
+    sizes = {"H": height, "W": width}
+    for name, (dtype, shape) in SHARD_FIELDS.items():
+        expected = (frames, *[sizes.get(dim, dim) for dim in shape])
+        if arrays[name].shape != expected or arrays[name].dtype != dtype:
+            raise SANetDataError(f"{path}: array {name!r} is {arrays[name].dtype}{arrays[name].shape}, "
+                                 f"expected {np.dtype(dtype)}{expected}")
+    return arrays
+
+
+def record_dataset(out: Path, episodes: int, seed: int, config: RecordingConfig,
+                   dqn_model_path: Path | None = None, camera: Camera = SANET_CAMERA) -> dict:
+    """Record ``episodes`` shards into ``out`` (resuming: existing valid shards are kept) and write
+    ``dataset.json``; returns that manifest."""
+    out = Path(out)
+    manifest_path = out / "dataset.json"
+    # Through JSON and back, so that it compares equal to what an earlier run wrote.
+    settings = json.loads(json.dumps({"seed": seed, "config": asdict(config), "camera": _camera_dict(camera)}))
+    if manifest_path.exists():
+        previous = json.loads(manifest_path.read_text())
+        if previous.get("settings") != settings:
+            raise FileExistsError(f"{out} holds a dataset recorded with other settings "
+                                  f"({manifest_path}); choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(manifest_path, {"settings": settings, "episodes": 0, "complete": False})
+    recorder = EpisodeRecorder(config, dqn_model_path, camera)
+    try:
+        for index in tqdm(range(episodes), desc=f"sanet dataset ({config.condition})", unit="episode"):
+            path = shard_path(out, index)
+            if path.exists():
+                try:
+                    load_shard(path)
+                    continue
+                except SANetDataError:
+                    pass  # a shard from an interrupted write: record it again
+            write_shard(path, recorder.record(seed * 100_003 + index))
+    finally:
+        recorder.close()
+    counts = summarise_shards([shard_path(out, index) for index in range(episodes)])
+    manifest = {"settings": settings, "episodes": episodes, "complete": True, **counts}
+    write_json_atomic(manifest_path, manifest)
+    return manifest
+
+
+def summarise_shards(paths: list[Path]) -> dict:
+    """Frame and label counts over shards."""
+    totals = {"frames": 0, "action": np.zeros(7, int), "theta": np.zeros(6, int)}
+    for path in paths:
+        arrays = load_shard(path)
+        totals["frames"] += len(arrays["action"])
+        valid = arrays["action"] >= 0
+        totals["action"] += np.bincount(arrays["action"][valid], minlength=7)
+        totals["theta"] += np.bincount(arrays["theta"], minlength=6)
+    return {"frames": totals["frames"], "frames_per_action": totals["action"].tolist(),
+            "frames_per_theta": totals["theta"].tolist()}
+
+
+def list_shards(root: Path) -> list[Path]:
+    """The shards of a dataset folder in index order; :class:`SANetDataError` if there are none."""
+    shards = sorted(Path(root).glob("episode_*.npz"))
+    if not shards:
+        raise SANetDataError(f"{root}: no episode_*.npz shards (make them with `kukapick sanet dataset`)")
+    return shards
+
+
+def _camera_dict(camera: Camera) -> dict:
+    return {"target_m": list(camera.target_m), "distance_m": camera.distance_m, "yaw_deg": camera.yaw_deg,
+            "pitch_deg": camera.pitch_deg, "width": camera.width, "height": camera.height,
+            "fov_deg": camera.fov_deg}

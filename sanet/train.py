@@ -1,0 +1,252 @@
+"""``kukapick sanet train``: SA-Net with stratified 5-fold cross-validation and early stopping.
+
+Read top to bottom: index the samples, cut the folds, and for each fold train on the other folds
+(less a validation slice for early stopping), keep the best epoch, and score the held-out fold.
+
+Folds are stratified by action (the thesis used scikit-learn's stratified folds for the same
+reason: long runs of one action) and *grouped by episode*: consecutive frames of one episode are
+nearly the same image, and letting them straddle the train/test split would measure memory, not
+recognition. The thesis's learning rate (1e-5, batch 128, 26 hours a fold on a GTX 1080) does not fit
+a 2-core CPU; Adam at ``lr`` with batch norm trains in minutes here.
+
+Every epoch writes the fold's checkpoint atomically; an interrupted run resumes at the next epoch
+(``--resume`` is implied: finished folds are kept, a half-trained fold continues).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import pickle
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from sklearn.model_selection import StratifiedGroupKFold
+from torch import nn
+from tqdm import tqdm
+
+from kukapick.io import write_bytes_atomic, write_json_atomic
+from kukapick.sanet.inputs import ShardStream, index_samples, labels_by_head
+from kukapick.sanet.labels import HEAD_NAMES
+from kukapick.sanet.model import ABLATIONS, SANet, SANetConfig
+from kukapick.sanet.recording import list_shards
+
+
+@dataclass(frozen=True)
+class TrainPreset:
+    """Input sizes (pixels) and optimisation settings of one training run."""
+
+    frame_hw: tuple[int, int]
+    crop_hw: tuple[int, int]
+    batch_size: int
+    lr: float
+    max_epochs: int
+    patience: int = 5  # the thesis's early stopping: 5 epochs without a better validation loss
+    validation_fraction: float = 0.1
+
+
+#: ``quick`` halves the crop (75 x 50): the gripper spans about 40 px of the 320 x 240 observer frame,
+#: so the thesis's 150 x 100 only upsamples it, at twice the cost. ``full`` is the thesis's crop on the
+#: full 240 x 320 frame.
+PRESETS = {
+    "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=1e-3, max_epochs=8),
+    "full": TrainPreset(frame_hw=(240, 320), crop_hw=(150, 100), batch_size=64, lr=5e-4, max_epochs=60),
+}
+
+
+def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, relative_xyz: torch.Tensor,
+               relative_mean: torch.Tensor, relative_std: torch.Tensor) -> torch.Tensor:
+    """Sum of the five heads' cross-entropies plus the intercept branch's MSE on standardised metres."""
+    targets = labels_by_head(labels)
+    loss = sum(nn.functional.cross_entropy(outputs[name], targets[name]) for name in HEAD_NAMES)
+    if "relative_xyz" in outputs:
+        loss = loss + nn.functional.mse_loss(outputs["relative_xyz"], (relative_xyz - relative_mean) / relative_std)
+    return loss
+
+
+def predict_stream(model: SANet, stream: ShardStream, device: str) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted and true labels ``(N, 5)`` over a stream, in :data:`HEAD_NAMES` order."""
+    model.eval()
+    predicted, truth = [], []
+    with torch.no_grad():
+        for frame, crops, labels, _ in stream:
+            outputs = model(frame.to(device), crops.to(device))
+            predicted.append(torch.stack([outputs[name].argmax(1) for name in HEAD_NAMES], 1).cpu().numpy())
+            truth.append(labels.numpy())
+    return np.concatenate(predicted), np.concatenate(truth)
+
+
+def save_checkpoint(path: Path, model: SANet, extra: dict) -> None:
+    """Atomic ``torch.save`` of the weights, the config and plain-data extras (weights_only-safe)."""
+    buffer = io.BytesIO()
+    torch.save({"state_dict": model.state_dict(), "config": model.config.to_dict(), **extra}, buffer)
+    write_bytes_atomic(path, buffer.getvalue())
+
+
+def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
+    """A saved SA-Net and its checkpoint dict (``torch.load(weights_only=True)``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"SA-Net checkpoint not found: {path}")
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+        config = SANetConfig(**{key: tuple(value) if isinstance(value, list) else value
+                                for key, value in checkpoint["config"].items()})
+        model = SANet(config).to(device)
+        model.load_state_dict(checkpoint["state_dict"])
+    except (KeyError, TypeError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as error:
+        raise ValueError(f"{path} is not an SA-Net checkpoint: {error}") from error
+    model.eval()
+    return model, checkpoint
+
+
+def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ablation: str = "none",
+                seed: int = 0, device: str = "cpu", max_epochs: int | None = None,
+                only_folds: int | None = None) -> dict:
+    """Cross-validated training; writes ``out/fold_k/{checkpoint.pt,model.pt,result.json}`` and
+    ``out/report.json`` and returns the report. ``only_folds`` trains the first folds only (the
+    ablations, where time is short); the report says how many ran."""
+    if ablation not in ABLATIONS:
+        raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    if folds < 2:
+        raise ValueError(f"folds must be at least 2, got {folds}")
+    settings = PRESETS[preset] if max_epochs is None else replace(PRESETS[preset], max_epochs=max_epochs)
+    out = Path(out)
+    run_settings = json.loads(json.dumps({"data": str(Path(data).resolve()), "folds": folds, "preset": preset,
+                                          "ablation": ablation, "seed": seed, "train": asdict(settings)}))
+    settings_path = out / "settings.json"
+    if settings_path.exists() and json.loads(settings_path.read_text()) != run_settings:
+        raise FileExistsError(f"{out} holds a run with other settings ({settings_path}); choose another --out")
+    write_json_atomic(settings_path, run_settings)
+    torch.manual_seed(seed)
+
+    # 1. samples and folds
+    shards = list_shards(data)
+    samples = index_samples(shards, seed)
+    if len(samples) < folds * 2:
+        raise ValueError(f"{data}: only {len(samples)} usable samples, too few for {folds} folds")
+    actions = np.array([sample.labels[4] for sample in samples])
+    groups = np.array([sample.shard for sample in samples])
+    splitter = StratifiedGroupKFold(n_splits=folds, shuffle=True, random_state=seed)
+    config = SANetConfig.for_ablation(ablation, frame_hw=settings.frame_hw, crop_hw=settings.crop_hw)
+    stream_options = {"frame_hw": settings.frame_hw, "crop_hw": settings.crop_hw,
+                      "use_depth": config.use_depth, "detection": ablation != "no_detection"}
+    fold_results = []
+    for fold, (train_index, test_index) in enumerate(splitter.split(np.zeros(len(samples)), actions, groups)):
+        if only_folds is not None and fold >= only_folds:
+            break
+        fold_dir = out / f"fold_{fold}"
+        result_path = fold_dir / "result.json"
+        if result_path.exists():
+            fold_results.append(json.loads(result_path.read_text()))
+            continue
+
+        # 2. a validation slice of the training episodes, for early stopping
+        rng = np.random.default_rng([seed, fold])
+        train_groups = np.unique(groups[train_index])
+        validation_groups = rng.choice(train_groups, max(1, int(len(train_groups) * settings.validation_fraction)),
+                                       replace=False)
+        is_validation = np.isin(groups[train_index], validation_groups)
+        fit_samples = [samples[i] for i in train_index[~is_validation]]
+        validation_samples = [samples[i] for i in train_index[is_validation]]
+        test_samples = [samples[i] for i in test_index]
+        relative = np.array([sample.relative_xyz_m for sample in fit_samples])
+        relative_mean = torch.tensor(relative.mean(0), dtype=torch.float32)
+        relative_std = torch.tensor(relative.std(0) + 1e-6, dtype=torch.float32)
+        fit = ShardStream(shards, fit_samples, settings.batch_size, seed=seed * 1000 + fold, **stream_options)
+        validation = ShardStream(shards, validation_samples, settings.batch_size, shuffle=False, **stream_options)
+
+        # 3. model, optimiser, and the epoch checkpoint to resume from
+        model = SANet(config).to(device)
+        optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=settings.max_epochs)
+        state = {"epoch": 0, "best_loss": float("inf"), "best_epoch": -1, "history": [], "seconds": 0.0}
+        checkpoint_path = fold_dir / "checkpoint.pt"
+        if checkpoint_path.exists():
+            checkpoint = torch.load(checkpoint_path, map_location=device, weights_only=True)
+            model.load_state_dict(checkpoint["state_dict"])
+            optimiser.load_state_dict(checkpoint["optimiser"])
+            scheduler.load_state_dict(checkpoint["scheduler"])
+            state = checkpoint["state"]
+            fit.epoch = state["epoch"]
+
+        # 4. epochs with early stopping on the validation loss
+        while state["epoch"] < settings.max_epochs and state["epoch"] - state["best_epoch"] <= settings.patience:
+            started = time.perf_counter()
+            model.train()
+            bar = tqdm(fit, total=len(fit), desc=f"fold {fold + 1}/{folds} epoch {state['epoch'] + 1}", unit="batch")
+            for frame, crops, labels, relative_xyz in bar:
+                outputs = model(frame.to(device), crops.to(device))
+                loss = sanet_loss(outputs, labels.to(device), relative_xyz.to(device),
+                                  relative_mean.to(device), relative_std.to(device))
+                optimiser.zero_grad()
+                loss.backward()
+                optimiser.step()
+                bar.set_postfix(loss=f"{loss.item():.3f}")
+            scheduler.step()
+            validation_loss = _mean_loss(model, validation, device, relative_mean, relative_std)
+            predicted, truth = predict_stream(model, validation, device)
+            accuracy = {name: float((predicted[:, i] == truth[:, i]).mean()) for i, name in enumerate(HEAD_NAMES)}
+            state["epoch"] += 1
+            state["seconds"] += time.perf_counter() - started
+            state["history"].append({"epoch": state["epoch"], "validation_loss": validation_loss,
+                                     "validation_accuracy": accuracy})
+            print(f"fold {fold + 1} epoch {state['epoch']}: validation loss {validation_loss:.4f}, "
+                  + ", ".join(f"{name} {value:.3f}" for name, value in accuracy.items()))
+            extra = {"relative_mean": relative_mean, "relative_std": relative_std}
+            if validation_loss < state["best_loss"]:
+                state["best_loss"], state["best_epoch"] = validation_loss, state["epoch"]
+                save_checkpoint(fold_dir / "model.pt", model, extra)
+            save_checkpoint(checkpoint_path, model, {**extra, "optimiser": optimiser.state_dict(),
+                                                     "scheduler": scheduler.state_dict(), "state": state})
+
+        # 5. the held-out fold, scored with the best epoch's weights
+        best, _ = load_model(fold_dir / "model.pt", device)
+        test = ShardStream(shards, test_samples, settings.batch_size, shuffle=False, **stream_options)
+        predicted, truth = predict_stream(best, test, device)
+        np.savez_compressed(fold_dir / "test_predictions.npz", predicted=predicted, truth=truth)
+        result = {
+            "fold": fold, "train_samples": len(fit_samples), "validation_samples": len(validation_samples),
+            "test_samples": len(test_samples), "test_episodes": int(len(np.unique(groups[test_index]))),
+            "accuracy": {name: float((predicted[:, i] == truth[:, i]).mean()) for i, name in enumerate(HEAD_NAMES)},
+            "best_epoch": state["best_epoch"], "epochs": state["epoch"], "train_seconds": state["seconds"],
+            "history": state["history"],
+        }
+        write_json_atomic(result_path, result)
+        checkpoint_path.unlink(missing_ok=True)  # model.pt holds the weights that count
+        fold_results.append(result)
+
+    report = summarise_folds(fold_results, run_settings, len(samples), len(shards))
+    write_json_atomic(out / "report.json", report)
+    return report
+
+
+def summarise_folds(fold_results: list[dict], run_settings: dict, samples: int, episodes: int) -> dict:
+    """Per-fold and mean +- SD accuracy (percent) per head."""
+    table = {name: [100 * result["accuracy"][name] for result in fold_results] for name in HEAD_NAMES}
+    return {
+        "settings": run_settings, "samples": samples, "episodes": episodes, "folds_run": len(fold_results),
+        "per_fold_accuracy_percent": table,
+        "mean_accuracy_percent": {name: float(np.mean(values)) for name, values in table.items()},
+        "sd_accuracy_percent": {name: float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+                                for name, values in table.items()},
+        "train_seconds": float(sum(result["train_seconds"] for result in fold_results)),
+    }
+
+
+def _mean_loss(model: SANet, stream: ShardStream, device: str, mean: torch.Tensor, std: torch.Tensor) -> float:
+    model.eval()
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for frame, crops, labels, relative_xyz in stream:
+            outputs = model(frame.to(device), crops.to(device))
+            loss = sanet_loss(outputs, labels.to(device), relative_xyz.to(device), mean.to(device), std.to(device))
+            total += loss.item() * len(labels)
+            count += len(labels)
+    return total / max(count, 1)
+

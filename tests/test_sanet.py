@@ -1,0 +1,222 @@
+"""SA-Net: labels, phase I, the ConvLSTM cell, the network, data shards, training, observer."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from kukapick.sanet.inputs import ShardStream, buffered_box, index_samples, make_inputs, samples_of_shard
+from kukapick.sanet.labels import GRID, HEADING_NAMES, heading_label
+from kukapick.sanet.model import ConvLSTMCell, SANet, SANetConfig
+from kukapick.sanet.recording import (
+    EpisodeRecorder, RecordingConfig, SANetDataError, list_shards, load_shard, orientation_for,
+    record_dataset, visible_action,
+)
+
+TINY = {"frame_hw": (48, 64), "crop_hw": (30, 20)}
+
+
+def test_conv_lstm_cell_matches_a_hand_computed_step():
+    cell = ConvLSTMCell(in_channels=1, hidden_channels=1, kernel_size=1)
+    with torch.no_grad():
+        # 1x1 conv over [x, h]: gate = w_x * x + w_h * h + b, channels ordered i, f, o, g
+        cell.gates.weight.copy_(torch.tensor([[0.5, -1.0], [1.0, 0.5], [-0.5, 2.0], [2.0, 1.0]]).view(4, 2, 1, 1))
+        cell.gates.bias.copy_(torch.tensor([0.1, 0.2, 0.3, -0.4]))
+    x, h, c = 0.8, -0.3, 0.6
+    i = 1 / (1 + math.exp(-(0.5 * x - 1.0 * h + 0.1)))
+    f = 1 / (1 + math.exp(-(1.0 * x + 0.5 * h + 0.2)))
+    o = 1 / (1 + math.exp(-(-0.5 * x + 2.0 * h + 0.3)))
+    g = math.tanh(2.0 * x + 1.0 * h - 0.4)
+    c_expected = f * c + i * g
+    h_expected = o * math.tanh(c_expected)
+    state = (torch.full((1, 1, 2, 2), h), torch.full((1, 1, 2, 2), c))
+    h_next, c_next = cell(torch.full((1, 1, 2, 2), x), state)
+    assert torch.allclose(c_next, torch.full_like(c_next, c_expected), atol=1e-6)
+    assert torch.allclose(h_next, torch.full_like(h_next, h_expected), atol=1e-6)
+
+
+@pytest.mark.parametrize("ablation", ["none", "no_relative_xy", "theta_frame_t_only", "rgb_only"])
+def test_shapes_through_the_network(ablation):
+    config = SANetConfig.for_ablation(ablation, **TINY)
+    model = SANet(config)
+    out = model(torch.zeros(2, config.in_channels, *TINY["frame_hw"]), torch.zeros(2, 3, config.in_channels, *TINY["crop_hw"]))
+    assert {name: tuple(out[name].shape) for name in ("x", "y", "z", "theta", "action")} == {
+        "x": (2, 5), "y": (2, 9), "z": (2, 7), "theta": (2, 6), "action": (2, 7)}
+    assert ("relative_xyz" in out) == (ablation != "no_relative_xy")
+
+
+def test_grid_cell_and_heading_of_a_known_gripper_pose():
+    from kukapick.envs.kuka_pick_env import KukaPickEnv
+
+    env = KukaPickEnv()
+    env.reset(seed=0)
+    target = GRID.cell_centre_m((2, 4, 3))
+    env.arm.reset_to(target)  # the gripper-down pose
+    assert GRID.cell(env.arm.tcp_position()) == (2, 4, 3)
+    assert HEADING_NAMES[heading_label(env.arm.approach_axis())] == "down"
+    target = GRID.cell_centre_m((4, 4, 2))  # pointing North (away from the base) needs the far cells
+    env.arm.teleport_tcp_pose(target, orientation_for(np.array([1.0, 0.0, 0.0]), 0.3), ik_iterations=20)
+    assert GRID.cell(env.arm.tcp_position()) == (4, 4, 2)
+    assert HEADING_NAMES[heading_label(env.arm.approach_axis())] == "north"
+    env.close()
+
+
+def test_grid_edges_and_headings():
+    assert GRID.cell(GRID.low_m) == (0, 0, 0)
+    assert GRID.cell(np.array(GRID.high_m) + 1.0) == (4, 8, 6)  # outside: the nearest edge cell
+    assert [HEADING_NAMES[heading_label(v)] for v in ([0.2, -1, 0.3], [0, 0.1, 2], [-3, 1, 1])] == ["east", "up", "south"]
+    with pytest.raises(ValueError, match="non-zero"):
+        heading_label(np.zeros(3))
+
+
+def test_visible_action_labels():
+    assert visible_action(4, np.array([0.019, 0.001, 0.0]), 0.02) == 4
+    assert visible_action(4, np.array([0.001, 0.0, 0.0]), 0.02) == 0   # commanded but did not move: stop
+    assert visible_action(4, np.array([0.0, 0.02, 0.0]), 0.02) == -1   # moved the wrong way: unusable
+    assert visible_action(0, np.array([0.0, 0.0, 0.0]), 0.02) == 0
+
+
+def test_buffered_crop_follows_the_thesis_formula():
+    # X = 40 px wide, 20 px high: C_r = 0.1 * 40 + 10 = 14 px left/right, 0.1 * 20 + 10 = 12 px top/bottom
+    assert buffered_box(np.array([100, 50, 140, 70]), 320, 240) == (86, 38, 154, 82)
+    assert buffered_box(np.array([2, 3, 30, 40]), 320, 240)[:2] == (0, 0)           # clipped to the frame
+    assert buffered_box(np.array([300, 200, 319, 239]), 320, 240)[2:] == (320, 240)
+
+
+def test_masking_and_crops_on_a_synthetic_frame():
+    rgb = np.zeros((3, 60, 80, 3), np.uint8)
+    depth = np.full((3, 60, 80), 2000, np.uint16)
+    rgb[:, 20:30, 30:40] = 200           # the "gripper"
+    rgb[:, 50:55, 0:5] = 255             # something else, far from it
+    rgb[0, 20:30, 30:40, 0] = 10         # frame t-2 differs from t inside the box
+    frame, crops = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20))
+    assert frame.shape == (4, 60, 80) and crops.shape == (3, 4, 30, 20)
+    assert frame[:3, 52, 2].max() == 0                        # masked out
+    assert np.isclose(frame[1, 25, 35], 200 / 255)            # kept
+    assert np.isclose(frame[3, 25, 35], 2.0 / 3.0)            # depth in units of 3 m
+    assert crops[0, 0].mean() < crops[2, 0].mean()            # the crops are of their own frames
+    without, _ = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20), detection=False)
+    assert without[:3, 52, 2].max() > 0
+
+
+def test_triples_stay_inside_one_action():
+    actions = np.array([-1] + [4] * 12 + [0] * 3 + [2] * 10, np.int8)
+    n = len(actions)
+    arrays = {"action": actions, "cell_xyz": np.zeros((n, 3), np.int8), "theta": np.zeros(n, np.int8),
+              "relative_xyz_m": np.zeros((n, 3), np.float32)}
+    samples = samples_of_shard(arrays, 0, np.random.default_rng(0))
+    assert samples
+    for sample in samples:
+        first, middle, t = sample.frames
+        assert middle - first == t - middle and 2 <= t - middle <= 6
+        assert np.all(actions[first + 1: t + 1] == sample.labels[4])
+    assert {sample.labels[4] for sample in samples} == {4, 2}   # the 3-frame stop run is too short
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sanet") / "data"
+    config = RecordingConfig(frames_per_episode=16, dqn_fraction=0.0, segment_steps=(12, 16))
+    manifest = record_dataset(root, 4, seed=3, config=config)
+    return root, manifest
+
+
+def test_dataset_shards_and_manifest(tiny_dataset):
+    root, manifest = tiny_dataset
+    shards = list_shards(root)
+    assert len(shards) == 4 and manifest["frames"] == 64 and manifest["complete"]
+    arrays = load_shard(shards[0])
+    assert arrays["rgb"].shape == (16, 240, 320, 3) and arrays["depth_mm"].dtype == np.uint16
+    assert arrays["gripper_mask"].any(axis=(1, 2)).all()            # the gripper is in view
+    box = arrays["gripper_box_xyxy"][0]
+    v, u = np.nonzero(arrays["gripper_mask"][0])
+    assert box[0] <= u.min() + 1 and box[2] >= u.max() - 1 and box[1] <= v.min() + 1 and box[3] >= v.max() - 1
+    assert json.loads((root / "dataset.json").read_text())["episodes"] == 4
+    again = record_dataset(root, 4, seed=3, config=RecordingConfig(frames_per_episode=16, dqn_fraction=0.0,
+                                                                   segment_steps=(12, 16)))
+    assert again["frames"] == manifest["frames"]                   # resumed: nothing re-recorded
+    with pytest.raises(FileExistsError, match="other settings"):
+        record_dataset(root, 4, seed=4, config=RecordingConfig(frames_per_episode=16, dqn_fraction=0.0))
+
+
+def test_episodes_are_reproducible_from_their_seed():
+    config = RecordingConfig(frames_per_episode=5, dqn_fraction=0.0)
+    first, second = EpisodeRecorder(config), EpisodeRecorder(config)
+    a, b = first.record(11), second.record(11)
+    first.close(), second.close()
+    assert all(np.array_equal(a[name], b[name]) for name in a)
+
+
+def test_bad_shards_are_named(tmp_path):
+    truncated = tmp_path / "episode_00000.npz"
+    truncated.write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(SANetDataError, match="episode_00000.npz: truncated"):
+        load_shard(truncated)
+    missing = tmp_path / "episode_00001.npz"
+    np.savez_compressed(missing, rgb=np.zeros((2, 4, 4, 3), np.uint8))
+    with pytest.raises(SANetDataError, match=r"episode_00001.npz: missing array"):
+        load_shard(missing)
+    with pytest.raises(SANetDataError, match="no episode_"):
+        list_shards(tmp_path / "empty")
+
+
+def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_path):
+    from kukapick.sanet.train import load_model, predict_stream, sanet_loss, save_checkpoint
+
+    root, _ = tiny_dataset
+    shards = list_shards(root)
+    samples = index_samples(shards)
+    torch.manual_seed(0)
+    model = SANet(SANetConfig(**TINY))
+    stream = ShardStream(shards, samples[:16], 16, shuffle=False, **TINY)
+    frame, crops, labels, relative = next(iter(stream))
+    mean, std = relative.mean(0), relative.std(0) + 1e-6
+    optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(15):
+        loss = sanet_loss(model(frame, crops), labels, relative, mean, std)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0]
+    save_checkpoint(tmp_path / "model.pt", model, {"relative_mean": mean, "relative_std": std})
+    loaded, checkpoint = load_model(tmp_path / "model.pt")
+    model.eval()
+    assert loaded.config == model.config and torch.equal(checkpoint["relative_std"], std)
+    with torch.no_grad():
+        assert torch.allclose(loaded(frame, crops)["action"], model(frame, crops)["action"])
+    predicted, truth = predict_stream(loaded, stream, "cpu")
+    assert predicted.shape == truth.shape == (16, 5)
+    (tmp_path / "bad.pt").write_bytes(b"nonsense")
+    with pytest.raises(ValueError, match="bad.pt is not an SA-Net checkpoint"):
+        load_model(tmp_path / "bad.pt")
+
+
+def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
+    from kukapick.cli import main
+    from kukapick.sanet.observer import SANetObserver
+
+    root, _ = tiny_dataset
+    run = tmp_path / "run"
+    assert main(["sanet", "train", "--data", str(root), "--out", str(run), "--folds", "2", "--max-epochs", "1"]) == 0
+    report = json.loads((run / "report.json").read_text())
+    assert report["folds_run"] == 2 and set(report["mean_accuracy_percent"]) == {"x", "y", "z", "theta", "action"}
+    assert main(["sanet", "eval", "--run", str(run), "--confusion-dir", str(tmp_path / "png"),
+                 "--test-data", str(root), "--json", str(tmp_path / "eval.json")]) == 0
+    assert len(list((tmp_path / "png").glob("sanet_confusion_*.png"))) == 5
+    robustness = json.loads((tmp_path / "eval.json").read_text())["robustness"]["data"]
+    assert len(robustness["sanet"]["x"]) == 2 and len(robustness["centroid"]["x"]) == 1
+    observer = SANetObserver(run / "fold_0" / "model.pt", gap=3)
+    rows, summary = observer.observe(load_shard(list_shards(root)[0]))
+    assert len(rows) == 16 - 6 and summary["steps"] == 10
+    assert 0.0 <= summary["agreement"]["x"] <= 1.0 and summary["peak_memory_mb"] > 0
+    assert {"x_estimated", "x_true", "action_name"} <= set(rows[0])
+    assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--shard",
+                 str(list_shards(root)[1]), "--out", str(tmp_path / "obs.csv")]) == 0
+    assert (tmp_path / "obs.csv").read_text().count("\n") == 1 + 16 - 8
+
