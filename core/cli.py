@@ -358,6 +358,10 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--summarise-run", metavar="RUN", help="write what a run folder's files tell as JSON (--json)")
     report.add_argument("--json", metavar="PATH")
     report.set_defaults(func=_report)
+
+    from kukapick.sanet.cli import add_sanet_commands
+
+    add_sanet_commands(groups)
     return parser
 
 
