@@ -168,7 +168,7 @@ def _detector_predict(args: argparse.Namespace) -> int:
 def _mapping_dataset(args: argparse.Namespace) -> int:
     from kukapick.mapping.box_to_xy import record_dataset
 
-    summary = record_dataset(Path(args.detector), args.samples, Path(args.out), seed=args.seed)
+    summary = record_dataset(Path(args.detector), args.samples, Path(args.out), seed=args.seed, workers=args.workers)
     print(f"wrote {summary['samples']} samples to {summary['out']}; detections missed: {summary['missed_detections']}")
     return 0
 
@@ -177,7 +177,8 @@ def _mapping_train(args: argparse.Namespace) -> int:
     from kukapick.mapping.box_to_xy import MappingTrainSettings, train_mapping
 
     report = train_mapping(MappingTrainSettings(Path(args.data), Path(args.out), hidden=tuple(args.hidden),
-                                                seed=args.seed))
+                                                seed=args.seed, restarts=args.restarts,
+                                                per_class=not args.shared))
     for name in ("mlp", "geometric_baseline"):
         row = report[name]
         print(f"{name}: median {1000 * row['median_m']:.1f} mm, p95 {1000 * row['p95_m']:.1f} mm, "
@@ -337,12 +338,15 @@ def build_parser() -> argparse.ArgumentParser:
     mdata.add_argument("--samples", type=_positive_int, default=4000)
     mdata.add_argument("--out", required=True, metavar="FILE", help=".npz to write (never overwritten)")
     mdata.add_argument("--seed", type=int, default=0)
+    mdata.add_argument("--workers", type=_positive_int, default=1, help="processes (the samples equal the serial run's)")
     mdata.set_defaults(func=_mapping_dataset)
     mtrain = mapping.add_parser("train", help="fit the 4-6-10-2 MLP; report errors beside the geometric baseline")
     mtrain.add_argument("--data", required=True, metavar="FILE")
     mtrain.add_argument("--out", required=True, metavar="RUN")
     mtrain.add_argument("--hidden", type=_positive_int, nargs="+", default=[6, 10], help="hidden layer sizes")
     mtrain.add_argument("--seed", type=int, default=0)
+    mtrain.add_argument("--restarts", type=_positive_int, default=5, help="seeds fitted; the best on validation is kept")
+    mtrain.add_argument("--shared", action="store_true", help="one MLP for all classes instead of one per class")
     mtrain.set_defaults(func=_mapping_train)
 
     pipeline = groups.add_parser("pipeline", help="everything from nothing: dataset, detector, mapping, DQN, evaluation")

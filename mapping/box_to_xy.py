@@ -2,11 +2,14 @@
 
 ``kukapick mapping dataset`` records, for objects placed at random in the tray, the box the trained
 detector finds on the detector camera's image (not the ground-truth box) beside the object's true
-(x, y). ``kukapick mapping train`` fits the original design's MLP, 4 -> 6 -> 10 -> 2 with ReLU and an
-MSE loss, on inputs and outputs standardised with statistics stored in the checkpoint, split
-0.4 / 0.4 / 0.2 (train / test / validation, as the original work) with early stopping on the
-validation loss. The report sets it beside a geometric baseline with no learning: the ray through the
-box centre, cut with the horizontal plane at the class's nominal centre height above the tray floor.
+(x, y) and centre height z. ``kukapick mapping train`` fits the original design's MLP, 4 -> 6 -> 10 -> 2
+with ReLU and an MSE loss, on inputs and outputs standardised with statistics stored in the
+checkpoint, split 0.4 / 0.4 / 0.2 (train / test / validation, as the original work) with early
+stopping on the validation loss. By default it fits one such MLP per class (the class is known from
+the detection), keeps the best of ``restarts`` seeds on the validation split, and halves Adam's
+learning rate when the validation loss stalls. The report sets it beside a geometric baseline with no
+learning: the ray through the box centre, cut with the horizontal plane at the class's nominal centre
+height above the tray floor.
 """
 
 from __future__ import annotations
@@ -29,44 +32,84 @@ SPLIT = (0.4, 0.4, 0.2)  # train, test, validation
 
 
 # --- data ---------------------------------------------------------------------------------------
-def record_dataset(detector_path: Path, samples: int, out_file: Path, seed: int = 0,
-                   score_threshold: float = 0.5, progress: bool = True) -> dict[str, Any]:
-    """Detect objects placed at random; write ``boxes_xyxy``, ``xy_m``, ``classes``, ``scales`` (.npz)."""
+def _record_scenes(detector_path: str, scene_seeds: list[int], score_threshold: float,
+                   progress: bool) -> tuple[list[tuple], dict[str, int]]:
+    """Rows (box xyxy px, true xy m, class, scale, centre height above the tray floor m) of the
+    scenes reset with ``scene_seeds``, in that order, and the detections missed per class."""
     import gymnasium as gym
     from tqdm import tqdm
 
     from kukapick.detection.model import Detector
     from kukapick.envs import DETECTOR_CAMERA
+    from kukapick.envs.task import OBJECT_CLASSES
 
-    out_file = Path(out_file)
-    if out_file.exists():
-        raise FileExistsError(f"{out_file} exists; choose another --out (datasets are never overwritten)")
-    if samples <= 0:
-        raise ValueError(f"samples must be positive, got {samples}")
     detector = Detector.load(Path(detector_path))
     env = gym.make("KukaPick-v0")
     base = env.unwrapped
-    rng = np.random.default_rng(seed)
     rows: list[tuple] = []
-    missed = {name: 0 for name in base.task.body_ids}
-    bar = tqdm(total=samples, desc="mapping samples", disable=not progress)
-    while len(rows) < samples:
-        base.reset(seed=int(rng.integers(1 << 31)))
+    missed = {name: 0 for name in OBJECT_CLASSES}
+    for scene_seed in tqdm(scene_seeds, desc="mapping scenes", disable=not progress):
+        base.reset(seed=scene_seed)
         detections = detector.predict(base.render_camera_frame(DETECTOR_CAMERA).rgb, score_threshold)
         for name, body_id in base.task.body_ids.items():
             box = detections.best(name)
             if box is None:
                 missed[name] += 1
                 continue
-            rows.append((box, base.sim.body_pose(body_id)[0][:2], name, base.task.scales[name]))
-            bar.update(1)
-    bar.close()
+            position = base.sim.body_pose(body_id)[0]
+            rows.append((np.asarray(box, dtype=np.float32), position[:2], name, base.task.scales[name],
+                         position[2] - base.sim.layout.tray_floor_z_m))
     env.close()
+    return rows, missed
+
+
+def record_dataset(detector_path: Path, samples: int, out_file: Path, seed: int = 0,
+                   score_threshold: float = 0.5, progress: bool = True, workers: int = 1) -> dict[str, Any]:
+    """Detect objects placed at random; write ``boxes_xyxy``, ``xy_m``, ``z_m`` (centre height above the
+    tray floor), ``classes`` and ``scales`` (.npz).
+
+    Scene seeds are drawn from ``seed`` in order and each scene gives one row per detected object;
+    ``workers > 1`` splits the scenes over processes, and the rows equal the serial run's.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    from kukapick.envs.task import OBJECT_CLASSES
+
+    out_file = Path(out_file)
+    if out_file.exists():
+        raise FileExistsError(f"{out_file} exists; choose another --out (datasets are never overwritten)")
+    if samples <= 0:
+        raise ValueError(f"samples must be positive, got {samples}")
+    if workers <= 0:
+        raise ValueError(f"workers must be positive, got {workers}")
+    if not Path(detector_path).exists():
+        raise FileNotFoundError(f"detector run not found: {detector_path}")
+    rng = np.random.default_rng(seed)
+    rows: list[tuple] = []
+    missed = {name: 0 for name in OBJECT_CLASSES}
+    while len(rows) < samples:
+        needed = -(-(samples - len(rows)) // len(OBJECT_CLASSES))  # scenes, if every object is found
+        scene_seeds = [int(s) for s in rng.integers(1 << 31, size=needed)]
+        if workers == 1 or needed < workers:
+            parts = [_record_scenes(str(detector_path), scene_seeds, score_threshold, progress)]
+        else:
+            size = -(-needed // workers)
+            chunks = [scene_seeds[i:i + size] for i in range(0, needed, size)]
+            with ProcessPoolExecutor(len(chunks)) as pool:
+                parts = list(pool.map(_record_scenes, [str(detector_path)] * len(chunks), chunks,
+                                      [score_threshold] * len(chunks), [progress] + [False] * (len(chunks) - 1)))
+        for part_rows, part_missed in parts:
+            rows += part_rows
+            for name, count in part_missed.items():
+                missed[name] = missed.get(name, 0) + count
+        if not any(part_rows for part_rows, _ in parts):
+            raise RuntimeError(f"the detector found no object in {needed} scenes; is {detector_path} trained?")
     rows = rows[:samples]
     buffer = io.BytesIO()
     np.savez_compressed(buffer, boxes_xyxy=np.array([r[0] for r in rows], dtype=np.float32),
                         xy_m=np.array([r[1] for r in rows], dtype=np.float32), classes=np.array([r[2] for r in rows]),
-                        scales=np.array([r[3] for r in rows], dtype=np.float32), detector=str(detector_path))
+                        scales=np.array([r[3] for r in rows], dtype=np.float32),
+                        z_m=np.array([r[4] for r in rows], dtype=np.float32), detector=str(detector_path))
     write_bytes_atomic(out_file, buffer.getvalue())
     return {"samples": len(rows), "missed_detections": missed, "out": str(out_file)}
 
@@ -148,50 +191,145 @@ class BoxToXY(nn.Module):
         return model.eval()
 
 
+def height_features(boxes_xyxy: np.ndarray) -> np.ndarray:
+    """(N, 4) boxes xyxy in pixels -> (N, 5) features [1, x1, y1, x2, y2] of the linear height model."""
+    boxes = np.asarray(boxes_xyxy, dtype=np.float64).reshape(-1, 4)
+    return np.hstack([np.ones((len(boxes), 1)), boxes])
+
+
+def fit_height(boxes_xyxy: np.ndarray, z_m: np.ndarray) -> np.ndarray:
+    """Least-squares coefficients (5,) of the centre height above the tray floor (m), linear in the box."""
+    coefficients, *_ = np.linalg.lstsq(height_features(boxes_xyxy), np.asarray(z_m, dtype=np.float64), rcond=None)
+    return coefficients
+
+
+class MappingSet:
+    """One :class:`BoxToXY` per class, or one shared by all (key ``"*"``), saved as ``mapping.pth``;
+    optionally, per class, a linear model of the object's centre height above the tray floor (m)
+    from its box (the height scales with the object's random size, which the box shows)."""
+
+    SHARED = "*"
+
+    def __init__(self, models: dict[str, BoxToXY], heights: dict[str, np.ndarray] | None = None) -> None:
+        if not models:
+            raise ValueError("a mapping needs at least one model")
+        self.models = dict(models)
+        self.heights = {name: np.asarray(c, dtype=np.float64) for name, c in (heights or {}).items()}
+
+    def predict_height(self, box_xyxy: np.ndarray, class_name: str) -> float | None:
+        """Centre height (m) above the tray floor of a ``class_name`` object, or None without a height model."""
+        coefficients = self.heights.get(class_name, self.heights.get(self.SHARED))
+        if coefficients is None:
+            return None
+        return float(height_features(box_xyxy)[0] @ coefficients)
+
+    @property
+    def per_class(self) -> bool:
+        return self.SHARED not in self.models
+
+    def model_for(self, class_name: str) -> BoxToXY:
+        model = self.models.get(class_name, self.models.get(self.SHARED))
+        if model is None:
+            raise KeyError(f"the mapping has no model for class {class_name!r} (it has {sorted(self.models)})")
+        return model
+
+    def predict(self, box_xyxy: np.ndarray, class_name: str) -> np.ndarray:
+        """Box xyxy in pixels of a ``class_name`` object -> its table (x, y) in metres."""
+        return self.model_for(class_name).predict(box_xyxy)
+
+    def predict_many(self, boxes_xyxy: np.ndarray, classes: np.ndarray) -> np.ndarray:
+        """(N, 4) boxes in pixels with their N class names -> (N, 2) table x, y in metres."""
+        out = np.zeros((len(boxes_xyxy), 2), dtype=np.float32)
+        tensor = torch.as_tensor(np.asarray(boxes_xyxy, dtype=np.float32))
+        with torch.no_grad():
+            for name in np.unique(classes):
+                rows = np.flatnonzero(classes == name)
+                out[rows] = self.model_for(str(name))(tensor[rows]).numpy()
+        return out
+
+    def save(self, path: Path) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        payload = {"format": 2, "models": {name: {"hidden": torch.tensor(m.hidden), "state": m.state_dict()}
+                                           for name, m in self.models.items()},
+                   "heights": {name: torch.as_tensor(c) for name, c in self.heights.items()}}
+        buffer = io.BytesIO()
+        torch.save(payload, buffer)
+        write_bytes_atomic(path, buffer.getvalue())
+
+    @classmethod
+    def load(cls, path: Path) -> MappingSet:
+        """A run folder or ``mapping.pth``; a single-model checkpoint (format 1) becomes a shared model."""
+        path = Path(path)
+        if path.is_dir():
+            path = path / "mapping.pth"
+        if not path.is_file():
+            raise FileNotFoundError(f"mapping model not found: {path}")
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        if "models" not in checkpoint:
+            return cls({cls.SHARED: BoxToXY.load(path)})
+        models = {}
+        for name, entry in checkpoint["models"].items():
+            model = BoxToXY(tuple(int(h) for h in entry["hidden"]))
+            model.load_state_dict(entry["state"])
+            models[name] = model.eval()
+        return cls(models, {name: c.numpy() for name, c in checkpoint.get("heights", {}).items()})
+
+
 @dataclass
 class MappingTrainSettings:
+    """How ``kukapick mapping train`` fits the mapping (epochs, learning rates, seeds)."""
+
     data_file: Path
     out_dir: Path
     hidden: tuple[int, ...] = (6, 10)
     max_epochs: int = 3000
-    patience: int = 100
+    patience: int = 300
     learning_rate: float = 0.01
+    #: The learning rate halves after this many epochs without a better validation loss (0: constant).
+    lr_patience: int = 50
+    min_learning_rate: float = 1e-4
     batch_size: int = 256
     seed: int = 0
+    #: One MLP per class (the detection names the class) rather than one for all.
+    per_class: bool = True
+    #: Seeds ``seed .. seed + restarts - 1`` are fitted; the lowest validation loss is kept.
+    restarts: int = 5
 
 
-def train_mapping(settings: MappingTrainSettings) -> dict[str, Any]:
-    """Fit the MLP; write ``mapping.pth``, ``report.json`` and ``error_histogram.png`` to the run."""
-    from kukapick.envs import DETECTOR_CAMERA
-    from kukapick.envs.sim import SceneLayout
-    from kukapick.io import write_json_atomic
+def fit_mlp(boxes: np.ndarray, xy: np.ndarray, train: np.ndarray, val: np.ndarray,
+            settings: MappingTrainSettings, seed: int) -> tuple[BoxToXY, float, int]:
+    """Fit one MLP on rows ``train`` with early stopping on rows ``val``.
 
-    out = Path(settings.out_dir)
-    if (out / "mapping.pth").exists():
-        raise FileExistsError(f"{out} already holds a mapping model; choose another --out")
-    data = load_dataset(settings.data_file)
-    boxes, xy, classes = data["boxes_xyxy"].astype(np.float32), data["xy_m"].astype(np.float32), data["classes"]
-    parts = split_indices(len(boxes), settings.seed)
-    torch.manual_seed(settings.seed)
+    Returns (model at its best validation loss, that loss in standardised units, epochs run).
+    """
+    if len(train) == 0 or len(val) == 0:
+        raise ValueError("cannot fit the mapping: the train or validation split is empty")
+    torch.manual_seed(seed)
     model = BoxToXY(settings.hidden)
-    model.fit_normalisation(boxes[parts["train"]], xy[parts["train"]])
+    model.fit_normalisation(boxes[train], xy[train])
     optimiser = torch.optim.Adam(model.parameters(), lr=settings.learning_rate)
-    tensors = {k: (torch.as_tensor(boxes[i]), torch.as_tensor(xy[i])) for k, i in parts.items()}
-    target_of = lambda name: (tensors[name][1] - model.output_mean) / model.output_std  # noqa: E731
-    best, best_state, stale, history = float("inf"), None, 0, []
-    generator = torch.Generator().manual_seed(settings.seed)
-    for epoch in range(settings.max_epochs):
+    scheduler = (torch.optim.lr_scheduler.ReduceLROnPlateau(
+        optimiser, factor=0.5, patience=settings.lr_patience, min_lr=settings.min_learning_rate)
+        if settings.lr_patience > 0 else None)
+    inputs = {name: torch.as_tensor(boxes[rows]) for name, rows in (("train", train), ("val", val))}
+    targets = {name: (torch.as_tensor(xy[rows]) - model.output_mean) / model.output_std
+               for name, rows in (("train", train), ("val", val))}
+    best, best_state, stale, epochs = float("inf"), None, 0, 0
+    generator = torch.Generator().manual_seed(seed)
+    for epochs in range(1, settings.max_epochs + 1):
         model.train()
-        order = torch.randperm(len(parts["train"]), generator=generator)
+        order = torch.randperm(len(train), generator=generator)
         for start in range(0, len(order), settings.batch_size):
             batch = order[start:start + settings.batch_size]
-            loss = nn.functional.mse_loss(model.forward_normalised(tensors["train"][0][batch]), target_of("train")[batch])
+            loss = nn.functional.mse_loss(model.forward_normalised(inputs["train"][batch]), targets["train"][batch])
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
         with torch.no_grad():
-            val_loss = float(nn.functional.mse_loss(model.forward_normalised(tensors["val"][0]), target_of("val")))
-        history.append(val_loss)
+            val_loss = float(nn.functional.mse_loss(model.forward_normalised(inputs["val"]), targets["val"]))
+        if scheduler is not None:
+            scheduler.step(val_loss)
         if val_loss < best - 1e-7:
             best, best_state, stale = val_loss, {k: v.clone() for k, v in model.state_dict().items()}, 0
         else:
@@ -199,23 +337,68 @@ def train_mapping(settings: MappingTrainSettings) -> dict[str, Any]:
             if stale >= settings.patience:
                 break
     model.load_state_dict(best_state)
-    model.eval()
+    return model.eval(), best, epochs
+
+
+def train_mapping(settings: MappingTrainSettings) -> dict[str, Any]:
+    """Fit the MLP(s); write ``mapping.pth``, ``report.json`` and ``error_histogram.png`` to the run."""
+    from kukapick.envs import DETECTOR_CAMERA
+    from kukapick.envs.sim import SceneLayout
+    from kukapick.io import write_json_atomic
+
+    out = Path(settings.out_dir)
+    if (out / "mapping.pth").exists():
+        raise FileExistsError(f"{out} already holds a mapping model; choose another --out")
+    if settings.restarts <= 0:
+        raise ValueError(f"restarts must be positive, got {settings.restarts}")
+    data = load_dataset(settings.data_file)
+    boxes, xy, classes = data["boxes_xyxy"].astype(np.float32), data["xy_m"].astype(np.float32), data["classes"]
+    classes = classes.astype(str)
+    parts = split_indices(len(boxes), settings.seed)
+    groups = ({str(c): classes == c for c in np.unique(classes)} if settings.per_class
+              else {MappingSet.SHARED: np.ones(len(boxes), dtype=bool)})
+    models: dict[str, BoxToXY] = {}
+    fits: dict[str, Any] = {}
+    for name, member in groups.items():
+        train, val = parts["train"][member[parts["train"]]], parts["val"][member[parts["val"]]]
+        tries = [fit_mlp(boxes, xy, train, val, settings, settings.seed + k) for k in range(settings.restarts)]
+        best = min(range(len(tries)), key=lambda k: tries[k][1])
+        models[name] = tries[best][0]
+        fits[name] = {"train": len(train), "val": len(val), "best_seed": settings.seed + best,
+                      "best_val_loss": tries[best][1], "epochs": tries[best][2],
+                      "val_loss_per_seed": [t[1] for t in tries]}
+    heights: dict[str, np.ndarray] = {}
+    if "z_m" in data:
+        z = data["z_m"].astype(np.float64)
+        for name, member in groups.items():
+            train = parts["train"][member[parts["train"]]]
+            heights[name] = fit_height(boxes[train], z[train])
+    mapping = MappingSet(models, heights)
     test = parts["test"]
-    with torch.no_grad():
-        predicted = model(tensors["test"][0]).numpy()
-    mlp_error = np.linalg.norm(predicted - xy[test], axis=1)
+    mlp_error = np.linalg.norm(mapping.predict_many(boxes[test], classes[test]) - xy[test], axis=1)
     floor = SceneLayout().tray_floor_z_m
     baseline = np.array([DETECTOR_CAMERA.back_project_to_plane(
         (b[0] + b[2]) / 2, (b[1] + b[3]) / 2, floor + NOMINAL_CENTRE_HEIGHT_M.get(str(c), 0.04))[:2]
         for b, c in zip(boxes[test], classes[test])])
     baseline_error = np.linalg.norm(baseline - xy[test], axis=1)
-    report = {"samples": len(boxes), "split": {k: len(v) for k, v in parts.items()}, "epochs": len(history),
-              "best_val_loss": best, "hidden": list(settings.hidden),
-              "mlp": error_stats(mlp_error, classes[test]), "geometric_baseline": error_stats(baseline_error, classes[test])}
+    height = {}
+    if heights:
+        predicted_z = np.array([mapping.predict_height(b, str(c)) for b, c in zip(boxes[test], classes[test])])
+        nominal_z = np.array([NOMINAL_CENTRE_HEIGHT_M.get(str(c), 0.04) for c in classes[test]])
+        height = {"height_model": error_stats(np.abs(predicted_z - data["z_m"][test]), classes[test]),
+                  "height_nominal": error_stats(np.abs(nominal_z - data["z_m"][test]), classes[test])}
+    report = {"samples": len(boxes), "split": {k: len(v) for k, v in parts.items()},
+              "hidden": list(settings.hidden), "per_class_models": settings.per_class,
+              "restarts": settings.restarts, "learning_rate": settings.learning_rate,
+              "lr_patience": settings.lr_patience, "fits": fits,
+              "epochs": max(f["epochs"] for f in fits.values()),
+              "mlp": error_stats(mlp_error, classes[test]), "geometric_baseline": error_stats(baseline_error, classes[test]),
+              **height}
     out.mkdir(parents=True, exist_ok=True)
-    model.save(out / "mapping.pth")
+    mapping.save(out / "mapping.pth")
     write_json_atomic(out / "report.json", report)
-    plot_errors(mlp_error, baseline_error, out / "error_histogram.png")
+    label = "MLP " + "-".join(str(n) for n in (4, *settings.hidden, 2)) + (" per class" if settings.per_class else "")
+    plot_errors(mlp_error, baseline_error, out / "error_histogram.png", label)
     return report
 
 
@@ -227,7 +410,8 @@ def error_stats(errors_m: np.ndarray, classes: np.ndarray) -> dict[str, Any]:
     return {**stats(errors_m), "per_class": {str(c): stats(errors_m[classes == c]) for c in np.unique(classes)}}
 
 
-def plot_errors(mlp_error: np.ndarray, baseline_error: np.ndarray, png: Path) -> None:
+def plot_errors(mlp_error: np.ndarray, baseline_error: np.ndarray, png: Path, label: str = "MLP 4-6-10-2") -> None:
+    """Histogram (mm) of the MLP's and the baseline's test errors, written atomically to ``png``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -235,7 +419,7 @@ def plot_errors(mlp_error: np.ndarray, baseline_error: np.ndarray, png: Path) ->
 
     figure, axis = plt.subplots(figsize=(6, 3.6))
     bins = np.linspace(0, max(np.percentile(baseline_error, 99), np.percentile(mlp_error, 99)), 40)
-    axis.hist(mlp_error * 1000, bins=bins * 1000, alpha=0.7, label="MLP 4-6-10-2")
+    axis.hist(mlp_error * 1000, bins=bins * 1000, alpha=0.7, label=label)
     axis.hist(baseline_error * 1000, bins=bins * 1000, alpha=0.5, label="back-projection baseline")
     axis.set(xlabel="position error on the test split (mm)", ylabel="samples")
     axis.legend()

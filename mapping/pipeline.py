@@ -1,10 +1,11 @@
 """The vision pipeline as a :class:`~kukapick.agents.perception.Perception`: camera -> detector -> MLP.
 
 At reset, and again every ``redetect_every`` steps, the detector camera is rendered, the target
-class's best box is mapped to table (x, y) by the box-to-XY MLP, and the target's height is taken as
-the tray floor plus the class's nominal centre height. When a re-detection finds nothing (the gripper
-above the tray hides the object, say) the last estimate stands; when the first one finds nothing the
-episode is marked ``missed_detection`` and the policy sees the tray centre instead.
+class's best box is mapped to table (x, y) by the box-to-XY MLP of that class (or the shared one of
+an older run), and the target's height is the tray floor plus the mapping's height estimate from the
+box (a run trained on a dataset with ``z_m``), or else plus the class's nominal centre height. When a re-detection finds nothing (the gripper above the tray hides the object, say) the last
+estimate stands; when the first one finds nothing the episode is marked ``missed_detection`` and the
+policy sees the centre of the task's placement region instead (:func:`placement_centre`).
 Per-stage wall-clock times (render, detect, map) accumulate in :attr:`stage_seconds`.
 """
 
@@ -17,7 +18,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from kukapick.mapping.box_to_xy import NOMINAL_CENTRE_HEIGHT_M, BoxToXY
+from kukapick.mapping.box_to_xy import NOMINAL_CENTRE_HEIGHT_M, MappingSet
+
+
+def placement_centre(env: gym.Env, class_name: str) -> np.ndarray:
+    """Centre (x, y) of the task's placement region at the class's nominal centre height (m, world)."""
+    base = env.unwrapped
+    config = base.task.config
+    return np.array([sum(config.placement_x_m) / 2, sum(config.placement_y_m) / 2,
+                     base.sim.layout.tray_floor_z_m + NOMINAL_CENTRE_HEIGHT_M.get(class_name, 0.04)])
 
 
 class VisionPerception:
@@ -32,7 +41,7 @@ class VisionPerception:
         if redetect_every <= 0:
             raise ValueError(f"redetect_every must be positive, got {redetect_every}")
         self.detector = Detector.load(Path(detector_path))
-        self.mapping = BoxToXY.load(Path(mapping_path))
+        self.mapping = MappingSet.load(Path(mapping_path))
         self.redetect_every = redetect_every
         self.score_threshold = score_threshold
         self.stage_seconds = {"render": 0.0, "detect": 0.0, "map": 0.0}
@@ -48,8 +57,7 @@ class VisionPerception:
         self._detect(env, info)
         if self._estimate is None:
             self.missed_detection = True
-            base = env.unwrapped
-            self._estimate = np.array([0.63, 0.075, base.sim.layout.tray_floor_z_m + 0.04])
+            self._estimate = placement_centre(env, info["target_class"])
 
     def estimate(self, env: gym.Env, info: dict[str, Any]) -> np.ndarray:
         if self._steps and self._steps % self.redetect_every == 0:
@@ -71,7 +79,10 @@ class VisionPerception:
         self.stage_seconds["detect"] += detected - rendered
         if box is None:
             return
-        x, y = self.mapping.predict(box)
-        z = base.sim.layout.tray_floor_z_m + NOMINAL_CENTRE_HEIGHT_M[info["target_class"]]
+        x, y = self.mapping.predict(box, info["target_class"])
+        height = self.mapping.predict_height(box, info["target_class"])
+        if height is None:
+            height = NOMINAL_CENTRE_HEIGHT_M[info["target_class"]]
+        z = base.sim.layout.tray_floor_z_m + height
         self._estimate = np.array([x, y, z])
         self.stage_seconds["map"] += time.perf_counter() - detected

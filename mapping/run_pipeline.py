@@ -2,14 +2,21 @@
 
 1. render a LabelImg dataset from the detector camera;
 2. train the detector (the detector preset of the same name; an unfinished run resumes);
-3. record the box-to-XY dataset with that detector, and 4. fit the MLP;
+3. record the box-to-XY dataset with that detector (4000 samples, over up to 2 processes),
+   and 4. fit one 4-6-10-2 MLP per class (best of 5 seeds on the validation split);
 5. take the shipped DQN (``models/dqn_default.zip``);
 6. evaluate pick success over 100 seeded episodes with the detector and mapping in the loop, and, on
    the same seeds, with oracle perception for comparison.
+
+The report holds each stage's wall-clock seconds in ``stage_seconds`` (stages reused from an earlier
+run are left out) and the mapping's test-split errors in ``mapping``.
 """
 
 from __future__ import annotations
 
+import json
+import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +25,7 @@ from kukapick.io import write_json_atomic
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_DQN = REPO_ROOT / "models" / "dqn_default.zip"
 PRESETS: dict[str, dict[str, Any]] = {
-    "quick": {"images": 1000, "detector_preset": "quick", "mapping_samples": 1000, "episodes": 100},
+    "quick": {"images": 1000, "detector_preset": "quick", "mapping_samples": 4000, "episodes": 100},
     "full": {"images": 2000, "detector_preset": "full", "mapping_samples": 4000, "episodes": 100},
 }
 
@@ -38,28 +45,48 @@ def run_pipeline(preset: str, workdir: Path, json_path: Path | None = None, dqn:
                                              workdir / "mapping_data.npz", workdir / "mapping")
     if not Path(dqn).is_file():
         raise FileNotFoundError(f"DQN model not found: {dqn}")
+    stage_seconds: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def finished(stage: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        stage_seconds[stage] = round(now - clock, 1)
+        clock = now
 
     if not (data / "test").is_dir():
         print(f"[1/6] rendering {plan['images']} detector images into {data}")
         render_dataset(data, plan["images"])
+        finished("render_dataset")
     if not (detector / "train_summary.json").is_file():
         print(f"[2/6] training the detector ({plan['detector_preset']} preset) in {detector}")
         train_detector(DetectorTrainSettings(data_dir=data, out_dir=detector, classes=["duck", "ball"],
                                              resume=(detector / "last.pth").is_file(),
                                              **DETECTOR_PRESETS[plan["detector_preset"]]))
+        finished("train_detector")
     if not mapping_file.is_file():
         print(f"[3/6] recording {plan['mapping_samples']} box-to-XY samples")
-        record_dataset(detector, plan["mapping_samples"], mapping_file)
+        record_dataset(detector, plan["mapping_samples"], mapping_file, workers=min(2, os.cpu_count() or 1))
+        finished("record_mapping_dataset")
     if not (mapping / "mapping.pth").is_file():
         print("[4/6] fitting the box-to-XY MLP")
         train_mapping(MappingTrainSettings(mapping_file, mapping))
+        finished("train_mapping")
     print(f"[5/6] DQN: {dqn}")
     print(f"[6/6] evaluating {plan['episodes']} episodes with the vision pipeline, then with the oracle")
+    clock = time.perf_counter()
     report, _ = evaluate(dqn, episodes=plan["episodes"], perception="detector",
                          perception_options={"detector": str(detector), "mapping": str(mapping)})
+    finished("evaluate_detector")
     oracle, _ = evaluate(dqn, episodes=plan["episodes"], perception="oracle")
+    finished("evaluate_oracle")
     report["oracle_successes_same_seeds"] = oracle["successes"]
     report["preset"] = preset
+    report["stage_seconds"] = stage_seconds
+    mapping_report = json.loads((mapping / "report.json").read_text()) if (mapping / "report.json").is_file() else {}
+    if "mlp" in mapping_report:
+        report["mapping"] = {"samples": mapping_report["samples"], "per_class_models": mapping_report.get("per_class_models", False),
+                             **{k: mapping_report["mlp"][k] for k in ("median_m", "p95_m", "max_m")}}
     for path in filter(None, (workdir / "pipeline_report.json", json_path)):
         write_json_atomic(path, report)
     return report

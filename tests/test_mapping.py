@@ -4,17 +4,21 @@ import numpy as np
 import pytest
 import torch
 
-from kukapick.mapping.box_to_xy import BoxToXY, MappingTrainSettings, load_dataset, split_indices, train_mapping
+from kukapick.mapping.box_to_xy import (BoxToXY, MappingSet, MappingTrainSettings, load_dataset, split_indices,
+                                        train_mapping)
+from kukapick.mapping.pipeline import placement_centre
 
 
-def synthetic_dataset(path, n=600, seed=0):
-    """Boxes whose centre maps affinely to table (x, y): what the MLP must learn."""
+def synthetic_dataset(path, n=600, seed=0, duck_offset_m=0.0):
+    """Boxes whose centre maps affinely to table (x, y): what the MLP must learn; the ducks' true
+    (x, y) sit ``duck_offset_m`` further along +x, an offset only a per-class model can know."""
     rng = np.random.default_rng(seed)
     centre = rng.uniform([150, 120], [490, 360], size=(n, 2))
     half = rng.uniform(15, 30, size=(n, 1))
     boxes = np.hstack([centre - half, centre + half]).astype(np.float32)
     xy = (centre @ np.array([[0.0, -0.0011], [-0.0012, 0.0]]) + [0.9, 0.45]).astype(np.float32)
     classes = np.array(["duck", "ball"] * (n // 2))
+    xy[classes == "duck", 0] += duck_offset_m
     buffer = io.BytesIO()
     np.savez_compressed(buffer, boxes_xyxy=boxes, xy_m=xy, classes=classes, scales=np.ones(n, np.float32))
     path.write_bytes(buffer.getvalue())
@@ -36,7 +40,8 @@ def test_normalisation_statistics_round_trip_through_the_checkpoint(tmp_path):
 
 def test_mlp_learns_a_synthetic_affine_map(tmp_path):
     synthetic_dataset(tmp_path / "data.npz")
-    report = train_mapping(MappingTrainSettings(tmp_path / "data.npz", tmp_path / "run", max_epochs=400, patience=50))
+    report = train_mapping(MappingTrainSettings(tmp_path / "data.npz", tmp_path / "run", max_epochs=400, patience=50,
+                                                restarts=1))
     assert report["split"] == {"train": 240, "test": 240, "val": 120}
     assert report["mlp"]["median_m"] < 0.004 and report["mlp"]["p95_m"] < 0.01
     assert set(report["mlp"]["per_class"]) == {"duck", "ball"}
@@ -58,3 +63,116 @@ def test_bad_mapping_dataset_is_named(tmp_path):
     np.savez(tmp_path / "partial.npz", boxes_xyxy=np.zeros((3, 4)))
     with pytest.raises(ValueError, match="xy_m"):
         load_dataset(tmp_path / "partial.npz")
+
+
+def test_one_mlp_per_class_learns_what_a_shared_one_cannot(tmp_path):
+    synthetic_dataset(tmp_path / "data.npz", duck_offset_m=0.02)
+    common = dict(max_epochs=300, patience=40, restarts=1)
+    shared = train_mapping(MappingTrainSettings(tmp_path / "data.npz", tmp_path / "shared", per_class=False, **common))
+    per_class = train_mapping(MappingTrainSettings(tmp_path / "data.npz", tmp_path / "per_class", **common))
+    assert not shared["per_class_models"] and per_class["per_class_models"]
+    assert set(per_class["fits"]) == {"duck", "ball"} and set(shared["fits"]) == {"*"}
+    assert per_class["fits"]["duck"]["train"] + per_class["fits"]["ball"]["train"] == 240
+    assert per_class["mlp"]["p95_m"] < 0.01 < shared["mlp"]["p95_m"]
+    mapping = MappingSet.load(tmp_path / "per_class")
+    assert mapping.per_class and set(mapping.models) == {"duck", "ball"}
+    box = np.array([300, 200, 340, 240], dtype=np.float32)
+    assert abs((mapping.predict(box, "duck") - mapping.predict(box, "ball"))[0] - 0.02) < 0.006
+    with pytest.raises(KeyError, match="cup"):
+        mapping.predict(box, "cup")
+
+
+def test_restarts_keep_the_seed_with_the_lowest_validation_loss(tmp_path):
+    synthetic_dataset(tmp_path / "data.npz")
+    report = train_mapping(MappingTrainSettings(tmp_path / "data.npz", tmp_path / "run", max_epochs=60, patience=20,
+                                                restarts=3, seed=7))
+    for fit in report["fits"].values():
+        losses = fit["val_loss_per_seed"]
+        assert len(losses) == 3 and fit["best_val_loss"] == min(losses)
+        assert fit["best_seed"] == 7 + losses.index(min(losses))
+    with pytest.raises(ValueError, match="restarts"):
+        train_mapping(MappingTrainSettings(tmp_path / "data.npz", tmp_path / "other", restarts=0))
+
+
+def test_a_single_model_checkpoint_loads_as_a_shared_mapping(tmp_path):
+    model = BoxToXY()
+    rng = np.random.default_rng(0)
+    model.fit_normalisation(rng.uniform(0, 640, (20, 4)).astype(np.float32), rng.uniform(0, 1, (20, 2)).astype(np.float32))
+    model.save(tmp_path / "mapping.pth")
+    mapping = MappingSet.load(tmp_path)
+    assert not mapping.per_class
+    box = np.array([1, 2, 30, 40], dtype=np.float32)
+    np.testing.assert_allclose(mapping.predict(box, "duck"), model.predict(box))
+    np.testing.assert_allclose(mapping.predict(box, "ball"), model.predict(box))
+    with pytest.raises(FileNotFoundError):
+        MappingSet.load(tmp_path / "nowhere")
+
+
+def test_missed_detection_fallback_is_the_placement_region_centre():
+    from types import SimpleNamespace
+
+    from kukapick.envs.task import TaskConfig
+
+    config = TaskConfig(placement_x_m=(0.5, 0.7), placement_y_m=(-0.1, 0.3))
+    base = SimpleNamespace(task=SimpleNamespace(config=config), sim=SimpleNamespace(layout=SimpleNamespace(tray_floor_z_m=0.1)))
+    env = SimpleNamespace(unwrapped=base)
+    np.testing.assert_allclose(placement_centre(env, "ball"), [0.6, 0.1, 0.13])
+    np.testing.assert_allclose(placement_centre(env, "duck"), [0.6, 0.1, 0.145])
+
+
+class _ImageDetector:
+    """Stands in for a trained detector: a duck box computed from the image, never a ball."""
+
+    def predict(self, rgb, score_threshold):
+        from kukapick.detection.model import Detections
+
+        value = float(rgb.astype(np.float64).mean())
+        return Detections(np.array([[value, value, value + 10, value + 10]], dtype=np.float32), ["duck"], np.ones(1))
+
+
+def test_recording_in_worker_processes_equals_the_serial_run(tmp_path, monkeypatch):
+    from kukapick.detection import model as detection_model
+    from kukapick.mapping.box_to_xy import record_dataset
+
+    monkeypatch.setattr(detection_model.Detector, "load", classmethod(lambda cls, path: _ImageDetector()))
+    (tmp_path / "detector").mkdir()
+    serial = record_dataset(tmp_path / "detector", 4, tmp_path / "serial.npz", seed=3, progress=False)
+    parallel = record_dataset(tmp_path / "detector", 4, tmp_path / "parallel.npz", seed=3, progress=False, workers=2)
+    assert serial["samples"] == parallel["samples"] == 4
+    assert serial["missed_detections"] == parallel["missed_detections"] == {"duck": 0, "ball": 4}
+    a, b = load_dataset(tmp_path / "serial.npz"), load_dataset(tmp_path / "parallel.npz")
+    for field in ("boxes_xyxy", "xy_m", "z_m", "classes", "scales"):
+        np.testing.assert_array_equal(a[field], b[field])
+    assert set(a["classes"]) == {"duck"} and np.all((a["z_m"] > 0.005) & (a["z_m"] < 0.08))
+    with pytest.raises(FileExistsError):
+        record_dataset(tmp_path / "detector", 4, tmp_path / "serial.npz")
+    with pytest.raises(ValueError, match="workers"):
+        record_dataset(tmp_path / "detector", 4, tmp_path / "other.npz", workers=0)
+
+
+def test_height_model_is_fitted_when_the_dataset_has_heights(tmp_path):
+    boxes, xy = synthetic_dataset(tmp_path / "plain.npz")
+    with np.load(tmp_path / "plain.npz") as data:
+        fields = {k: data[k] for k in data.files}
+    width = boxes[:, 2] - boxes[:, 0]
+    fields["z_m"] = (0.001 * width + np.where(fields["classes"] == "duck", 0.0, 0.01)).astype(np.float32)
+    np.savez(tmp_path / "with_z.npz", **fields)
+    settings = dict(max_epochs=30, patience=10, restarts=1)
+    report = train_mapping(MappingTrainSettings(tmp_path / "with_z.npz", tmp_path / "run", **settings))
+    assert report["height_model"]["p95_m"] < 1e-4 < report["height_nominal"]["median_m"]
+    mapping = MappingSet.load(tmp_path / "run")
+    box = np.array([100, 100, 140, 140], dtype=np.float32)
+    assert mapping.predict_height(box, "duck") == pytest.approx(0.04, abs=1e-5)
+    assert mapping.predict_height(box, "ball") == pytest.approx(0.05, abs=1e-5)
+    plain = train_mapping(MappingTrainSettings(tmp_path / "plain.npz", tmp_path / "plain", **settings))
+    assert "height_model" not in plain and MappingSet.load(tmp_path / "plain").predict_height(box, "duck") is None
+
+
+def test_mapping_cli_flags_reach_the_settings():
+    from kukapick.cli import build_parser
+
+    args = build_parser().parse_args(["mapping", "train", "--data", "d.npz", "--out", "run", "--shared", "--restarts", "2"])
+    assert args.shared and args.restarts == 2 and args.hidden == [6, 10]
+    defaults = build_parser().parse_args(["mapping", "train", "--data", "d.npz", "--out", "run"])
+    assert not defaults.shared and defaults.restarts == MappingTrainSettings(None, None).restarts
+    assert build_parser().parse_args(["mapping", "dataset", "--detector", "r", "--out", "o.npz", "--workers", "2"]).workers == 2
