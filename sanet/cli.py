@@ -22,8 +22,13 @@ def _dataset(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
+    import torch
+
     from kukapick.sanet.evaluate import fold_table
     from kukapick.sanet.train import train_sanet
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     report = train_sanet(Path(args.data), Path(args.out), folds=args.folds, preset=args.preset,
                          ablation=args.ablation, seed=args.seed, device=args.device, max_epochs=args.max_epochs,
@@ -34,12 +39,12 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from kukapick.sanet.evaluate import fold_table, format_table, plot_confusions, read_report, robustness
+    from kukapick.sanet.evaluate import THESIS, fold_table, format_table, plot_confusions, read_report, robustness
 
     reports = {run: read_report(Path(run)) for run in args.run}
     first = args.run[0]
     print(fold_table(reports[first]))
-    payload: dict = {"runs": {}}
+    payload: dict = {"runs": {}, "thesis": THESIS}
     for run, report in reports.items():
         payload["runs"][run] = {key: report[key] for key in ("settings", "samples", "episodes", "folds_run",
                                                              "per_fold_accuracy_percent", "mean_accuracy_percent",
@@ -78,6 +83,7 @@ def _observe(args: argparse.Namespace) -> int:
         arrays = recorder.record(args.seed)
         recorder.close()
     rows, summary = observer.observe(arrays)
+    summary["seed"] = None if args.shard else args.seed
     rows_to_csv(rows, Path(args.out))
     agreement = ", ".join(f"{name} {value:.3f}" for name, value in summary["agreement"].items() if value is not None)
     print(f"{args.out}: {summary['steps']} steps; agreement with the simulator: {agreement}; "
@@ -117,6 +123,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--max-epochs", type=int, help="override the preset's epoch limit")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
+    train.add_argument("--threads", type=int, help="torch CPU threads; 1 is much faster when another job holds a core")
     train.set_defaults(func=_train)
 
     evaluate = sanet.add_parser("eval", help="accuracy tables per fold, ablations, robustness, confusion PNGs")

@@ -26,6 +26,8 @@ from kukapick.sanet.train import load_model, predict_stream
 CLASS_NAMES = {"theta": HEADING_NAMES, "action": ACTION_NAMES}
 #: Table 4.3 of the thesis (PhantomX arm, held-out folds), mean accuracy in percent.
 THESIS_ARM_PERCENT = {"x": 97.638, "y": 95.21, "z": 96.164, "theta": 98.172, "action": 99.132}
+#: The thesis's other figures our reports stand beside: Tables 4.12 (memory) and 4.13 (prediction time).
+THESIS = {"arm_percent": THESIS_ARM_PERCENT, "memory_mb": 742, "prediction_s_yolo": 1.1, "prediction_s_retinanet": 6.0}
 
 
 def read_report(run: Path) -> dict:

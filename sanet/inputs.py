@@ -75,9 +75,10 @@ def _resize(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 def make_inputs(rgb: np.ndarray, depth_mm: np.ndarray, frames: Sequence[int], box_xyxy: np.ndarray,
                 frame_hw: tuple[int, int], crop_hw: tuple[int, int], use_depth: bool = True,
                 detection: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Phase I for one sample: the masked full frame t ``(C, *frame_hw)`` and the three crops
-    ``(3, C, *crop_hw)``. Without ``detection`` (the ablation) the frame is not masked and the
-    "crops" are the whole frames, resized."""
+    """Phase I for one sample: the masked full frame t ``(C + 2, *frame_hw)`` (RGB-D, then the two
+    coordinate channels) and the three crops ``(3, C, *crop_hw)``. Without ``detection`` (the
+    ablation) the frame is not masked, the coordinate channels cover it all, and the "crops" are the
+    whole frames, resized."""
     height, width = rgb.shape[1:3]
     t = frames[-1]
     full = rgbd_channels(rgb[t], depth_mm[t], use_depth)
@@ -91,6 +92,14 @@ def make_inputs(rgb: np.ndarray, depth_mm: np.ndarray, frames: Sequence[int], bo
         window = (slice(0, height), slice(0, width))
     crops = [_resize(rgbd_channels(rgb[k][window], depth_mm[k][window], use_depth), crop_hw) for k in frames]
     frame = _resize(full, frame_hw)
+    # Two coordinate channels (column and row in [0, 1]) inside the box, zero outside: where the box is
+    # becomes something the convolutions read off directly instead of inferring from pooled edges.
+    rows, columns = np.mgrid[0:frame_hw[0], 0:frame_hw[1]].astype(np.float32)
+    inside = np.zeros(frame_hw, np.float32)
+    inside[window[0].start * frame_hw[0] // height: -(-window[0].stop * frame_hw[0] // height),
+           window[1].start * frame_hw[1] // width: -(-window[1].stop * frame_hw[1] // width)] = 1.0
+    coordinates = np.stack([columns / (frame_hw[1] - 1), rows / (frame_hw[0] - 1)], axis=2) * inside[..., None]
+    frame = np.concatenate([frame, coordinates], axis=2)
     return (np.ascontiguousarray(frame.transpose(2, 0, 1)),
             np.ascontiguousarray(np.stack(crops).transpose(0, 3, 1, 2)))
 

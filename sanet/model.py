@@ -11,7 +11,13 @@ Top stream: the three RGB-D crops t-2, t-1, t -> time-distributed convolutions (
 CNN3) -> two ConvLSTM layers (20 filters each) -> flattened -> action. A second time-distributed
 branch gives per-frame heading features; theta is read from those of all three frames (frame t
 only in the ``theta_frame_t_only`` ablation). The streams share features: the action and theta heads
-also see the bottom stream's ``fc_b_3``.
+also see the bottom stream's ``fc_b_3``, and the state heads see the top stream's heading features
+of frame t (where the fingertips lie within the gripper's box depends on which way it points).
+
+One addition to the thesis: the masked frame carries two coordinate channels (pixel column and row,
+inside the box only; see :func:`kukapick.sanet.inputs.make_inputs`), so that the box's place in the
+frame, from which X, Y and Z are read, does not have to be inferred from pooled edges; on this CPU's
+budget of a few epochs that is the difference between learning the state and not.
 
 Where the sizes differ from the thesis, and why: the thesis's frame is 640 x 480 and every layer
 strides by 3; our frame is 160 x 120 (a quarter in each direction, the observer renders at 320 x 240
@@ -114,7 +120,7 @@ def _flat_size(module: nn.Module, channels: int, hw: tuple[int, int]) -> int:
 
 
 class SANet(nn.Module):
-    """Two-stream SA-Net. ``forward(frame, crops)`` with ``frame (B, C, H, W)`` and
+    """Two-stream SA-Net. ``forward(frame, crops)`` with ``frame (B, C + 2, H, W)`` and
     ``crops (B, 3, C, h, w)`` (frames t-2, t-1, t) returns a dict of logits per head in
     :data:`~kukapick.sanet.labels.HEAD_NAMES` and ``relative_xyz`` (B, 3) when the intercept branch is on.
     """
@@ -125,7 +131,7 @@ class SANet(nn.Module):
         channels = config.in_channels
         k39 = (3, 9)
         self.bottom = nn.Sequential(
-            _conv(channels, 32, k39, 2),           # state_CNN1
+            _conv(channels + 2, 32, k39, 2),       # state_CNN1 (+2: the coordinate channels)
             nn.AvgPool2d(4, 3),                    # state_pool1
             _conv(32, 32, k39, 1),                 # state_CNN2
             _conv(32, 32, k39, 2),                 # state_CNN3
@@ -135,10 +141,10 @@ class SANet(nn.Module):
             nn.AvgPool2d(2, 2),                    # state_pool3
             nn.Flatten(),
         )
-        bottom_flat = _flat_size(self.bottom, channels, config.frame_hw)
+        bottom_flat = _flat_size(self.bottom, channels + 2, config.frame_hw)
         self.fc_b_1 = nn.Sequential(nn.Linear(bottom_flat, 128), nn.ReLU(inplace=True))
         self.fc_b_23 = nn.Sequential(nn.Linear(128, 64), nn.ReLU(inplace=True), nn.Linear(64, 32), nn.ReLU(inplace=True))
-        state_width = 32
+        state_width = 32 + 32  # fc_b_3 and the top stream's heading features of frame t (shared)
         if config.relative_xy_branch:
             self.fc_b_45 = nn.Sequential(nn.Linear(128, 64), nn.ReLU(inplace=True), nn.Linear(64, 32), nn.ReLU(inplace=True))
             self.relative_xyz = nn.Linear(32, 3)
@@ -175,16 +181,17 @@ class SANet(nn.Module):
             intercept = self.fc_b_45(features)
             out["relative_xyz"] = self.relative_xyz(intercept)
             state_features.append(intercept)
-        state = torch.cat(state_features, dim=1)
-        for name, head in self.state_heads.items():
-            out[name] = head(state)
-
         per_frame = self.time_distributed(crops.flatten(0, 1))                # (B*T, 32, h, w)
         sequence = per_frame.unflatten(0, (batch, steps))
         memory = self.conv_lstm2(self.conv_lstm1(sequence))[:, -1]            # h of the last step
         out["action"] = self.action_head(torch.cat([self.action_fc(memory.flatten(1)), shared], dim=1))
         theta_features = self.theta_branch(per_frame).unflatten(0, (batch, steps))
+        # Where the fingertips are relative to the box depends on the heading: the state heads see it.
+        state_features.append(theta_features[:, -1])
         if not self.config.temporal_theta:
             theta_features = theta_features[:, -1:]
         out["theta"] = self.theta_head(torch.cat([theta_features.flatten(1), shared], dim=1))
+        state = torch.cat(state_features, dim=1)
+        for name, head in self.state_heads.items():
+            out[name] = head(state)
         return out

@@ -52,7 +52,7 @@ class TrainPreset:
 #: so the thesis's 150 x 100 only upsamples it, at twice the cost. ``full`` is the thesis's crop on the
 #: full 240 x 320 frame.
 PRESETS = {
-    "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=1e-3, max_epochs=8),
+    "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=1e-3, max_epochs=10),
     "full": TrainPreset(frame_hw=(240, 320), crop_hw=(150, 100), batch_size=64, lr=5e-4, max_epochs=60),
 }
 

@@ -43,7 +43,8 @@ def test_conv_lstm_cell_matches_a_hand_computed_step():
 def test_shapes_through_the_network(ablation):
     config = SANetConfig.for_ablation(ablation, **TINY)
     model = SANet(config)
-    out = model(torch.zeros(2, config.in_channels, *TINY["frame_hw"]), torch.zeros(2, 3, config.in_channels, *TINY["crop_hw"]))
+    out = model(torch.zeros(2, config.in_channels + 2, *TINY["frame_hw"]),
+                torch.zeros(2, 3, config.in_channels, *TINY["crop_hw"]))
     assert {name: tuple(out[name].shape) for name in ("x", "y", "z", "theta", "action")} == {
         "x": (2, 5), "y": (2, 9), "z": (2, 7), "theta": (2, 6), "action": (2, 7)}
     assert ("relative_xyz" in out) == (ablation != "no_relative_xy")
@@ -94,7 +95,8 @@ def test_masking_and_crops_on_a_synthetic_frame():
     rgb[:, 50:55, 0:5] = 255             # something else, far from it
     rgb[0, 20:30, 30:40, 0] = 10         # frame t-2 differs from t inside the box
     frame, crops = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20))
-    assert frame.shape == (4, 60, 80) and crops.shape == (3, 4, 30, 20)
+    assert frame.shape == (6, 60, 80) and crops.shape == (3, 4, 30, 20)
+    assert frame[4, 25, 35] > 0 and frame[4, 52, 2] == 0 and np.isclose(frame[4, 25, 79 - 1], 0)  # coordinates in the box
     assert frame[:3, 52, 2].max() == 0                        # masked out
     assert np.isclose(frame[1, 25, 35], 200 / 255)            # kept
     assert np.isclose(frame[3, 25, 35], 2.0 / 3.0)            # depth in units of 3 m
