@@ -19,6 +19,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RESULTS_MD = Path("docs/RESULTS.md")
 README_MD = Path("README.md")
@@ -503,23 +505,92 @@ mapping runs above, stage 5 the shipped `models/dqn_default.zip`. Evaluation on 
     return "\n".join(lines)
 
 
+def _sanet_rows(runs: dict[str, Any]) -> list[list[Any]]:
+    """One row per run of an ``kukapick sanet eval --json`` report: mean +- SD over its folds."""
+    rows = []
+    for report in runs.values():
+        mean, sd = report["mean_accuracy_percent"], report["sd_accuracy_percent"]
+        label = report["settings"]["ablation"]
+        label = "SA-Net" if label == "none" else f"without {SANET_ABLATION_LABELS.get(label, label)}"
+        rows.append([f"{label} ({report['folds_run']} fold{'s' if report['folds_run'] > 1 else ''})",
+                     *(f"{mean[name]:.1f} ± {sd[name]:.1f}" if report["folds_run"] > 1 else f"{mean[name]:.1f}"
+                       for name in SANET_HEADS)])
+    return rows
+
+
+SANET_HEADS = ("x", "y", "z", "theta", "action")
+SANET_ABLATION_LABELS = {"no_relative_xy": "the relative-XY branch", "theta_frame_t_only": "temporal data for theta "
+                         "(frame t only)", "rgb_only": "depth (RGB only)", "no_detection": "object detection (full frames)"}
+
+
 def _sanet(results: Results) -> str:
-    """Rendered only once SA-Net results exist: a table of each report's top-level numbers."""
-    names = results.names("sanet_*.json")
-    if not names:
+    """SA-Net's tables: held-out folds (Table 4.3), ablations (4.7-4.10), robustness (4.5, 4.6), resources."""
+    main, ablations, observe = (results.get("sanet_quick.json"), results.get("sanet_ablations.json"),
+                                results.get("sanet_observe.json"))
+    if main is None:
         return ""
-    parts = ["## SA-Net (`kukapick sanet ...`)", "", f"Machine: {machine_text(results, results.get(names[0]))}.", ""]
-    for name in names:
-        report = results.get(name)
-        numbers = {key: value for key, value in report.items()
-                   if isinstance(value, (int, float)) and not isinstance(value, bool)}
-        parts.append(f"`docs/results/{name}`" + (f": {report['command']}" if isinstance(report.get("command"), str) else ""))
-        parts.append("")
-        if numbers:
-            parts.append(table(["figure", "value"], [[key, f"{value:.4g}" if isinstance(value, float) else value]
-                                                     for key, value in sorted(numbers.items())]))
-            parts.append("")
-    return "\n".join(parts).rstrip()
+    thesis = main["thesis"]
+    run_name, run = next(iter(main["runs"].items()))
+    folds = run["per_fold_accuracy_percent"]
+    fold_rows = [[str(fold + 1), *(f"{folds[name][fold]:.2f}" for name in SANET_HEADS)] for fold in range(run["folds_run"])]
+    fold_rows.append(["mean ± SD", *(f"**{run['mean_accuracy_percent'][name]:.2f}** ± {run['sd_accuracy_percent'][name]:.2f}"
+                                     for name in SANET_HEADS)])
+    fold_rows.append(["thesis, PhantomX arm (Table 4.3)", *(f"{thesis['arm_percent'][name]:.1f}" for name in SANET_HEADS)])
+    reached = [name for name in SANET_HEADS if run["mean_accuracy_percent"][name] >= thesis["arm_percent"][name]]
+    missed = [name for name in SANET_HEADS if name not in reached]
+    settings = run["settings"]
+    lines = [f"""## SA-Net: the arm's state and action from RGB-D frames (`kukapick sanet ...`)
+
+Machine: {machine_text(results, main)}.
+
+    kukapick sanet dataset --out data/sanet_quick --episodes 300 --seed 0
+    kukapick sanet train --data data/sanet_quick --out {run_name} --folds {settings['folds']} --preset {settings['preset']}
+    kukapick sanet eval --run {run_name} --confusion-dir docs --json docs/results/sanet_quick.json \\
+        --test-data data/sanet_test_normal data/sanet_test_distractor data/sanet_test_occlusion data/sanet_test_dim
+
+{run['samples']} samples (frame triples with gaps of 2-6 inside one action) from {run['episodes']} episodes;
+{settings['folds']} folds stratified by action and grouped by episode, early stopping with patience
+{settings['train']['patience']}. Held-out accuracy (%), the shape of the thesis's Table 4.3:
+
+{table(["fold", *SANET_HEADS], fold_rows)}
+
+- Goals, at least the thesis's arm figures: {'met for ' + ', '.join(reached) if reached else 'met for no head'}"""
+             + (f"; **not met** for {', '.join(missed)}." if missed else ".")
+             + f"\n- Training time {minutes(run['train_seconds'])} for the {run['folds_run']} folds (the epochs only;"
+               f" goal under 45 minutes for the quick preset: {met(run['train_seconds'] <= 45 * 60)}).",
+             "", "Confusion matrices over all held-out folds (row-normalised):", "",
+             " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS)]
+    if ablations:
+        lines += ["", "### Ablations (one flag of `kukapick sanet train` each: `--ablation NAME`)", "",
+                  "    kukapick sanet eval --run " + " ".join(ablations["runs"]) + " --json docs/results/sanet_ablations.json",
+                  "", table(["model", *SANET_HEADS], _sanet_rows(ablations["runs"]))]
+    robustness = main.get("robustness")
+    if robustness:
+        rows = []
+        for name, result in robustness.items():
+            for method in ("sanet", "centroid"):
+                values = result[method]
+                rows.append([f"{'SA-Net' if method == 'sanet' else 'centroid tracking'}, {name} ({result['samples']} samples)",
+                             *(f"{np.mean(values[head]):.1f}" + (f" ± {np.std(values[head], ddof=1):.1f}" if len(values[head]) > 1 else "")
+                               for head in SANET_HEADS)])
+        lines += ["", "### Robustness (Tables 4.5 and 4.6): the fold models on separately recorded test sets", "",
+                  "Each set is 40 new episodes (`kukapick sanet dataset --condition normal|distractor|occlusion|dim`, seeds 1-4):"
+                  " a look-alike WSG-50 gripper on the table, a cardboard patch over about half the gripper, light"
+                  " halved. SA-Net: mean ± SD over the fold models.", "", table(["", *SANET_HEADS], rows)]
+    if observe:
+        lines += ["", "### Resources and the observer (Tables 4.12 and 4.13)", "",
+                  f"    kukapick sanet observe --model {run_name}/fold_0/model.pt --seed {observe.get('seed', 0)} "
+                  "--out docs/results/sanet_observe.csv --json docs/results/sanet_observe.json", "",
+                  table(["", "kukapick (this CPU)", "thesis"], [
+                      ["prediction per observation (phase I crop + SA-Net)", f"{observe['mean_ms_per_observation']:.1f} ms",
+                       f"{thesis['prediction_s_yolo']} s (SA-Net + YOLOv2)"],
+                      ["peak memory of the observing process", f"{observe['peak_memory_mb']:.0f} MB", f"{thesis['memory_mb']} MB"]]),
+                  "", f"- Goals: at most 50 ms per observation {met(observe['mean_ms_per_observation'] <= 50)}; peak "
+                  f"memory under {thesis['memory_mb']} MB {met(observe['peak_memory_mb'] < thesis['memory_mb'])}.",
+                  "- Agreement of the estimated trajectory with the simulator over that episode's "
+                  f"{observe['steps']} steps: " + ", ".join(f"{name} {100 * value:.0f}%" for name, value in observe["agreement"].items()
+                                                          if value is not None) + "."]
+    return "\n".join(lines)
 
 
 SECTIONS: tuple[Callable[[Results], str], ...] = (_header, _environment, _ik_step, _oracle, _dqn, _detector, _mapping,
