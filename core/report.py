@@ -558,6 +558,14 @@ Machine: {machine_text(results, main)}.
              + (f"; **not met** for {', '.join(missed)}." if missed else ".")
              + f"\n- Training time {minutes(run['train_seconds'])} for the {run['folds_run']} folds (the epochs only;"
                f" goal under 45 minutes for the quick preset: {met(run['train_seconds'] <= 45 * 60)}).",
+             "- Scope, and where it departs from the thesis: the simulated Kuka iiwa replaces the PhantomX arm;"
+             " the 5 x 9 x 7 grid spans the arm's workspace above the table (cells of 13 x 9 x 9 cm, reaching back"
+             " to where the gripper can point South and up to where it can point Up); phase I is the documented"
+             " fallback, the projection of the known gripper links (no detector with a `gripper` class was"
+             " trained); the masked frame carries two coordinate channels; inputs are 160 x 120 (frame) and"
+             " 50 x 75 (crops) in the quick preset, half the thesis's crop, because the gripper spans about"
+             " 30 px of the 320 x 240 observer frame. The thesis trained 26 hours per fold on a GPU; the quick"
+             " preset trains each fold for at most 10 epochs on this CPU, which is why it falls short.",
              "", "Confusion matrices over all held-out folds (row-normalised):", "",
              " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS)]
     if ablations:
