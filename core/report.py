@@ -492,9 +492,15 @@ mapping runs above, stage 5 the shipped `models/dqn_default.zip`. Evaluation on 
     scratch, scratch_run = results.get("pipeline_quick_from_scratch.json"), results.get("run_pipeline_scratch.json")
     if scratch:
         line = "- From nothing: `kukapick pipeline --preset quick --workdir runs/pipeline_scratch` in an empty folder"
-        if scratch_run:
+        if scratch.get("stage_seconds"):  # the report's own stage timer; older runs only left file times
+            scratch_run = {"span_s": sum(scratch["stage_seconds"].values())}
+            line += (f" ran all six stages in **{minutes(scratch_run['span_s'])}** ("
+                     + ", ".join(f"{name.replace('_', ' ')} {minutes(value)}" for name, value in scratch["stage_seconds"].items())
+                     + ")")
+        elif scratch_run:
             line += (f" ran all six stages in **{minutes(scratch_run['span_s'])}** (first file to last, "
                      "`docs/results/run_pipeline_scratch.json`)")
+        if scratch_run:
             within = scratch_run["span_s"] <= 60 * goals["pipeline_minutes_max"]
         line += f" and picked {count(scratch)}"
         line += (" (the same as above: training is seeded and deterministic)" if scratch["successes"] == report["successes"]
@@ -543,10 +549,10 @@ def _sanet(results: Results) -> str:
 
 Machine: {machine_text(results, main)}.
 
-    kukapick sanet dataset --out data/sanet_quick --episodes 300 --seed 0
-    kukapick sanet train --data data/sanet_quick --out {run_name} --folds {settings['folds']} --preset {settings['preset']}
+    kukapick sanet dataset --out quick --episodes 300 --seed 0
+    kukapick sanet train --data quick --out {run_name} --folds {settings['folds']} --preset {settings['preset']} --threads 1
     kukapick sanet eval --run {run_name} --confusion-dir docs --json docs/results/sanet_quick.json \\
-        --test-data data/sanet_test_normal data/sanet_test_distractor data/sanet_test_occlusion data/sanet_test_dim
+        --test-data test_normal test_distractor test_occlusion test_dim
 
 {run['samples']} samples (frame triples with gaps of 2-6 inside one action) from {run['episodes']} episodes;
 {settings['folds']} folds stratified by action and grouped by episode, early stopping with patience
@@ -582,7 +588,8 @@ Machine: {machine_text(results, main)}.
                              *(f"{np.mean(values[head]):.1f}" + (f" ± {np.std(values[head], ddof=1):.1f}" if len(values[head]) > 1 else "")
                                for head in SANET_HEADS)])
         lines += ["", "### Robustness (Tables 4.5 and 4.6): the fold models on separately recorded test sets", "",
-                  "Each set is 40 new episodes (`kukapick sanet dataset --condition normal|distractor|occlusion|dim`, seeds 1-4):"
+                  "Each set is 40 new episodes (`kukapick sanet dataset --out test_CONDITION --episodes 40 --seed S"
+                  " --condition CONDITION`, seeds 1-4 for normal, distractor, occlusion, dim):"
                   " a look-alike WSG-50 gripper on the table, a cardboard patch over about half the gripper, light"
                   " halved. SA-Net: mean ± SD over the fold models.", "", table(["", *SANET_HEADS], rows)]
     if observe:

@@ -101,3 +101,13 @@ def test_summarise_dqn_run_reads_times_and_evaluations(tmp_path: Path):
     assert summary["kind"] == "dqn" and summary["span_s"] == pytest.approx(125)
     assert summary["evaluations"]["success_rate"] == [0.5, 1.0] and summary["evaluations"]["every_steps"] == 100
     assert report.minutes(summary["span_s"]) == "2 min 5 s"
+
+
+def test_from_scratch_time_comes_from_the_pipelines_own_stage_timer(root: Path):
+    def timed(data):
+        data["stage_seconds"] = {"render_dataset": 200.0, "train_detector": 1000.0, "evaluate_detector": 40.0}
+
+    _edit(root, "pipeline_quick_from_scratch.json", timed)
+    page = report.results_markdown(root)
+    assert "ran all six stages in **20 min 40 s** (render dataset 3 min 20 s, train detector 16 min 40 s" in page
+    assert "Goal under 30 minutes: **met**" in page
