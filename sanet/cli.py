@@ -138,7 +138,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     observe.add_argument("--model", required=True, metavar="PT", help="a fold's model.pt")
     observe.add_argument("--out", required=True, metavar="CSV")
     observe.add_argument("--shard", metavar="NPZ", help="an episode shard; by default a new episode is recorded")
-    observe.add_argument("--seed", type=int, default=0)
+    observe.add_argument("--seed", type=int, default=1_000_000,
+                         help="episode seed; datasets use seed * 100003 + index, so the default is none of theirs")
     observe.add_argument("--frames", type=int, default=40)
     observe.add_argument("--gap", type=int, default=4)
     observe.add_argument("--json", metavar="PATH")
