@@ -562,7 +562,8 @@ Machine: {machine_text(results, main)}.
 
 - Goals, at least the thesis's arm figures: {'met for ' + ', '.join(reached) if reached else 'met for no head'}"""
              + (f"; **not met** for {', '.join(missed)}." if missed else ".")
-             + f"\n- Training time {minutes(run['train_seconds'])} for the {run['folds_run']} folds (the epochs only;"
+             + f"\n- Training time {minutes(run['train_seconds'])} for the {run['folds_run']} folds (the epochs only,"
+               " one torch thread while the ablations trained on the other core and, for a while, another job ran;"
                f" goal under 45 minutes for the quick preset: {met(run['train_seconds'] <= 45 * 60)}).",
              "- Scope, and where it departs from the thesis: the simulated Kuka iiwa replaces the PhantomX arm;"
              " the 5 x 9 x 7 grid spans the arm's workspace above the table (cells of 13 x 9 x 9 cm, reaching back"
@@ -577,7 +578,10 @@ Machine: {machine_text(results, main)}.
     if ablations:
         lines += ["", "### Ablations (one flag of `kukapick sanet train` each: `--ablation NAME`)", "",
                   "    kukapick sanet eval --run " + " ".join(ablations["runs"]) + " --json docs/results/sanet_ablations.json",
-                  "", table(["model", *SANET_HEADS], _sanet_rows(ablations["runs"]))]
+                  "", "Each ablation trained fold 1 only (`--only-folds 1`, the CPU's budget); the row \"SA-Net, fold 1\""
+                  " is the full model on the same split, the fair comparison.", "",
+                  table(["model", *SANET_HEADS], _sanet_rows(ablations["runs"]) + [
+                      ["SA-Net, fold 1 (same split as the ablations)", *(f"{folds[name][0]:.1f}" for name in SANET_HEADS)]])]
     robustness = main.get("robustness")
     if robustness:
         rows = []
