@@ -66,6 +66,8 @@ def test_mapping_and_pipeline_figures_are_read_at_report_time(root: Path):
 
 
 def test_sanet_section_only_when_its_reports_exist(root: Path):
+    for path in (root / "docs" / "results").glob("sanet_*.json"):
+        path.unlink()
     assert "## SA-Net" not in report.results_markdown(root)
     heads = ("x", "y", "z", "theta", "action")
     run = {"settings": {"folds": 2, "preset": "quick", "ablation": "none", "train": {"patience": 5}},
