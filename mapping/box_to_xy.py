@@ -180,11 +180,7 @@ class BoxToXY(nn.Module):
 
     @classmethod
     def load(cls, path: Path) -> BoxToXY:
-        path = Path(path)
-        if path.is_dir():
-            path = path / "mapping.pth"
-        if not path.is_file():
-            raise FileNotFoundError(f"mapping model not found: {path}")
+        path = _checkpoint_path(path)
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
         model = cls(tuple(int(h) for h in checkpoint["hidden"]))
         model.load_state_dict(checkpoint["state"])
@@ -260,11 +256,7 @@ class MappingSet:
     @classmethod
     def load(cls, path: Path) -> MappingSet:
         """A run folder or ``mapping.pth``; a single-model checkpoint (format 1) becomes a shared model."""
-        path = Path(path)
-        if path.is_dir():
-            path = path / "mapping.pth"
-        if not path.is_file():
-            raise FileNotFoundError(f"mapping model not found: {path}")
+        path = _checkpoint_path(path)
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
         if "models" not in checkpoint:
             return cls({cls.SHARED: BoxToXY.load(path)})
@@ -426,3 +418,13 @@ def plot_errors(mlp_error: np.ndarray, baseline_error: np.ndarray, png: Path, la
     axis.grid(alpha=0.3)
     figure.tight_layout()
     save_figure_atomic(figure, png)
+
+
+def _checkpoint_path(path: Path) -> Path:
+    """``mapping.pth`` of a run folder, or the file itself; FileNotFoundError if it is not there."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "mapping.pth"
+    if not path.is_file():
+        raise FileNotFoundError(f"mapping model not found: {path}")
+    return path
