@@ -106,13 +106,13 @@ def robustness(run: Path, test_sets: Sequence[Path], device: str = "cpu",
     settings = report["settings"]
     train_shards = list_shards(Path(settings["data"]))
     tracker = CentroidTracker.calibrate(train_shards[:calibration_episodes])
+    models = [load_model(path, device)[0] for path in sorted(Path(run).glob("fold_*/model.pt"))]
     results = {}
     for test_set in test_sets:
         shards = list_shards(test_set)
         samples = index_samples(shards, settings["seed"])
         per_fold = []
-        for model_path in sorted(Path(run).glob("fold_*/model.pt")):
-            model, _ = load_model(model_path, device)
+        for model in models:
             config = model.config
             stream = ShardStream(shards, samples, 64, config.frame_hw, config.crop_hw, config.use_depth,
                                  detection=settings["ablation"] != "no_detection", shuffle=False)

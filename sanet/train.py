@@ -74,9 +74,13 @@ def predict_stream(model: SANet, stream: ShardStream, device: str) -> tuple[np.n
     with torch.no_grad():
         for frame, crops, labels, _ in stream:
             outputs = model(frame.to(device), crops.to(device))
-            predicted.append(torch.stack([outputs[name].argmax(1) for name in HEAD_NAMES], 1).cpu().numpy())
+            predicted.append(_predicted_labels(outputs))
             truth.append(labels.numpy())
     return np.concatenate(predicted), np.concatenate(truth)
+
+
+def _predicted_labels(outputs: dict[str, torch.Tensor]) -> np.ndarray:
+    return torch.stack([outputs[name].argmax(1) for name in HEAD_NAMES], 1).cpu().numpy()
 
 
 def save_checkpoint(path: Path, model: SANet, extra: dict) -> None:
@@ -189,8 +193,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
                 optimiser.step()
                 bar.set_postfix(loss=f"{loss.item():.3f}")
             scheduler.step()
-            validation_loss = _mean_loss(model, validation, device, relative_mean, relative_std)
-            predicted, truth = predict_stream(model, validation, device)
+            validation_loss, predicted, truth = _validate(model, validation, device, relative_mean, relative_std)
             accuracy = {name: float((predicted[:, i] == truth[:, i]).mean()) for i, name in enumerate(HEAD_NAMES)}
             state["epoch"] += 1
             state["seconds"] += time.perf_counter() - started
@@ -239,14 +242,17 @@ def summarise_folds(fold_results: list[dict], run_settings: dict, samples: int, 
     }
 
 
-def _mean_loss(model: SANet, stream: ShardStream, device: str, mean: torch.Tensor, std: torch.Tensor) -> float:
+def _validate(model: SANet, stream: ShardStream, device: str, mean: torch.Tensor, std: torch.Tensor
+              ) -> tuple[float, np.ndarray, np.ndarray]:
+    """Mean loss, predicted and true labels over a stream, in one pass."""
     model.eval()
-    total, count = 0.0, 0
+    total, count, predicted, truth = 0.0, 0, [], []
     with torch.no_grad():
         for frame, crops, labels, relative_xyz in stream:
             outputs = model(frame.to(device), crops.to(device))
             loss = sanet_loss(outputs, labels.to(device), relative_xyz.to(device), mean.to(device), std.to(device))
             total += loss.item() * len(labels)
             count += len(labels)
-    return total / max(count, 1)
-
+            predicted.append(_predicted_labels(outputs))
+            truth.append(labels.numpy())
+    return total / max(count, 1), np.concatenate(predicted), np.concatenate(truth)
