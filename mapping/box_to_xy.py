@@ -95,7 +95,9 @@ def record_dataset(detector_path: Path, samples: int, out_file: Path, seed: int 
         else:
             size = -(-needed // workers)
             chunks = [scene_seeds[i:i + size] for i in range(0, needed, size)]
-            with ProcessPoolExecutor(len(chunks)) as pool:
+            # One torch thread per worker: on a small machine, workers x torch's default threads
+            # oversubscribe the cores and the detector runs several times slower than serially.
+            with ProcessPoolExecutor(len(chunks), initializer=torch.set_num_threads, initargs=(1,)) as pool:
                 parts = list(pool.map(_record_scenes, [str(detector_path)] * len(chunks), chunks,
                                       [score_threshold] * len(chunks), [progress] + [False] * (len(chunks) - 1)))
         for part_rows, part_missed in parts:
