@@ -526,7 +526,8 @@ def _sanet_rows(runs: dict[str, Any]) -> list[list[Any]]:
 
 SANET_HEADS = ("x", "y", "z", "theta", "action")
 SANET_ABLATION_LABELS = {"no_relative_xy": "the relative-XY branch", "theta_frame_t_only": "temporal data for theta "
-                         "(frame t only)", "rgb_only": "depth (RGB only)", "no_detection": "object detection (full frames)"}
+                         "(frame t only)", "rgb_only": "depth (RGB only)", "no_detection": "object detection (full frames)",
+                         "no_box_geometry": "the box branch (phase I's box geometry)"}
 
 
 def _sanet(results: Results) -> str:

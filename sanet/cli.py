@@ -71,17 +71,30 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _record_episode(frames: int, seed: int) -> dict:
+    from kukapick.sanet.recording import EpisodeRecorder, RecordingConfig
+
+    recorder = EpisodeRecorder(RecordingConfig(frames_per_episode=frames, dqn_fraction=0.0))
+    arrays = recorder.record(seed)
+    recorder.close()
+    return arrays
+
+
 def _observe(args: argparse.Namespace) -> int:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
     from kukapick.sanet.observer import SANetObserver, rows_to_csv
-    from kukapick.sanet.recording import EpisodeRecorder, RecordingConfig, load_shard
+    from kukapick.sanet.recording import load_shard
 
     observer = SANetObserver(Path(args.model), gap=args.gap, device=args.device)
     if args.shard:
         arrays = load_shard(Path(args.shard))
     else:
-        recorder = EpisodeRecorder(RecordingConfig(frames_per_episode=args.frames, dqn_fraction=0.0))
-        arrays = recorder.record(args.seed)
-        recorder.close()
+        # Recorded in a child process, so that the observing process holds SA-Net and the frames, not
+        # PyBullet and its renderer: its peak memory is then the observer's own (the thesis's Table 4.13).
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            arrays = pool.submit(_record_episode, args.frames, args.seed).result()
     rows, summary = observer.observe(arrays)
     summary["seed"] = None if args.shard else args.seed
     rows_to_csv(rows, Path(args.out))

@@ -9,6 +9,8 @@ The box is widened by the thesis's buffer (equation 3.1) ``C_r = C_f * X + C_min
 (so the motion stays visible) and resized to the crop size; the full frame t is masked to the same
 box: the thesis pastes the box onto a stored frame without the object, we paste it onto zeros,
 which keeps the box's place in the frame (what X, Y and Z are read from) without a second render.
+Phase I also hands the state heads the box's geometry as six numbers (:func:`box_geometry`): its
+centre and size as fractions of the frame, and two depth percentiles inside it.
 
 A sample is a triple of frames ``(t - 2g, t - g, t)`` with a gap ``g`` from 2 to 6, as in the thesis,
 drawn at random among the gaps over which one action runs through the whole triple (the thesis: a
@@ -34,6 +36,10 @@ CROP_FACTOR = 0.1
 GAP_RANGE = (2, 6)
 #: Depth is fed in units of this many metres (the observer sees the arm 1-2.5 m away).
 DEPTH_SCALE_M = 3.0
+#: Depth percentiles inside the box given to the state heads: the gripper is the nearest thing in
+#: its box, so the low percentile is its distance and the median tells it from what lies behind.
+BOX_DEPTH_PERCENTILES = (10, 50)
+BOX_GEOMETRY_SIZE = 4 + len(BOX_DEPTH_PERCENTILES)
 
 
 @dataclass(frozen=True)
@@ -44,6 +50,7 @@ class Sample:
     frames: tuple[int, int, int]
     labels: tuple[int, int, int, int, int]  # x, y, z, theta, action
     relative_xyz_m: tuple[float, float, float]  # TCP minus camera eye at t: the intercept branch's target
+    approach_axis: tuple[float, float, float]  # the gripper's unit approach axis at t: the theta branch's target
 
 
 def buffered_box(box_xyxy: np.ndarray, width: int, height: int,
@@ -68,17 +75,33 @@ def rgbd_channels(rgb: np.ndarray, depth_mm: np.ndarray, use_depth: bool) -> np.
     return channels
 
 
+def box_geometry(depth_mm: np.ndarray, box_xyxy: np.ndarray) -> np.ndarray:
+    """Phase I's box as six numbers for the state heads: centre (x, y) and size (w, h) as fractions of
+    the frame, then the :data:`BOX_DEPTH_PERCENTILES` of the depth inside the box in units of
+    :data:`DEPTH_SCALE_M`. From the box's place and the gripper's distance a small dense layer reads
+    the position directly; the convolutions alone, on a few thousand frames, barely learn it."""
+    height, width = depth_mm.shape
+    x1, y1, x2, y2 = (float(v) for v in box_xyxy)
+    left, top = int(np.clip(np.floor(min(x1, x2)), 0, width - 1)), int(np.clip(np.floor(min(y1, y2)), 0, height - 1))
+    right = int(np.clip(np.ceil(max(x1, x2)), left + 1, width))
+    bottom = int(np.clip(np.ceil(max(y1, y2)), top + 1, height))
+    depth = depth_mm[top:bottom, left:right].astype(np.float32) / 1000.0 / DEPTH_SCALE_M
+    place = [(x1 + x2) / 2 / width, (y1 + y2) / 2 / height, abs(x2 - x1) / width, abs(y2 - y1) / height]
+    return np.array(place + list(np.percentile(depth, BOX_DEPTH_PERCENTILES)), dtype=np.float32)
+
+
 def _resize(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return cv2.resize(image, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
 
 
 def make_inputs(rgb: np.ndarray, depth_mm: np.ndarray, frames: Sequence[int], box_xyxy: np.ndarray,
                 frame_hw: tuple[int, int], crop_hw: tuple[int, int], use_depth: bool = True,
-                detection: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                detection: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Phase I for one sample: the masked full frame t ``(C + 2, *frame_hw)`` (RGB-D, then the two
-    coordinate channels) and the three crops ``(3, C, *crop_hw)``. Without ``detection`` (the
-    ablation) the frame is not masked, the coordinate channels cover it all, and the "crops" are the
-    whole frames, resized."""
+    coordinate channels), the three crops ``(3, C, *crop_hw)`` and the box's geometry
+    ``(BOX_GEOMETRY_SIZE,)``. Without ``detection`` (the ablation) the frame is not masked, the
+    coordinate channels cover it all, the "crops" are the whole frames, resized, and the geometry is
+    zeros (there is no box)."""
     height, width = rgb.shape[1:3]
     t = frames[-1]
     full = rgbd_channels(rgb[t], depth_mm[t], use_depth)
@@ -88,8 +111,10 @@ def make_inputs(rgb: np.ndarray, depth_mm: np.ndarray, frames: Sequence[int], bo
         masked[top:bottom, left:right] = full[top:bottom, left:right]
         full = masked
         window = (slice(top, bottom), slice(left, right))
+        geometry = box_geometry(depth_mm[t], box_xyxy)
     else:
         window = (slice(0, height), slice(0, width))
+        geometry = np.zeros(BOX_GEOMETRY_SIZE, np.float32)
     crops = [_resize(rgbd_channels(rgb[k][window], depth_mm[k][window], use_depth), crop_hw) for k in frames]
     frame = _resize(full, frame_hw)
     # Two coordinate channels (column and row in [0, 1]) inside the box, zero outside: where the box is
@@ -101,7 +126,19 @@ def make_inputs(rgb: np.ndarray, depth_mm: np.ndarray, frames: Sequence[int], bo
     coordinates = np.stack([columns / (frame_hw[1] - 1), rows / (frame_hw[0] - 1)], axis=2) * inside[..., None]
     frame = np.concatenate([frame, coordinates], axis=2)
     return (np.ascontiguousarray(frame.transpose(2, 0, 1)),
-            np.ascontiguousarray(np.stack(crops).transpose(0, 3, 1, 2)))
+            np.ascontiguousarray(np.stack(crops).transpose(0, 3, 1, 2)), geometry)
+
+
+def brighten(frame: np.ndarray, crops: np.ndarray, factor: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The RGB channels of a sample's frame ``(C + 2, H, W)`` and crops ``(3, C, h, w)`` (or of a
+    batch of them, with one factor per sample) times ``factor``, clipped to 1: training's lighting
+    augmentation. Depth and the coordinate channels are unchanged."""
+    factor = np.asarray(factor, dtype=np.float32)
+    frame, crops = frame.copy(), crops.copy()
+    for array in (frame, crops):  # channels are the third axis from the end in every case
+        scale = factor.reshape(factor.shape + (1,) * (array.ndim - factor.ndim))
+        array[..., :3, :, :] = np.minimum(array[..., :3, :, :] * scale, 1.0)
+    return frame, crops
 
 
 def samples_of_shard(arrays: dict[str, np.ndarray], shard: int, rng: np.random.Generator) -> list[Sample]:
@@ -116,8 +153,9 @@ def samples_of_shard(arrays: dict[str, np.ndarray], shard: int, rng: np.random.G
             if first >= 0 and span[0] >= 0 and np.all(span == span[0]):
                 x, y, z = (int(v) for v in arrays["cell_xyz"][t])
                 relative = tuple(float(v) for v in arrays["relative_xyz_m"][t])
+                axis = tuple(float(v) for v in arrays["approach_axis"][t])
                 samples.append(Sample(shard, (first, t - int(gap), t),
-                                      (x, y, z, int(arrays["theta"][t]), int(span[0])), relative))
+                                      (x, y, z, int(arrays["theta"][t]), int(span[0])), relative, axis))
                 break
     return samples
 
@@ -133,7 +171,8 @@ def index_samples(shards: Sequence[Path], seed: int = 0) -> list[Sample]:
 class ShardStream(torch.utils.data.IterableDataset):
     """Batches of SA-Net inputs streamed from shards: ``shards_in_memory`` shards are decoded at a
     time, their samples shuffled together, then the next group. Yields
-    ``(frame, crops, labels, relative_xyz)`` tensors of a whole batch."""
+    ``(frame, crops, box_geometry, labels, targets)`` tensors of a whole batch, ``targets`` the
+    regression targets ``(B, 6)``: the TCP relative to the camera (m), then the approach axis."""
 
     def __init__(self, shards: Sequence[Path], samples: Sequence[Sample], batch_size: int,
                  frame_hw: tuple[int, int], crop_hw: tuple[int, int], use_depth: bool = True,
@@ -168,15 +207,122 @@ class ShardStream(torch.utils.data.IterableDataset):
             arrays = {shard: load_shard(self.shards[shard]) for shard in group}
             for shard, sample in group_samples:
                 shard_arrays = arrays[shard]
-                frame, crops = make_inputs(shard_arrays["rgb"], shard_arrays["depth_mm"], sample.frames,
-                                           shard_arrays["gripper_box_xyxy"][sample.frames[-1]], **self.options)
-                pending.append((frame, crops, np.array(sample.labels),
-                                np.array(sample.relative_xyz_m, dtype=np.float32)))
+                inputs = make_inputs(shard_arrays["rgb"], shard_arrays["depth_mm"], sample.frames,
+                                     shard_arrays["gripper_box_xyxy"][sample.frames[-1]], **self.options)
+                pending.append((*inputs, np.array(sample.labels), _targets(sample)))
                 if len(pending) == self.batch_size:
                     yield _collate(pending)
                     pending = []
         if pending:
             yield _collate(pending)
+
+
+def _targets(sample: Sample) -> np.ndarray:
+    return np.array(sample.relative_xyz_m + sample.approach_axis, dtype=np.float32)
+
+
+class InputCache:
+    """Phase I's inputs of every sample of a dataset, computed once and memory-mapped from disk.
+
+    Decoding the shards and cropping cost more than the training step itself on this CPU, again every
+    epoch; the cache (float16, frames and crops with depth; about 0.33 MB a sample at the quick
+    preset's sizes) is read back a batch at a time, so memory stays flat. It lives in
+    ``DATA/.sanet_cache/<sizes>/`` and is rebuilt when the dataset's samples change.
+    """
+
+    ARRAYS = ("frames", "crops", "geometry")
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = Path(folder)
+        for name in self.ARRAYS:
+            setattr(self, name, np.load(self.folder / f"{name}.npy", mmap_mode="r"))
+        small = np.load(self.folder / "labels.npz")
+        self.labels, self.targets = small["labels"], small["targets"]
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    @classmethod
+    def build(cls, data: Path, shards: Sequence[Path], samples: Sequence[Sample], frame_hw: tuple[int, int],
+              crop_hw: tuple[int, int], detection: bool = True, progress: bool = True) -> InputCache:
+        """The cache of ``samples`` (in that order), reused when it exists for the same samples and sizes."""
+        import hashlib
+        import json
+        import shutil
+
+        from tqdm import tqdm
+
+        kind = "box" if detection else "full"
+        folder = Path(data) / ".sanet_cache" / f"{frame_hw[0]}x{frame_hw[1]}_{crop_hw[0]}x{crop_hw[1]}_{kind}"
+        key = hashlib.sha256(json.dumps([[Path(path).name for path in shards],
+                                         [(s.shard, s.frames) for s in samples]]).encode()).hexdigest()
+        meta = folder / "meta.json"
+        if meta.is_file() and json.loads(meta.read_text()).get("key") == key:
+            return cls(folder)
+        partial = folder.with_name(folder.name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.mkdir(parents=True)
+        channels = 4 + 2
+        shapes = {"frames": (len(samples), channels, *frame_hw), "crops": (len(samples), 3, 4, *crop_hw),
+                  "geometry": (len(samples), BOX_GEOMETRY_SIZE)}
+        arrays = {name: np.lib.format.open_memmap(partial / f"{name}.npy", "w+", np.float16 if name != "geometry"
+                                                  else np.float32, shape) for name, shape in shapes.items()}
+        by_shard: dict[int, list[int]] = {}
+        for row, sample in enumerate(samples):
+            by_shard.setdefault(sample.shard, []).append(row)
+        for shard, rows in tqdm(by_shard.items(), desc="caching SA-Net inputs", unit="episode", disable=not progress):
+            shard_arrays = load_shard(shards[shard])
+            for row in rows:
+                frames = samples[row].frames
+                inputs = make_inputs(shard_arrays["rgb"], shard_arrays["depth_mm"], frames,
+                                     shard_arrays["gripper_box_xyxy"][frames[-1]], frame_hw, crop_hw, True, detection)
+                for name, value in zip(cls.ARRAYS, inputs):
+                    arrays[name][row] = value
+        for array in arrays.values():
+            array.flush()
+        del arrays
+        np.savez(partial / "labels.npz", labels=np.array([s.labels for s in samples], np.int64).reshape(-1, 5),
+                 targets=np.array([_targets(s) for s in samples], np.float32).reshape(-1, 6))
+        (partial / "meta.json").write_text(json.dumps({"key": key, "samples": len(samples)}))
+        shutil.rmtree(folder, ignore_errors=True)
+        partial.rename(folder)
+        return cls(folder)
+
+
+class CachedStream(torch.utils.data.IterableDataset):
+    """Batches of the cache's rows ``indices``, in the same form as :class:`ShardStream`'s, shuffled
+    anew each epoch if ``shuffle``. ``use_depth=False`` drops the depth channel (the RGB-only
+    ablation); with ``brightness_range`` each sample's RGB is scaled by a factor drawn uniformly from
+    it (training's lighting augmentation, :func:`brighten`; a sample's three frames share it)."""
+
+    def __init__(self, cache: InputCache, indices: Sequence[int], batch_size: int, use_depth: bool = True,
+                 shuffle: bool = True, seed: int = 0, brightness_range: tuple[float, float] | None = None) -> None:
+        self.cache = cache
+        self.indices = np.asarray(indices, dtype=np.int64)
+        self.batch_size = batch_size
+        self.use_depth = use_depth
+        self.shuffle = shuffle
+        self.seed = seed
+        self.brightness_range = brightness_range
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return -(-len(self.indices) // self.batch_size)
+
+    def __iter__(self) -> Iterator[tuple[torch.Tensor, ...]]:
+        rng = np.random.default_rng([self.seed, self.epoch])
+        self.epoch += 1
+        order = rng.permutation(self.indices) if self.shuffle else self.indices
+        frame_channels = [0, 1, 2, 3, 4, 5] if self.use_depth else [0, 1, 2, 4, 5]
+        crop_channels = 4 if self.use_depth else 3
+        for start in range(0, len(order), self.batch_size):
+            rows = np.sort(order[start:start + self.batch_size])  # sorted: the memory map reads forwards
+            frames = self.cache.frames[rows][:, frame_channels].astype(np.float32)
+            crops = self.cache.crops[rows][:, :, :crop_channels].astype(np.float32)
+            if self.brightness_range is not None:
+                frames, crops = brighten(frames, crops, rng.uniform(*self.brightness_range, size=len(rows)))
+            yield (torch.from_numpy(frames), torch.from_numpy(crops), torch.from_numpy(self.cache.geometry[rows].copy()),
+                   torch.from_numpy(self.cache.labels[rows]), torch.from_numpy(self.cache.targets[rows]))
 
 
 def _collate(items: list[tuple[np.ndarray, ...]]) -> tuple[torch.Tensor, ...]:

@@ -10,14 +10,18 @@ each of the coordinates and can be negative"). X, Y and Z are read from ``fc_b_3
 Top stream: the three RGB-D crops t-2, t-1, t -> time-distributed convolutions (CNN1, CNN2, pool,
 CNN3) -> two ConvLSTM layers (20 filters each) -> flattened -> action. A second time-distributed
 branch gives per-frame heading features; theta is read from those of all three frames (frame t
-only in the ``theta_frame_t_only`` ablation). The streams share features: the action and theta heads
+only in the ``theta_frame_t_only`` ablation), and frame t's features also regress the gripper's unit
+approach axis (an auxiliary target: the heading class is coarse, while where the TCP lies beyond
+the gripper's box depends on the exact axis). The streams share features: the action and theta heads
 also see the bottom stream's ``fc_b_3``, and the state heads see the top stream's heading features
 of frame t (where the fingertips lie within the gripper's box depends on which way it points).
 
-One addition to the thesis: the masked frame carries two coordinate channels (pixel column and row,
-inside the box only; see :func:`kukapick.sanet.inputs.make_inputs`), so that the box's place in the
-frame, from which X, Y and Z are read, does not have to be inferred from pooled edges; on this CPU's
-budget of a few epochs that is the difference between learning the state and not.
+Two additions to the thesis, both so that the box's place in the frame, from which X, Y and Z are
+read, does not have to be inferred from pooled edges on this CPU's budget of a few epochs: the
+masked frame carries two coordinate channels (pixel column and row, inside the box only; see
+:func:`kukapick.sanet.inputs.make_inputs`), and the *box branch* (two dense layers of 32) reads
+phase I's box geometry (:func:`kukapick.sanet.inputs.box_geometry`: centre, size, two depth
+percentiles) into the intercept branch and the state heads. The ``no_box_geometry`` ablation drops it.
 
 Where the sizes differ from the thesis, and why: the thesis's frame is 640 x 480 and every layer
 strides by 3; our frame is 160 x 120 (a quarter in each direction, the observer renders at 320 x 240
@@ -35,9 +39,10 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from kukapick.sanet.inputs import BOX_GEOMETRY_SIZE
 from kukapick.sanet.labels import NUM_CLASSES
 
-ABLATIONS = ("none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_detection")
+ABLATIONS = ("none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_detection", "no_box_geometry")
 
 
 @dataclass(frozen=True)
@@ -49,6 +54,7 @@ class SANetConfig:
     use_depth: bool = True
     relative_xy_branch: bool = True
     temporal_theta: bool = True
+    box_geometry: bool = True
 
     @property
     def in_channels(self) -> int:
@@ -61,7 +67,7 @@ class SANetConfig:
             raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
         return cls(**sizes, use_depth=ablation != "rgb_only",
                    relative_xy_branch=ablation != "no_relative_xy",
-                   temporal_theta=ablation != "theta_frame_t_only")
+                   temporal_theta=ablation != "theta_frame_t_only", box_geometry=ablation != "no_box_geometry")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -120,9 +126,10 @@ def _flat_size(module: nn.Module, channels: int, hw: tuple[int, int]) -> int:
 
 
 class SANet(nn.Module):
-    """Two-stream SA-Net. ``forward(frame, crops)`` with ``frame (B, C + 2, H, W)`` and
-    ``crops (B, 3, C, h, w)`` (frames t-2, t-1, t) returns a dict of logits per head in
-    :data:`~kukapick.sanet.labels.HEAD_NAMES` and ``relative_xyz`` (B, 3) when the intercept branch is on.
+    """Two-stream SA-Net. ``forward(frame, crops, box_geometry)`` with ``frame (B, C + 2, H, W)``,
+    ``crops (B, 3, C, h, w)`` (frames t-2, t-1, t) and ``box_geometry (B, BOX_GEOMETRY_SIZE)`` returns a dict of logits per head in
+    :data:`~kukapick.sanet.labels.HEAD_NAMES`, ``approach_axis`` (B, 3) and ``relative_xyz`` (B, 3)
+    when the intercept branch is on.
     """
 
     def __init__(self, config: SANetConfig = SANetConfig()) -> None:
@@ -145,8 +152,14 @@ class SANet(nn.Module):
         self.fc_b_1 = nn.Sequential(nn.Linear(bottom_flat, 128), nn.ReLU(inplace=True))
         self.fc_b_23 = nn.Sequential(nn.Linear(128, 64), nn.ReLU(inplace=True), nn.Linear(64, 32), nn.ReLU(inplace=True))
         state_width = 32 + 32  # fc_b_3 and the top stream's heading features of frame t (shared)
+        box_width = 0
+        if config.box_geometry:
+            self.box_branch = nn.Sequential(nn.Linear(BOX_GEOMETRY_SIZE, 32), nn.ReLU(inplace=True),
+                                            nn.Linear(32, 32), nn.ReLU(inplace=True))
+            box_width = 32
+            state_width += box_width
         if config.relative_xy_branch:
-            self.fc_b_45 = nn.Sequential(nn.Linear(128, 64), nn.ReLU(inplace=True), nn.Linear(64, 32), nn.ReLU(inplace=True))
+            self.fc_b_45 = nn.Sequential(nn.Linear(128 + box_width, 64), nn.ReLU(inplace=True), nn.Linear(64, 32), nn.ReLU(inplace=True))
             self.relative_xyz = nn.Linear(32, 3)
             state_width += 32
         self.state_heads = nn.ModuleDict({name: nn.Linear(state_width, NUM_CLASSES[name]) for name in ("x", "y", "z")})
@@ -168,15 +181,20 @@ class SANet(nn.Module):
             _conv(32, 16, (3, 3), 2), nn.AdaptiveAvgPool2d((2, 2)), nn.Flatten(),
             nn.Linear(64, 32), nn.ReLU(inplace=True),
         )
+        self.approach_axis = nn.Linear(32, 3)
         theta_frames = 3 if config.temporal_theta else 1
         self.theta_head = nn.Linear(32 * theta_frames + 32, NUM_CLASSES["theta"])
 
-    def forward(self, frame: torch.Tensor, crops: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, frame: torch.Tensor, crops: torch.Tensor, box_geometry: torch.Tensor) -> dict[str, torch.Tensor]:
         batch, steps = crops.shape[:2]
         features = self.fc_b_1(self.bottom(frame))
         shared = self.fc_b_23(features)
         state_features = [shared]
         out: dict[str, torch.Tensor] = {}
+        if self.config.box_geometry:
+            box_features = self.box_branch(box_geometry)
+            state_features.append(box_features)
+            features = torch.cat([features, box_features], dim=1)
         if self.config.relative_xy_branch:
             intercept = self.fc_b_45(features)
             out["relative_xyz"] = self.relative_xyz(intercept)
@@ -188,6 +206,7 @@ class SANet(nn.Module):
         theta_features = self.theta_branch(per_frame).unflatten(0, (batch, steps))
         # Where the fingertips are relative to the box depends on the heading: the state heads see it.
         state_features.append(theta_features[:, -1])
+        out["approach_axis"] = self.approach_axis(theta_features[:, -1])
         if not self.config.temporal_theta:
             theta_features = theta_features[:, -1:]
         out["theta"] = self.theta_head(torch.cat([theta_features.flatten(1), shared], dim=1))

@@ -54,11 +54,10 @@ class SANetObserver:
             raise ValueError(f"step {step} needs frames {step - 2 * self.gap}..{step} of {len(rgb)}")
         frames = (step - 2 * self.gap, step - self.gap, step)
         config = self.model.config
-        frame, crops = make_inputs(rgb, depth_mm, frames, boxes_xyxy[step], config.frame_hw, config.crop_hw,
-                                   config.use_depth)
+        inputs = make_inputs(rgb, depth_mm, frames, boxes_xyxy[step], config.frame_hw, config.crop_hw,
+                             config.use_depth, self.detection)
         with torch.no_grad():
-            outputs = self.model(torch.from_numpy(frame)[None].to(self.device),
-                                 torch.from_numpy(crops)[None].to(self.device))
+            outputs = self.model(*(torch.from_numpy(array)[None].to(self.device) for array in inputs))
         return StepEstimate(step, *(int(outputs[name].argmax(1)) for name in HEAD_NAMES))
 
     def observe(self, arrays: dict[str, np.ndarray]) -> tuple[list[dict], dict]:

@@ -10,7 +10,9 @@ recognition. The thesis's learning rate (1e-5, batch 128, 26 hours a fold on a G
 a 2-core CPU; Adam at ``lr`` with batch norm trains in minutes here.
 
 Every epoch writes the fold's checkpoint atomically; an interrupted run resumes at the next epoch
-(``--resume`` is implied: finished folds are kept, a half-trained fold continues).
+(``--resume`` is implied: finished folds are kept, a half-trained fold continues). Phase I's inputs
+are computed once per dataset and sizes into a memory-mapped cache beside the data
+(:class:`~kukapick.sanet.inputs.InputCache`), which every fold and epoch reads.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import io
 import json
 import pickle
 import time
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -29,7 +32,7 @@ from torch import nn
 from tqdm import tqdm
 
 from kukapick.io import write_bytes_atomic, write_json_atomic
-from kukapick.sanet.inputs import ShardStream, index_samples, labels_by_head
+from kukapick.sanet.inputs import CachedStream, InputCache, index_samples, labels_by_head
 from kukapick.sanet.labels import HEAD_NAMES
 from kukapick.sanet.model import ABLATIONS, SANet, SANetConfig
 from kukapick.sanet.recording import list_shards
@@ -46,6 +49,9 @@ class TrainPreset:
     max_epochs: int
     patience: int = 5  # the thesis's early stopping: 5 epochs without a better validation loss
     validation_fraction: float = 0.1
+    #: Training samples' RGB is scaled by a factor drawn from this range, so that dimmer light than
+    #: the recording's is not new to the net (the ``dim`` test set halves the light).
+    brightness_range: tuple[float, float] | None = (0.5, 1.1)
 
 
 #: ``quick`` halves the crop (75 x 50): the gripper spans about 40 px of the 320 x 240 observer frame,
@@ -57,23 +63,26 @@ PRESETS = {
 }
 
 
-def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, relative_xyz: torch.Tensor,
+def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: torch.Tensor,
                relative_mean: torch.Tensor, relative_std: torch.Tensor) -> torch.Tensor:
-    """Sum of the five heads' cross-entropies plus the intercept branch's MSE on standardised metres."""
-    targets = labels_by_head(labels)
-    loss = sum(nn.functional.cross_entropy(outputs[name], targets[name]) for name in HEAD_NAMES)
+    """Sum of the five heads' cross-entropies, the approach axis's MSE and the intercept branch's MSE
+    on standardised metres; ``targets (B, 6)`` as :class:`~kukapick.sanet.inputs.ShardStream` yields them."""
+    classes = labels_by_head(labels)
+    loss = sum(nn.functional.cross_entropy(outputs[name], classes[name]) for name in HEAD_NAMES)
+    loss = loss + nn.functional.mse_loss(outputs["approach_axis"], targets[:, 3:])
     if "relative_xyz" in outputs:
-        loss = loss + nn.functional.mse_loss(outputs["relative_xyz"], (relative_xyz - relative_mean) / relative_std)
+        loss = loss + nn.functional.mse_loss(outputs["relative_xyz"], (targets[:, :3] - relative_mean) / relative_std)
     return loss
 
 
-def predict_stream(model: SANet, stream: ShardStream, device: str) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted and true labels ``(N, 5)`` over a stream, in :data:`HEAD_NAMES` order."""
+def predict_stream(model: SANet, stream: Iterable, device: str) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted and true labels ``(N, 5)`` over a :class:`~kukapick.sanet.inputs.ShardStream` or
+    :class:`~kukapick.sanet.inputs.CachedStream`, in :data:`HEAD_NAMES` order."""
     model.eval()
     predicted, truth = [], []
     with torch.no_grad():
-        for frame, crops, labels, _ in stream:
-            outputs = model(frame.to(device), crops.to(device))
+        for frame, crops, geometry, labels, _ in stream:
+            outputs = model(frame.to(device), crops.to(device), geometry.to(device))
             predicted.append(_predicted_labels(outputs))
             truth.append(labels.numpy())
     return np.concatenate(predicted), np.concatenate(truth)
@@ -128,6 +137,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         raise FileExistsError(f"{out} holds a run with other settings ({settings_path}); choose another --out")
     write_json_atomic(settings_path, run_settings)
     torch.manual_seed(seed)
+    started_run = time.perf_counter()
 
     # 1. samples and folds
     shards = list_shards(data)
@@ -138,8 +148,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     groups = np.array([sample.shard for sample in samples])
     splitter = StratifiedGroupKFold(n_splits=folds, shuffle=True, random_state=seed)
     config = SANetConfig.for_ablation(ablation, frame_hw=settings.frame_hw, crop_hw=settings.crop_hw)
-    stream_options = {"frame_hw": settings.frame_hw, "crop_hw": settings.crop_hw,
-                      "use_depth": config.use_depth, "detection": ablation != "no_detection"}
+    cache = InputCache.build(data, shards, samples, settings.frame_hw, settings.crop_hw,
+                             detection=ablation != "no_detection")
     fold_results = []
     for fold, (train_index, test_index) in enumerate(splitter.split(np.zeros(len(samples)), actions, groups)):
         if only_folds is not None and fold >= only_folds:
@@ -156,14 +166,13 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         validation_groups = rng.choice(train_groups, max(1, int(len(train_groups) * settings.validation_fraction)),
                                        replace=False)
         is_validation = np.isin(groups[train_index], validation_groups)
-        fit_samples = [samples[i] for i in train_index[~is_validation]]
-        validation_samples = [samples[i] for i in train_index[is_validation]]
-        test_samples = [samples[i] for i in test_index]
-        relative = np.array([sample.relative_xyz_m for sample in fit_samples])
+        fit_index, validation_index = train_index[~is_validation], train_index[is_validation]
+        relative = cache.targets[fit_index, :3]
         relative_mean = torch.tensor(relative.mean(0), dtype=torch.float32)
         relative_std = torch.tensor(relative.std(0) + 1e-6, dtype=torch.float32)
-        fit = ShardStream(shards, fit_samples, settings.batch_size, seed=seed * 1000 + fold, **stream_options)
-        validation = ShardStream(shards, validation_samples, settings.batch_size, shuffle=False, **stream_options)
+        fit = CachedStream(cache, fit_index, settings.batch_size, config.use_depth, seed=seed * 1000 + fold,
+                           brightness_range=settings.brightness_range)
+        validation = CachedStream(cache, validation_index, settings.batch_size, config.use_depth, shuffle=False)
 
         # 3. model, optimiser, and the epoch checkpoint to resume from
         model = SANet(config).to(device)
@@ -184,9 +193,9 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             started = time.perf_counter()
             model.train()
             bar = tqdm(fit, total=len(fit), desc=f"fold {fold + 1}/{folds} epoch {state['epoch'] + 1}", unit="batch")
-            for frame, crops, labels, relative_xyz in bar:
-                outputs = model(frame.to(device), crops.to(device))
-                loss = sanet_loss(outputs, labels.to(device), relative_xyz.to(device),
+            for frame, crops, geometry, labels, targets in bar:
+                outputs = model(frame.to(device), crops.to(device), geometry.to(device))
+                loss = sanet_loss(outputs, labels.to(device), targets.to(device),
                                   relative_mean.to(device), relative_std.to(device))
                 optimiser.zero_grad()
                 loss.backward()
@@ -210,12 +219,12 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
 
         # 5. the held-out fold, scored with the best epoch's weights
         best, _ = load_model(fold_dir / "model.pt", device)
-        test = ShardStream(shards, test_samples, settings.batch_size, shuffle=False, **stream_options)
+        test = CachedStream(cache, test_index, settings.batch_size, config.use_depth, shuffle=False)
         predicted, truth = predict_stream(best, test, device)
         np.savez_compressed(fold_dir / "test_predictions.npz", predicted=predicted, truth=truth)
         result = {
-            "fold": fold, "train_samples": len(fit_samples), "validation_samples": len(validation_samples),
-            "test_samples": len(test_samples), "test_episodes": int(len(np.unique(groups[test_index]))),
+            "fold": fold, "train_samples": len(fit_index), "validation_samples": len(validation_index),
+            "test_samples": len(test_index), "test_episodes": int(len(np.unique(groups[test_index]))),
             "accuracy": {name: float((predicted[:, i] == truth[:, i]).mean()) for i, name in enumerate(HEAD_NAMES)},
             "best_epoch": state["best_epoch"], "epochs": state["epoch"], "train_seconds": state["seconds"],
             "history": state["history"],
@@ -225,6 +234,10 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         fold_results.append(result)
 
     report = summarise_folds(fold_results, run_settings, len(samples), len(shards))
+    # This invocation's wall clock: indexing, the input cache, every epoch and the held-out scoring
+    # (a resumed run counts only what it did itself).
+    report["wall_seconds"] = time.perf_counter() - started_run
+    report["torch_threads"] = torch.get_num_threads()
     write_json_atomic(out / "report.json", report)
     return report
 
@@ -242,15 +255,15 @@ def summarise_folds(fold_results: list[dict], run_settings: dict, samples: int, 
     }
 
 
-def _validate(model: SANet, stream: ShardStream, device: str, mean: torch.Tensor, std: torch.Tensor
+def _validate(model: SANet, stream: Iterable, device: str, mean: torch.Tensor, std: torch.Tensor
               ) -> tuple[float, np.ndarray, np.ndarray]:
     """Mean loss, predicted and true labels over a stream, in one pass."""
     model.eval()
     total, count, predicted, truth = 0.0, 0, [], []
     with torch.no_grad():
-        for frame, crops, labels, relative_xyz in stream:
-            outputs = model(frame.to(device), crops.to(device))
-            loss = sanet_loss(outputs, labels.to(device), relative_xyz.to(device), mean.to(device), std.to(device))
+        for frame, crops, geometry, labels, targets in stream:
+            outputs = model(frame.to(device), crops.to(device), geometry.to(device))
+            loss = sanet_loss(outputs, labels.to(device), targets.to(device), mean.to(device), std.to(device))
             total += loss.item() * len(labels)
             count += len(labels)
             predicted.append(_predicted_labels(outputs))

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from kukapick.sanet.inputs import ShardStream, buffered_box, index_samples, make_inputs, samples_of_shard
+from kukapick.sanet.inputs import (BOX_GEOMETRY_SIZE, CachedStream, InputCache, ShardStream, brighten, buffered_box,
+                                   index_samples, make_inputs, samples_of_shard)
 from kukapick.sanet.labels import GRID, HEADING_NAMES, heading_label
 from kukapick.sanet.model import ConvLSTMCell, SANet, SANetConfig
 from kukapick.sanet.recording import (
@@ -39,15 +40,16 @@ def test_conv_lstm_cell_matches_a_hand_computed_step():
     assert torch.allclose(h_next, torch.full_like(h_next, h_expected), atol=1e-6)
 
 
-@pytest.mark.parametrize("ablation", ["none", "no_relative_xy", "theta_frame_t_only", "rgb_only"])
+@pytest.mark.parametrize("ablation", ["none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_box_geometry"])
 def test_shapes_through_the_network(ablation):
     config = SANetConfig.for_ablation(ablation, **TINY)
     model = SANet(config)
     out = model(torch.zeros(2, config.in_channels + 2, *TINY["frame_hw"]),
-                torch.zeros(2, 3, config.in_channels, *TINY["crop_hw"]))
+                torch.zeros(2, 3, config.in_channels, *TINY["crop_hw"]), torch.zeros(2, BOX_GEOMETRY_SIZE))
     assert {name: tuple(out[name].shape) for name in ("x", "y", "z", "theta", "action")} == {
         "x": (2, 5), "y": (2, 9), "z": (2, 7), "theta": (2, 6), "action": (2, 7)}
     assert ("relative_xyz" in out) == (ablation != "no_relative_xy")
+    assert hasattr(model, "box_branch") == (ablation != "no_box_geometry")
 
 
 def test_grid_cell_and_heading_of_a_known_gripper_pose():
@@ -94,22 +96,30 @@ def test_masking_and_crops_on_a_synthetic_frame():
     rgb[:, 20:30, 30:40] = 200           # the "gripper"
     rgb[:, 50:55, 0:5] = 255             # something else, far from it
     rgb[0, 20:30, 30:40, 0] = 10         # frame t-2 differs from t inside the box
-    frame, crops = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20))
+    depth[:, 20:30, 30:35] = 1500        # the near half of the "gripper"
+    frame, crops, geometry = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20))
     assert frame.shape == (6, 60, 80) and crops.shape == (3, 4, 30, 20)
+    # centre (35, 25) px of an 80 x 60 frame, 10 x 10 px, depth percentiles 10 and 50 of 1.5 m / 2 m halves
+    assert np.allclose(geometry, [35 / 80, 25 / 60, 10 / 80, 10 / 60, 0.5, 1.75 / 3])
     assert frame[4, 25, 35] > 0 and frame[4, 52, 2] == 0 and np.isclose(frame[4, 25, 79 - 1], 0)  # coordinates in the box
     assert frame[:3, 52, 2].max() == 0                        # masked out
     assert np.isclose(frame[1, 25, 35], 200 / 255)            # kept
-    assert np.isclose(frame[3, 25, 35], 2.0 / 3.0)            # depth in units of 3 m
+    assert np.isclose(frame[3, 25, 37], 2.0 / 3.0)            # depth in units of 3 m
     assert crops[0, 0].mean() < crops[2, 0].mean()            # the crops are of their own frames
-    without, _ = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20), detection=False)
-    assert without[:3, 52, 2].max() > 0
+    without, _, no_box = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20),
+                                     detection=False)
+    assert without[:3, 52, 2].max() > 0 and not no_box.any()
+    dimmed, dimmed_crops = brighten(frame, crops, 0.5)
+    assert np.allclose(dimmed[:3], frame[:3] * 0.5) and np.array_equal(dimmed[3:], frame[3:])  # RGB only
+    assert np.allclose(dimmed_crops[:, :3], crops[:, :3] * 0.5) and np.array_equal(dimmed_crops[:, 3], crops[:, 3])
+    assert brighten(frame, crops, 3.0)[0][:3].max() == 1.0                  # clipped
 
 
 def test_triples_stay_inside_one_action():
     actions = np.array([-1] + [4] * 12 + [0] * 3 + [2] * 10, np.int8)
     n = len(actions)
     arrays = {"action": actions, "cell_xyz": np.zeros((n, 3), np.int8), "theta": np.zeros(n, np.int8),
-              "relative_xyz_m": np.zeros((n, 3), np.float32)}
+              "relative_xyz_m": np.zeros((n, 3), np.float32), "approach_axis": np.zeros((n, 3), np.float32)}
     samples = samples_of_shard(arrays, 0, np.random.default_rng(0))
     assert samples
     for sample in samples:
@@ -175,12 +185,13 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
     torch.manual_seed(0)
     model = SANet(SANetConfig(**TINY))
     stream = ShardStream(shards, samples[:16], 16, shuffle=False, **TINY)
-    frame, crops, labels, relative = next(iter(stream))
-    mean, std = relative.mean(0), relative.std(0) + 1e-6
+    frame, crops, geometry, labels, targets = next(iter(stream))
+    assert torch.allclose(targets[:, 3:].norm(dim=1), torch.ones(16))    # the approach axis is a unit vector
+    mean, std = targets[:, :3].mean(0), targets[:, :3].std(0) + 1e-6
     optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
     for _ in range(15):
-        loss = sanet_loss(model(frame, crops), labels, relative, mean, std)
+        loss = sanet_loss(model(frame, crops, geometry), labels, targets, mean, std)
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
@@ -191,12 +202,35 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
     model.eval()
     assert loaded.config == model.config and torch.equal(checkpoint["relative_std"], std)
     with torch.no_grad():
-        assert torch.allclose(loaded(frame, crops)["action"], model(frame, crops)["action"])
+        assert torch.allclose(loaded(frame, crops, geometry)["action"], model(frame, crops, geometry)["action"])
     predicted, truth = predict_stream(loaded, stream, "cpu")
     assert predicted.shape == truth.shape == (16, 5)
     (tmp_path / "bad.pt").write_bytes(b"nonsense")
     with pytest.raises(ValueError, match="bad.pt is not an SA-Net checkpoint"):
         load_model(tmp_path / "bad.pt")
+
+
+def test_the_input_cache_matches_the_shard_stream_and_is_reused(tiny_dataset):
+    root, _ = tiny_dataset
+    shards = list_shards(root)
+    samples = index_samples(shards)
+    cache = InputCache.build(root, shards, samples, TINY["frame_hw"], TINY["crop_hw"], progress=False)
+    meta = cache.folder / "meta.json"
+    built_ns = meta.stat().st_mtime_ns
+    assert InputCache.build(root, shards, samples, **TINY, progress=False).folder == cache.folder
+    assert meta.stat().st_mtime_ns == built_ns                      # same samples: reused, not rebuilt
+    rows = np.arange(0, len(samples), 2)
+    for use_depth in (True, False):
+        direct = next(iter(ShardStream(shards, [samples[i] for i in rows], 64, shuffle=False, use_depth=use_depth, **TINY)))
+        cached = next(iter(CachedStream(cache, rows, 64, use_depth, shuffle=False)))
+        for expected, got in zip(direct, cached):
+            assert expected.shape == got.shape
+            assert torch.allclose(expected.float(), got.float(), atol=2e-3)   # float16 in the cache
+    dim = next(iter(CachedStream(cache, rows, 64, shuffle=True, brightness_range=(0.5, 0.5))))
+    bright = next(iter(CachedStream(cache, rows, 64, shuffle=True)))
+    assert torch.allclose(dim[0][:, :3], bright[0][:, :3] * 0.5) and torch.equal(dim[0][:, 3:], bright[0][:, 3:])
+    fewer = InputCache.build(root, shards, samples[:-1], **TINY, progress=False)
+    assert len(fewer) == len(samples) - 1 and meta.stat().st_mtime_ns != built_ns    # samples changed: rebuilt
 
 
 def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
