@@ -495,7 +495,8 @@ mapping runs above, stage 5 the shipped `models/dqn_default.zip`. Evaluation on 
         if scratch.get("stage_seconds"):  # the report's own stage timer; older runs only left file times
             scratch_run = {"span_s": sum(scratch["stage_seconds"].values())}
             line += (f" ran all six stages in **{minutes(scratch_run['span_s'])}** ("
-                     + ", ".join(f"{name.replace('_', ' ')} {minutes(value)}" for name, value in scratch["stage_seconds"].items())
+                     + ", ".join(f"{name.replace('_', ' ')} {minutes(scratch['stage_seconds'][name])}"
+                                 for name in PIPELINE_STAGES if name in scratch["stage_seconds"])
                      + ")")
         elif scratch_run:
             line += (f" ran all six stages in **{minutes(scratch_run['span_s'])}** (first file to last, "
@@ -524,6 +525,9 @@ def _sanet_rows(runs: dict[str, Any]) -> list[list[Any]]:
     return rows
 
 
+#: ``kukapick pipeline``'s stages in the order they run (the report's JSON sorts its keys).
+PIPELINE_STAGES = ("render_dataset", "train_detector", "record_mapping_dataset", "train_mapping", "evaluate_detector",
+                   "evaluate_oracle")
 SANET_HEADS = ("x", "y", "z", "theta", "action")
 SANET_ABLATION_LABELS = {"no_relative_xy": "the relative-XY branch", "theta_frame_t_only": "temporal data for theta "
                          "(frame t only)", "rgb_only": "depth (RGB only)", "no_detection": "object detection (full frames)",
