@@ -550,12 +550,20 @@ def _sanet(results: Results) -> str:
     reached = [name for name in SANET_HEADS if run["mean_accuracy_percent"][name] >= thesis["arm_percent"][name]]
     missed = [name for name in SANET_HEADS if name not in reached]
     settings = run["settings"]
+    threads, brightness = run.get("torch_threads"), settings["train"].get("brightness_range")
+    threads_flag = f" --threads {threads}" if threads == 1 else ""
+    # wall_seconds: the whole command (indexing, the input cache, the epochs, the held-out scoring)
+    time_goal = run.get("wall_seconds", run["train_seconds"])
+    time_text = (f"Training time {minutes(time_goal)} for the {run['folds_run']} folds"
+                 + (f", the whole `sanet train` command ({minutes(run['train_seconds'])} of it in the epochs)"
+                    if "wall_seconds" in run else " (the epochs only)")
+                 + (f", with {threads} torch thread{'s' if threads != 1 else ''}" if threads else ""))
     lines = [f"""## SA-Net: the arm's state and action from RGB-D frames (`kukapick sanet ...`)
 
 Machine: {machine_text(results, main)}.
 
     kukapick sanet dataset --out quick --episodes 300 --seed 0
-    kukapick sanet train --data quick --out {run_name} --folds {settings['folds']} --preset {settings['preset']} --threads 1
+    kukapick sanet train --data quick --out {run_name} --folds {settings['folds']} --preset {settings['preset']}{threads_flag}
     kukapick sanet eval --run {run_name} --confusion-dir docs --json docs/results/sanet_quick.json \\
         --test-data test_normal test_distractor test_occlusion test_dim
 
@@ -567,17 +575,20 @@ Machine: {machine_text(results, main)}.
 
 - Goals, at least the thesis's arm figures: {'met for ' + ', '.join(reached) if reached else 'met for no head'}"""
              + (f"; **not met** for {', '.join(missed)}." if missed else ".")
-             + f"\n- Training time {minutes(run['train_seconds'])} for the {run['folds_run']} folds (the epochs only,"
-               " one torch thread while the ablations trained on the other core and, for a while, another job ran;"
-               f" goal under 45 minutes for the quick preset: {met(run['train_seconds'] <= 45 * 60)}).",
+             + f"\n- {time_text}; goal under 45 minutes for the quick preset: {met(time_goal <= 45 * 60)}.",
              "- Scope, and where it departs from the thesis: the simulated Kuka iiwa replaces the PhantomX arm;"
              " the 5 x 9 x 7 grid spans the arm's workspace above the table (cells of 13 x 9 x 9 cm, reaching back"
              " to where the gripper can point South and up to where it can point Up); phase I is the documented"
              " fallback, the projection of the known gripper links (no detector with a `gripper` class was"
-             " trained); the masked frame carries two coordinate channels; inputs are 160 x 120 (frame) and"
-             " 50 x 75 (crops) in the quick preset, half the thesis's crop, because the gripper spans about"
-             " 30 px of the 320 x 240 observer frame. The thesis trained 26 hours per fold on a GPU; the quick"
-             " preset trains each fold for at most 10 epochs on this CPU, which is why it falls short.",
+             " trained); inputs are 160 x 120 (frame) and 50 x 75 (crops) in the quick preset, half the thesis's"
+             " crop, because the gripper spans about 30 px of the 320 x 240 observer frame. Added to the thesis's"
+             " network (see `sanet/model.py`): two coordinate channels in the masked frame, the *box branch*"
+             " (phase I's box centre, size and depth percentiles into the state heads), the approach axis as an"
+             " auxiliary regression target of the theta branch"
+             + (" and training's lighting augmentation (RGB times a factor drawn from [{}, {}])".format(*brightness)
+                if brightness else "") + "."
+             f" The thesis trained 26 hours per fold on a GPU; the quick preset trains each fold for at most"
+             f" {settings['train']['max_epochs']} epochs on this CPU.",
              "", "Confusion matrices over all held-out folds (row-normalised):", "",
              " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS)]
     if ablations:
@@ -586,7 +597,10 @@ Machine: {machine_text(results, main)}.
                   "", "Each ablation trained fold 1 only (`--only-folds 1`, the CPU's budget); the row \"SA-Net, fold 1\""
                   " is the full model on the same split, the fair comparison.", "",
                   table(["model", *SANET_HEADS], _sanet_rows(ablations["runs"]) + [
-                      ["SA-Net, fold 1 (same split as the ablations)", *(f"{folds[name][0]:.1f}" for name in SANET_HEADS)]])]
+                      ["SA-Net, fold 1 (same split as the ablations)", *(f"{folds[name][0]:.1f}" for name in SANET_HEADS)]]),
+                  "", "One fold is one draw: the full model's folds spread by "
+                  f"{min(run['sd_accuracy_percent'].values()):.0f}-{max(run['sd_accuracy_percent'].values()):.0f}"
+                  " points (SD), so only differences well beyond that say something."]
     robustness = main.get("robustness")
     if robustness:
         rows = []
@@ -608,7 +622,8 @@ Machine: {machine_text(results, main)}.
                   table(["", "kukapick (this CPU)", "thesis"], [
                       ["prediction per observation (phase I crop + SA-Net)", f"{observe['mean_ms_per_observation']:.1f} ms",
                        f"{thesis['prediction_s_yolo']} s (SA-Net + YOLOv2)"],
-                      ["peak memory of the observing process", f"{observe['peak_memory_mb']:.0f} MB", f"{thesis['memory_mb']} MB"]]),
+                      ["peak memory of the observing process (the episode is recorded in a child process)",
+                       f"{observe['peak_memory_mb']:.0f} MB", f"{thesis['memory_mb']} MB"]]),
                   "", f"- Goals: at most 50 ms per observation {met(observe['mean_ms_per_observation'] <= 50)}; peak "
                   f"memory under {thesis['memory_mb']} MB {met(observe['peak_memory_mb'] < thesis['memory_mb'])}.",
                   "- Agreement of the estimated trajectory with the simulator over that episode's "

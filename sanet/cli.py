@@ -48,7 +48,8 @@ def _eval(args: argparse.Namespace) -> int:
     for run, report in reports.items():
         payload["runs"][run] = {key: report[key] for key in ("settings", "samples", "episodes", "folds_run",
                                                              "per_fold_accuracy_percent", "mean_accuracy_percent",
-                                                             "sd_accuracy_percent", "train_seconds")}
+                                                             "sd_accuracy_percent", "train_seconds", "wall_seconds",
+                                                             "torch_threads") if key in report}
     if len(reports) > 1:
         rows = {f"{report['settings']['ablation']} ({report['folds_run']} folds)": report["per_fold_accuracy_percent"]
                 for report in reports.values()}
