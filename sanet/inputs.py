@@ -20,6 +20,10 @@ grow with the dataset.
 
 from __future__ import annotations
 
+import hashlib
+import json
+import shutil
+import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from kukapick.sanet.labels import HEAD_NAMES
 from kukapick.sanet.recording import load_shard
@@ -221,6 +226,12 @@ def _targets(sample: Sample) -> np.ndarray:
     return np.array(sample.relative_xyz_m + sample.approach_axis, dtype=np.float32)
 
 
+#: The masked frame's channels with depth: R, G, B, depth, then the two coordinate channels. The cache
+#: always holds them all; the RGB-only ablation drops depth when it reads.
+FRAME_CHANNELS_RGBD = 6
+FRAME_CHANNELS_RGB_ONLY = [0, 1, 2, 4, 5]
+
+
 class InputCache:
     """Phase I's inputs of every sample of a dataset, computed once and memory-mapped from disk.
 
@@ -246,12 +257,6 @@ class InputCache:
     def build(cls, data: Path, shards: Sequence[Path], samples: Sequence[Sample], frame_hw: tuple[int, int],
               crop_hw: tuple[int, int], detection: bool = True, progress: bool = True) -> InputCache:
         """The cache of ``samples`` (in that order), reused when it exists for the same samples and sizes."""
-        import hashlib
-        import json
-        import shutil
-
-        from tqdm import tqdm
-
         kind = "box" if detection else "full"
         folder = Path(data) / ".sanet_cache" / f"{frame_hw[0]}x{frame_hw[1]}_{crop_hw[0]}x{crop_hw[1]}_{kind}"
         key = hashlib.sha256(json.dumps([[Path(path).name for path in shards],
@@ -259,11 +264,9 @@ class InputCache:
         meta = folder / "meta.json"
         if meta.is_file() and json.loads(meta.read_text()).get("key") == key:
             return cls(folder)
-        partial = folder.with_name(folder.name + ".partial")
-        shutil.rmtree(partial, ignore_errors=True)
-        partial.mkdir(parents=True)
-        channels = 4 + 2
-        shapes = {"frames": (len(samples), channels, *frame_hw), "crops": (len(samples), 3, 4, *crop_hw),
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        partial = Path(tempfile.mkdtemp(prefix=f"{folder.name}.partial.", dir=folder.parent))
+        shapes = {"frames": (len(samples), FRAME_CHANNELS_RGBD, *frame_hw), "crops": (len(samples), 3, 4, *crop_hw),
                   "geometry": (len(samples), BOX_GEOMETRY_SIZE)}
         arrays = {name: np.lib.format.open_memmap(partial / f"{name}.npy", "w+", np.float16 if name != "geometry"
                                                   else np.float32, shape) for name, shape in shapes.items()}
@@ -313,7 +316,7 @@ class CachedStream(torch.utils.data.IterableDataset):
         rng = np.random.default_rng([self.seed, self.epoch])
         self.epoch += 1
         order = rng.permutation(self.indices) if self.shuffle else self.indices
-        frame_channels = [0, 1, 2, 3, 4, 5] if self.use_depth else [0, 1, 2, 4, 5]
+        frame_channels = list(range(FRAME_CHANNELS_RGBD)) if self.use_depth else FRAME_CHANNELS_RGB_ONLY
         crop_channels = 4 if self.use_depth else 3
         for start in range(0, len(order), self.batch_size):
             rows = np.sort(order[start:start + self.batch_size])  # sorted: the memory map reads forwards
