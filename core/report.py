@@ -512,13 +512,16 @@ mapping runs above, stage 5 the shipped `models/dqn_default.zip`. Evaluation on 
     return "\n".join(lines)
 
 
-def _sanet_rows(runs: dict[str, Any]) -> list[list[Any]]:
-    """One row per run of an ``kukapick sanet eval --json`` report: mean +- SD over its folds."""
+def _sanet_rows(runs: dict[str, Any], epochs: int) -> list[list[Any]]:
+    """One row per run of an ``kukapick sanet eval --json`` report: mean +- SD over its folds; a run
+    trained for other than ``epochs`` epochs says so."""
     rows = []
     for report in runs.values():
         mean, sd = report["mean_accuracy_percent"], report["sd_accuracy_percent"]
         label = report["settings"]["ablation"]
         label = "SA-Net" if label == "none" else f"without {SANET_ABLATION_LABELS.get(label, label)}"
+        if report["settings"]["train"]["max_epochs"] != epochs:
+            label += f", up to {report['settings']['train']['max_epochs']} epochs"
         rows.append([f"{label} ({report['folds_run']} fold{'s' if report['folds_run'] > 1 else ''})",
                      *(f"{mean[name]:.1f} ± {sd[name]:.1f}" if report["folds_run"] > 1 else f"{mean[name]:.1f}"
                        for name in SANET_HEADS)])
@@ -595,8 +598,9 @@ Machine: {machine_text(results, main)}.
         lines += ["", "### Ablations (one flag of `kukapick sanet train` each: `--ablation NAME`)", "",
                   "    kukapick sanet eval --run " + " ".join(ablations["runs"]) + " --json docs/results/sanet_ablations.json",
                   "", "Each ablation trained fold 1 only (`--only-folds 1`, the CPU's budget); the row \"SA-Net, fold 1\""
-                  " is the full model on the same split, the fair comparison.", "",
-                  table(["model", *SANET_HEADS], _sanet_rows(ablations["runs"]) + [
+                  " is the full model on the same split, the fair comparison. A row \"up to N epochs\" is the full"
+                  " model trained with `--max-epochs N` on the same fold: whether longer training would help.", "",
+                  table(["model", *SANET_HEADS], _sanet_rows(ablations["runs"], settings["train"]["max_epochs"]) + [
                       ["SA-Net, fold 1 (same split as the ablations)", *(f"{folds[name][0]:.1f}" for name in SANET_HEADS)]]),
                   "", "One fold is one draw: the full model's folds spread by "
                   f"{min(run['sd_accuracy_percent'].values()):.0f}-{max(run['sd_accuracy_percent'].values()):.0f}"

@@ -115,3 +115,15 @@ def test_from_scratch_time_comes_from_the_pipelines_own_stage_timer(root: Path):
     page = report.results_markdown(root)
     assert "ran all six stages in **20 min 40 s** (render dataset 3 min 20 s, train detector 16 min 40 s" in page
     assert "Goal under 30 minutes: **met**" in page
+
+
+def test_sanet_rows_name_the_ablation_and_a_longer_run():
+    heads = ("x", "y", "z", "theta", "action")
+
+    def run(ablation: str, epochs: int) -> dict:
+        return {"settings": {"ablation": ablation, "train": {"max_epochs": epochs}}, "folds_run": 1,
+                "mean_accuracy_percent": {name: 50.0 for name in heads}, "sd_accuracy_percent": {name: 0.0 for name in heads}}
+
+    rows = report._sanet_rows({"a": run("rgb_only", 10), "b": run("none", 20)}, epochs=10)
+    assert [row[0] for row in rows] == ["without depth (RGB only) (1 fold)", "SA-Net, up to 20 epochs (1 fold)"]
+    assert rows[0][1:] == ["50.0"] * 5
