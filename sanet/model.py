@@ -127,9 +127,9 @@ def _flat_size(module: nn.Module, channels: int, hw: tuple[int, int]) -> int:
 
 class SANet(nn.Module):
     """Two-stream SA-Net. ``forward(frame, crops, box_geometry)`` with ``frame (B, C + 2, H, W)``,
-    ``crops (B, 3, C, h, w)`` (frames t-2, t-1, t) and ``box_geometry (B, BOX_GEOMETRY_SIZE)`` returns a dict of logits per head in
-    :data:`~kukapick.sanet.labels.HEAD_NAMES`, ``approach_axis`` (B, 3) and ``relative_xyz`` (B, 3)
-    when the intercept branch is on.
+    ``crops (B, 3, C, h, w)`` (frames t-2, t-1, t) and ``box_geometry (B, BOX_GEOMETRY_SIZE)``
+    returns a dict of logits per head in :data:`~kukapick.sanet.labels.HEAD_NAMES`, ``approach_axis``
+    (B, 3) and, when the intercept branch is on, ``relative_xyz`` (B, 3).
     """
 
     def __init__(self, config: SANetConfig = SANetConfig()) -> None:
@@ -159,7 +159,8 @@ class SANet(nn.Module):
             box_width = 32
             state_width += box_width
         if config.relative_xy_branch:
-            self.fc_b_45 = nn.Sequential(nn.Linear(128 + box_width, 64), nn.ReLU(inplace=True), nn.Linear(64, 32), nn.ReLU(inplace=True))
+            self.fc_b_45 = nn.Sequential(nn.Linear(128 + box_width, 64), nn.ReLU(inplace=True),
+                                         nn.Linear(64, 32), nn.ReLU(inplace=True))
             self.relative_xyz = nn.Linear(32, 3)
             state_width += 32
         self.state_heads = nn.ModuleDict({name: nn.Linear(state_width, NUM_CLASSES[name]) for name in ("x", "y", "z")})
