@@ -512,16 +512,18 @@ mapping runs above, stage 5 the shipped `models/dqn_default.zip`. Evaluation on 
     return "\n".join(lines)
 
 
-def _sanet_rows(runs: dict[str, Any], epochs: int) -> list[list[Any]]:
+def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[Any]]:
     """One row per run of an ``kukapick sanet eval --json`` report: mean +- SD over its folds; a run
-    trained for other than ``epochs`` epochs says so."""
+    trained for more epochs or on more episodes than the ``reference`` run says so."""
     rows = []
     for report in runs.values():
         mean, sd = report["mean_accuracy_percent"], report["sd_accuracy_percent"]
         label = report["settings"]["ablation"]
         label = "SA-Net" if label == "none" else f"without {SANET_ABLATION_LABELS.get(label, label)}"
-        if report["settings"]["train"]["max_epochs"] != epochs:
+        if report["settings"]["train"]["max_epochs"] != reference["settings"]["train"]["max_epochs"]:
             label += f", up to {report['settings']['train']['max_epochs']} epochs"
+        if report["episodes"] != reference["episodes"]:
+            label += f", {report['episodes']} episodes"
         rows.append([f"{label} ({report['folds_run']} fold{'s' if report['folds_run'] > 1 else ''})",
                      *(f"{mean[name]:.1f} ± {sd[name]:.1f}" if report["folds_run"] > 1 else f"{mean[name]:.1f}"
                        for name in SANET_HEADS)])
@@ -599,8 +601,10 @@ Machine: {machine_text(results, main)}.
                   "    kukapick sanet eval --run " + " ".join(ablations["runs"]) + " --json docs/results/sanet_ablations.json",
                   "", "Each ablation trained fold 1 only (`--only-folds 1`, the CPU's budget); the row \"SA-Net, fold 1\""
                   " is the full model on the same split, the fair comparison. A row \"up to N epochs\" is the full"
-                  " model trained with `--max-epochs N` on the same fold: whether longer training would help.", "",
-                  table(["model", *SANET_HEADS], _sanet_rows(ablations["runs"], settings["train"]["max_epochs"]) + [
+                  " model trained with `--max-epochs N` on the same fold: whether longer training would help; a row"
+                  " \"N episodes\" is the full model on a larger dataset (the quick set plus newly recorded episodes,"
+                  " so its fold 1 is another split): whether more data would.", "",
+                  table(["model", *SANET_HEADS], _sanet_rows(ablations["runs"], run) + [
                       ["SA-Net, fold 1 (same split as the ablations)", *(f"{folds[name][0]:.1f}" for name in SANET_HEADS)]]),
                   "", "One fold is one draw: the full model's folds spread by "
                   f"{min(run['sd_accuracy_percent'].values()):.0f}-{max(run['sd_accuracy_percent'].values()):.0f}"

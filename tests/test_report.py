@@ -120,10 +120,12 @@ def test_from_scratch_time_comes_from_the_pipelines_own_stage_timer(root: Path):
 def test_sanet_rows_name_the_ablation_and_a_longer_run():
     heads = ("x", "y", "z", "theta", "action")
 
-    def run(ablation: str, epochs: int) -> dict:
-        return {"settings": {"ablation": ablation, "train": {"max_epochs": epochs}}, "folds_run": 1,
+    def run(ablation: str, epochs: int, episodes: int = 300) -> dict:
+        return {"settings": {"ablation": ablation, "train": {"max_epochs": epochs}}, "folds_run": 1, "episodes": episodes,
                 "mean_accuracy_percent": {name: 50.0 for name in heads}, "sd_accuracy_percent": {name: 0.0 for name in heads}}
 
-    rows = report._sanet_rows({"a": run("rgb_only", 10), "b": run("none", 20)}, epochs=10)
-    assert [row[0] for row in rows] == ["without depth (RGB only) (1 fold)", "SA-Net, up to 20 epochs (1 fold)"]
+    rows = report._sanet_rows({"a": run("rgb_only", 10), "b": run("none", 20), "c": run("none", 10, 600)},
+                              reference=run("none", 10))
+    assert [row[0] for row in rows] == ["without depth (RGB only) (1 fold)", "SA-Net, up to 20 epochs (1 fold)",
+                                        "SA-Net, 600 episodes (1 fold)"]
     assert rows[0][1:] == ["50.0"] * 5
