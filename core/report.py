@@ -602,8 +602,9 @@ Machine: {machine_text(results, main)}.
                   "", "Each ablation trained fold 1 only (`--only-folds 1`, the CPU's budget); the row \"SA-Net, fold 1\""
                   " is the full model on the same split, the fair comparison. A row \"up to N epochs\" is the full"
                   " model trained with `--max-epochs N` on the same fold: whether longer training would help; a row"
-                  " \"N episodes\" is the full model on a larger dataset (the quick set plus newly recorded episodes,"
-                  " so its fold 1 is another split): whether more data would.", "",
+                  " \"N episodes\" is the full model on a larger dataset (`kukapick sanet dataset --out quickN --episodes N"
+                  " --seed 0`: episode k's seed depends on k alone, so that is the quick set's 300 episodes and new"
+                  " ones; its fold 1 is another split): whether more data would.", "",
                   table(["model", *SANET_HEADS], _sanet_rows(ablations["runs"], run) + [
                       ["SA-Net, fold 1 (same split as the ablations)", *(f"{folds[name][0]:.1f}" for name in SANET_HEADS)]]),
                   "", "One fold is one draw: the full model's folds spread by "
