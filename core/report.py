@@ -677,6 +677,17 @@ def readme_table(root: Path = REPO_ROOT) -> str:
         rows.append(["pick success, detector + mapping in the loop",
                      count(pipeline) + (f" (oracle {oracle_same} on the same seeds)" if oracle_same is not None else ""),
                      f"{original['dqn_successes']}/{original['dqn_episodes']}"])
+    scratch = results.get("pipeline_quick_from_scratch.json")
+    if scratch and scratch.get("stage_seconds"):
+        rows.append(["`./run demo` from an empty folder (quick preset, 2 CPU cores)",
+                     f"{minutes(sum(scratch['stage_seconds'].values()))}, {count(scratch)}", ""])
+    sanet = results.get("sanet_quick.json")
+    if sanet:
+        sanet_run = next(iter(sanet["runs"].values()))
+        rows.append(["SA-Net held-out accuracy x / y / z / theta / action (%)",
+                     " / ".join(f"{sanet_run['mean_accuracy_percent'][name]:.1f}" for name in SANET_HEADS)
+                     + f" ({sanet_run['folds_run']} folds, {sanet_run['episodes']} episodes)",
+                     " / ".join(f"{sanet['thesis']['arm_percent'][name]:.1f}" for name in SANET_HEADS) + " (thesis)"])
     return "\n".join([README_BEGIN, table(["what", "kukapick", "original work / peer"], rows), README_END])
 
 
