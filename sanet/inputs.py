@@ -87,9 +87,7 @@ def box_geometry(depth_mm: np.ndarray, box_xyxy: np.ndarray) -> np.ndarray:
     the position directly; the convolutions alone, on a few thousand frames, barely learn it."""
     height, width = depth_mm.shape
     x1, y1, x2, y2 = (float(v) for v in box_xyxy)
-    left, top = int(np.clip(np.floor(min(x1, x2)), 0, width - 1)), int(np.clip(np.floor(min(y1, y2)), 0, height - 1))
-    right = int(np.clip(np.ceil(max(x1, x2)), left + 1, width))
-    bottom = int(np.clip(np.ceil(max(y1, y2)), top + 1, height))
+    left, top, right, bottom = buffered_box(box_xyxy, width, height, crop_factor=0.0, crop_min_px=0.0)  # no buffer
     depth = depth_mm[top:bottom, left:right].astype(np.float32) / 1000.0 / DEPTH_SCALE_M
     place = [(x1 + x2) / 2 / width, (y1 + y2) / 2 / height, abs(x2 - x1) / width, abs(y2 - y1) / height]
     return np.array(place + list(np.percentile(depth, BOX_DEPTH_PERCENTILES)), dtype=np.float32)
