@@ -530,6 +530,22 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
     return rows
 
 
+def _sanet_state_errors(errors: dict | None) -> str:
+    """One bullet: how the grid-cell heads' errors lie (``sanet eval``'s ``state_errors``)."""
+    if not errors:
+        return ""
+    return ("\n- Where X, Y and Z go wrong (all held-out folds): "
+            + "; ".join(f"{name} {axis['error_percent']:.1f}% wrong, {axis['neighbour_percent_of_errors']:.0f}% of"
+                        f" those the neighbouring cell" for name, axis in errors.items())
+            + ". The arm moves continuously, so its TCP lies anywhere in a cell: "
+            + ", ".join(f"{axis['near_face_percent_of_samples']:.0f}%" for axis in errors.values())
+            + " of the samples (x, y, z) lie within 1 cm of a face between two cells, where an estimate a"
+              " centimetre off names the neighbour. An estimate off by e along an axis names the wrong cell"
+              " for about e / (cell size) of uniformly placed samples, so the thesis's 95% on cells 9 cm wide"
+              " needs the TCP to within about 4 mm on average, from a 320 x 240 view in which a pixel spans"
+              " 5.5 mm at the workspace's centre, 1.6 m away.")
+
+
 #: ``kukapick pipeline``'s stages in the order they run (the report's JSON sorts its keys).
 PIPELINE_STAGES = ("render_dataset", "train_detector", "record_mapping_dataset", "train_mapping", "evaluate_detector",
                    "evaluate_oracle")
@@ -557,6 +573,7 @@ def _sanet(results: Results) -> str:
     settings = run["settings"]
     threads, brightness = run.get("torch_threads"), settings["train"].get("brightness_range")
     threads_flag = f" --threads {threads}" if threads == 1 else ""
+    data_name = Path(settings["data"]).name
     # wall_seconds: the whole command (indexing, the input cache, the epochs, the held-out scoring)
     time_goal = run.get("wall_seconds", run["train_seconds"])
     time_text = (f"Training time {minutes(time_goal)} for the {run['folds_run']} folds"
@@ -567,8 +584,8 @@ def _sanet(results: Results) -> str:
 
 Machine: {machine_text(results, main)}.
 
-    kukapick sanet dataset --out quick --episodes 300 --seed 0
-    kukapick sanet train --data quick --out {run_name} --folds {settings['folds']} --preset {settings['preset']}{threads_flag}
+    kukapick sanet dataset --out {data_name} --episodes {run['episodes']} --seed 0
+    kukapick sanet train --data {data_name} --out {run_name} --folds {settings['folds']} --preset {settings['preset']}{threads_flag}
     kukapick sanet eval --run {run_name} --confusion-dir docs --json docs/results/sanet_quick.json \\
         --test-data test_normal test_distractor test_occlusion test_dim
 
@@ -580,7 +597,8 @@ Machine: {machine_text(results, main)}.
 
 - Goals, at least the thesis's arm figures: {'met for ' + ', '.join(reached) if reached else 'met for no head'}"""
              + (f"; **not met** for {', '.join(missed)}." if missed else ".")
-             + f"\n- {time_text}; goal under 45 minutes for the quick preset: {met(time_goal <= 45 * 60)}.",
+             + f"\n- {time_text}; goal under 45 minutes for the quick preset: {met(time_goal <= 45 * 60)}."
+             + _sanet_state_errors(main.get("state_errors")),
              "- Scope, and where it departs from the thesis: the simulated Kuka iiwa replaces the PhantomX arm;"
              " the 5 x 9 x 7 grid spans the arm's workspace above the table (cells of 13 x 9 x 9 cm, reaching back"
              " to where the gripper can point South and up to where it can point Up); phase I is the documented"
@@ -588,7 +606,8 @@ Machine: {machine_text(results, main)}.
              " trained); inputs are 160 x 120 (frame) and 50 x 75 (crops) in the quick preset, half the thesis's"
              " crop, because the gripper spans about 30 px of the 320 x 240 observer frame. Added to the thesis's"
              " network (see `sanet/model.py`): two coordinate channels in the masked frame, the *box branch*"
-             " (phase I's box centre, size and depth percentiles into the state heads), the approach axis as an"
+             " (phase I's box centre, size and depth percentiles, and the extent of the gripper's surface back-projected"
+             " from the depth into world metres, into the state heads), the approach axis as an"
              " auxiliary regression target of the theta branch"
              + (" and training's lighting augmentation (RGB times a factor drawn from [{}, {}])".format(*brightness)
                 if brightness else "") + "."
@@ -602,9 +621,9 @@ Machine: {machine_text(results, main)}.
                   "", "Each ablation trained fold 1 only (`--only-folds 1`, the CPU's budget); the row \"SA-Net, fold 1\""
                   " is the full model on the same split, the fair comparison. A row \"up to N epochs\" is the full"
                   " model trained with `--max-epochs N` on the same fold: whether longer training would help; a row"
-                  " \"N episodes\" is the full model on a larger dataset (`kukapick sanet dataset --out quickN --episodes N"
-                  " --seed 0`: episode k's seed depends on k alone, so that is the quick set's 300 episodes and new"
-                  " ones; its fold 1 is another split): whether more data would.", "",
+                  " \"N episodes\" is the full model on a dataset of another size (`kukapick sanet dataset --out quickN"
+                  " --episodes N --seed 0`: episode k's seed depends on k alone, so the smaller set is the larger's"
+                  " first episodes; its fold 1 is another split): what more data is worth.", "",
                   table(["model", *SANET_HEADS], _sanet_rows(ablations["runs"], run) + [
                       ["SA-Net, fold 1 (same split as the ablations)", *(f"{folds[name][0]:.1f}" for name in SANET_HEADS)]]),
                   "", "One fold is one draw: the full model's folds spread by "

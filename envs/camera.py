@@ -90,6 +90,17 @@ class Camera:
         direction = world_point - self.eye_m
         return direction / np.linalg.norm(direction)
 
+    def back_project(self, u: np.ndarray, v: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
+        """World points ``(..., 3)`` (m) at pixel positions (u, v) whose depth along the optical axis is
+        ``depth_m`` (as :attr:`CameraFrame.depth_m`); arrays of one shape, or scalars."""
+        view, projection = self._matrices()
+        depth = np.asarray(depth_m, dtype=float)
+        x_ndc = 2 * np.asarray(u, dtype=float) / self.width - 1
+        y_ndc = 1 - 2 * np.asarray(v, dtype=float) / self.height
+        # OpenGL: the camera looks down its -z axis and x_ndc = P[0, 0] * x / -z.
+        camera_points = np.stack([x_ndc * depth / projection[0, 0], y_ndc * depth / projection[1, 1], -depth], -1)
+        return (camera_points - view[:3, 3]) @ view[:3, :3]
+
     def back_project_to_plane(self, u: float, v: float, plane_z_m: float) -> np.ndarray:
         """Where the ray through pixel (u, v) meets the horizontal plane ``z = plane_z_m`` (world, m)."""
         direction = self.pixel_ray(u, v)

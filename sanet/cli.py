@@ -39,7 +39,8 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from kukapick.sanet.evaluate import THESIS, fold_table, format_table, plot_confusions, read_report, robustness
+    from kukapick.sanet.evaluate import (THESIS, fold_table, format_table, plot_confusions, read_report, robustness,
+                                         state_errors)
 
     reports = {run: read_report(Path(run)) for run in args.run}
     first = args.run[0]
@@ -58,6 +59,11 @@ def _eval(args: argparse.Namespace) -> int:
     if args.confusion_dir:
         for path in plot_confusions(Path(first), Path(args.confusion_dir)):
             print(f"wrote {path}")
+    payload["state_errors"] = state_errors(Path(first))
+    print()
+    for name, errors in payload["state_errors"].items():
+        print(f"{name}: {errors['error_percent']:.1f}% wrong, {errors['neighbour_percent_of_errors']:.0f}% of them the "
+              f"neighbouring cell; {errors['near_face_percent_of_samples']:.0f}% of the samples lie within 1 cm of a cell face")
     if args.test_data:
         results = robustness(Path(first), [Path(path) for path in args.test_data], device=args.device)
         payload["robustness"] = results
@@ -86,9 +92,11 @@ def _observe(args: argparse.Namespace) -> int:
     from concurrent.futures import ProcessPoolExecutor
 
     from kukapick.sanet.observer import SANetObserver, rows_to_csv
-    from kukapick.sanet.recording import load_shard
+    from kukapick.sanet.recording import SANET_CAMERA, dataset_camera, load_shard
 
-    observer = SANetObserver(Path(args.model), gap=args.gap, device=args.device)
+    # the camera that rendered the frames: the shard's dataset's, or the one the episode is recorded with
+    camera = dataset_camera(Path(args.shard).parent) if args.shard else SANET_CAMERA
+    observer = SANetObserver(Path(args.model), gap=args.gap, device=args.device, camera=camera)
     if args.shard:
         arrays = load_shard(Path(args.shard))
     else:

@@ -18,9 +18,9 @@ import numpy as np
 from kukapick.io import save_figure_atomic
 from kukapick.sanet.centroid import CentroidTracker, centroid_predictions
 from kukapick.sanet.inputs import ShardStream, index_samples
-from kukapick.sanet.labels import HEAD_NAMES, HEADING_NAMES, NUM_CLASSES
+from kukapick.sanet.labels import GRID, HEAD_NAMES, HEADING_NAMES, NUM_CLASSES
 from kukapick.envs.kuka_pick_env import ACTION_NAMES
-from kukapick.sanet.recording import list_shards
+from kukapick.sanet.recording import dataset_camera, list_shards
 from kukapick.sanet.train import load_model, predict_stream
 
 CLASS_NAMES = {"theta": HEADING_NAMES, "action": ACTION_NAMES}
@@ -66,6 +66,38 @@ def fold_table(report: dict) -> str:
     return "\n".join(lines)
 
 
+def held_out_predictions(run: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted and true labels ``(N, 5)`` over every fold's held-out samples."""
+    predicted, truth = [], []
+    for path in sorted(Path(run).glob("fold_*/test_predictions.npz")):
+        with np.load(path) as archive:
+            predicted.append(archive["predicted"])
+            truth.append(archive["truth"])
+    if not predicted:
+        raise FileNotFoundError(f"{run}: no fold_*/test_predictions.npz; is the run trained?")
+    return np.concatenate(predicted), np.concatenate(truth)
+
+
+def state_errors(run: Path, near_m: float = 0.01) -> dict[str, dict[str, float]]:
+    """Where the grid-cell heads go wrong, per axis: the held-out error rate, the share of the errors
+    that name a neighbouring cell, and the share of the run's samples whose TCP lies within ``near_m``
+    of a cell face along that axis (where a centimetre of error changes the cell)."""
+    predicted, truth = held_out_predictions(run)
+    settings = read_report(run)["settings"]
+    data = Path(settings["data"])
+    samples = index_samples(list_shards(data), settings["seed"])
+    tcp_m = dataset_camera(data).eye_m + np.array([sample.relative_xyz_m for sample in samples])
+    near_face = GRID.distance_to_face_m(tcp_m) < near_m
+    result = {}
+    for axis, name in enumerate(("x", "y", "z")):
+        wrong = predicted[:, axis] != truth[:, axis]
+        neighbour = np.abs(predicted[:, axis] - truth[:, axis]) == 1
+        result[name] = {"error_percent": float(100 * wrong.mean()),
+                        "neighbour_percent_of_errors": float(100 * neighbour.sum() / max(wrong.sum(), 1)),
+                        "near_face_percent_of_samples": float(100 * near_face[:, axis].mean())}
+    return result
+
+
 def plot_confusions(run: Path, out_dir: Path) -> list[Path]:
     """One confusion-matrix PNG per head, over every fold's held-out predictions (row-normalised)."""
     import matplotlib
@@ -74,14 +106,7 @@ def plot_confusions(run: Path, out_dir: Path) -> list[Path]:
     import matplotlib.pyplot as plt
     from sklearn.metrics import ConfusionMatrixDisplay, confusion_matrix
 
-    predicted, truth = [], []
-    for path in sorted(Path(run).glob("fold_*/test_predictions.npz")):
-        with np.load(path) as archive:
-            predicted.append(archive["predicted"])
-            truth.append(archive["truth"])
-    if not predicted:
-        raise FileNotFoundError(f"{run}: no fold_*/test_predictions.npz; is the run trained?")
-    predicted, truth = np.concatenate(predicted), np.concatenate(truth)
+    predicted, truth = held_out_predictions(run)
     written = []
     for i, name in enumerate(HEAD_NAMES):
         labels = list(range(NUM_CLASSES[name]))
@@ -111,10 +136,11 @@ def robustness(run: Path, test_sets: Sequence[Path], device: str = "cpu",
     for test_set in test_sets:
         shards = list_shards(test_set)
         samples = index_samples(shards, settings["seed"])
+        camera = dataset_camera(test_set)
         per_fold = []
         for model in models:
             config = model.config
-            stream = ShardStream(shards, samples, 64, config.frame_hw, config.crop_hw, config.use_depth,
+            stream = ShardStream(shards, samples, 64, config.frame_hw, config.crop_hw, camera, config.use_depth,
                                  detection=settings["ablation"] != "no_detection", shuffle=False)
             per_fold.append(accuracy_percent(*predict_stream(model, stream, device)))
         baseline = accuracy_percent(*centroid_predictions(tracker, shards, samples))

@@ -9,8 +9,9 @@ The box is widened by the thesis's buffer (equation 3.1) ``C_r = C_f * X + C_min
 (so the motion stays visible) and resized to the crop size; the full frame t is masked to the same
 box: the thesis pastes the box onto a stored frame without the object, we paste it onto zeros,
 which keeps the box's place in the frame (what X, Y and Z are read from) without a second render.
-Phase I also hands the state heads the box's geometry as six numbers (:func:`box_geometry`): its
-centre and size as fractions of the frame, and two depth percentiles inside it.
+Phase I also hands the state heads the box's geometry as fifteen numbers (:func:`box_geometry`): its
+centre and size as fractions of the frame, two depth percentiles inside it, and the extent of the
+gripper's surface in world metres, back-projected from the depth with the dataset's camera.
 
 A sample is a triple of frames ``(t - 2g, t - g, t)`` with a gap ``g`` from 2 to 6, as in the thesis,
 drawn at random among the gaps over which one action runs through the whole triple (the thesis: a
@@ -33,8 +34,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from kukapick.envs.camera import Camera
 from kukapick.sanet.labels import HEAD_NAMES
-from kukapick.sanet.recording import load_shard
+from kukapick.sanet.recording import LABEL_FIELDS, camera_dict, dataset_camera, load_shard
 
 CROP_MIN_PX = 10.0
 CROP_FACTOR = 0.1
@@ -44,7 +46,9 @@ DEPTH_SCALE_M = 3.0
 #: Depth percentiles inside the box given to the state heads: the gripper is the nearest thing in
 #: its box, so the low percentile is its distance and the median tells it from what lies behind.
 BOX_DEPTH_PERCENTILES = (10, 50)
-BOX_GEOMETRY_SIZE = 4 + len(BOX_DEPTH_PERCENTILES)
+#: The box's pixels at most this depth percentile are taken for the gripper's surface.
+GRIPPER_SURFACE_PERCENTILE = 50
+BOX_GEOMETRY_SIZE = 4 + len(BOX_DEPTH_PERCENTILES) + 9
 
 
 @dataclass(frozen=True)
@@ -80,17 +84,28 @@ def rgbd_channels(rgb: np.ndarray, depth_mm: np.ndarray, use_depth: bool) -> np.
     return channels
 
 
-def box_geometry(depth_mm: np.ndarray, box_xyxy: np.ndarray) -> np.ndarray:
-    """Phase I's box as six numbers for the state heads: centre (x, y) and size (w, h) as fractions of
-    the frame, then the :data:`BOX_DEPTH_PERCENTILES` of the depth inside the box in units of
-    :data:`DEPTH_SCALE_M`. From the box's place and the gripper's distance a small dense layer reads
-    the position directly; the convolutions alone, on a few thousand frames, barely learn it."""
+def box_geometry(depth_mm: np.ndarray, box_xyxy: np.ndarray, camera: Camera) -> np.ndarray:
+    """Phase I's box as :data:`BOX_GEOMETRY_SIZE` numbers for the state heads: centre (x, y) and size
+    (w, h) as fractions of the frame; the :data:`BOX_DEPTH_PERCENTILES` of the depth inside the box in
+    units of :data:`DEPTH_SCALE_M`; then the mean, minimum and maximum world x, y, z (m) of the
+    gripper's surface: the box's pixels no deeper than its :data:`GRIPPER_SURFACE_PERCENTILE`
+    back-projected with ``camera`` (the camera that rendered the frame, at any resolution).
+
+    The convolutions alone, on a few thousand frames, barely learn where the gripper is; from the box's
+    place and distance a dense layer reads it, and from its surface's extent and the approach axis
+    where the tool centre point lies (at the surface's far end along the axis) to about a centimetre."""
     height, width = depth_mm.shape
+    if (camera.width, camera.height) != (width, height):
+        camera = camera.resized(width, height)
     x1, y1, x2, y2 = (float(v) for v in box_xyxy)
     left, top, right, bottom = buffered_box(box_xyxy, width, height, crop_factor=0.0, crop_min_px=0.0)  # no buffer
-    depth = depth_mm[top:bottom, left:right].astype(np.float32) / 1000.0 / DEPTH_SCALE_M
+    depth_m = depth_mm[top:bottom, left:right].astype(np.float32) / 1000.0
     place = [(x1 + x2) / 2 / width, (y1 + y2) / 2 / height, abs(x2 - x1) / width, abs(y2 - y1) / height]
-    return np.array(place + list(np.percentile(depth, BOX_DEPTH_PERCENTILES)), dtype=np.float32)
+    rows, columns = np.mgrid[top:bottom, left:right]
+    surface = depth_m <= np.percentile(depth_m, GRIPPER_SURFACE_PERCENTILE)
+    points_m = camera.back_project(columns[surface] + 0.5, rows[surface] + 0.5, depth_m[surface])
+    return np.concatenate([place, np.percentile(depth_m / DEPTH_SCALE_M, BOX_DEPTH_PERCENTILES),
+                           points_m.mean(0), points_m.min(0), points_m.max(0)]).astype(np.float32)
 
 
 def _resize(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
@@ -98,11 +113,11 @@ def _resize(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 
 
 def make_inputs(rgb: np.ndarray, depth_mm: np.ndarray, frames: Sequence[int], box_xyxy: np.ndarray,
-                frame_hw: tuple[int, int], crop_hw: tuple[int, int], use_depth: bool = True,
+                frame_hw: tuple[int, int], crop_hw: tuple[int, int], camera: Camera, use_depth: bool = True,
                 detection: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Phase I for one sample: the masked full frame t ``(C + 2, *frame_hw)`` (RGB-D, then the two
     coordinate channels), the three crops ``(3, C, *crop_hw)`` and the box's geometry
-    ``(BOX_GEOMETRY_SIZE,)``. Without ``detection`` (the ablation) the frame is not masked, the
+    ``(BOX_GEOMETRY_SIZE,)`` (``camera``: the one that rendered the frames). Without ``detection`` (the ablation) the frame is not masked, the
     coordinate channels cover it all, the "crops" are the whole frames, resized, and the geometry is
     zeros (there is no box)."""
     height, width = rgb.shape[1:3]
@@ -114,7 +129,7 @@ def make_inputs(rgb: np.ndarray, depth_mm: np.ndarray, frames: Sequence[int], bo
         masked[top:bottom, left:right] = full[top:bottom, left:right]
         full = masked
         window = (slice(top, bottom), slice(left, right))
-        geometry = box_geometry(depth_mm[t], box_xyxy)
+        geometry = box_geometry(depth_mm[t], box_xyxy, camera)
     else:
         window = (slice(0, height), slice(0, width))
         geometry = np.zeros(BOX_GEOMETRY_SIZE, np.float32)
@@ -164,10 +179,10 @@ def samples_of_shard(arrays: dict[str, np.ndarray], shard: int, rng: np.random.G
 
 
 def index_samples(shards: Sequence[Path], seed: int = 0) -> list[Sample]:
-    """All samples of a dataset, reproducible from ``seed``; reads each shard once."""
+    """All samples of a dataset, reproducible from ``seed``; reads each shard's labels only."""
     samples: list[Sample] = []
     for index, path in enumerate(shards):
-        samples += samples_of_shard(load_shard(path), index, np.random.default_rng([seed, index]))
+        samples += samples_of_shard(load_shard(path, LABEL_FIELDS), index, np.random.default_rng([seed, index]))
     return samples
 
 
@@ -178,12 +193,13 @@ class ShardStream(torch.utils.data.IterableDataset):
     regression targets ``(B, 6)``: the TCP relative to the camera (m), then the approach axis."""
 
     def __init__(self, shards: Sequence[Path], samples: Sequence[Sample], batch_size: int,
-                 frame_hw: tuple[int, int], crop_hw: tuple[int, int], use_depth: bool = True,
+                 frame_hw: tuple[int, int], crop_hw: tuple[int, int], camera: Camera, use_depth: bool = True,
                  detection: bool = True, shuffle: bool = True, seed: int = 0, shards_in_memory: int = 8) -> None:
         self.shards = list(shards)
         self.samples = list(samples)
         self.batch_size = batch_size
-        self.options = {"frame_hw": frame_hw, "crop_hw": crop_hw, "use_depth": use_depth, "detection": detection}
+        self.options = {"frame_hw": frame_hw, "crop_hw": crop_hw, "camera": camera, "use_depth": use_depth,
+                        "detection": detection}
         self.shuffle = shuffle
         self.seed = seed
         self.shards_in_memory = shards_in_memory
@@ -257,8 +273,9 @@ class InputCache:
         """The cache of ``samples`` (in that order), reused when it exists for the same samples and sizes."""
         kind = "box" if detection else "full"
         folder = Path(data) / ".sanet_cache" / f"{frame_hw[0]}x{frame_hw[1]}_{crop_hw[0]}x{crop_hw[1]}_{kind}"
-        key = hashlib.sha256(json.dumps([[Path(path).name for path in shards],
-                                         [(s.shard, s.frames) for s in samples]]).encode()).hexdigest()
+        camera = dataset_camera(data)
+        key = hashlib.sha256(json.dumps([[Path(path).name for path in shards], [(s.shard, s.frames) for s in samples],
+                                         camera_dict(camera), BOX_GEOMETRY_SIZE]).encode()).hexdigest()
         meta = folder / "meta.json"
         if meta.is_file() and json.loads(meta.read_text()).get("key") == key:
             return cls(folder)
@@ -276,7 +293,8 @@ class InputCache:
             for row in rows:
                 frames = samples[row].frames
                 inputs = make_inputs(shard_arrays["rgb"], shard_arrays["depth_mm"], frames,
-                                     shard_arrays["gripper_box_xyxy"][frames[-1]], frame_hw, crop_hw, True, detection)
+                                     shard_arrays["gripper_box_xyxy"][frames[-1]], frame_hw, crop_hw, camera, True,
+                                     detection)
                 for name, value in zip(cls.ARRAYS, inputs):
                     arrays[name][row] = value
         for array in arrays.values():

@@ -44,6 +44,11 @@ class WorkspaceGrid:
         x, y, z = np.clip(index, 0, np.array(self.cells) - 1)
         return int(x), int(y), int(z)
 
+    def distance_to_face_m(self, points_m: np.ndarray) -> np.ndarray:
+        """Per point and axis ``(N, 3)``: how far (m) it lies from the nearest face between two cells."""
+        offset = (np.asarray(points_m, dtype=float) - self.low_m) % self.cell_size_m
+        return np.minimum(offset, self.cell_size_m - offset)
+
     def cell_centre_m(self, cell: tuple[int, int, int]) -> np.ndarray:
         return np.array(self.low_m) + (np.asarray(cell) + 0.5) * self.cell_size_m
 

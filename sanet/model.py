@@ -21,7 +21,8 @@ read, does not have to be inferred from pooled edges on this CPU's budget of a f
 masked frame carries two coordinate channels (pixel column and row, inside the box only; see
 :func:`kukapick.sanet.inputs.make_inputs`), and the *box branch* (two dense layers of 32) reads
 phase I's box geometry (:func:`kukapick.sanet.inputs.box_geometry`: centre, size, two depth
-percentiles) into the intercept branch and the state heads. The ``no_box_geometry`` ablation drops it.
+percentiles, and the extent of the gripper's surface back-projected into world metres) into the
+intercept branch and the state heads. The ``no_box_geometry`` ablation drops it.
 
 Where the sizes differ from the thesis, and why: the thesis's frame is 640 x 480 and every layer
 strides by 3; our frame is 160 x 120 (a quarter in each direction, the observer renders at 320 x 240

@@ -17,10 +17,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from kukapick.envs.camera import Camera
 from kukapick.envs.kuka_pick_env import ACTION_NAMES
 from kukapick.io import write_bytes_atomic
 from kukapick.sanet.inputs import make_inputs
 from kukapick.sanet.labels import HEAD_NAMES, HEADING_NAMES
+from kukapick.sanet.recording import SANET_CAMERA
 from kukapick.sanet.train import load_model
 
 
@@ -39,12 +41,14 @@ class StepEstimate:
 class SANetObserver:
     """Wraps a trained SA-Net checkpoint (``fold_k/model.pt``) for whole episodes."""
 
-    def __init__(self, model_path: Path, gap: int = 4, device: str = "cpu") -> None:
+    def __init__(self, model_path: Path, gap: int = 4, device: str = "cpu", camera: Camera = SANET_CAMERA) -> None:
+        """``camera``: the one that renders the frames it is given (phase I back-projects the box with it)."""
         if not 2 <= gap <= 6:
             raise ValueError(f"gap must be in 2..6 (the thesis's range), got {gap}")
         self.model, _ = load_model(model_path, device)
         self.gap = gap
         self.device = device
+        self.camera = camera
         self.detection = True  # phase I: the buffered gripper box; see kukapick.sanet.inputs
 
     def estimate(self, rgb: np.ndarray, depth_mm: np.ndarray, boxes_xyxy: np.ndarray, step: int) -> StepEstimate:
@@ -55,7 +59,7 @@ class SANetObserver:
         frames = (step - 2 * self.gap, step - self.gap, step)
         config = self.model.config
         inputs = make_inputs(rgb, depth_mm, frames, boxes_xyxy[step], config.frame_hw, config.crop_hw,
-                             config.use_depth, self.detection)
+                             self.camera, config.use_depth, self.detection)
         with torch.no_grad():
             outputs = self.model(*(torch.from_numpy(array)[None].to(self.device) for array in inputs))
         return StepEstimate(step, *(int(outputs[name].argmax(1)) for name in HEAD_NAMES))

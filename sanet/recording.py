@@ -25,6 +25,7 @@ import io
 import json
 import math
 import zipfile
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -60,6 +61,8 @@ SHARD_FIELDS = {
     "cell_xyz": (np.int8, (3,)),
     "theta": (np.int8, ()),
 }
+#: The per-frame labels and targets: all that indexing samples and counting labels needs.
+LABEL_FIELDS = ("action", "cell_xyz", "theta", "relative_xyz_m", "approach_axis")
 OCCLUDER_RGB = (176, 136, 92)
 
 
@@ -283,26 +286,31 @@ def write_shard(path: Path, arrays: dict[str, np.ndarray]) -> None:
     write_bytes_atomic(path, buffer.getvalue())
 
 
-def load_shard(path: Path) -> dict[str, np.ndarray]:
-    """Read and check one shard; :class:`SANetDataError` naming the file on anything wrong."""
+def load_shard(path: Path, fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """Read and check one shard, all of :data:`SHARD_FIELDS` or only ``fields`` (the others are not
+    decoded: :data:`LABEL_FIELDS` read in a fraction of the time); :class:`SANetDataError` naming the
+    file on anything wrong."""
     path = Path(path)
     try:
         with np.load(path) as archive:
-            arrays = {name: archive[name] for name in archive.files}
+            missing = sorted(set(SHARD_FIELDS) - set(archive.files))
+            arrays = {name: archive[name] for name in (archive.files if fields is None else fields) if name in archive.files}
     except FileNotFoundError:
         raise SANetDataError(f"{path}: shard not found") from None
     except (zipfile.BadZipFile, EOFError, OSError, ValueError) as error:
         raise SANetDataError(f"{path}: truncated or not an NPZ shard ({error})") from None
-    missing = sorted(set(SHARD_FIELDS) - set(arrays))
     if missing:
         raise SANetDataError(f"{path}: missing array(s) {missing}")
-    frames = len(arrays["action"])
-    height, width = arrays["rgb"].shape[1:3] if arrays["rgb"].ndim == 4 else (0, 0)
+    frames = len(arrays["action"]) if "action" in arrays else len(next(iter(arrays.values())))
+    height, width = arrays["rgb"].shape[1:3] if "rgb" in arrays and arrays["rgb"].ndim == 4 else (None, None)
     sizes = {"H": height, "W": width}
-    for name, (dtype, shape) in SHARD_FIELDS.items():
+    for name, array in arrays.items():
+        dtype, shape = SHARD_FIELDS[name]
         expected = (frames, *[sizes.get(dim, dim) for dim in shape])
-        if arrays[name].shape != expected or arrays[name].dtype != dtype:
-            raise SANetDataError(f"{path}: array {name!r} is {arrays[name].dtype}{arrays[name].shape}, "
+        matches = len(array.shape) == len(expected) and all(want is None or got == want
+                                                            for got, want in zip(array.shape, expected))
+        if not matches or array.dtype != dtype:
+            raise SANetDataError(f"{path}: array {name!r} is {array.dtype}{array.shape}, "
                                  f"expected {np.dtype(dtype)}{expected}")
     return arrays
 
@@ -314,7 +322,7 @@ def record_dataset(out: Path, episodes: int, seed: int, config: RecordingConfig,
     out = Path(out)
     manifest_path = out / "dataset.json"
     # Through JSON and back, so that it compares equal to what an earlier run wrote.
-    settings = json.loads(json.dumps({"seed": seed, "config": asdict(config), "camera": _camera_dict(camera)}))
+    settings = json.loads(json.dumps({"seed": seed, "config": asdict(config), "camera": camera_dict(camera)}))
     if manifest_path.exists():
         previous = json.loads(manifest_path.read_text())
         if previous.get("settings") != settings:
@@ -345,7 +353,7 @@ def summarise_shards(paths: list[Path]) -> dict:
     """Frame and label counts over shards."""
     totals = {"frames": 0, "action": np.zeros(7, int), "theta": np.zeros(6, int)}
     for path in paths:
-        arrays = load_shard(path)
+        arrays = load_shard(path, LABEL_FIELDS)
         totals["frames"] += len(arrays["action"])
         valid = arrays["action"] >= 0
         totals["action"] += np.bincount(arrays["action"][valid], minlength=7)
@@ -362,7 +370,25 @@ def list_shards(root: Path) -> list[Path]:
     return shards
 
 
-def _camera_dict(camera: Camera) -> dict:
+def dataset_camera(root: Path) -> Camera:
+    """The camera a dataset folder was recorded with (its ``dataset.json``): phase I back-projects
+    the gripper's box with it."""
+    manifest_path = Path(root) / "dataset.json"
+    try:
+        return camera_from_dict(json.loads(manifest_path.read_text())["settings"]["camera"])
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise SANetDataError(f"{manifest_path}: no readable camera settings ({error!r}); "
+                             "record the folder with `kukapick sanet dataset`") from error
+
+
+def camera_from_dict(settings: dict) -> Camera:
+    """The inverse of :func:`camera_dict`."""
+    return Camera(target_m=tuple(settings["target_m"]), distance_m=settings["distance_m"],
+                  yaw_deg=settings["yaw_deg"], pitch_deg=settings["pitch_deg"], width=settings["width"],
+                  height=settings["height"], fov_deg=settings["fov_deg"])
+
+
+def camera_dict(camera: Camera) -> dict:
     return {"target_m": list(camera.target_m), "distance_m": camera.distance_m, "yaw_deg": camera.yaw_deg,
             "pitch_deg": camera.pitch_deg, "width": camera.width, "height": camera.height,
             "fov_deg": camera.fov_deg}

@@ -38,6 +38,14 @@ def test_back_projection_recovers_a_known_point_exactly():
     np.testing.assert_allclose(DETECTOR_CAMERA.back_project_to_plane(u, v, point[2]), point, atol=1e-9)
 
 
+def test_back_projection_with_depth_inverts_projection():
+    points = np.array([[0.61, 0.12, -0.15], [0.3, -0.2, 0.25], [0.9, 0.3, 0.0]])
+    view = np.array(OBSERVER_CAMERA.view_matrix).reshape(4, 4, order="F")
+    depth_m = -(points @ view[:3, :3].T + view[:3, 3])[:, 2]  # along the optical axis, as rendered
+    u, v = np.array([OBSERVER_CAMERA.project(point) for point in points]).T
+    np.testing.assert_allclose(OBSERVER_CAMERA.back_project(u, v, depth_m), points, atol=1e-6)
+
+
 def test_projection_matches_the_rendered_segmentation(make_env):
     env = make_env()
     _, info = env.reset(seed=0)

@@ -14,8 +14,8 @@ from kukapick.sanet.inputs import (BOX_GEOMETRY_SIZE, CachedStream, InputCache, 
 from kukapick.sanet.labels import GRID, HEADING_NAMES, heading_label
 from kukapick.sanet.model import ConvLSTMCell, SANet, SANetConfig
 from kukapick.sanet.recording import (
-    EpisodeRecorder, RecordingConfig, SANetDataError, list_shards, load_shard, orientation_for,
-    record_dataset, visible_action,
+    LABEL_FIELDS, SANET_CAMERA, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera, list_shards,
+    load_shard, orientation_for, record_dataset, visible_action,
 )
 
 TINY = {"frame_hw": (48, 64), "crop_hw": (30, 20)}
@@ -71,6 +71,9 @@ def test_grid_cell_and_heading_of_a_known_gripper_pose():
 def test_grid_edges_and_headings():
     assert GRID.cell(GRID.low_m) == (0, 0, 0)
     assert GRID.cell(np.array(GRID.high_m) + 1.0) == (4, 8, 6)  # outside: the nearest edge cell
+    size = GRID.cell_size_m
+    point = GRID.cell_centre_m((1, 2, 3)) + np.array([0.5 * size[0] - 0.004, 0.0, -0.5 * size[2] + 0.007])
+    assert np.allclose(GRID.distance_to_face_m(point[None]), [[0.004, 0.5 * size[1], 0.007]])
     assert [HEADING_NAMES[heading_label(v)] for v in ([0.2, -1, 0.3], [0, 0.1, 2], [-3, 1, 1])] == ["east", "up", "south"]
     with pytest.raises(ValueError, match="non-zero"):
         heading_label(np.zeros(3))
@@ -97,17 +100,25 @@ def test_masking_and_crops_on_a_synthetic_frame():
     rgb[:, 50:55, 0:5] = 255             # something else, far from it
     rgb[0, 20:30, 30:40, 0] = 10         # frame t-2 differs from t inside the box
     depth[:, 20:30, 30:35] = 1500        # the near half of the "gripper"
-    frame, crops, geometry = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20))
+    frame, crops, geometry = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20),
+                                         SANET_CAMERA)
     assert frame.shape == (6, 60, 80) and crops.shape == (3, 4, 30, 20)
     # centre (35, 25) px of an 80 x 60 frame, 10 x 10 px, depth percentiles 10 and 50 of 1.5 m / 2 m halves
-    assert np.allclose(geometry, [35 / 80, 25 / 60, 10 / 80, 10 / 60, 0.5, 1.75 / 3])
+    assert np.allclose(geometry[:6], [35 / 80, 25 / 60, 10 / 80, 10 / 60, 0.5, 1.75 / 3])
+    # the gripper's surface: the near half (depth 1.5 m, columns 30-34), back-projected with the camera
+    # at the frame's size; its extent in world metres, mean then minimum then maximum
+    camera = SANET_CAMERA.resized(80, 60)
+    rows, columns = np.mgrid[20:30, 30:35] + 0.5
+    surface = camera.back_project(columns.ravel(), rows.ravel(), np.full(50, 1.5))
+    assert np.allclose(geometry[6:], np.concatenate([surface.mean(0), surface.min(0), surface.max(0)]), atol=1e-5)
+    assert np.allclose(camera.project(geometry[6:9]), [32.5, 25.0], atol=1e-3)  # the surface's centre
     assert frame[4, 25, 35] > 0 and frame[4, 52, 2] == 0 and np.isclose(frame[4, 25, 79 - 1], 0)  # coordinates in the box
     assert frame[:3, 52, 2].max() == 0                        # masked out
     assert np.isclose(frame[1, 25, 35], 200 / 255)            # kept
     assert np.isclose(frame[3, 25, 37], 2.0 / 3.0)            # depth in units of 3 m
     assert crops[0, 0].mean() < crops[2, 0].mean()            # the crops are of their own frames
     without, _, no_box = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20),
-                                     detection=False)
+                                     SANET_CAMERA, detection=False)
     assert without[:3, 52, 2].max() > 0 and not no_box.any()
     dimmed, dimmed_crops = brighten(frame, crops, 0.5)
     assert np.allclose(dimmed[:3], frame[:3] * 0.5) and np.array_equal(dimmed[3:], frame[3:])  # RGB only
@@ -137,13 +148,15 @@ def tiny_dataset(tmp_path_factory):
     return root, manifest
 
 
-def test_dataset_shards_and_manifest(tiny_dataset):
+def test_dataset_shards_and_manifest(tiny_dataset, tmp_path):
     root, manifest = tiny_dataset
     shards = list_shards(root)
     assert len(shards) == 4 and manifest["frames"] == 64 and manifest["complete"]
     arrays = load_shard(shards[0])
     assert arrays["rgb"].shape == (16, 240, 320, 3) and arrays["depth_mm"].dtype == np.uint16
     assert arrays["gripper_mask"].any(axis=(1, 2)).all()            # the gripper is in view
+    labels = load_shard(shards[0], LABEL_FIELDS)                    # labels only: the frames stay undecoded
+    assert set(labels) == set(LABEL_FIELDS) and all(np.array_equal(labels[name], arrays[name]) for name in labels)
     box = arrays["gripper_box_xyxy"][0]
     v, u = np.nonzero(arrays["gripper_mask"][0])
     assert box[0] <= u.min() + 1 and box[2] >= u.max() - 1 and box[1] <= v.min() + 1 and box[3] >= v.max() - 1
@@ -153,6 +166,9 @@ def test_dataset_shards_and_manifest(tiny_dataset):
     assert again["frames"] == manifest["frames"]                   # resumed: nothing re-recorded
     with pytest.raises(FileExistsError, match="other settings"):
         record_dataset(root, 4, seed=4, config=RecordingConfig(frames_per_episode=16, dqn_fraction=0.0))
+    assert dataset_camera(root) == SANET_CAMERA                    # phase I back-projects with it
+    with pytest.raises(SANetDataError, match="dataset.json: no readable camera"):
+        dataset_camera(tmp_path)
 
 
 def test_episodes_are_reproducible_from_their_seed():
@@ -184,7 +200,7 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
     samples = index_samples(shards)
     torch.manual_seed(0)
     model = SANet(SANetConfig(**TINY))
-    stream = ShardStream(shards, samples[:16], 16, shuffle=False, **TINY)
+    stream = ShardStream(shards, samples[:16], 16, camera=dataset_camera(root), shuffle=False, **TINY)
     frame, crops, geometry, labels, targets = next(iter(stream))
     assert torch.allclose(targets[:, 3:].norm(dim=1), torch.ones(16))    # the approach axis is a unit vector
     mean, std = targets[:, :3].mean(0), targets[:, :3].std(0) + 1e-6
@@ -221,7 +237,8 @@ def test_the_input_cache_matches_the_shard_stream_and_is_reused(tiny_dataset):
     assert meta.stat().st_mtime_ns == built_ns                      # same samples: reused, not rebuilt
     rows = np.arange(0, len(samples), 2)
     for use_depth in (True, False):
-        direct = next(iter(ShardStream(shards, [samples[i] for i in rows], 64, shuffle=False, use_depth=use_depth, **TINY)))
+        direct = next(iter(ShardStream(shards, [samples[i] for i in rows], 64, camera=dataset_camera(root),
+                                       shuffle=False, use_depth=use_depth, **TINY)))
         cached = next(iter(CachedStream(cache, rows, 64, use_depth, shuffle=False)))
         for expected, got in zip(direct, cached):
             assert expected.shape == got.shape
@@ -235,6 +252,7 @@ def test_the_input_cache_matches_the_shard_stream_and_is_reused(tiny_dataset):
 
 def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
     from kukapick.cli import main
+    from kukapick.sanet.evaluate import held_out_predictions
     from kukapick.sanet.observer import SANetObserver
 
     root, _ = tiny_dataset
@@ -247,6 +265,10 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
     assert len(list((tmp_path / "png").glob("sanet_confusion_*.png"))) == 5
     robustness = json.loads((tmp_path / "eval.json").read_text())["robustness"]["data"]
     assert len(robustness["sanet"]["x"]) == 2 and len(robustness["centroid"]["x"]) == 1
+    errors = json.loads((tmp_path / "eval.json").read_text())["state_errors"]
+    predicted, truth = held_out_predictions(run)
+    assert errors["y"]["error_percent"] == pytest.approx(100 * np.mean(predicted[:, 1] != truth[:, 1]))
+    assert all(0 <= value <= 100 for axis in errors.values() for value in axis.values())
     observer = SANetObserver(run / "fold_0" / "model.pt", gap=3)
     rows, summary = observer.observe(load_shard(list_shards(root)[0]))
     assert len(rows) == 16 - 6 and summary["steps"] == 10
