@@ -512,6 +512,17 @@ mapping runs above, stage 5 the shipped `models/dqn_default.zip`. Evaluation on 
     return "\n".join(lines)
 
 
+def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple[int, float]:
+    """Ablation-table order: the ablations in :data:`SANET_ABLATION_LABELS` order, then the full model
+    on the reference's data (the 5-fold run, other epochs), then on other dataset sizes, smallest first."""
+    ablation = report["settings"]["ablation"]
+    if ablation != "none":
+        return 0, list(SANET_ABLATION_LABELS).index(ablation) if ablation in SANET_ABLATION_LABELS else len(SANET_ABLATION_LABELS)
+    if report["episodes"] == reference["episodes"]:
+        return 1, -report["folds_run"]
+    return 2, report["episodes"]
+
+
 def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[Any]]:
     """One row per run of an ``kukapick sanet eval --json`` report: mean +- SD over its folds; a run
     trained for more epochs or on more episodes than the ``reference`` run says so."""
@@ -544,6 +555,12 @@ def _sanet_state_errors(errors: dict | None) -> str:
               " for about e / (cell size) of uniformly placed samples, so the thesis's 95% on cells 9 cm wide"
               " needs the TCP to within about 4 mm on average, from a 320 x 240 view in which a pixel spans"
               " 5.5 mm at the workspace's centre, 1.6 m away.")
+
+
+def _condition_order(test_set: str) -> int:
+    """Robustness rows in the thesis's order: normal, distractor, occlusion, dim (by the folder's name)."""
+    return next((rank for rank, condition in enumerate(("normal", "distractor", "occlusion", "dim"))
+                 if condition in test_set), 4)
 
 
 #: ``kukapick pipeline``'s stages in the order they run (the report's JSON sorts its keys).
@@ -616,23 +633,25 @@ Machine: {machine_text(results, main)}.
              "", "Confusion matrices over all held-out folds (row-normalised):", "",
              " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS)]
     if ablations:
+        ablation_runs = dict(sorted(ablations["runs"].items(), key=lambda item: _sanet_row_order(item[1], run)))
         lines += ["", "### Ablations (one flag of `kukapick sanet train` each: `--ablation NAME`)", "",
-                  "    kukapick sanet eval --run " + " ".join(ablations["runs"]) + " --json docs/results/sanet_ablations.json",
+                  "    kukapick sanet eval --run " + " ".join(ablation_runs) + " --json docs/results/sanet_ablations.json",
                   "", "Each ablation trained fold 1 only (`--only-folds 1`, the CPU's budget); the row \"SA-Net, fold 1\""
                   " is the full model on the same split, the fair comparison. A row \"up to N epochs\" is the full"
                   " model trained with `--max-epochs N` on the same fold: whether longer training would help; a row"
                   " \"N episodes\" is the full model on a dataset of another size (`kukapick sanet dataset --out quickN"
                   " --episodes N --seed 0`: episode k's seed depends on k alone, so the smaller set is the larger's"
                   " first episodes; its fold 1 is another split): what more data is worth.", "",
-                  table(["model", *SANET_HEADS], _sanet_rows(ablations["runs"], run) + [
-                      ["SA-Net, fold 1 (same split as the ablations)", *(f"{folds[name][0]:.1f}" for name in SANET_HEADS)]]),
+                  table(["model", *SANET_HEADS], [
+                      ["SA-Net, fold 1 (same split as the ablations)", *(f"{folds[name][0]:.1f}" for name in SANET_HEADS)]]
+                      + _sanet_rows(ablation_runs, run)),
                   "", "One fold is one draw: the full model's folds spread by "
                   f"{min(run['sd_accuracy_percent'].values()):.0f}-{max(run['sd_accuracy_percent'].values()):.0f}"
                   " points (SD), so only differences well beyond that say something."]
     robustness = main.get("robustness")
     if robustness:
         rows = []
-        for name, result in robustness.items():
+        for name, result in sorted(robustness.items(), key=lambda item: _condition_order(item[0])):
             for method in ("sanet", "centroid"):
                 values = result[method]
                 rows.append([f"{'SA-Net' if method == 'sanet' else 'centroid tracking'}, {name} ({result['samples']} samples)",

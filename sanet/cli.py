@@ -52,8 +52,8 @@ def _eval(args: argparse.Namespace) -> int:
                                                              "sd_accuracy_percent", "train_seconds", "wall_seconds",
                                                              "torch_threads") if key in report}
     if len(reports) > 1:
-        rows = {f"{report['settings']['ablation']} ({report['folds_run']} folds)": report["per_fold_accuracy_percent"]
-                for report in reports.values()}
+        rows = {f"{run}: {report['settings']['ablation']}, {report['episodes']} episodes ({report['folds_run']} folds)":
+                report["per_fold_accuracy_percent"] for run, report in reports.items()}
         print()
         print(format_table(rows, "ablations: held-out accuracy (%), mean ± SD over folds"))
     if args.confusion_dir:
