@@ -70,17 +70,23 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
         path.unlink()
     assert "## SA-Net" not in report.results_markdown(root)
     heads = ("x", "y", "z", "theta", "action")
-    run = {"settings": {"folds": 2, "preset": "quick", "ablation": "none", "train": {"patience": 5, "max_epochs": 10}},
+    run = {"settings": {"data": "/data/sanet10", "folds": 2, "preset": "quick", "ablation": "none",
+                        "train": {"patience": 5, "max_epochs": 10}},
            "samples": 100, "episodes": 10, "folds_run": 2, "train_seconds": 600.0, "wall_seconds": 660.0, "torch_threads": 2,
            "per_fold_accuracy_percent": {name: [87.5, 92.5] for name in heads},
            "mean_accuracy_percent": {name: 90.0 for name in heads}, "sd_accuracy_percent": {name: 3.54 for name in heads}}
     thesis = {"arm_percent": {name: 95.0 for name in heads} | {"x": 80.0}, "memory_mb": 742, "prediction_s_yolo": 1.1}
-    (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
+    state_errors = {name: {"error_percent": 10.0, "neighbour_percent_of_errors": 97.0, "near_face_percent_of_samples": 20.0}
+                    for name in ("x", "y", "z")}
+    (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis,
+                                                                            "state_errors": state_errors}))
     page = report.results_markdown(root)
     assert "## SA-Net" in page and "| 1 | 87.50 |" in page and "**90.00** ± 3.54" in page
     assert "met for x; **not met** for y, z, theta, action" in page
     assert "Training time 11 min 0 s for the 2 folds, the whole `sanet train` command (10 min 0 s of it" in page
     assert "with 2 torch threads; goal under 45 minutes for the quick preset: **met**" in page
+    assert "kukapick sanet dataset --out sanet10 --episodes 10 --seed 0" in page
+    assert "y 10.0% wrong, 97% of those the neighbouring cell" in page and "20%, 20%, 20% of the samples" in page
 
 
 def test_readme_without_markers_is_an_error(root: Path):
