@@ -93,7 +93,7 @@ def box_geometry(depth_mm: np.ndarray, box_xyxy: np.ndarray, camera: Camera) -> 
 
     The convolutions alone, on a few thousand frames, barely learn where the gripper is; from the box's
     place and distance a dense layer reads it, and from its surface's extent and the approach axis
-    where the tool centre point lies (at the surface's far end along the axis) to about a centimetre."""
+    where the tool centre point lies (at the surface's far end along the axis)."""
     height, width = depth_mm.shape
     if (camera.width, camera.height) != (width, height):
         camera = camera.resized(width, height)
@@ -117,9 +117,9 @@ def make_inputs(rgb: np.ndarray, depth_mm: np.ndarray, frames: Sequence[int], bo
                 detection: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Phase I for one sample: the masked full frame t ``(C + 2, *frame_hw)`` (RGB-D, then the two
     coordinate channels), the three crops ``(3, C, *crop_hw)`` and the box's geometry
-    ``(BOX_GEOMETRY_SIZE,)`` (``camera``: the one that rendered the frames). Without ``detection`` (the ablation) the frame is not masked, the
-    coordinate channels cover it all, the "crops" are the whole frames, resized, and the geometry is
-    zeros (there is no box)."""
+    ``(BOX_GEOMETRY_SIZE,)``; ``camera`` is the one that rendered the frames. Without ``detection``
+    (the ablation) the frame is not masked, the coordinate channels cover it all, the "crops" are the
+    whole frames, resized, and the geometry is zeros (there is no box)."""
     height, width = rgb.shape[1:3]
     t = frames[-1]
     full = rgbd_channels(rgb[t], depth_mm[t], use_depth)

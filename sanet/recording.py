@@ -291,10 +291,14 @@ def load_shard(path: Path, fields: Sequence[str] | None = None) -> dict[str, np.
     decoded: :data:`LABEL_FIELDS` read in a fraction of the time); :class:`SANetDataError` naming the
     file on anything wrong."""
     path = Path(path)
+    names = list(SHARD_FIELDS) if fields is None else list(fields)
+    unknown = sorted(set(names) - set(SHARD_FIELDS))
+    if unknown:
+        raise ValueError(f"fields must be among {sorted(SHARD_FIELDS)}, got {unknown}")
     try:
         with np.load(path) as archive:
             missing = sorted(set(SHARD_FIELDS) - set(archive.files))
-            arrays = {name: archive[name] for name in (archive.files if fields is None else fields) if name in archive.files}
+            arrays = {name: archive[name] for name in names if name in archive.files}
     except FileNotFoundError:
         raise SANetDataError(f"{path}: shard not found") from None
     except (zipfile.BadZipFile, EOFError, OSError, ValueError) as error:
