@@ -52,7 +52,7 @@ def _eval(args: argparse.Namespace) -> int:
                                                              "sd_accuracy_percent", "train_seconds", "wall_seconds",
                                                              "torch_threads") if key in report}
     if len(reports) > 1:
-        rows = {f"{run}: {report['settings']['ablation']}, {report['episodes']} episodes ({report['folds_run']} folds)":
+        rows = {f"{run}: {report['settings']['ablation']}, {report['episodes']} episodes ({report['folds_run']} fold{'s' if report['folds_run'] > 1 else ''})":
                 report["per_fold_accuracy_percent"] for run, report in reports.items()}
         print()
         print(format_table(rows, "ablations: held-out accuracy (%), mean ± SD over folds"))
