@@ -60,6 +60,7 @@ class Sample:
     labels: tuple[int, int, int, int, int]  # x, y, z, theta, action
     relative_xyz_m: tuple[float, float, float]  # TCP minus camera eye at t: the intercept branch's target
     approach_axis: tuple[float, float, float]  # the gripper's unit approach axis at t: the theta branch's target
+    tcp_m: tuple[float, float, float]  # the TCP in world metres at t: the vote branch's target
 
 
 def buffered_box(box_xyxy: np.ndarray, width: int, height: int,
@@ -108,16 +109,32 @@ def box_geometry(depth_mm: np.ndarray, box_xyxy: np.ndarray, camera: Camera) -> 
                            points_m.mean(0), points_m.min(0), points_m.max(0)]).astype(np.float32)
 
 
+def surface_points(depth_mm: np.ndarray, window: tuple[slice, slice], camera: Camera,
+                   crop_hw: tuple[int, int]) -> np.ndarray:
+    """``(3, *crop_hw)`` float32: the world x, y, z (m) of the surface each pixel of the crop ``window``
+    of a frame sees, back-projected with ``camera`` (the one that rendered the frame) and resized by
+    nearest neighbour, so that every value is a point on a surface rather than a blend of a near
+    and a far one (what the vote branch of :class:`~kukapick.sanet.model.SANet` averages)."""
+    height, width = depth_mm.shape
+    if (camera.width, camera.height) != (width, height):
+        camera = camera.resized(width, height)
+    rows, columns = np.mgrid[window]
+    points = camera.back_project(columns + 0.5, rows + 0.5, depth_mm[window].astype(np.float32) / 1000.0)
+    resized = cv2.resize(points.astype(np.float32), (crop_hw[1], crop_hw[0]), interpolation=cv2.INTER_NEAREST)
+    return np.ascontiguousarray(resized.transpose(2, 0, 1))
+
+
 def _resize(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return cv2.resize(image, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
 
 
 def make_inputs(rgb: np.ndarray, depth_mm: np.ndarray, frames: Sequence[int], box_xyxy: np.ndarray,
                 frame_hw: tuple[int, int], crop_hw: tuple[int, int], camera: Camera, use_depth: bool = True,
-                detection: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                detection: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Phase I for one sample: the masked full frame t ``(C + 2, *frame_hw)`` (RGB-D, then the two
-    coordinate channels), the three crops ``(3, C, *crop_hw)`` and the box's geometry
-    ``(BOX_GEOMETRY_SIZE,)``; ``camera`` is the one that rendered the frames. Without ``detection``
+    coordinate channels), the three crops ``(3, C, *crop_hw)``, the box's geometry
+    ``(BOX_GEOMETRY_SIZE,)`` and the world points of frame t's crop ``(3, *crop_hw)``
+    (:func:`surface_points`); ``camera`` is the one that rendered the frames. Without ``detection``
     (the ablation) the frame is not masked, the coordinate channels cover it all, the "crops" are the
     whole frames, resized, and the geometry is zeros (there is no box)."""
     height, width = rgb.shape[1:3]
@@ -134,6 +151,7 @@ def make_inputs(rgb: np.ndarray, depth_mm: np.ndarray, frames: Sequence[int], bo
         window = (slice(0, height), slice(0, width))
         geometry = np.zeros(BOX_GEOMETRY_SIZE, np.float32)
     crops = [_resize(rgbd_channels(rgb[k][window], depth_mm[k][window], use_depth), crop_hw) for k in frames]
+    points = surface_points(depth_mm[t], window, camera, crop_hw)
     frame = _resize(full, frame_hw)
     # Two coordinate channels (column and row in [0, 1]) inside the box, zero outside: where the box is
     # becomes something the convolutions read off directly instead of inferring from pooled edges.
@@ -144,7 +162,7 @@ def make_inputs(rgb: np.ndarray, depth_mm: np.ndarray, frames: Sequence[int], bo
     coordinates = np.stack([columns / (frame_hw[1] - 1), rows / (frame_hw[0] - 1)], axis=2) * inside[..., None]
     frame = np.concatenate([frame, coordinates], axis=2)
     return (np.ascontiguousarray(frame.transpose(2, 0, 1)),
-            np.ascontiguousarray(np.stack(crops).transpose(0, 3, 1, 2)), geometry)
+            np.ascontiguousarray(np.stack(crops).transpose(0, 3, 1, 2)), geometry, points)
 
 
 def brighten(frame: np.ndarray, crops: np.ndarray, factor: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -172,8 +190,9 @@ def samples_of_shard(arrays: dict[str, np.ndarray], shard: int, rng: np.random.G
                 x, y, z = (int(v) for v in arrays["cell_xyz"][t])
                 relative = tuple(float(v) for v in arrays["relative_xyz_m"][t])
                 axis = tuple(float(v) for v in arrays["approach_axis"][t])
+                tcp = tuple(float(v) for v in arrays["tcp_m"][t])
                 samples.append(Sample(shard, (first, t - int(gap), t),
-                                      (x, y, z, int(arrays["theta"][t]), int(span[0])), relative, axis))
+                                      (x, y, z, int(arrays["theta"][t]), int(span[0])), relative, axis, tcp))
                 break
     return samples
 
@@ -189,8 +208,9 @@ def index_samples(shards: Sequence[Path], seed: int = 0) -> list[Sample]:
 class ShardStream(torch.utils.data.IterableDataset):
     """Batches of SA-Net inputs streamed from shards: ``shards_in_memory`` shards are decoded at a
     time, their samples shuffled together, then the next group. Yields
-    ``(frame, crops, box_geometry, labels, targets)`` tensors of a whole batch, ``targets`` the
-    regression targets ``(B, 6)``: the TCP relative to the camera (m), then the approach axis."""
+    ``(frame, crops, box_geometry, points, labels, targets)`` tensors of a whole batch, ``targets`` the
+    regression targets ``(B, TARGET_SIZE)``: the TCP relative to the camera (m), the approach axis,
+    then the TCP in world metres."""
 
     def __init__(self, shards: Sequence[Path], samples: Sequence[Sample], batch_size: int,
                  frame_hw: tuple[int, int], crop_hw: tuple[int, int], camera: Camera, use_depth: bool = True,
@@ -236,8 +256,12 @@ class ShardStream(torch.utils.data.IterableDataset):
             yield _collate(pending)
 
 
+#: Columns of the regression targets: the TCP relative to the camera (m), the approach axis, the TCP (world m).
+TARGET_SIZE = 9
+
+
 def _targets(sample: Sample) -> np.ndarray:
-    return np.array(sample.relative_xyz_m + sample.approach_axis, dtype=np.float32)
+    return np.array(sample.relative_xyz_m + sample.approach_axis + sample.tcp_m, dtype=np.float32)
 
 
 #: The masked frame's channels with depth: R, G, B, depth, then the two coordinate channels. The cache
@@ -255,7 +279,7 @@ class InputCache:
     ``DATA/.sanet_cache/<sizes>/`` and is rebuilt when the dataset's samples change.
     """
 
-    ARRAYS = ("frames", "crops", "geometry")
+    ARRAYS = ("frames", "crops", "geometry", "points")
 
     def __init__(self, folder: Path) -> None:
         self.folder = Path(folder)
@@ -275,15 +299,16 @@ class InputCache:
         folder = Path(data) / ".sanet_cache" / f"{frame_hw[0]}x{frame_hw[1]}_{crop_hw[0]}x{crop_hw[1]}_{kind}"
         camera = dataset_camera(data)
         key = hashlib.sha256(json.dumps([[Path(path).name for path in shards], [(s.shard, s.frames) for s in samples],
-                                         camera_dict(camera), BOX_GEOMETRY_SIZE]).encode()).hexdigest()
+                                         camera_dict(camera), BOX_GEOMETRY_SIZE, cls.ARRAYS, TARGET_SIZE]).encode()
+                             ).hexdigest()
         meta = folder / "meta.json"
         if meta.is_file() and json.loads(meta.read_text()).get("key") == key:
             return cls(folder)
         folder.parent.mkdir(parents=True, exist_ok=True)
         partial = Path(tempfile.mkdtemp(prefix=f"{folder.name}.partial.", dir=folder.parent))
         shapes = {"frames": (len(samples), FRAME_CHANNELS_RGBD, *frame_hw), "crops": (len(samples), 3, 4, *crop_hw),
-                  "geometry": (len(samples), BOX_GEOMETRY_SIZE)}
-        arrays = {name: np.lib.format.open_memmap(partial / f"{name}.npy", "w+", np.float16 if name != "geometry"
+                  "geometry": (len(samples), BOX_GEOMETRY_SIZE), "points": (len(samples), 3, *crop_hw)}
+        arrays = {name: np.lib.format.open_memmap(partial / f"{name}.npy", "w+", np.float16 if name in ("frames", "crops")
                                                   else np.float32, shape) for name, shape in shapes.items()}
         by_shard: dict[int, list[int]] = {}
         for row, sample in enumerate(samples):
@@ -301,7 +326,7 @@ class InputCache:
             array.flush()
         del arrays
         np.savez(partial / "labels.npz", labels=np.array([s.labels for s in samples], np.int64).reshape(-1, 5),
-                 targets=np.array([_targets(s) for s in samples], np.float32).reshape(-1, 6))
+                 targets=np.array([_targets(s) for s in samples], np.float32).reshape(-1, TARGET_SIZE))
         (partial / "meta.json").write_text(json.dumps({"key": key, "samples": len(samples)}))
         shutil.rmtree(folder, ignore_errors=True)
         partial.rename(folder)
@@ -341,7 +366,8 @@ class CachedStream(torch.utils.data.IterableDataset):
             if self.brightness_range is not None:
                 frames, crops = brighten(frames, crops, rng.uniform(*self.brightness_range, size=len(rows)))
             yield (torch.from_numpy(frames), torch.from_numpy(crops), torch.from_numpy(self.cache.geometry[rows].copy()),
-                   torch.from_numpy(self.cache.labels[rows]), torch.from_numpy(self.cache.targets[rows]))
+                   torch.from_numpy(self.cache.points[rows].copy()), torch.from_numpy(self.cache.labels[rows]),
+                   torch.from_numpy(self.cache.targets[rows]))
 
 
 def _collate(items: list[tuple[np.ndarray, ...]]) -> tuple[torch.Tensor, ...]:

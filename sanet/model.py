@@ -37,13 +37,17 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
 from kukapick.sanet.inputs import BOX_GEOMETRY_SIZE
-from kukapick.sanet.labels import NUM_CLASSES
+from kukapick.sanet.labels import GRID, NUM_CLASSES
 
-ABLATIONS = ("none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_detection", "no_box_geometry")
+ABLATIONS = ("none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_detection", "no_box_geometry",
+             "no_point_votes")
+#: The vote branch's offsets reach at most this far (m) from the surface point that casts them.
+VOTE_REACH_M = 0.25
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,7 @@ class SANetConfig:
     relative_xy_branch: bool = True
     temporal_theta: bool = True
     box_geometry: bool = True
+    point_votes: bool = True
 
     @property
     def in_channels(self) -> int:
@@ -63,12 +68,14 @@ class SANetConfig:
 
     @classmethod
     def for_ablation(cls, ablation: str, **sizes) -> SANetConfig:
-        """The configuration of one of :data:`ABLATIONS` (``no_detection`` changes the inputs, not the net)."""
+        """The configuration of one of :data:`ABLATIONS` (``no_detection`` changes the inputs, not the net;
+        ``rgb_only`` also drops the vote branch, whose points come from the depth)."""
         if ablation not in ABLATIONS:
             raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
         return cls(**sizes, use_depth=ablation != "rgb_only",
                    relative_xy_branch=ablation != "no_relative_xy",
-                   temporal_theta=ablation != "theta_frame_t_only", box_geometry=ablation != "no_box_geometry")
+                   temporal_theta=ablation != "theta_frame_t_only", box_geometry=ablation != "no_box_geometry",
+                   point_votes=ablation not in ("no_point_votes", "rgb_only"))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -115,9 +122,10 @@ class ConvLSTM(nn.Module):
         return torch.stack(outputs, dim=1)
 
 
-def _conv(in_channels: int, out_channels: int, kernel: tuple[int, int], stride: int) -> nn.Sequential:
-    padding = (kernel[0] // 2, kernel[1] // 2)
-    return nn.Sequential(nn.Conv2d(in_channels, out_channels, kernel, stride, padding),
+def _conv(in_channels: int, out_channels: int, kernel: tuple[int, int], stride: int, dilation: int = 1
+          ) -> nn.Sequential:
+    padding = (dilation * (kernel[0] // 2), dilation * (kernel[1] // 2))
+    return nn.Sequential(nn.Conv2d(in_channels, out_channels, kernel, stride, padding, dilation),
                          nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True))
 
 
@@ -126,11 +134,52 @@ def _flat_size(module: nn.Module, channels: int, hw: tuple[int, int]) -> int:
         return int(module(torch.zeros(1, channels, *hw)).flatten(1).shape[1])
 
 
+class PointVotes(nn.Module):
+    """The vote branch: where the tool centre point is (world m), from frame t's crop and its points.
+
+    Three convolutions (the second dilated, for a wider view at the same cost) over the crop's RGB-D and its surface points (:func:`kukapick.sanet.inputs.surface_points`)
+    give, at half the crop's size, a weight and an offset (at most :data:`VOTE_REACH_M`) per pixel; each
+    pixel votes for its point plus its offset, and the TCP is the softmax-weighted mean of the votes. A
+    mean of surface points is as exact as the depth (a few mm), where a dense layer over pooled features
+    regresses the TCP to centimetres; the offsets reach the TCP between the fingers, which no pixel sees.
+    ``cell_logits`` turns the TCP into X, Y, Z logits: minus the squared distance (in cells) to each
+    cell's centre, times a learned sharpness per axis.
+    """
+
+    def __init__(self, in_channels: int) -> None:
+        super().__init__()
+        self.features = nn.Sequential(_conv(in_channels + 3, 32, (3, 3), 2), _conv(32, 32, (3, 3), 1, dilation=2),
+                                      nn.Conv2d(32, 4, 1))
+        self.register_buffer("grid_low_m", torch.tensor(GRID.low_m, dtype=torch.float32))
+        self.register_buffer("cell_size_m", torch.tensor(GRID.cell_size_m, dtype=torch.float32))
+        self.register_buffer("grid_centre_m", torch.tensor((np.array(GRID.low_m) + GRID.high_m) / 2, dtype=torch.float32))
+        self.sharpness = nn.Parameter(torch.full((3,), 4.0))
+
+    def forward(self, crop: torch.Tensor, points_m: torch.Tensor) -> torch.Tensor:
+        """``crop (B, C, h, w)`` and ``points_m (B, 3, h, w)`` -> the TCP ``(B, 3)`` in world metres."""
+        centred = (points_m - self.grid_centre_m[:, None, None]) / self.cell_size_m[:, None, None]
+        out = self.features(torch.cat([crop, centred], dim=1))
+        points = nn.functional.interpolate(points_m, size=out.shape[2:], mode="nearest")
+        votes = points + VOTE_REACH_M * torch.tanh(out[:, 1:])
+        weights = torch.softmax(out[:, 0].flatten(1), dim=1)
+        return torch.einsum("bn,bcn->bc", weights, votes.flatten(2))
+
+    def cell_logits(self, tcp_m: torch.Tensor) -> dict[str, torch.Tensor]:
+        """X, Y, Z logits ``(B, cells)`` from the TCP ``(B, 3)``: the nearest cell centre scores highest."""
+        position = (tcp_m - self.grid_low_m) / self.cell_size_m - 0.5  # in cells, 0 at the first centre
+        logits = {}
+        for axis, name in enumerate(("x", "y", "z")):
+            centres = torch.arange(GRID.cells[axis], dtype=tcp_m.dtype, device=tcp_m.device)
+            logits[name] = -self.sharpness[axis] * (position[:, axis:axis + 1] - centres) ** 2
+        return logits
+
+
 class SANet(nn.Module):
-    """Two-stream SA-Net. ``forward(frame, crops, box_geometry)`` with ``frame (B, C + 2, H, W)``,
-    ``crops (B, 3, C, h, w)`` (frames t-2, t-1, t) and ``box_geometry (B, BOX_GEOMETRY_SIZE)``
-    returns a dict of logits per head in :data:`~kukapick.sanet.labels.HEAD_NAMES`, ``approach_axis``
-    (B, 3) and, when the intercept branch is on, ``relative_xyz`` (B, 3).
+    """Two-stream SA-Net. ``forward(frame, crops, box_geometry, points)`` with ``frame (B, C + 2, H, W)``,
+    ``crops (B, 3, C, h, w)`` (frames t-2, t-1, t), ``box_geometry (B, BOX_GEOMETRY_SIZE)`` and
+    ``points (B, 3, h, w)`` (frame t's crop in world metres) returns a dict of logits per head in
+    :data:`~kukapick.sanet.labels.HEAD_NAMES`, ``approach_axis`` (B, 3), when the intercept branch is
+    on ``relative_xyz`` (B, 3), and when the vote branch is on ``tcp_m`` (B, 3).
     """
 
     def __init__(self, config: SANetConfig = SANetConfig()) -> None:
@@ -165,6 +214,8 @@ class SANet(nn.Module):
             self.relative_xyz = nn.Linear(32, 3)
             state_width += 32
         self.state_heads = nn.ModuleDict({name: nn.Linear(state_width, NUM_CLASSES[name]) for name in ("x", "y", "z")})
+        if config.point_votes:
+            self.point_votes = PointVotes(channels)
 
         self.time_distributed = nn.Sequential(
             _conv(channels, 32, (3, 3), 2),        # Timedistributed_CNN1
@@ -187,7 +238,8 @@ class SANet(nn.Module):
         theta_frames = 3 if config.temporal_theta else 1
         self.theta_head = nn.Linear(32 * theta_frames + 32, NUM_CLASSES["theta"])
 
-    def forward(self, frame: torch.Tensor, crops: torch.Tensor, box_geometry: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, frame: torch.Tensor, crops: torch.Tensor, box_geometry: torch.Tensor,
+                points: torch.Tensor) -> dict[str, torch.Tensor]:
         batch, steps = crops.shape[:2]
         features = self.fc_b_1(self.bottom(frame))
         shared = self.fc_b_23(features)
@@ -215,4 +267,8 @@ class SANet(nn.Module):
         state = torch.cat(state_features, dim=1)
         for name, head in self.state_heads.items():
             out[name] = head(state)
+        if self.config.point_votes:
+            out["tcp_m"] = self.point_votes(crops[:, -1], points)
+            for name, logits in self.point_votes.cell_logits(out["tcp_m"]).items():
+                out[name] = out[name] + logits
         return out

@@ -62,7 +62,7 @@ SHARD_FIELDS = {
     "theta": (np.int8, ()),
 }
 #: The per-frame labels and targets: all that indexing samples and counting labels needs.
-LABEL_FIELDS = ("action", "cell_xyz", "theta", "relative_xyz_m", "approach_axis")
+LABEL_FIELDS = ("action", "cell_xyz", "theta", "relative_xyz_m", "approach_axis", "tcp_m")
 OCCLUDER_RGB = (176, 136, 92)
 
 

@@ -65,13 +65,17 @@ PRESETS = {
 
 def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: torch.Tensor,
                relative_mean: torch.Tensor, relative_std: torch.Tensor) -> torch.Tensor:
-    """Sum of the five heads' cross-entropies, the approach axis's MSE and the intercept branch's MSE
-    on standardised metres; ``targets (B, 6)`` as :class:`~kukapick.sanet.inputs.ShardStream` yields them."""
+    """Sum of the five heads' cross-entropies, the approach axis's MSE, the intercept branch's MSE on
+    standardised metres and the vote branch's Huber loss on the TCP in centimetres (a loss that stays
+    steep down to millimetres, which the grid cells need); ``targets (B, TARGET_SIZE)`` as
+    :class:`~kukapick.sanet.inputs.ShardStream` yields them."""
     classes = labels_by_head(labels)
     loss = sum(nn.functional.cross_entropy(outputs[name], classes[name]) for name in HEAD_NAMES)
-    loss = loss + nn.functional.mse_loss(outputs["approach_axis"], targets[:, 3:])
+    loss = loss + nn.functional.mse_loss(outputs["approach_axis"], targets[:, 3:6])
     if "relative_xyz" in outputs:
         loss = loss + nn.functional.mse_loss(outputs["relative_xyz"], (targets[:, :3] - relative_mean) / relative_std)
+    if "tcp_m" in outputs:
+        loss = loss + nn.functional.smooth_l1_loss(outputs["tcp_m"] * 100, targets[:, 6:] * 100)
     return loss
 
 
@@ -81,8 +85,8 @@ def predict_stream(model: SANet, stream: Iterable, device: str) -> tuple[np.ndar
     model.eval()
     predicted, truth = [], []
     with torch.no_grad():
-        for frame, crops, geometry, labels, _ in stream:
-            outputs = model(frame.to(device), crops.to(device), geometry.to(device))
+        for *inputs, labels, _ in stream:
+            outputs = model(*(tensor.to(device) for tensor in inputs))
             predicted.append(_predicted_labels(outputs))
             truth.append(labels.numpy())
     return np.concatenate(predicted), np.concatenate(truth)
@@ -106,8 +110,9 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
         raise FileNotFoundError(f"SA-Net checkpoint not found: {path}")
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
-        config = SANetConfig(**{key: tuple(value) if isinstance(value, list) else value
-                                for key, value in checkpoint["config"].items()})
+        # Checkpoints saved before the vote branch existed have no "point_votes": they were without it.
+        saved = {"point_votes": False, **checkpoint["config"]}
+        config = SANetConfig(**{key: tuple(value) if isinstance(value, list) else value for key, value in saved.items()})
         model = SANet(config).to(device)
         model.load_state_dict(checkpoint["state_dict"])
     except (KeyError, TypeError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as error:
@@ -193,8 +198,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             started = time.perf_counter()
             model.train()
             bar = tqdm(fit, total=len(fit), desc=f"fold {fold + 1}/{folds} epoch {state['epoch'] + 1}", unit="batch")
-            for frame, crops, geometry, labels, targets in bar:
-                outputs = model(frame.to(device), crops.to(device), geometry.to(device))
+            for *inputs, labels, targets in bar:
+                outputs = model(*(tensor.to(device) for tensor in inputs))
                 loss = sanet_loss(outputs, labels.to(device), targets.to(device),
                                   relative_mean.to(device), relative_std.to(device))
                 optimiser.zero_grad()
@@ -261,8 +266,8 @@ def _validate(model: SANet, stream: Iterable, device: str, mean: torch.Tensor, s
     model.eval()
     total, count, predicted, truth = 0.0, 0, [], []
     with torch.no_grad():
-        for frame, crops, geometry, labels, targets in stream:
-            outputs = model(frame.to(device), crops.to(device), geometry.to(device))
+        for *inputs, labels, targets in stream:
+            outputs = model(*(tensor.to(device) for tensor in inputs))
             loss = sanet_loss(outputs, labels.to(device), targets.to(device), mean.to(device), std.to(device))
             total += loss.item() * len(labels)
             count += len(labels)

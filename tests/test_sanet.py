@@ -12,7 +12,7 @@ import torch
 from kukapick.sanet.inputs import (BOX_GEOMETRY_SIZE, CachedStream, InputCache, ShardStream, brighten, buffered_box,
                                    index_samples, make_inputs, samples_of_shard)
 from kukapick.sanet.labels import GRID, HEADING_NAMES, heading_label
-from kukapick.sanet.model import ConvLSTMCell, SANet, SANetConfig
+from kukapick.sanet.model import ConvLSTMCell, PointVotes, SANet, SANetConfig
 from kukapick.sanet.recording import (
     LABEL_FIELDS, SANET_CAMERA, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera, list_shards,
     load_shard, orientation_for, record_dataset, visible_action,
@@ -40,16 +40,33 @@ def test_conv_lstm_cell_matches_a_hand_computed_step():
     assert torch.allclose(h_next, torch.full_like(h_next, h_expected), atol=1e-6)
 
 
-@pytest.mark.parametrize("ablation", ["none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_box_geometry"])
+@pytest.mark.parametrize("ablation", ["none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_box_geometry",
+                                      "no_point_votes"])
 def test_shapes_through_the_network(ablation):
     config = SANetConfig.for_ablation(ablation, **TINY)
     model = SANet(config)
     out = model(torch.zeros(2, config.in_channels + 2, *TINY["frame_hw"]),
-                torch.zeros(2, 3, config.in_channels, *TINY["crop_hw"]), torch.zeros(2, BOX_GEOMETRY_SIZE))
+                torch.zeros(2, 3, config.in_channels, *TINY["crop_hw"]), torch.zeros(2, BOX_GEOMETRY_SIZE),
+                torch.zeros(2, 3, *TINY["crop_hw"]))
     assert {name: tuple(out[name].shape) for name in ("x", "y", "z", "theta", "action")} == {
         "x": (2, 5), "y": (2, 9), "z": (2, 7), "theta": (2, 6), "action": (2, 7)}
     assert ("relative_xyz" in out) == (ablation != "no_relative_xy")
     assert hasattr(model, "box_branch") == (ablation != "no_box_geometry")
+    assert ("tcp_m" in out) == (ablation not in ("no_point_votes", "rgb_only"))
+
+
+def test_point_votes_average_surface_points_and_score_the_nearest_cell():
+    votes = PointVotes(in_channels=4)
+    with torch.no_grad():
+        for parameter in votes.features.parameters():  # uniform weights, zero offsets: the plain mean
+            parameter.zero_()
+    points = torch.zeros(1, 3, 6, 4)
+    points[0, 0], points[0, 1], points[0, 2] = 0.3, torch.tensor([-0.1, 0.5, 0.1, 0.5]), 0.2
+    tcp = votes(torch.zeros(1, 4, 6, 4), points)
+    # the votes sit at half the crop's size: the points of every other row and column (y -0.1 and 0.1)
+    assert torch.allclose(tcp, torch.tensor([[0.3, 0.0, 0.2]]), atol=1e-6)
+    logits = votes.cell_logits(torch.tensor(GRID.cell_centre_m((3, 7, 1)), dtype=torch.float32)[None])
+    assert [int(logits[name].argmax()) for name in ("x", "y", "z")] == [3, 7, 1]
 
 
 def test_grid_cell_and_heading_of_a_known_gripper_pose():
@@ -100,8 +117,8 @@ def test_masking_and_crops_on_a_synthetic_frame():
     rgb[:, 50:55, 0:5] = 255             # something else, far from it
     rgb[0, 20:30, 30:40, 0] = 10         # frame t-2 differs from t inside the box
     depth[:, 20:30, 30:35] = 1500        # the near half of the "gripper"
-    frame, crops, geometry = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20),
-                                         SANET_CAMERA)
+    frame, crops, geometry, points = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20),
+                                                 SANET_CAMERA)
     assert frame.shape == (6, 60, 80) and crops.shape == (3, 4, 30, 20)
     # centre (35, 25) px of an 80 x 60 frame, 10 x 10 px, depth percentiles 10 and 50 of 1.5 m / 2 m halves
     assert np.allclose(geometry[:6], [35 / 80, 25 / 60, 10 / 80, 10 / 60, 0.5, 1.75 / 3])
@@ -112,12 +129,18 @@ def test_masking_and_crops_on_a_synthetic_frame():
     surface = camera.back_project(columns.ravel(), rows.ravel(), np.full(50, 1.5))
     assert np.allclose(geometry[6:], np.concatenate([surface.mean(0), surface.min(0), surface.max(0)]), atol=1e-5)
     assert np.allclose(camera.project(geometry[6:9]), [32.5, 25.0], atol=1e-3)  # the surface's centre
+    # frame t's crop (the buffered box, 31 x 31 px from (19, 9)) as world points, nearest-neighbour resized
+    assert points.shape == (3, 30, 20)
+    left, top, right, bottom = buffered_box(np.array([30, 20, 40, 30]), 80, 60)
+    row, column = (np.arange(30) * (bottom - top) / 30).astype(int)[12], (np.arange(20) * (right - left) / 20).astype(int)[10]
+    expected = camera.back_project(left + column + 0.5, top + row + 0.5, depth[2, top + row, left + column] / 1000)
+    assert np.allclose(points[:, 12, 10], expected, atol=1e-5)
     assert frame[4, 25, 35] > 0 and frame[4, 52, 2] == 0 and np.isclose(frame[4, 25, 79 - 1], 0)  # coordinates in the box
     assert frame[:3, 52, 2].max() == 0                        # masked out
     assert np.isclose(frame[1, 25, 35], 200 / 255)            # kept
     assert np.isclose(frame[3, 25, 37], 2.0 / 3.0)            # depth in units of 3 m
     assert crops[0, 0].mean() < crops[2, 0].mean()            # the crops are of their own frames
-    without, _, no_box = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20),
+    without, _, no_box, _ = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20),
                                      SANET_CAMERA, detection=False)
     assert without[:3, 52, 2].max() > 0 and not no_box.any()
     dimmed, dimmed_crops = brighten(frame, crops, 0.5)
@@ -130,7 +153,8 @@ def test_triples_stay_inside_one_action():
     actions = np.array([-1] + [4] * 12 + [0] * 3 + [2] * 10, np.int8)
     n = len(actions)
     arrays = {"action": actions, "cell_xyz": np.zeros((n, 3), np.int8), "theta": np.zeros(n, np.int8),
-              "relative_xyz_m": np.zeros((n, 3), np.float32), "approach_axis": np.zeros((n, 3), np.float32)}
+              "relative_xyz_m": np.zeros((n, 3), np.float32), "approach_axis": np.zeros((n, 3), np.float32),
+              "tcp_m": np.zeros((n, 3), np.float32)}
     samples = samples_of_shard(arrays, 0, np.random.default_rng(0))
     assert samples
     for sample in samples:
@@ -201,13 +225,15 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
     torch.manual_seed(0)
     model = SANet(SANetConfig(**TINY))
     stream = ShardStream(shards, samples[:16], 16, camera=dataset_camera(root), shuffle=False, **TINY)
-    frame, crops, geometry, labels, targets = next(iter(stream))
-    assert torch.allclose(targets[:, 3:].norm(dim=1), torch.ones(16))    # the approach axis is a unit vector
+    *inputs, labels, targets = next(iter(stream))
+    assert torch.allclose(targets[:, 3:6].norm(dim=1), torch.ones(16))   # the approach axis is a unit vector
+    assert torch.allclose(targets[:, 6:] - targets[:, :3], torch.tensor(dataset_camera(root).eye_m, dtype=torch.float32),
+                          atol=1e-5)                                     # the TCP in world metres
     mean, std = targets[:, :3].mean(0), targets[:, :3].std(0) + 1e-6
     optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
     for _ in range(15):
-        loss = sanet_loss(model(frame, crops, geometry), labels, targets, mean, std)
+        loss = sanet_loss(model(*inputs), labels, targets, mean, std)
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
@@ -218,9 +244,16 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
     model.eval()
     assert loaded.config == model.config and torch.equal(checkpoint["relative_std"], std)
     with torch.no_grad():
-        assert torch.allclose(loaded(frame, crops, geometry)["action"], model(frame, crops, geometry)["action"])
+        assert torch.allclose(loaded(*inputs)["action"], model(*inputs)["action"])
     predicted, truth = predict_stream(loaded, stream, "cpu")
     assert predicted.shape == truth.shape == (16, 5)
+    # a checkpoint from before the vote branch (no "point_votes" in its config) loads without it
+    older = SANet(SANetConfig(**TINY, point_votes=False))
+    save_checkpoint(tmp_path / "older.pt", older, {})
+    saved = torch.load(tmp_path / "older.pt", weights_only=True)
+    del saved["config"]["point_votes"]
+    torch.save(saved, tmp_path / "older.pt")
+    assert not load_model(tmp_path / "older.pt")[0].config.point_votes
     (tmp_path / "bad.pt").write_bytes(b"nonsense")
     with pytest.raises(ValueError, match="bad.pt is not an SA-Net checkpoint"):
         load_model(tmp_path / "bad.pt")
