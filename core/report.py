@@ -523,6 +523,15 @@ def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple
     return 2, report["episodes"]
 
 
+def _without_votes_by_design(report: dict[str, Any], reference: dict[str, Any]) -> bool:
+    """Whether a run lacks the vote branch only because it predates it: the reference run has it and
+    the run's ablation does not remove it (``no_point_votes`` and ``rgb_only`` do)."""
+    def votes(run: dict[str, Any]) -> bool:
+        return run.get("model", {}).get("point_votes", False)
+    return (votes(reference) and not votes(report)
+            and report["settings"]["ablation"] not in ("no_point_votes", "rgb_only"))
+
+
 def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[Any]]:
     """One row per run of an ``kukapick sanet eval --json`` report: mean +- SD over its folds; a run
     trained for more epochs or on more episodes than the ``reference`` run says so."""
@@ -535,6 +544,8 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
             label += f", up to {report['settings']['train']['max_epochs']} epochs"
         if report["episodes"] != reference["episodes"]:
             label += f", {report['episodes']} episodes"
+        if _without_votes_by_design(report, reference):
+            label += ", trained before the vote branch existed"
         rows.append([f"{label} ({report['folds_run']} fold{'s' if report['folds_run'] > 1 else ''})",
                      *(f"{mean[name]:.1f} ± {sd[name]:.1f}" if report["folds_run"] > 1 else f"{mean[name]:.1f}"
                        for name in SANET_HEADS)])
@@ -569,7 +580,8 @@ PIPELINE_STAGES = ("render_dataset", "train_detector", "record_mapping_dataset",
 SANET_HEADS = ("x", "y", "z", "theta", "action")
 SANET_ABLATION_LABELS = {"no_relative_xy": "the relative-XY branch", "theta_frame_t_only": "temporal data for theta "
                          "(frame t only)", "rgb_only": "depth (RGB only)", "no_detection": "object detection (full frames)",
-                         "no_box_geometry": "the box branch (phase I's box geometry)"}
+                         "no_box_geometry": "the box branch (phase I's box geometry)",
+                         "no_point_votes": "the vote branch (the TCP voted from frame t's world points)"}
 
 
 def _sanet(results: Results) -> str:
@@ -624,7 +636,10 @@ Machine: {machine_text(results, main)}.
              " crop, because the gripper spans about 30 px of the 320 x 240 observer frame. Added to the thesis's"
              " network (see `sanet/model.py`): two coordinate channels in the masked frame, the *box branch*"
              " (phase I's box centre, size and depth percentiles, and the extent of the gripper's surface back-projected"
-             " from the depth into world metres, into the state heads), the approach axis as an"
+             " from the depth into world metres, into the state heads), "
+             + ("the *vote branch* (frame t's crop back-projected to world points; each pixel votes for the TCP, and"
+                " the voted TCP's cell adds to the X, Y, Z logits), " if run.get("model", {}).get("point_votes") else "")
+             + "the approach axis as an"
              " auxiliary regression target of the theta branch"
              + (" and training's lighting augmentation (RGB times a factor drawn from [{}, {}])".format(*brightness)
                 if brightness else "") + "."

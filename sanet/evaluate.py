@@ -78,6 +78,14 @@ def held_out_predictions(run: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(predicted), np.concatenate(truth)
 
 
+def run_model_config(run: Path) -> dict:
+    """The network configuration (:class:`~kukapick.sanet.model.SANetConfig` as a dict) of a run's first fold."""
+    paths = sorted(Path(run).glob("fold_*/model.pt"))
+    if not paths:
+        raise FileNotFoundError(f"{run}: no fold_*/model.pt; is the run trained?")
+    return load_model(paths[0])[0].config.to_dict()
+
+
 def state_errors(run: Path, near_m: float = 0.01) -> dict[str, dict[str, float]]:
     """Where the grid-cell heads go wrong, per axis: the held-out error rate, the share of the errors
     that name a neighbouring cell, and the share of the run's samples whose TCP lies within ``near_m``

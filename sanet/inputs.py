@@ -274,8 +274,8 @@ class InputCache:
     """Phase I's inputs of every sample of a dataset, computed once and memory-mapped from disk.
 
     Decoding the shards and cropping cost more than the training step itself on this CPU, again every
-    epoch; the cache (float16, frames and crops with depth; about 0.33 MB a sample at the quick
-    preset's sizes) is read back a batch at a time, so memory stays flat. It lives in
+    epoch; the cache (frames and crops with depth in float16, frame t's points in float32; about 0.35
+    MB a sample at the quick preset's sizes) is read back a batch at a time, so memory stays flat. It lives in
     ``DATA/.sanet_cache/<sizes>/`` and is rebuilt when the dataset's samples change.
     """
 

@@ -24,6 +24,12 @@ phase I's box geometry (:func:`kukapick.sanet.inputs.box_geometry`: centre, size
 percentiles, and the extent of the gripper's surface back-projected into world metres) into the
 intercept branch and the state heads. The ``no_box_geometry`` ablation drops it.
 
+A third addition, for the precision the grid cells need (the thesis's 95% on 9 cm cells means the
+TCP to about 4 mm): the *vote branch* (:class:`PointVotes`) looks at frame t's crop with the world
+points its depth back-projects to, lets every pixel vote for the TCP (its point plus a learned
+offset) and adds the X, Y, Z logits of the voted TCP's cell to the state heads'. The
+``no_point_votes`` ablation drops it; so does ``rgb_only`` (the points are the depth).
+
 Where the sizes differ from the thesis, and why: the thesis's frame is 640 x 480 and every layer
 strides by 3; our frame is 160 x 120 (a quarter in each direction, the observer renders at 320 x 240
 and SA-Net's input is half that), so the strides after the first layers are 2 or 1 and the later
@@ -137,7 +143,7 @@ def _flat_size(module: nn.Module, channels: int, hw: tuple[int, int]) -> int:
 class PointVotes(nn.Module):
     """The vote branch: where the tool centre point is (world m), from frame t's crop and its points.
 
-    Three convolutions (the second dilated, for a wider view at the same cost) over the crop's RGB-D and its surface points (:func:`kukapick.sanet.inputs.surface_points`)
+    Four convolutions (the second and third dilated, for a wider view at the same cost) over the crop's RGB-D and its surface points (:func:`kukapick.sanet.inputs.surface_points`)
     give, at half the crop's size, a weight and an offset (at most :data:`VOTE_REACH_M`) per pixel; each
     pixel votes for its point plus its offset, and the TCP is the softmax-weighted mean of the votes. A
     mean of surface points is as exact as the depth (a few mm), where a dense layer over pooled features
@@ -149,7 +155,7 @@ class PointVotes(nn.Module):
     def __init__(self, in_channels: int) -> None:
         super().__init__()
         self.features = nn.Sequential(_conv(in_channels + 3, 32, (3, 3), 2), _conv(32, 32, (3, 3), 1, dilation=2),
-                                      nn.Conv2d(32, 4, 1))
+                                      _conv(32, 32, (3, 3), 1, dilation=4), nn.Conv2d(32, 4, 1))
         self.register_buffer("grid_low_m", torch.tensor(GRID.low_m, dtype=torch.float32))
         self.register_buffer("cell_size_m", torch.tensor(GRID.cell_size_m, dtype=torch.float32))
         self.register_buffer("grid_centre_m", torch.tensor((np.array(GRID.low_m) + GRID.high_m) / 2, dtype=torch.float32))

@@ -135,3 +135,22 @@ def test_sanet_rows_name_the_ablation_and_a_longer_run():
     assert [row[0] for row in rows] == ["without depth (RGB only) (1 fold)", "SA-Net, up to 20 epochs (1 fold)",
                                         "SA-Net, 600 episodes (1 fold)"]
     assert rows[0][1:] == ["50.0"] * 5
+
+
+def test_sanet_rows_say_which_runs_predate_the_vote_branch():
+    heads = ("x", "y", "z", "theta", "action")
+
+    def run(ablation: str, votes: bool | None) -> dict:
+        model = {} if votes is None else {"model": {"point_votes": votes}}
+        return {"settings": {"ablation": ablation, "train": {"max_epochs": 10}}, "folds_run": 1, "episodes": 300,
+                "mean_accuracy_percent": {name: 50.0 for name in heads},
+                "sd_accuracy_percent": {name: 0.0 for name in heads}, **model}
+
+    rows = report._sanet_rows({"a": run("no_box_geometry", False), "b": run("no_point_votes", False),
+                               "c": run("rgb_only", False), "d": run("no_relative_xy", True), "e": run("none", None)},
+                              reference=run("none", True))
+    assert [row[0] for row in rows] == [
+        "without the box branch (phase I's box geometry), trained before the vote branch existed (1 fold)",
+        "without the vote branch (the TCP voted from frame t's world points) (1 fold)",
+        "without depth (RGB only) (1 fold)", "without the relative-XY branch (1 fold)",
+        "SA-Net, trained before the vote branch existed (1 fold)"]
