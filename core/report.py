@@ -565,7 +565,13 @@ def _sanet_state_errors(errors: dict | None) -> str:
               " centimetre off names the neighbour. An estimate off by e along an axis names the wrong cell"
               " for about e / (cell size) of uniformly placed samples, so the thesis's 95% on cells 9 cm wide"
               " needs the TCP to within about 4 mm on average, from a 320 x 240 view in which a pixel spans"
-              " 5.5 mm at the workspace's centre, 1.6 m away.")
+              " 5.5 mm at the workspace's centre, 1.6 m away."
+            + (" The vote branch's TCP is off by " + ", ".join(f"{axis['tcp_error_mm_mean']:.0f}" for axis in errors.values())
+               + " mm on average (median " + ", ".join(f"{axis['tcp_error_mm_median']:.0f}" for axis in errors.values())
+               + "), x, y, z; the voted TCP's cell alone would score "
+               + " / ".join(f"{axis['voted_cell_accuracy_percent']:.1f}" for axis in errors.values())
+               + "% (the heads add the bottom stream's logits to it)." if "tcp_error_mm_mean" in next(iter(errors.values()))
+               else ""))
 
 
 def _condition_order(test_set: str) -> int:

@@ -65,6 +65,9 @@ def _eval(args: argparse.Namespace) -> int:
     for name, errors in payload["state_errors"].items():
         print(f"{name}: {errors['error_percent']:.1f}% wrong, {errors['neighbour_percent_of_errors']:.0f}% of them the "
               f"neighbouring cell; {errors['near_face_percent_of_samples']:.0f}% of the samples lie within 1 cm of a cell face")
+        if "tcp_error_mm_mean" in errors:
+            print(f"   voted TCP off by {errors['tcp_error_mm_mean']:.1f} mm on average (median "
+                  f"{errors['tcp_error_mm_median']:.1f}); its cell alone is right for {errors['voted_cell_accuracy_percent']:.1f}%")
     if args.test_data:
         results = robustness(Path(first), [Path(path) for path in args.test_data], device=args.device)
         payload["robustness"] = results

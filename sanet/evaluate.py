@@ -78,6 +78,19 @@ def held_out_predictions(run: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(predicted), np.concatenate(truth)
 
 
+def held_out_tcp(run: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """The vote branch's and the true TCP ``(N, 3)`` (world m) over every fold's held-out samples, in
+    :func:`held_out_predictions`' order; None for a run without the vote branch."""
+    predicted, truth = [], []
+    for path in sorted(Path(run).glob("fold_*/test_predictions.npz")):
+        with np.load(path) as archive:
+            if "tcp_m" not in archive:
+                return None
+            predicted.append(archive["tcp_m"])
+            truth.append(archive["true_tcp_m"])
+    return (np.concatenate(predicted), np.concatenate(truth)) if predicted else None
+
+
 def run_model_config(run: Path) -> dict:
     """The network configuration (:class:`~kukapick.sanet.model.SANetConfig` as a dict) of a run's first fold."""
     paths = sorted(Path(run).glob("fold_*/model.pt"))
@@ -89,8 +102,10 @@ def run_model_config(run: Path) -> dict:
 def state_errors(run: Path, near_m: float = 0.01) -> dict[str, dict[str, float]]:
     """Where the grid-cell heads go wrong, per axis: the held-out error rate, the share of the errors
     that name a neighbouring cell, and the share of the run's samples whose TCP lies within ``near_m``
-    of a cell face along that axis (where a centimetre of error changes the cell)."""
+    of a cell face along that axis (where a centimetre of error changes the cell). With the vote branch,
+    also the voted TCP's mean and median absolute error (mm) and the accuracy of its cell alone."""
     predicted, truth = held_out_predictions(run)
+    voted = held_out_tcp(run)
     settings = read_report(run)["settings"]
     data = Path(settings["data"])
     samples = index_samples(list_shards(data), settings["seed"])
@@ -103,6 +118,11 @@ def state_errors(run: Path, near_m: float = 0.01) -> dict[str, dict[str, float]]
         result[name] = {"error_percent": float(100 * wrong.mean()),
                         "neighbour_percent_of_errors": float(100 * neighbour.sum() / max(wrong.sum(), 1)),
                         "near_face_percent_of_samples": float(100 * near_face[:, axis].mean())}
+        if voted is not None:
+            error_mm = 1000 * np.abs(voted[0][:, axis] - voted[1][:, axis])
+            voted_cells = np.array([GRID.cell(point)[axis] for point in voted[0]])
+            result[name] |= {"tcp_error_mm_mean": float(error_mm.mean()), "tcp_error_mm_median": float(np.median(error_mm)),
+                             "voted_cell_accuracy_percent": float(100 * np.mean(voted_cells == truth[:, axis]))}
     return result
 
 

@@ -92,6 +92,17 @@ def predict_stream(model: SANet, stream: Iterable, device: str) -> tuple[np.ndar
     return np.concatenate(predicted), np.concatenate(truth)
 
 
+def predict_tcp(model: SANet, stream: Iterable, device: str) -> tuple[np.ndarray, np.ndarray]:
+    """The vote branch's TCP and the true TCP ``(N, 3)`` (world m) over a stream; the model has the branch."""
+    model.eval()
+    predicted, truth = [], []
+    with torch.no_grad():
+        for *inputs, _, targets in stream:
+            predicted.append(model(*(tensor.to(device) for tensor in inputs))["tcp_m"].cpu().numpy())
+            truth.append(targets[:, 6:].numpy())
+    return np.concatenate(predicted), np.concatenate(truth)
+
+
 def _predicted_labels(outputs: dict[str, torch.Tensor]) -> np.ndarray:
     return torch.stack([outputs[name].argmax(1) for name in HEAD_NAMES], 1).cpu().numpy()
 
@@ -226,7 +237,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         best, _ = load_model(fold_dir / "model.pt", device)
         test = CachedStream(cache, test_index, settings.batch_size, config.use_depth, shuffle=False)
         predicted, truth = predict_stream(best, test, device)
-        np.savez_compressed(fold_dir / "test_predictions.npz", predicted=predicted, truth=truth)
+        tcp = dict(zip(("tcp_m", "true_tcp_m"), predict_tcp(best, test, device))) if config.point_votes else {}
+        np.savez_compressed(fold_dir / "test_predictions.npz", predicted=predicted, truth=truth, **tcp)
         result = {
             "fold": fold, "train_samples": len(fit_index), "validation_samples": len(validation_index),
             "test_samples": len(test_index), "test_episodes": int(len(np.unique(groups[test_index]))),

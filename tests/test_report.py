@@ -76,7 +76,8 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
            "per_fold_accuracy_percent": {name: [87.5, 92.5] for name in heads},
            "mean_accuracy_percent": {name: 90.0 for name in heads}, "sd_accuracy_percent": {name: 3.54 for name in heads}}
     thesis = {"arm_percent": {name: 95.0 for name in heads} | {"x": 80.0}, "memory_mb": 742, "prediction_s_yolo": 1.1}
-    state_errors = {name: {"error_percent": 10.0, "neighbour_percent_of_errors": 97.0, "near_face_percent_of_samples": 20.0}
+    state_errors = {name: {"error_percent": 10.0, "neighbour_percent_of_errors": 97.0, "near_face_percent_of_samples": 20.0,
+                           "tcp_error_mm_mean": 18.4, "tcp_error_mm_median": 13.0, "voted_cell_accuracy_percent": 88.25}
                     for name in ("x", "y", "z")}
     (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis,
                                                                             "state_errors": state_errors}))
@@ -87,6 +88,7 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     assert "with 2 torch threads; goal under 45 minutes for the quick preset: **met**" in page
     assert "kukapick sanet dataset --out sanet10 --episodes 10 --seed 0" in page
     assert "y 10.0% wrong, 97% of those the neighbouring cell" in page and "20%, 20%, 20% of the samples" in page
+    assert "TCP is off by 18, 18, 18 mm on average (median 13, 13, 13)" in page and "88.2 / 88.2 / 88.2%" in page
 
 
 def test_readme_without_markers_is_an_error(root: Path):

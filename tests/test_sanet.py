@@ -285,7 +285,7 @@ def test_the_input_cache_matches_the_shard_stream_and_is_reused(tiny_dataset):
 
 def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
     from kukapick.cli import main
-    from kukapick.sanet.evaluate import held_out_predictions
+    from kukapick.sanet.evaluate import held_out_predictions, held_out_tcp
     from kukapick.sanet.observer import SANetObserver
 
     root, _ = tiny_dataset
@@ -301,7 +301,12 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
     errors = json.loads((tmp_path / "eval.json").read_text())["state_errors"]
     predicted, truth = held_out_predictions(run)
     assert errors["y"]["error_percent"] == pytest.approx(100 * np.mean(predicted[:, 1] != truth[:, 1]))
-    assert all(0 <= value <= 100 for axis in errors.values() for value in axis.values())
+    assert all(0 <= value <= 100 for axis in errors.values() for key, value in axis.items() if key.endswith("percent"))
+    voted, true_tcp = held_out_tcp(run)                   # the vote branch's TCP beside the truth
+    assert voted.shape == true_tcp.shape == (len(truth), 3)
+    assert errors["z"]["tcp_error_mm_mean"] == pytest.approx(1000 * np.abs(voted[:, 2] - true_tcp[:, 2]).mean())
+    assert errors["x"]["voted_cell_accuracy_percent"] == pytest.approx(
+        100 * np.mean([GRID.cell(point)[0] == cell for point, cell in zip(voted, truth[:, 0])]))
     observer = SANetObserver(run / "fold_0" / "model.pt", gap=3)
     rows, summary = observer.observe(load_shard(list_shards(root)[0]))
     assert len(rows) == 16 - 6 and summary["steps"] == 10
