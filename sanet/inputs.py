@@ -11,7 +11,8 @@ box: the thesis pastes the box onto a stored frame without the object, we paste 
 which keeps the box's place in the frame (what X, Y and Z are read from) without a second render.
 Phase I also hands the state heads the box's geometry as fifteen numbers (:func:`box_geometry`): its
 centre and size as fractions of the frame, two depth percentiles inside it, and the extent of the
-gripper's surface in world metres, back-projected from the depth with the dataset's camera.
+gripper's surface in world metres, back-projected from the depth with the dataset's camera; and it
+hands the vote branch frame t's crop as world points (:func:`surface_points`), one per pixel.
 
 A sample is a triple of frames ``(t - 2g, t - g, t)`` with a gap ``g`` from 2 to 6, as in the thesis,
 drawn at random among the gaps over which one action runs through the whole triple (the thesis: a

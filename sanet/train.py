@@ -67,8 +67,8 @@ PRESETS = {
 def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: torch.Tensor,
                relative_mean: torch.Tensor, relative_std: torch.Tensor) -> torch.Tensor:
     """Sum of the five heads' cross-entropies, the approach axis's MSE, the intercept branch's MSE on
-    standardised metres and the vote branch's Huber loss on the TCP in centimetres (a loss that stays
-    steep down to millimetres, which the grid cells need); ``targets (B, TARGET_SIZE)`` as
+    standardised metres and the vote branch's Huber loss on the TCP in centimetres (linear beyond a
+    centimetre, so a few far-off votes do not swamp the rest); ``targets (B, TARGET_SIZE)`` as
     :class:`~kukapick.sanet.inputs.ShardStream` yields them."""
     classes = labels_by_head(labels)
     loss = sum(nn.functional.cross_entropy(outputs[name], classes[name]) for name in HEAD_NAMES)
