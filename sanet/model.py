@@ -143,11 +143,12 @@ def _flat_size(module: nn.Module, channels: int, hw: tuple[int, int]) -> int:
 class PointVotes(nn.Module):
     """The vote branch: where the tool centre point is (world m), from frame t's crop and its points.
 
-    Four convolutions (the second and third dilated, for a wider view at the same cost) over the crop's RGB-D and its surface points (:func:`kukapick.sanet.inputs.surface_points`)
-    give, at half the crop's size, a weight and an offset (at most :data:`VOTE_REACH_M`) per pixel; each
-    pixel votes for its point plus its offset, and the TCP is the softmax-weighted mean of the votes. A
-    mean of surface points is as exact as the depth (a few mm), where a dense layer over pooled features
-    regresses the TCP to centimetres; the offsets reach the TCP between the fingers, which no pixel sees.
+    Four convolutions (the second and third dilated, for a wider view at the same cost) over the crop's
+    RGB-D and its surface points (:func:`kukapick.sanet.inputs.surface_points`) give, at half the crop's
+    size, a weight and an offset (at most :data:`VOTE_REACH_M`) per pixel; each pixel votes for its
+    point plus its offset, and the TCP is the softmax-weighted mean of the votes. A weighted mean of
+    surface points keeps the depth's precision, which pooled features lose; the offsets reach the TCP
+    between the fingers, which no pixel sees (``kukapick sanet eval`` prints the voted TCP's error).
     ``cell_logits`` turns the TCP into X, Y, Z logits: minus the squared distance (in cells) to each
     cell's centre, times a learned sharpness per axis.
     """
