@@ -512,15 +512,18 @@ mapping runs above, stage 5 the shipped `models/dqn_default.zip`. Evaluation on 
     return "\n".join(lines)
 
 
-def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple[int, float]:
+def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple[int, float, bool]:
     """Ablation-table order: the ablations in :data:`SANET_ABLATION_LABELS` order, then the full model
-    on the reference's data (the 5-fold run, other epochs), then on other dataset sizes, smallest first."""
+    on the reference's data (the 5-fold run, other epochs), then on other dataset sizes, smallest first;
+    among equals, the current design before runs trained before the vote branch."""
     ablation = report["settings"]["ablation"]
+    predates = _without_votes_by_design(report, reference)
     if ablation != "none":
-        return 0, list(SANET_ABLATION_LABELS).index(ablation) if ablation in SANET_ABLATION_LABELS else len(SANET_ABLATION_LABELS)
+        rank = list(SANET_ABLATION_LABELS).index(ablation) if ablation in SANET_ABLATION_LABELS else len(SANET_ABLATION_LABELS)
+        return 0, rank, predates
     if report["episodes"] == reference["episodes"]:
-        return 1, -report["folds_run"]
-    return 2, report["episodes"]
+        return 1, -report["folds_run"], predates
+    return 2, report["episodes"], predates
 
 
 def _without_votes_by_design(report: dict[str, Any], reference: dict[str, Any]) -> bool:
@@ -662,7 +665,8 @@ Machine: {machine_text(results, main)}.
                   " model trained with `--max-epochs N` on the same fold: whether longer training would help; a row"
                   " \"N episodes\" is the full model on a dataset of another size (`kukapick sanet dataset --out quickN"
                   " --episodes N --seed 0`: episode k's seed depends on k alone, so the smaller set is the larger's"
-                  " first episodes; its fold 1 is another split): what more data is worth.", "",
+                  " first episodes; its fold 1 is another split): what more data is worth. A row \"trained before the"
+                  " vote branch existed\" is the previous design, kept beside the current one.", "",
                   table(["model", *SANET_HEADS], [
                       ["SA-Net, fold 1 (same split as the ablations)", *(f"{folds[name][0]:.1f}" for name in SANET_HEADS)]]
                       + _sanet_rows(ablation_runs, run)),
