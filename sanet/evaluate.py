@@ -109,8 +109,8 @@ def state_errors(run: Path, near_m: float = 0.01) -> dict[str, dict[str, float]]
     settings = read_report(run)["settings"]
     data = Path(settings["data"])
     samples = index_samples(list_shards(data), settings["seed"])
-    tcp_m = dataset_camera(data).eye_m + np.array([sample.relative_xyz_m for sample in samples])
-    near_face = GRID.distance_to_face_m(tcp_m) < near_m
+    near_face = GRID.distance_to_face_m(np.array([sample.tcp_m for sample in samples])) < near_m
+    voted_cells = None if voted is None else np.array([GRID.cell(point) for point in voted[0]])
     result = {}
     for axis, name in enumerate(("x", "y", "z")):
         wrong = predicted[:, axis] != truth[:, axis]
@@ -120,9 +120,8 @@ def state_errors(run: Path, near_m: float = 0.01) -> dict[str, dict[str, float]]
                         "near_face_percent_of_samples": float(100 * near_face[:, axis].mean())}
         if voted is not None:
             error_mm = 1000 * np.abs(voted[0][:, axis] - voted[1][:, axis])
-            voted_cells = np.array([GRID.cell(point)[axis] for point in voted[0]])
             result[name] |= {"tcp_error_mm_mean": float(error_mm.mean()), "tcp_error_mm_median": float(np.median(error_mm)),
-                             "voted_cell_accuracy_percent": float(100 * np.mean(voted_cells == truth[:, axis]))}
+                             "voted_cell_accuracy_percent": float(100 * np.mean(voted_cells[:, axis] == truth[:, axis]))}
     return result
 
 

@@ -97,17 +97,25 @@ def box_geometry(depth_mm: np.ndarray, box_xyxy: np.ndarray, camera: Camera) -> 
     place and distance a dense layer reads it, and from its surface's extent and the approach axis
     where the tool centre point lies (at the surface's far end along the axis)."""
     height, width = depth_mm.shape
-    if (camera.width, camera.height) != (width, height):
-        camera = camera.resized(width, height)
     x1, y1, x2, y2 = (float(v) for v in box_xyxy)
     left, top, right, bottom = buffered_box(box_xyxy, width, height, crop_factor=0.0, crop_min_px=0.0)  # no buffer
-    depth_m = depth_mm[top:bottom, left:right].astype(np.float32) / 1000.0
+    window = (slice(top, bottom), slice(left, right))
+    depth_m = depth_mm[window].astype(np.float32) / 1000.0
     place = [(x1 + x2) / 2 / width, (y1 + y2) / 2 / height, abs(x2 - x1) / width, abs(y2 - y1) / height]
-    rows, columns = np.mgrid[top:bottom, left:right]
     surface = depth_m <= np.percentile(depth_m, GRIPPER_SURFACE_PERCENTILE)
-    points_m = camera.back_project(columns[surface] + 0.5, rows[surface] + 0.5, depth_m[surface])
+    points_m = window_points(depth_mm, window, camera)[surface]
     return np.concatenate([place, np.percentile(depth_m / DEPTH_SCALE_M, BOX_DEPTH_PERCENTILES),
                            points_m.mean(0), points_m.min(0), points_m.max(0)]).astype(np.float32)
+
+
+def window_points(depth_mm: np.ndarray, window: tuple[slice, slice], camera: Camera) -> np.ndarray:
+    """``(h, w, 3)``: the world points (m) that the pixel centres of a frame's ``window`` see, back-projected
+    with ``camera`` (the one that rendered the frame, at any resolution)."""
+    height, width = depth_mm.shape
+    if (camera.width, camera.height) != (width, height):
+        camera = camera.resized(width, height)
+    rows, columns = np.mgrid[window]
+    return camera.back_project(columns + 0.5, rows + 0.5, depth_mm[window].astype(np.float32) / 1000.0)
 
 
 def surface_points(depth_mm: np.ndarray, window: tuple[slice, slice], camera: Camera,
@@ -116,12 +124,7 @@ def surface_points(depth_mm: np.ndarray, window: tuple[slice, slice], camera: Ca
     of a frame sees, back-projected with ``camera`` (the one that rendered the frame) and resized by
     nearest neighbour, so that every value is a point on a surface rather than a blend of a near
     and a far one (what the vote branch of :class:`~kukapick.sanet.model.SANet` averages)."""
-    height, width = depth_mm.shape
-    if (camera.width, camera.height) != (width, height):
-        camera = camera.resized(width, height)
-    rows, columns = np.mgrid[window]
-    points = camera.back_project(columns + 0.5, rows + 0.5, depth_mm[window].astype(np.float32) / 1000.0)
-    resized = cv2.resize(points.astype(np.float32), (crop_hw[1], crop_hw[0]), interpolation=cv2.INTER_NEAREST)
+    resized = cv2.resize(window_points(depth_mm, window, camera).astype(np.float32), (crop_hw[1], crop_hw[0]), interpolation=cv2.INTER_NEAREST)
     return np.ascontiguousarray(resized.transpose(2, 0, 1))
 
 

@@ -80,28 +80,27 @@ def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: 
     return loss
 
 
-def predict_stream(model: SANet, stream: Iterable, device: str) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted and true labels ``(N, 5)`` over a :class:`~kukapick.sanet.inputs.ShardStream` or
-    :class:`~kukapick.sanet.inputs.CachedStream`, in :data:`HEAD_NAMES` order."""
+def predict_arrays(model: SANet, stream: Iterable, device: str) -> dict[str, np.ndarray]:
+    """One pass over a :class:`~kukapick.sanet.inputs.ShardStream` or
+    :class:`~kukapick.sanet.inputs.CachedStream`: ``predicted`` and ``truth`` labels ``(N, 5)`` in
+    :data:`HEAD_NAMES` order and, with the vote branch, ``tcp_m`` and ``true_tcp_m`` ``(N, 3)`` (world m)."""
     model.eval()
-    predicted, truth = [], []
+    columns: dict[str, list[np.ndarray]] = {}
     with torch.no_grad():
-        for *inputs, labels, _ in stream:
+        for *inputs, labels, targets in stream:
             outputs = model(*(tensor.to(device) for tensor in inputs))
-            predicted.append(_predicted_labels(outputs))
-            truth.append(labels.numpy())
-    return np.concatenate(predicted), np.concatenate(truth)
+            parts = {"predicted": _predicted_labels(outputs), "truth": labels.numpy()}
+            if "tcp_m" in outputs:
+                parts |= {"tcp_m": outputs["tcp_m"].cpu().numpy(), "true_tcp_m": targets[:, 6:].numpy()}
+            for name, values in parts.items():
+                columns.setdefault(name, []).append(values)
+    return {name: np.concatenate(values) for name, values in columns.items()}
 
 
-def predict_tcp(model: SANet, stream: Iterable, device: str) -> tuple[np.ndarray, np.ndarray]:
-    """The vote branch's TCP and the true TCP ``(N, 3)`` (world m) over a stream; the model has the branch."""
-    model.eval()
-    predicted, truth = [], []
-    with torch.no_grad():
-        for *inputs, _, targets in stream:
-            predicted.append(model(*(tensor.to(device) for tensor in inputs))["tcp_m"].cpu().numpy())
-            truth.append(targets[:, 6:].numpy())
-    return np.concatenate(predicted), np.concatenate(truth)
+def predict_stream(model: SANet, stream: Iterable, device: str) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted and true labels ``(N, 5)`` over a stream (:func:`predict_arrays`)."""
+    arrays = predict_arrays(model, stream, device)
+    return arrays["predicted"], arrays["truth"]
 
 
 def _predicted_labels(outputs: dict[str, torch.Tensor]) -> np.ndarray:
@@ -237,9 +236,9 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         # 5. the held-out fold, scored with the best epoch's weights
         best, _ = load_model(fold_dir / "model.pt", device)
         test = CachedStream(cache, test_index, settings.batch_size, config.use_depth, shuffle=False)
-        predicted, truth = predict_stream(best, test, device)
-        tcp = dict(zip(("tcp_m", "true_tcp_m"), predict_tcp(best, test, device))) if config.point_votes else {}
-        np.savez_compressed(fold_dir / "test_predictions.npz", predicted=predicted, truth=truth, **tcp)
+        arrays = predict_arrays(best, test, device)  # labels and, with the vote branch, the voted TCP
+        predicted, truth = arrays["predicted"], arrays["truth"]
+        np.savez_compressed(fold_dir / "test_predictions.npz", **arrays)
         result = {
             "fold": fold, "train_samples": len(fit_index), "validation_samples": len(validation_index),
             "test_samples": len(test_index), "test_episodes": int(len(np.unique(groups[test_index]))),
