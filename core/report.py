@@ -512,27 +512,73 @@ mapping runs above, stage 5 the shipped `models/dqn_default.zip`. Evaluation on 
     return "\n".join(lines)
 
 
-def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple[int, float, bool]:
+def _sanet_data(report: dict[str, Any]) -> tuple[int, int | None]:
+    """A run's dataset size: episodes and frames per episode (None where the report predates recording it)."""
+    return report["episodes"], report.get("recording", {}).get("frames_per_episode")
+
+
+def _sanet_data_text(report: dict[str, Any]) -> str:
+    episodes, frames = _sanet_data(report)
+    return f"{episodes} episodes" + (f" of {frames} frames" if frames else "")
+
+
+def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple[int, float, float, bool]:
     """Ablation-table order: the ablations in :data:`SANET_ABLATION_LABELS` order, then the full model
-    on the reference's data (the 5-fold run, other epochs), then on other dataset sizes, smallest first;
-    among equals, the current design before runs trained before the vote branch."""
+    on the reference's data (the 5-fold run, other epochs), then on datasets of other sizes, fewest
+    episodes first; among equals, the current design before runs trained before the vote branch."""
     ablation = report["settings"]["ablation"]
-    predates = _without_votes_by_design(report, reference)
+    predates = bool(_design_note(report, reference))
     if ablation != "none":
         rank = list(SANET_ABLATION_LABELS).index(ablation) if ablation in SANET_ABLATION_LABELS else len(SANET_ABLATION_LABELS)
-        return 0, rank, predates
-    if report["episodes"] == reference["episodes"]:
-        return 1, -report["folds_run"], predates
-    return 2, report["episodes"], predates
+        return 0, rank, 0, predates
+    if _sanet_data(report) == _sanet_data(reference):
+        return 1, -report["folds_run"], 0, predates
+    episodes, frames = _sanet_data(report)
+    return 2, episodes, frames or 0, predates
 
 
-def _without_votes_by_design(report: dict[str, Any], reference: dict[str, Any]) -> bool:
-    """Whether a run lacks the vote branch only because it predates it: the reference run has it and
-    the run's ablation does not remove it (``no_point_votes`` and ``rgb_only`` do)."""
-    def votes(run: dict[str, Any]) -> bool:
-        return run.get("model", {}).get("point_votes", False)
-    return (votes(reference) and not votes(report)
-            and report["settings"]["ablation"] not in ("no_point_votes", "rgb_only"))
+def _ablation_reference(runs: dict[str, Any], main_run: dict[str, Any]) -> dict[str, Any] | None:
+    """The full model trained on the ablations' data, most folds first (its fold 1 is the ablations'
+    split): the main run's, or another full-model run in the ablations' report. None if there is none."""
+    ablation_data = {report["settings"]["data"] for report in runs.values() if report["settings"]["ablation"] != "none"}
+    candidates = [report for report in (main_run, *runs.values())
+                  if report["settings"]["ablation"] == "none" and report["settings"]["data"] in ablation_data
+                  and report["settings"]["train"]["max_epochs"] == main_run["settings"]["train"]["max_epochs"]]
+    return max(candidates, key=lambda report: report["folds_run"], default=None)
+
+
+def _ablation_groups(runs: dict[str, Any], main_run: dict[str, Any]) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
+    """The ablation tables as (runs, reference), one per dataset that ablations were trained on: the
+    main run's first (against the main run), then the others (against the full model on that data,
+    :func:`_ablation_reference`). Runs on a dataset without ablations (other sizes) join the last table."""
+    def data(report: dict[str, Any]) -> str:
+        return report["settings"]["data"]
+    ablated = {data(report) for report in runs.values() if report["settings"]["ablation"] != "none"}
+    order = sorted(ablated, key=lambda path: path != data(main_run))
+    groups: list[tuple[dict[str, Any], dict[str, Any] | None]] = []
+    for position, path in enumerate(order):
+        last = position == len(order) - 1
+        members = {name: report for name, report in runs.items() if data(report) == path or (last and data(report) not in ablated)}
+        reference = main_run if path == data(main_run) else _ablation_reference(members, main_run)
+        groups.append((members, reference))
+    return groups or [(runs, None)]
+
+
+def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
+    """How a run's network differs from the ``reference``'s other than by its ablation (the vote branch
+    and its heading context came later; runs trained before them are kept): a label suffix, or ""."""
+    def switch(run: dict[str, Any], name: str) -> bool:
+        return run.get("model", {}).get(name, False)
+    ablation = report["settings"]["ablation"]
+    if ablation in ("no_point_votes", "rgb_only"):
+        return ""
+    votes, reference_votes = switch(report, "point_votes"), switch(reference, "point_votes")
+    if votes != reference_votes:
+        return ", trained before the vote branch existed" if reference_votes else ", with the vote branch"
+    heading, reference_heading = switch(report, "vote_heading"), switch(reference, "vote_heading")
+    if not votes or ablation == "no_vote_heading" or heading == reference_heading:
+        return ""
+    return ", trained before the vote branch saw the heading" if reference_heading else ", with the vote branch's heading context"
 
 
 def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[Any]]:
@@ -545,10 +591,9 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
         label = "SA-Net" if label == "none" else f"without {SANET_ABLATION_LABELS.get(label, label)}"
         if report["settings"]["train"]["max_epochs"] != reference["settings"]["train"]["max_epochs"]:
             label += f", up to {report['settings']['train']['max_epochs']} epochs"
-        if report["episodes"] != reference["episodes"]:
-            label += f", {report['episodes']} episodes"
-        if _without_votes_by_design(report, reference):
-            label += ", trained before the vote branch existed"
+        if _sanet_data(report) != _sanet_data(reference):
+            label += f", {_sanet_data_text(report)}"
+        label += _design_note(report, reference)
         rows.append([f"{label} ({report['folds_run']} fold{'s' if report['folds_run'] > 1 else ''})",
                      *(f"{mean[name]:.1f} ± {sd[name]:.1f}" if report["folds_run"] > 1 else f"{mean[name]:.1f}"
                        for name in SANET_HEADS)])
@@ -590,7 +635,8 @@ SANET_HEADS = ("x", "y", "z", "theta", "action")
 SANET_ABLATION_LABELS = {"no_relative_xy": "the relative-XY branch", "theta_frame_t_only": "temporal data for theta "
                          "(frame t only)", "rgb_only": "depth (RGB only)", "no_detection": "object detection (full frames)",
                          "no_box_geometry": "the box branch (phase I's box geometry)",
-                         "no_point_votes": "the vote branch (the TCP voted from frame t's world points)"}
+                         "no_point_votes": "the vote branch (the TCP voted from frame t's world points)",
+                         "no_vote_heading": "the vote branch's heading context (frame t's heading features)"}
 
 
 def _sanet(results: Results) -> str:
@@ -612,6 +658,8 @@ def _sanet(results: Results) -> str:
     threads, brightness = run.get("torch_threads"), settings["train"].get("brightness_range")
     threads_flag = f" --threads {threads}" if threads == 1 else ""
     data_name = Path(settings["data"]).name
+    frames = _sanet_data(run)[1]
+    frames_flag = f" --frames {frames}" if frames else ""
     # wall_seconds: the whole command (indexing, the input cache, the epochs, the held-out scoring)
     time_goal = run.get("wall_seconds", run["train_seconds"])
     time_text = (f"Training time {minutes(time_goal)} for the {run['folds_run']} folds"
@@ -622,12 +670,12 @@ def _sanet(results: Results) -> str:
 
 Machine: {machine_text(results, main)}.
 
-    kukapick sanet dataset --out {data_name} --episodes {run['episodes']} --seed 0
+    kukapick sanet dataset --out {data_name} --episodes {run['episodes']}{frames_flag} --seed 0
     kukapick sanet train --data {data_name} --out {run_name} --folds {settings['folds']} --preset {settings['preset']}{threads_flag}
     kukapick sanet eval --run {run_name} --confusion-dir docs --json docs/results/sanet_quick.json \\
         --test-data test_normal test_distractor test_occlusion test_dim
 
-{run['samples']} samples (frame triples with gaps of 2-6 inside one action) from {run['episodes']} episodes;
+{run['samples']} samples (frame triples with gaps of 2-6 inside one action) from {_sanet_data_text(run)};
 {settings['folds']} folds stratified by action and grouped by episode, early stopping with patience
 {settings['train']['patience']}. Held-out accuracy (%), the shape of the thesis's Table 4.3:
 
@@ -657,20 +705,27 @@ Machine: {machine_text(results, main)}.
              "", "Confusion matrices over all held-out folds (row-normalised):", "",
              " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS)]
     if ablations:
-        ablation_runs = dict(sorted(ablations["runs"].items(), key=lambda item: _sanet_row_order(item[1], run)))
+        groups = [(dict(sorted(runs.items(), key=lambda item: _sanet_row_order(item[1], reference or run))), reference)
+                  for runs, reference in _ablation_groups(ablations["runs"], run)]
         lines += ["", "### Ablations (one flag of `kukapick sanet train` each: `--ablation NAME`)", "",
-                  "    kukapick sanet eval --run " + " ".join(ablation_runs) + " --json docs/results/sanet_ablations.json",
+                  "    kukapick sanet eval --run " + " ".join(name for runs, _ in groups for name in runs)
+                  + " --json docs/results/sanet_ablations.json",
                   "", "Each ablation trained fold 1 only (`--only-folds 1`, the CPU's budget); the row \"SA-Net, fold 1\""
                   " is the full model on the same split, the fair comparison. A row \"up to N epochs\" is the full"
                   " model trained with `--max-epochs N` on the same fold: whether longer training would help; a row"
-                  " \"N episodes\" is the full model on a dataset of another size (`kukapick sanet dataset --out quickN"
-                  " --episodes N --seed 0`: episode k's seed depends on k alone, so the smaller set is the larger's"
-                  " first episodes; its fold 1 is another split): what more data is worth. A row \"trained before the"
-                  " vote branch existed\" is the previous design, kept beside the current one.", "",
-                  table(["model", *SANET_HEADS], [
-                      ["SA-Net, fold 1 (same split as the ablations)", *(f"{folds[name][0]:.1f}" for name in SANET_HEADS)]]
-                      + _sanet_rows(ablation_runs, run)),
-                  "", "One fold is one draw: the full model's folds spread by "
+                  " \"N episodes of F frames\" is the full model on a dataset of another size (`kukapick sanet dataset"
+                  " --episodes N --frames F --seed 0`: episode k's seed depends on k alone, so a smaller set is a"
+                  " larger's first episodes and a set of shorter episodes holds the same episodes' first frames; its"
+                  " fold 1 is another split): what more data is worth. A row \"trained before ...\" is an earlier"
+                  " design, kept beside the current one."]
+        for runs, reference in groups:
+            same_split = ([["SA-Net, fold 1 (same split as the ablations)",
+                            *(f"{reference['per_fold_accuracy_percent'][name][0]:.1f}" for name in SANET_HEADS)]]
+                          if reference else [])
+            if reference:
+                lines += ["", f"On {_sanet_data_text(reference)} (`{Path(reference['settings']['data']).name}`):"]
+            lines += ["", table(["model", *SANET_HEADS], same_split + _sanet_rows(runs, reference or run))]
+        lines += ["", "One fold is one draw: the full model's folds spread by "
                   f"{min(run['sd_accuracy_percent'].values()):.0f}-{max(run['sd_accuracy_percent'].values()):.0f}"
                   " points (SD), so only differences well beyond that say something."]
     robustness = main.get("robustness")
@@ -749,7 +804,7 @@ def readme_table(root: Path = REPO_ROOT) -> str:
         sanet_run = next(iter(sanet["runs"].values()))
         rows.append(["SA-Net held-out accuracy x / y / z / theta / action (%)",
                      " / ".join(f"{sanet_run['mean_accuracy_percent'][name]:.1f}" for name in SANET_HEADS)
-                     + f" ({sanet_run['folds_run']} folds, {sanet_run['episodes']} episodes)",
+                     + f" ({sanet_run['folds_run']} folds, {_sanet_data_text(sanet_run)})",
                      " / ".join(f"{sanet['thesis']['arm_percent'][name]:.1f}" for name in SANET_HEADS) + " (thesis)"])
     return "\n".join([README_BEGIN, table(["what", "kukapick", "original work / peer"], rows), README_END])
 

@@ -41,6 +41,7 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from kukapick.sanet.evaluate import (THESIS, fold_table, format_table, plot_confusions, read_report, robustness,
                                          run_model_config, state_errors)
+    from kukapick.sanet.recording import dataset_settings
 
     reports = {run: read_report(Path(run)) for run in args.run}
     first = args.run[0]
@@ -52,6 +53,7 @@ def _eval(args: argparse.Namespace) -> int:
                                                              "sd_accuracy_percent", "train_seconds", "wall_seconds",
                                                              "torch_threads") if key in report}
         payload["runs"][run]["model"] = run_model_config(Path(run))
+        payload["runs"][run]["recording"] = dataset_settings(Path(report["settings"]["data"]))["config"]
     if len(reports) > 1:
         rows = {f"{run}: {report['settings']['ablation']}, {report['episodes']} episodes ({report['folds_run']} fold{'s' if report['folds_run'] > 1 else ''})":
                 report["per_fold_accuracy_percent"] for run, report in reports.items()}

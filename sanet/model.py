@@ -27,8 +27,11 @@ intercept branch and the state heads. The ``no_box_geometry`` ablation drops it.
 A third addition, for the precision the grid cells need (the thesis's 95% on 9 cm cells means the
 TCP to about 4 mm): the *vote branch* (:class:`PointVotes`) looks at frame t's crop with the world
 points its depth back-projects to, lets every pixel vote for the TCP (its point plus a learned
-offset) and adds the X, Y, Z logits of the voted TCP's cell to the state heads'. The
-``no_point_votes`` ablation drops it; so does ``rgb_only`` (the points are the depth).
+offset) and adds the X, Y, Z logits of the voted TCP's cell to the state heads'. Where the TCP lies
+from a pixel depends on the whole gripper's pose, which a pixel's neighbourhood does not show, so the
+branch is conditioned on the top stream's heading features of frame t (``vote_heading``). The
+``no_point_votes`` ablation drops the branch; so does ``rgb_only`` (the points are the depth);
+``no_vote_heading`` keeps it without the heading features.
 
 Where the sizes differ from the thesis, and why: the thesis's frame is 640 x 480 and every layer
 strides by 3; our frame is 160 x 120 (a quarter in each direction, the observer renders at 320 x 240
@@ -51,7 +54,7 @@ from kukapick.sanet.inputs import BOX_GEOMETRY_SIZE
 from kukapick.sanet.labels import GRID, NUM_CLASSES
 
 ABLATIONS = ("none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_detection", "no_box_geometry",
-             "no_point_votes")
+             "no_point_votes", "no_vote_heading")
 #: The vote branch's offsets reach at most this far (m) from the surface point that casts them.
 VOTE_REACH_M = 0.25
 
@@ -67,6 +70,8 @@ class SANetConfig:
     temporal_theta: bool = True
     box_geometry: bool = True
     point_votes: bool = True
+    #: The vote branch sees the top stream's heading features of frame t (:class:`PointVotes`).
+    vote_heading: bool = True
 
     @property
     def in_channels(self) -> int:
@@ -81,7 +86,8 @@ class SANetConfig:
         return cls(**sizes, use_depth=ablation != "rgb_only",
                    relative_xy_branch=ablation != "no_relative_xy",
                    temporal_theta=ablation != "theta_frame_t_only", box_geometry=ablation != "no_box_geometry",
-                   point_votes=ablation not in ("no_point_votes", "rgb_only"))
+                   point_votes=ablation not in ("no_point_votes", "rgb_only"),
+                   vote_heading=ablation != "no_vote_heading")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -151,21 +157,39 @@ class PointVotes(nn.Module):
     between the fingers, which no pixel sees (``kukapick sanet eval`` prints the voted TCP's error).
     ``cell_logits`` turns the TCP into X, Y, Z logits: minus the squared distance (in cells) to each
     cell's centre, times a learned sharpness per axis.
+
+    With ``context_size``, a context vector (SA-Net gives the top stream's heading features of frame t)
+    scales and shifts each channel of the second and third convolutions' inputs (FiLM, Perez et al.
+    2018): the offset from a pixel to the TCP depends on the gripper's whole pose, and that context
+    halves the voted TCP's error on the same data (``docs/RESULTS.md``). The modulation starts at zero,
+    so an untrained branch votes as it would without it.
     """
 
-    def __init__(self, in_channels: int) -> None:
+    def __init__(self, in_channels: int, context_size: int = 0) -> None:
         super().__init__()
         self.features = nn.Sequential(_conv(in_channels + 3, 32, (3, 3), 2), _conv(32, 32, (3, 3), 1, dilation=2),
                                       _conv(32, 32, (3, 3), 1, dilation=4), nn.Conv2d(32, 4, 1))
+        self.film = None
+        if context_size:
+            self.film = nn.Linear(context_size, 2 * 2 * 32)  # (scale, shift) x 32 channels, for 2 convolutions
+            nn.init.zeros_(self.film.weight)
+            nn.init.zeros_(self.film.bias)
         self.register_buffer("grid_low_m", torch.tensor(GRID.low_m, dtype=torch.float32))
         self.register_buffer("cell_size_m", torch.tensor(GRID.cell_size_m, dtype=torch.float32))
         self.register_buffer("grid_centre_m", torch.tensor((np.array(GRID.low_m) + GRID.high_m) / 2, dtype=torch.float32))
         self.sharpness = nn.Parameter(torch.full((3,), 4.0))
 
-    def forward(self, crop: torch.Tensor, points_m: torch.Tensor) -> torch.Tensor:
-        """``crop (B, C, h, w)`` and ``points_m (B, 3, h, w)`` -> the TCP ``(B, 3)`` in world metres."""
+    def forward(self, crop: torch.Tensor, points_m: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
+        """``crop (B, C, h, w)``, ``points_m (B, 3, h, w)`` and, with ``context_size``, ``context
+        (B, context_size)`` -> the TCP ``(B, 3)`` in world metres."""
         centred = (points_m - self.grid_centre_m[:, None, None]) / self.cell_size_m[:, None, None]
-        out = self.features(torch.cat([crop, centred], dim=1))
+        hidden = self.features[0](torch.cat([crop, centred], dim=1))
+        film = None if self.film is None else self.film(context).unflatten(1, (2, 2, hidden.shape[1], 1, 1))
+        for step, conv in enumerate(self.features[1:3]):
+            if film is not None:
+                hidden = hidden * (1 + film[:, step, 0]) + film[:, step, 1]
+            hidden = conv(hidden)
+        out = self.features[3](hidden)
         points = nn.functional.interpolate(points_m, size=out.shape[2:], mode="nearest")
         votes = points + VOTE_REACH_M * torch.tanh(out[:, 1:])
         weights = torch.softmax(out[:, 0].flatten(1), dim=1)
@@ -222,7 +246,7 @@ class SANet(nn.Module):
             state_width += 32
         self.state_heads = nn.ModuleDict({name: nn.Linear(state_width, NUM_CLASSES[name]) for name in ("x", "y", "z")})
         if config.point_votes:
-            self.point_votes = PointVotes(channels)
+            self.point_votes = PointVotes(channels, context_size=32 if config.vote_heading else 0)
 
         self.time_distributed = nn.Sequential(
             _conv(channels, 32, (3, 3), 2),        # Timedistributed_CNN1
@@ -266,8 +290,9 @@ class SANet(nn.Module):
         out["action"] = self.action_head(torch.cat([self.action_fc(memory.flatten(1)), shared], dim=1))
         theta_features = self.theta_branch(per_frame).unflatten(0, (batch, steps))
         # Where the fingertips are relative to the box depends on the heading: the state heads see it.
-        state_features.append(theta_features[:, -1])
-        out["approach_axis"] = self.approach_axis(theta_features[:, -1])
+        heading = theta_features[:, -1]  # frame t's
+        state_features.append(heading)
+        out["approach_axis"] = self.approach_axis(heading)
         if not self.config.temporal_theta:
             theta_features = theta_features[:, -1:]
         out["theta"] = self.theta_head(torch.cat([theta_features.flatten(1), shared], dim=1))
@@ -275,7 +300,7 @@ class SANet(nn.Module):
         for name, head in self.state_heads.items():
             out[name] = head(state)
         if self.config.point_votes:
-            out["tcp_m"] = self.point_votes(crops[:, -1], points)
+            out["tcp_m"] = self.point_votes(crops[:, -1], points, heading if self.config.vote_heading else None)
             for name, logits in self.point_votes.cell_logits(out["tcp_m"]).items():
                 out[name] = out[name] + logits
         return out

@@ -374,15 +374,26 @@ def list_shards(root: Path) -> list[Path]:
     return shards
 
 
-def dataset_camera(root: Path) -> Camera:
-    """The camera a dataset folder was recorded with (its ``dataset.json``): phase I back-projects
-    the gripper's box with it."""
+def dataset_settings(root: Path) -> dict:
+    """How a dataset folder was recorded (its ``dataset.json``): ``seed``, ``config`` (a
+    :class:`RecordingConfig` as a dict) and ``camera``."""
     manifest_path = Path(root) / "dataset.json"
     try:
-        return camera_from_dict(json.loads(manifest_path.read_text())["settings"]["camera"])
+        settings = json.loads(manifest_path.read_text())["settings"]
+        if not {"seed", "config", "camera"} <= set(settings):
+            raise KeyError(sorted({"seed", "config", "camera"} - set(settings)))
+        return settings
     except (OSError, ValueError, KeyError, TypeError) as error:
-        raise SANetDataError(f"{manifest_path}: no readable camera settings ({error!r}); "
+        raise SANetDataError(f"{manifest_path}: no readable recording settings ({error!r}); "
                              "record the folder with `kukapick sanet dataset`") from error
+
+
+def dataset_camera(root: Path) -> Camera:
+    """The camera a dataset folder was recorded with: phase I back-projects the gripper's box with it."""
+    try:
+        return camera_from_dict(dataset_settings(root)["camera"])
+    except (KeyError, TypeError) as error:
+        raise SANetDataError(f"{Path(root) / 'dataset.json'}: no readable camera settings ({error!r})") from error
 
 
 def camera_from_dict(settings: dict) -> Camera:

@@ -121,8 +121,9 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
         raise FileNotFoundError(f"SA-Net checkpoint not found: {path}")
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
-        # Checkpoints saved before the vote branch existed have no "point_votes": they were without it.
-        saved = {"point_votes": False, **checkpoint["config"]}
+        # Checkpoints saved before the vote branch (or its heading context) existed lack the switch:
+        # they were without it.
+        saved = {"point_votes": False, "vote_heading": False, **checkpoint["config"]}
         config = SANetConfig(**{key: tuple(value) if isinstance(value, list) else value for key, value in saved.items()})
         model = SANet(config).to(device)
         model.load_state_dict(checkpoint["state_dict"])

@@ -74,7 +74,8 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
                         "train": {"patience": 5, "max_epochs": 10}},
            "samples": 100, "episodes": 10, "folds_run": 2, "train_seconds": 600.0, "wall_seconds": 660.0, "torch_threads": 2,
            "per_fold_accuracy_percent": {name: [87.5, 92.5] for name in heads},
-           "mean_accuracy_percent": {name: 90.0 for name in heads}, "sd_accuracy_percent": {name: 3.54 for name in heads}}
+           "mean_accuracy_percent": {name: 90.0 for name in heads}, "sd_accuracy_percent": {name: 3.54 for name in heads},
+           "recording": {"frames_per_episode": 12}}
     thesis = {"arm_percent": {name: 95.0 for name in heads} | {"x": 80.0}, "memory_mb": 742, "prediction_s_yolo": 1.1}
     state_errors = {name: {"error_percent": 10.0, "neighbour_percent_of_errors": 97.0, "near_face_percent_of_samples": 20.0,
                            "tcp_error_mm_mean": 18.4, "tcp_error_mm_median": 13.0, "voted_cell_accuracy_percent": 88.25}
@@ -86,7 +87,8 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     assert "met for x; **not met** for y, z, theta, action" in page
     assert "Training time 11 min 0 s for the 2 folds, the whole `sanet train` command (10 min 0 s of it" in page
     assert "with 2 torch threads; goal under 45 minutes for the quick preset: **met**" in page
-    assert "kukapick sanet dataset --out sanet10 --episodes 10 --seed 0" in page
+    assert "kukapick sanet dataset --out sanet10 --episodes 10 --frames 12 --seed 0" in page
+    assert "100 samples (frame triples with gaps of 2-6 inside one action) from 10 episodes of 12 frames;" in page
     assert "y 10.0% wrong, 97% of those the neighbouring cell" in page and "20%, 20%, 20% of the samples" in page
     assert "TCP is off by 18, 18, 18 mm on average (median 13, 13, 13)" in page and "88.2 / 88.2 / 88.2%" in page
 
@@ -139,6 +141,28 @@ def test_sanet_rows_name_the_ablation_and_a_longer_run():
     assert rows[0][1:] == ["50.0"] * 5
 
 
+def _sanet_run(data: str, ablation: str = "none", folds: int = 1, episodes: int = 600, frames: int = 40) -> dict:
+    heads = ("x", "y", "z", "theta", "action")
+    return {"settings": {"data": data, "ablation": ablation, "train": {"max_epochs": 8}}, "folds_run": folds,
+            "episodes": episodes, "recording": {"frames_per_episode": frames},
+            "per_fold_accuracy_percent": {name: [50.0 + fold for fold in range(folds)] for name in heads},
+            "mean_accuracy_percent": {name: 50.0 for name in heads}, "sd_accuracy_percent": {name: 1.0 for name in heads}}
+
+
+def test_sanet_ablations_are_tabled_per_dataset_against_the_full_model_on_it():
+    main_run = _sanet_run("/d/short", folds=5, episodes=2400, frames=12)  # the main table's run
+    runs = {"a": _sanet_run("/d/long", "rgb_only"), "b": _sanet_run("/d/long", folds=5), "c": _sanet_run("/d/long"),
+            "d": _sanet_run("/d/short", "no_vote_heading", episodes=2400, frames=12),
+            "e": _sanet_run("/d/big", episodes=1200)}
+    (first, first_reference), (second, second_reference) = report._ablation_groups(runs, main_run)
+    assert set(first) == {"d"} and first_reference is main_run
+    assert set(second) == {"a", "b", "c", "e"} and second_reference is runs["b"]  # the ablations' data, most folds
+    rows = report._sanet_rows(second, second_reference)
+    assert [row[0] for row in rows] == ["without depth (RGB only) (1 fold)", "SA-Net (5 folds)", "SA-Net (1 fold)",
+                                        "SA-Net, 1200 episodes of 40 frames (1 fold)"]
+    assert report._ablation_groups({"e": runs["e"]}, main_run) == [({"e": runs["e"]}, None)]
+
+
 def test_sanet_rows_say_which_runs_predate_the_vote_branch():
     heads = ("x", "y", "z", "theta", "action")
 
@@ -156,3 +180,9 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
         "without the vote branch (the TCP voted from frame t's world points) (1 fold)",
         "without depth (RGB only) (1 fold)", "without the relative-XY branch (1 fold)",
         "SA-Net, trained before the vote branch existed (1 fold)"]
+    with_heading = {**run("none", True), "model": {"point_votes": True, "vote_heading": True}}
+    rows = report._sanet_rows({"f": run("none", True), "g": {**run("no_vote_heading", True)}, "h": run("none", False)},
+                              reference=with_heading)
+    assert [row[0] for row in rows] == ["SA-Net, trained before the vote branch saw the heading (1 fold)",
+                                        "without the vote branch's heading context (frame t's heading features) (1 fold)",
+                                        "SA-Net, trained before the vote branch existed (1 fold)"]

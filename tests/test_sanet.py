@@ -41,7 +41,7 @@ def test_conv_lstm_cell_matches_a_hand_computed_step():
 
 
 @pytest.mark.parametrize("ablation", ["none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_box_geometry",
-                                      "no_point_votes"])
+                                      "no_point_votes", "no_vote_heading"])
 def test_shapes_through_the_network(ablation):
     config = SANetConfig.for_ablation(ablation, **TINY)
     model = SANet(config)
@@ -53,6 +53,8 @@ def test_shapes_through_the_network(ablation):
     assert ("relative_xyz" in out) == (ablation != "no_relative_xy")
     assert hasattr(model, "box_branch") == (ablation != "no_box_geometry")
     assert ("tcp_m" in out) == (ablation not in ("no_point_votes", "rgb_only"))
+    votes = getattr(model, "point_votes", None)
+    assert (votes is not None and votes.film is not None) == (ablation not in ("no_point_votes", "rgb_only", "no_vote_heading"))
 
 
 def test_point_votes_average_surface_points_and_score_the_nearest_cell():
@@ -67,6 +69,18 @@ def test_point_votes_average_surface_points_and_score_the_nearest_cell():
     assert torch.allclose(tcp, torch.tensor([[0.3, 0.0, 0.2]]), atol=1e-6)
     logits = votes.cell_logits(torch.tensor(GRID.cell_centre_m((3, 7, 1)), dtype=torch.float32)[None])
     assert [int(logits[name].argmax()) for name in ("x", "y", "z")] == [3, 7, 1]
+
+
+def test_the_heading_context_starts_neutral_and_then_steers_the_votes():
+    torch.manual_seed(0)
+    plain, steered = PointVotes(in_channels=4), PointVotes(in_channels=4, context_size=5)
+    steered.features.load_state_dict(plain.features.state_dict())
+    plain.eval(), steered.eval()
+    crop, points, context = torch.randn(2, 4, 6, 4), torch.randn(2, 3, 6, 4) * 0.1, torch.randn(2, 5)
+    with torch.no_grad():
+        assert torch.allclose(steered(crop, points, context), plain(crop, points))  # FiLM starts at zero
+        steered.film.weight.normal_()
+        assert not torch.allclose(steered(crop, points, context), plain(crop, points))
 
 
 def test_grid_cell_and_heading_of_a_known_gripper_pose():
@@ -191,7 +205,7 @@ def test_dataset_shards_and_manifest(tiny_dataset, tmp_path):
     with pytest.raises(FileExistsError, match="other settings"):
         record_dataset(root, 4, seed=4, config=RecordingConfig(frames_per_episode=16, dqn_fraction=0.0))
     assert dataset_camera(root) == SANET_CAMERA                    # phase I back-projects with it
-    with pytest.raises(SANetDataError, match="dataset.json: no readable camera"):
+    with pytest.raises(SANetDataError, match="dataset.json: no readable recording settings"):
         dataset_camera(tmp_path)
 
 
@@ -254,6 +268,13 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
     del saved["config"]["point_votes"]
     torch.save(saved, tmp_path / "older.pt")
     assert not load_model(tmp_path / "older.pt")[0].config.point_votes
+    # nor one from before the vote branch saw the heading (no "vote_heading")
+    save_checkpoint(tmp_path / "older.pt", SANet(SANetConfig(**TINY, vote_heading=False)), {})
+    saved = torch.load(tmp_path / "older.pt", weights_only=True)
+    del saved["config"]["vote_heading"]
+    torch.save(saved, tmp_path / "older.pt")
+    loaded_config = load_model(tmp_path / "older.pt")[0].config
+    assert loaded_config.point_votes and not loaded_config.vote_heading
     (tmp_path / "bad.pt").write_bytes(b"nonsense")
     with pytest.raises(ValueError, match="bad.pt is not an SA-Net checkpoint"):
         load_model(tmp_path / "bad.pt")
@@ -296,7 +317,9 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
     assert main(["sanet", "eval", "--run", str(run), "--confusion-dir", str(tmp_path / "png"),
                  "--test-data", str(root), "--json", str(tmp_path / "eval.json")]) == 0
     assert len(list((tmp_path / "png").glob("sanet_confusion_*.png"))) == 5
-    robustness = json.loads((tmp_path / "eval.json").read_text())["robustness"]["data"]
+    payload = json.loads((tmp_path / "eval.json").read_text())
+    assert payload["runs"][str(run)]["recording"]["frames_per_episode"] == 16  # how the run's data was recorded
+    robustness = payload["robustness"]["data"]
     assert len(robustness["sanet"]["x"]) == 2 and len(robustness["centroid"]["x"]) == 1
     errors = json.loads((tmp_path / "eval.json").read_text())["state_errors"]
     predicted, truth = held_out_predictions(run)
