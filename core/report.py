@@ -694,8 +694,9 @@ Machine: {machine_text(results, main)}.
              " network (see `sanet/model.py`): two coordinate channels in the masked frame, the *box branch*"
              " (phase I's box centre, size and depth percentiles, and the extent of the gripper's surface back-projected"
              " from the depth into world metres, into the state heads), "
-             + ("the *vote branch* (frame t's crop back-projected to world points; each pixel votes for the TCP, and"
-                " the voted TCP's cell adds to the X, Y, Z logits), " if run.get("model", {}).get("point_votes") else "")
+             + ("the *vote branch* (frame t's crop back-projected to world points; each pixel votes for the TCP"
+                + (", the votes steered by the top stream's heading features of frame t" if run.get("model", {}).get("vote_heading") else "")
+                + ", and the voted TCP's cell adds to the X, Y, Z logits), " if run.get("model", {}).get("point_votes") else "")
              + "the approach axis as an"
              " auxiliary regression target of the theta branch"
              + (" and training's lighting augmentation (RGB times a factor drawn from [{}, {}])".format(*brightness)

@@ -9,6 +9,11 @@ Two drivers move the arm (``kukapick sanet dataset``):
 - *dqn*: the trained DQN reacher drives the real environment (physics, gripper down) until it would
   grasp, so the data also holds the motion SA-Net will observe in the pick task.
 
+A random episode keeps one gripper pose (heading, tilt, roll, finger opening) throughout, so the
+number of episodes, not of frames, is how many poses the data shows: at the same number of samples
+(the same training time), 2400 episodes of 12 frames teach SA-Net more than 600 of 40
+(``docs/RESULTS.md``).
+
 A frame's action label is what the arm *visibly did* since the previous frame: the commanded action
 when the TCP moved at least half a step along its axis, ``stop`` (0) when it stayed within 5 mm, and
 -1 (unusable) otherwise, e.g. an unreachable target or the workspace edge.
@@ -125,6 +130,16 @@ def visible_action(commanded: int, displacement_m: np.ndarray, step_m: float) ->
     return commanded if along >= step_m / 2 and across < step_m / 2 else -1
 
 
+def dqn_action(policy, observation: np.ndarray, rng: np.random.Generator) -> int:
+    """The DQN driver's action: the policy's greedy one, except that a tenth of the steps explore as the
+    policy's epsilon-greedy would (a random action with its ``exploration_rate``), drawn from the
+    episode's ``rng`` so that the episode is reproducible from its seed (SB3's own exploration draws
+    from the global NumPy state)."""
+    if rng.random() <= 0.1 and rng.random() < policy.exploration_rate:
+        return int(rng.integers(len(ACTION_DIRECTIONS)))
+    return int(policy.predict(observation, deterministic=True)[0])
+
+
 def gripper_box_xyxy(env: KukaPickEnv, camera: Camera) -> np.ndarray:
     """Phase I's documented fallback detector: the known gripper links' bounding boxes projected
     into the image (x1, y1, x2, y2 in pixels, clipped to the frame). Occlusion does not shrink it."""
@@ -221,7 +236,7 @@ class EpisodeRecorder:
         env = self.env
         yield -1
         for _ in range(self.config.frames_per_episode - 1):
-            action = int(self._policy.predict(observation, deterministic=rng.random() > 0.1)[0])
+            action = dqn_action(self._policy, observation, rng)
             if env.starts_grasp(action):
                 return  # SA-Net records the reach, not the scripted grasp: the episode ends here
             observation, *_ = env.step(action)

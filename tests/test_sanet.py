@@ -14,7 +14,7 @@ from kukapick.sanet.inputs import (BOX_GEOMETRY_SIZE, CachedStream, InputCache, 
 from kukapick.sanet.labels import GRID, HEADING_NAMES, heading_label
 from kukapick.sanet.model import ConvLSTMCell, PointVotes, SANet, SANetConfig
 from kukapick.sanet.recording import (
-    LABEL_FIELDS, SANET_CAMERA, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera, list_shards,
+    LABEL_FIELDS, SANET_CAMERA, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera, dqn_action, list_shards,
     load_shard, orientation_for, record_dataset, visible_action,
 )
 
@@ -215,6 +215,24 @@ def test_episodes_are_reproducible_from_their_seed():
     a, b = first.record(11), second.record(11)
     first.close(), second.close()
     assert all(np.array_equal(a[name], b[name]) for name in a)
+
+
+def test_the_dqn_drivers_exploration_is_drawn_from_the_episode_seed():
+    class Greedy:  # a stand-in for the DQN: always action 3 when greedy
+        def __init__(self, exploration_rate: float) -> None:
+            self.exploration_rate = exploration_rate
+
+        def predict(self, observation, deterministic):
+            assert deterministic  # SB3's own exploration would draw from the global NumPy state
+            return np.array(3), None
+
+    def actions(seed: int, exploration_rate: float) -> list[int]:
+        rng = np.random.default_rng(seed)
+        return [dqn_action(Greedy(exploration_rate), np.zeros(10), rng) for _ in range(300)]
+
+    assert actions(5, 1.0) == actions(5, 1.0)
+    assert 10 < sum(action != 3 for action in actions(5, 1.0)) < 50  # a tenth explore, 6/7 of those elsewhere
+    assert set(actions(5, 0.0)) == {3}
 
 
 def test_bad_shards_are_named(tmp_path):
