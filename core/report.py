@@ -724,11 +724,15 @@ Machine: {machine_text(results, main)}.
                             *(f"{reference['per_fold_accuracy_percent'][name][0]:.1f}" for name in SANET_HEADS)]]
                           if reference else [])
             if reference:
-                lines += ["", f"On {_sanet_data_text(reference)} (`{Path(reference['settings']['data']).name}`):"]
+                lines += ["", f"On {_sanet_data_text(reference)} (`{Path(reference['settings']['data']).name}`)"
+                              f"{_design_note(reference, run)}:"]
             lines += ["", table(["model", *SANET_HEADS], same_split + _sanet_rows(runs, reference or run))]
-        lines += ["", "One fold is one draw: the full model's folds spread by "
-                  f"{min(run['sd_accuracy_percent'].values()):.0f}-{max(run['sd_accuracy_percent'].values()):.0f}"
-                  " points (SD), so only differences well beyond that say something."]
+        spreads = [(_sanet_data_text(reference), reference["sd_accuracy_percent"].values())
+                   for _, reference in groups if reference and reference["folds_run"] > 1]
+        if spreads:
+            lines += ["", "One fold is one draw: the full model's folds spread by "
+                      + ", ".join(f"{min(sd):.1f}-{max(sd):.1f} points (SD) on {data}" for data, sd in spreads)
+                      + ", so only differences well beyond that say something."]
     robustness = main.get("robustness")
     if robustness:
         rows = []
