@@ -525,16 +525,17 @@ def _sanet_data_text(report: dict[str, Any]) -> str:
 def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple[int, float, float, bool]:
     """Ablation-table order: the ablations in :data:`SANET_ABLATION_LABELS` order, then the full model
     on the reference's data (the 5-fold run, other epochs), then on datasets of other sizes, fewest
-    episodes first; among equals, the current design before runs trained before the vote branch."""
+    episodes first; among equals, runs of the reference's design before those of another
+    (:func:`_design_note`)."""
     ablation = report["settings"]["ablation"]
-    predates = bool(_design_note(report, reference))
+    other_design = bool(_design_note(report, reference))
     if ablation != "none":
         rank = list(SANET_ABLATION_LABELS).index(ablation) if ablation in SANET_ABLATION_LABELS else len(SANET_ABLATION_LABELS)
-        return 0, rank, 0, predates
+        return 0, rank, 0, other_design
     if _sanet_data(report) == _sanet_data(reference):
-        return 1, -report["folds_run"], 0, predates
+        return 1, -report["folds_run"], 0, other_design
     episodes, frames = _sanet_data(report)
-    return 2, episodes, frames or 0, predates
+    return 2, episodes, frames or 0, other_design
 
 
 def _ablation_reference(runs: dict[str, Any], main_run: dict[str, Any]) -> dict[str, Any] | None:

@@ -393,14 +393,15 @@ def dataset_settings(root: Path) -> dict:
     """How a dataset folder was recorded (its ``dataset.json``): ``seed``, ``config`` (a
     :class:`RecordingConfig` as a dict) and ``camera``."""
     manifest_path = Path(root) / "dataset.json"
+    hint = "record the folder with `kukapick sanet dataset`"
     try:
         settings = json.loads(manifest_path.read_text())["settings"]
-        if not {"seed", "config", "camera"} <= set(settings):
-            raise KeyError(sorted({"seed", "config", "camera"} - set(settings)))
-        return settings
+        missing = sorted({"seed", "config", "camera"} - set(settings))
     except (OSError, ValueError, KeyError, TypeError) as error:
-        raise SANetDataError(f"{manifest_path}: no readable recording settings ({error!r}); "
-                             "record the folder with `kukapick sanet dataset`") from error
+        raise SANetDataError(f"{manifest_path}: no readable recording settings ({error!r}); {hint}") from error
+    if missing:
+        raise SANetDataError(f"{manifest_path}: no readable recording settings (missing {missing}); {hint}")
+    return settings
 
 
 def dataset_camera(root: Path) -> Camera:
