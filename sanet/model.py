@@ -161,9 +161,9 @@ class PointVotes(nn.Module):
     With ``context_size``, a context vector (SA-Net gives the top stream's heading features of frame t)
     scales and shifts each channel of the second and third convolutions' inputs (FiLM, Perez et al.
     2018): the offset from a pixel to the TCP depends on the gripper's whole pose, and with that
-    context the voted TCP's mean error fell from 15-17 mm to 9-11 mm on the same fold of the quick set
-    (``--ablation no_vote_heading``). The modulation starts at zero, so an untrained branch votes as it
-    would without it.
+    context X, Y and Z gain 2-4 points on the same fold of the quick set (``--ablation
+    no_vote_heading`` in ``docs/RESULTS.md``). The modulation starts at zero, so an untrained branch
+    votes as it would without it.
     """
 
     def __init__(self, in_channels: int, context_size: int = 0) -> None:
