@@ -566,8 +566,9 @@ def _ablation_groups(runs: dict[str, Any], main_run: dict[str, Any]) -> list[tup
 
 
 def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
-    """How a run's network differs from the ``reference``'s other than by its ablation (the vote branch
-    and its heading context came later; runs trained before them are kept): a label suffix, or ""."""
+    """How a run's network differs from the ``reference``'s other than by its ablation (the vote branch,
+    its heading context and its dense loss came later; runs trained before them are kept): a label
+    suffix naming the first difference, or ""."""
     def switch(run: dict[str, Any], name: str) -> bool:
         return run.get("model", {}).get(name, False)
     ablation = report["settings"]["ablation"]
@@ -576,10 +577,13 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
     votes, reference_votes = switch(report, "point_votes"), switch(reference, "point_votes")
     if votes != reference_votes:
         return ", trained before the vote branch existed" if reference_votes else ", with the vote branch"
-    heading, reference_heading = switch(report, "vote_heading"), switch(reference, "vote_heading")
-    if not votes or ablation == "no_vote_heading" or heading == reference_heading:
+    if not votes:
         return ""
-    return ", trained before the vote branch saw the heading" if reference_heading else ", with the vote branch's heading context"
+    for name, before, added in (("vote_heading", "the vote branch saw the heading", "the vote branch's heading context"),
+                                ("dense_votes", "the dense vote loss existed", "the dense vote loss")):
+        if ablation != f"no_{name}" and switch(report, name) != switch(reference, name):
+            return f", trained before {before}" if switch(reference, name) else f", with {added}"
+    return ""
 
 
 def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[Any]]:
@@ -637,7 +641,8 @@ SANET_ABLATION_LABELS = {"no_relative_xy": "the relative-XY branch", "theta_fram
                          "(frame t only)", "rgb_only": "depth (RGB only)", "no_detection": "object detection (full frames)",
                          "no_box_geometry": "the box branch (phase I's box geometry)",
                          "no_point_votes": "the vote branch (the TCP voted from frame t's world points)",
-                         "no_vote_heading": "the vote branch's heading context (frame t's heading features)"}
+                         "no_vote_heading": "the vote branch's heading context (frame t's heading features)",
+                         "no_dense_votes": "the dense vote loss (every vote trained, not only their mean)"}
 
 
 def _sanet(results: Results) -> str:
@@ -697,6 +702,7 @@ Machine: {machine_text(results, main)}.
              " from the depth into world metres, into the state heads), "
              + ("the *vote branch* (frame t's crop back-projected to world points; each pixel votes for the TCP"
                 + (", the votes steered by the top stream's heading features of frame t" if run.get("model", {}).get("vote_heading") else "")
+                + (", every vote trained towards the TCP as well as their weighted mean" if run.get("model", {}).get("dense_votes") else "")
                 + ", and the voted TCP's cell adds to the X, Y, Z logits), " if run.get("model", {}).get("point_votes") else "")
              + "the approach axis as an"
              " auxiliary regression target of the theta branch"

@@ -32,7 +32,7 @@ def _train(args: argparse.Namespace) -> int:
 
     report = train_sanet(Path(args.data), Path(args.out), folds=args.folds, preset=args.preset,
                          ablation=args.ablation, seed=args.seed, device=args.device, max_epochs=args.max_epochs,
-                         only_folds=args.only_folds)
+                         only_folds=args.only_folds, precision=args.precision)
     print(fold_table(report))
     print(f"training time {report['train_seconds'] / 60:.1f} min over {report['folds_run']} fold(s)")
     return 0
@@ -125,7 +125,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     """Add the ``sanet`` group to the main parser's groups."""
     from kukapick.sanet.model import ABLATIONS
     from kukapick.sanet.recording import CONDITIONS
-    from kukapick.sanet.train import PRESETS
+    from kukapick.sanet.train import PRECISIONS, PRESETS
 
     sanet = groups.add_parser("sanet", help="SA-Net: the arm's state and action from RGB-D frames").add_subparsers(
         dest="command", required=True, metavar="COMMAND")
@@ -152,6 +152,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
     train.add_argument("--threads", type=int, help="torch CPU threads; 1 is much faster when another job holds a core")
+    train.add_argument("--precision", choices=PRECISIONS, default="auto",
+                       help="the training step's compute type; auto: bf16 where the CPU or GPU has it natively")
     train.set_defaults(func=_train)
 
     evaluate = sanet.add_parser("eval", help="accuracy tables per fold, ablations, robustness, confusion PNGs")

@@ -54,7 +54,7 @@ from kukapick.sanet.inputs import BOX_GEOMETRY_SIZE
 from kukapick.sanet.labels import GRID, NUM_CLASSES
 
 ABLATIONS = ("none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_detection", "no_box_geometry",
-             "no_point_votes", "no_vote_heading")
+             "no_point_votes", "no_vote_heading", "no_dense_votes")
 #: The vote branch's offsets reach at most this far (m) from the surface point that casts them.
 VOTE_REACH_M = 0.25
 
@@ -72,6 +72,8 @@ class SANetConfig:
     point_votes: bool = True
     #: The vote branch sees the top stream's heading features of frame t (:class:`PointVotes`).
     vote_heading: bool = True
+    #: Training supervises every single vote, not only their weighted mean (:func:`~kukapick.sanet.train.dense_vote_loss`).
+    dense_votes: bool = True
 
     @property
     def in_channels(self) -> int:
@@ -87,7 +89,7 @@ class SANetConfig:
                    relative_xy_branch=ablation != "no_relative_xy",
                    temporal_theta=ablation != "theta_frame_t_only", box_geometry=ablation != "no_box_geometry",
                    point_votes=ablation not in ("no_point_votes", "rgb_only"),
-                   vote_heading=ablation != "no_vote_heading")
+                   vote_heading=ablation != "no_vote_heading", dense_votes=ablation != "no_dense_votes")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -183,6 +185,19 @@ class PointVotes(nn.Module):
     def forward(self, crop: torch.Tensor, points_m: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
         """``crop (B, C, h, w)``, ``points_m (B, 3, h, w)`` and, with ``context_size``, ``context
         (B, context_size)`` -> the TCP ``(B, 3)`` in world metres."""
+        votes, weights, _ = self.cast(crop, points_m, context)
+        return self.tally(votes, weights)
+
+    @staticmethod
+    def tally(votes: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """The TCP ``(B, 3)``: the weighted mean of the votes ``(B, 3, n)`` with ``weights (B, n)``."""
+        with torch.autocast(votes.device.type, enabled=False):  # bfloat16 would round metres to millimetres
+            return torch.einsum("bn,bcn->bc", weights.float(), votes.float())
+
+    def cast(self, crop: torch.Tensor, points_m: torch.Tensor, context: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every pixel's vote ``(B, 3, n)`` (world m), the votes' softmax weights ``(B, n)`` and the
+        points that cast them ``(B, 3, n)``, at half the crop's size (``n`` pixels)."""
         centred = (points_m - self.grid_centre_m[:, None, None]) / self.cell_size_m[:, None, None]
         hidden = self.features[0](torch.cat([crop, centred], dim=1))
         film = None if self.film is None else self.film(context).unflatten(1, (2, 2, hidden.shape[1], 1, 1))
@@ -190,11 +205,11 @@ class PointVotes(nn.Module):
             if film is not None:
                 hidden = hidden * (1 + film[:, step, 0]) + film[:, step, 1]
             hidden = conv(hidden)
-        out = self.features[3](hidden)
+        out = self.features[3](hidden).float()  # the votes and their weights in float32 (see tally)
         points = nn.functional.interpolate(points_m, size=out.shape[2:], mode="nearest")
         votes = points + VOTE_REACH_M * torch.tanh(out[:, 1:])
         weights = torch.softmax(out[:, 0].flatten(1), dim=1)
-        return torch.einsum("bn,bcn->bc", weights, votes.flatten(2))
+        return votes.flatten(2), weights, points.flatten(2)
 
     def cell_logits(self, tcp_m: torch.Tensor) -> dict[str, torch.Tensor]:
         """X, Y, Z logits ``(B, cells)`` from the TCP ``(B, 3)``: the nearest cell centre scores highest."""
@@ -301,7 +316,11 @@ class SANet(nn.Module):
         for name, head in self.state_heads.items():
             out[name] = head(state)
         if self.config.point_votes:
-            out["tcp_m"] = self.point_votes(crops[:, -1], points, heading if self.config.vote_heading else None)
+            votes, weights, sources = self.point_votes.cast(crops[:, -1], points,
+                                                            heading if self.config.vote_heading else None)
+            out["tcp_m"] = self.point_votes.tally(votes, weights)
+            if self.config.dense_votes:
+                out["votes_m"], out["vote_sources_m"] = votes, sources
             for name, logits in self.point_votes.cell_logits(out["tcp_m"]).items():
                 out[name] = out[name] + logits
         return out

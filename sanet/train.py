@@ -20,6 +20,7 @@ from __future__ import annotations
 import io
 import json
 import pickle
+import re
 import time
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, replace
@@ -34,7 +35,7 @@ from tqdm import tqdm
 from kukapick.io import write_bytes_atomic, write_json_atomic
 from kukapick.sanet.inputs import CachedStream, InputCache, index_samples, labels_by_head
 from kukapick.sanet.labels import HEAD_NAMES
-from kukapick.sanet.model import ABLATIONS, SANet, SANetConfig
+from kukapick.sanet.model import ABLATIONS, VOTE_REACH_M, SANet, SANetConfig
 from kukapick.sanet.recording import list_shards
 
 
@@ -64,6 +65,30 @@ PRESETS = {
 }
 
 
+PRECISIONS = ("auto", "bf16", "fp32")
+
+
+def autocast_dtype(precision: str, device: str) -> torch.dtype | None:
+    """What the training step's forward pass computes in under autocast: ``torch.bfloat16``, or None
+    for float32 throughout. ``auto`` picks bfloat16 where the device has it natively: a CUDA GPU that
+    supports it, or an x86 CPU with AMX or AVX512-BF16 (as ``/proc/cpuinfo`` lists them); elsewhere
+    bfloat16 is emulated and slower than float32. The vote branch tallies in float32 either way."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision != "auto":
+        return torch.bfloat16 if precision == "bf16" else None
+    kind = torch.device(device).type
+    if kind == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
+    if kind == "cpu":
+        try:
+            flags = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return None
+        return torch.bfloat16 if re.search(r"\b(amx_bf16|avx512_bf16)\b", flags) else None
+    return None
+
+
 def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: torch.Tensor,
                relative_mean: torch.Tensor, relative_std: torch.Tensor) -> torch.Tensor:
     """Sum of the five heads' cross-entropies, the approach axis's MSE, the intercept branch's MSE on
@@ -77,7 +102,18 @@ def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: 
         loss = loss + nn.functional.mse_loss(outputs["relative_xyz"], (targets[:, :3] - relative_mean) / relative_std)
     if "tcp_m" in outputs:
         loss = loss + nn.functional.smooth_l1_loss(outputs["tcp_m"] * 100, targets[:, 6:] * 100)
+    if "votes_m" in outputs:
+        loss = loss + dense_vote_loss(outputs["votes_m"], outputs["vote_sources_m"], targets[:, 6:])
     return loss
+
+
+def dense_vote_loss(votes_m: torch.Tensor, sources_m: torch.Tensor, tcp_m: torch.Tensor) -> torch.Tensor:
+    """Huber loss (cm) of every single vote ``(B, 3, n)`` whose source point ``(B, 3, n)`` lies within
+    :data:`VOTE_REACH_M` of the true TCP ``(B, 3)``."""
+    target = tcp_m[:, :, None]
+    reachable = ((sources_m - target).norm(dim=1) < VOTE_REACH_M).to(votes_m.dtype)
+    error = nn.functional.smooth_l1_loss(votes_m * 100, (target * 100).expand_as(votes_m), reduction="none").mean(1)
+    return (error * reachable).sum() / reachable.sum().clamp(min=1.0)
 
 
 def predict_arrays(model: SANet, stream: Iterable, device: str) -> dict[str, np.ndarray]:
@@ -121,9 +157,9 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
         raise FileNotFoundError(f"SA-Net checkpoint not found: {path}")
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
-        # Checkpoints saved before the vote branch (or its heading context) existed lack the switch:
-        # they were without it.
-        saved = {"point_votes": False, "vote_heading": False, **checkpoint["config"]}
+        # Checkpoints saved before the vote branch (its heading context, its dense loss) existed lack
+        # the switch: they were without it.
+        saved = {"point_votes": False, "vote_heading": False, "dense_votes": False, **checkpoint["config"]}
         config = SANetConfig(**{key: tuple(value) if isinstance(value, list) else value for key, value in saved.items()})
         model = SANet(config).to(device)
         model.load_state_dict(checkpoint["state_dict"])
@@ -135,10 +171,11 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
 
 def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ablation: str = "none",
                 seed: int = 0, device: str = "cpu", max_epochs: int | None = None,
-                only_folds: int | None = None) -> dict:
+                only_folds: int | None = None, precision: str = "auto") -> dict:
     """Cross-validated training; writes ``out/fold_k/{checkpoint.pt,model.pt,result.json}`` and
     ``out/report.json`` and returns the report. ``only_folds`` trains the first folds only (the
-    ablations, where time is short); the report says how many ran."""
+    ablations, where time is short); the report says how many ran. ``precision``: see
+    :func:`autocast_dtype` (validation and scoring run in float32)."""
     if ablation not in ABLATIONS:
         raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
     if preset not in PRESETS:
@@ -146,9 +183,11 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     if folds < 2:
         raise ValueError(f"folds must be at least 2, got {folds}")
     settings = PRESETS[preset] if max_epochs is None else replace(PRESETS[preset], max_epochs=max_epochs)
+    compute_dtype = autocast_dtype(precision, device)
     out = Path(out)
     run_settings = json.loads(json.dumps({"data": str(Path(data).resolve()), "folds": folds, "preset": preset,
-                                          "ablation": ablation, "seed": seed, "train": asdict(settings)}))
+                                          "ablation": ablation, "seed": seed, "train": asdict(settings),
+                                          "precision": "fp32" if compute_dtype is None else "bf16"}))
     settings_path = out / "settings.json"
     if settings_path.exists() and json.loads(settings_path.read_text()) != run_settings:
         raise FileExistsError(f"{out} holds a run with other settings ({settings_path}); choose another --out")
@@ -211,7 +250,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             model.train()
             bar = tqdm(fit, total=len(fit), desc=f"fold {fold + 1}/{folds} epoch {state['epoch'] + 1}", unit="batch")
             for *inputs, labels, targets in bar:
-                outputs = model(*(tensor.to(device) for tensor in inputs))
+                with torch.autocast(torch.device(device).type, dtype=compute_dtype, enabled=compute_dtype is not None):
+                    outputs = model(*(tensor.to(device) for tensor in inputs))
                 loss = sanet_loss(outputs, labels.to(device), targets.to(device),
                                   relative_mean.to(device), relative_std.to(device))
                 optimiser.zero_grad()

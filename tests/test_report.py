@@ -186,3 +186,15 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
     assert [row[0] for row in rows] == ["SA-Net, trained before the vote branch saw the heading (1 fold)",
                                         "without the vote branch's heading context (frame t's heading features) (1 fold)",
                                         "SA-Net, trained before the vote branch existed (1 fold)"]
+    # the dense vote loss: an older heading ablation lacks it too, and says so; the first difference is named
+    dense = {"point_votes": True, "vote_heading": True, "dense_votes": True}
+    rows = report._sanet_rows({"i": {**run("no_vote_heading", True), "model": {"point_votes": True}},
+                               "j": {**run("no_dense_votes", True), "model": {**dense, "dense_votes": False}},
+                               "k": with_heading, "l": run("none", True)},
+                              reference={**run("none", True), "model": dense})
+    assert [row[0] for row in rows] == [
+        "without the vote branch's heading context (frame t's heading features), trained before the dense vote loss"
+        " existed (1 fold)",
+        "without the dense vote loss (every vote trained, not only their mean) (1 fold)",
+        "SA-Net, trained before the dense vote loss existed (1 fold)",
+        "SA-Net, trained before the vote branch saw the heading (1 fold)"]

@@ -41,7 +41,7 @@ def test_conv_lstm_cell_matches_a_hand_computed_step():
 
 
 @pytest.mark.parametrize("ablation", ["none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_box_geometry",
-                                      "no_point_votes", "no_vote_heading"])
+                                      "no_point_votes", "no_vote_heading", "no_dense_votes"])
 def test_shapes_through_the_network(ablation):
     config = SANetConfig.for_ablation(ablation, **TINY)
     model = SANet(config)
@@ -55,6 +55,46 @@ def test_shapes_through_the_network(ablation):
     assert ("tcp_m" in out) == (ablation not in ("no_point_votes", "rgb_only"))
     votes = getattr(model, "point_votes", None)
     assert (votes is not None and votes.film is not None) == (ablation not in ("no_point_votes", "rgb_only", "no_vote_heading"))
+    # every single vote (for the dense loss) at half the crop's size, with the point that cast it
+    has_votes = ablation not in ("no_point_votes", "rgb_only", "no_dense_votes")
+    assert ("votes_m" in out) == ("vote_sources_m" in out) == has_votes
+    if has_votes:
+        assert out["votes_m"].shape == out["vote_sources_m"].shape == (2, 3, 15 * 10)
+
+
+def test_training_precision_and_the_votes_tally_in_float32_under_bfloat16():
+    from kukapick.sanet.train import autocast_dtype
+
+    assert autocast_dtype("bf16", "cpu") is torch.bfloat16 and autocast_dtype("fp32", "cpu") is None
+    assert autocast_dtype("auto", "cpu") in (torch.bfloat16, None)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        autocast_dtype("fp16", "cpu")
+    torch.manual_seed(0)
+    model = SANet(SANetConfig(**TINY)).eval()
+    inputs = (torch.rand(2, 6, *TINY["frame_hw"]), torch.rand(2, 3, 4, *TINY["crop_hw"]),
+              torch.rand(2, BOX_GEOMETRY_SIZE), torch.rand(2, 3, *TINY["crop_hw"]) + 0.5)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(*inputs)
+    # bfloat16 holds 8 bits of mantissa, about 4 mm at 1 m: the voted TCP must not pass through it
+    assert out["tcp_m"].dtype == out["votes_m"].dtype == torch.float32
+
+
+def test_the_dense_vote_loss_scores_each_vote_within_reach_of_the_tcp():
+    from kukapick.sanet.train import dense_vote_loss
+
+    tcp = torch.tensor([[0.5, 0.0, 0.1]])
+    # sources: two on the gripper (5 cm and 10 cm from the TCP), one on the floor 1 m away
+    sources = tcp[:, :, None] + torch.tensor([[[0.05, 0.1, 1.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+    exact = tcp[:, :, None].expand(1, 3, 3).clone()
+    assert dense_vote_loss(exact, sources, tcp).item() == 0.0
+    # the floor's vote is out of reach: however wrong, it costs nothing
+    far_off = exact.clone()
+    far_off[0, :, 2] += 0.3
+    assert dense_vote_loss(far_off, sources, tcp).item() == 0.0
+    # 3 cm off in x for one of the two reachable votes: Huber 2.5 (cm) over its 3 axes, over 2 votes
+    off = exact.clone()
+    off[0, 0, 0] += 0.03
+    assert dense_vote_loss(off, sources, tcp).item() == pytest.approx(2.5 / 3 / 2, rel=1e-4)
 
 
 def test_point_votes_average_surface_points_and_score_the_nearest_cell():
@@ -293,6 +333,13 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
     torch.save(saved, tmp_path / "older.pt")
     loaded_config = load_model(tmp_path / "older.pt")[0].config
     assert loaded_config.point_votes and not loaded_config.vote_heading
+    # and one trained before the dense vote loss (no "dense_votes") says it was without it
+    save_checkpoint(tmp_path / "older.pt", SANet(SANetConfig(**TINY)), {})
+    saved = torch.load(tmp_path / "older.pt", weights_only=True)
+    del saved["config"]["dense_votes"]
+    torch.save(saved, tmp_path / "older.pt")
+    loaded_config = load_model(tmp_path / "older.pt")[0].config
+    assert loaded_config.vote_heading and not loaded_config.dense_votes
     (tmp_path / "bad.pt").write_bytes(b"nonsense")
     with pytest.raises(ValueError, match="bad.pt is not an SA-Net checkpoint"):
         load_model(tmp_path / "bad.pt")
@@ -329,8 +376,10 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
 
     root, _ = tiny_dataset
     run = tmp_path / "run"
-    assert main(["sanet", "train", "--data", str(root), "--out", str(run), "--folds", "2", "--max-epochs", "1"]) == 0
+    assert main(["sanet", "train", "--data", str(root), "--out", str(run), "--folds", "2", "--max-epochs", "1",
+                 "--precision", "bf16"]) == 0
     report = json.loads((run / "report.json").read_text())
+    assert report["settings"]["precision"] == "bf16"
     assert report["folds_run"] == 2 and set(report["mean_accuracy_percent"]) == {"x", "y", "z", "theta", "action"}
     assert main(["sanet", "eval", "--run", str(run), "--confusion-dir", str(tmp_path / "png"),
                  "--test-data", str(root), "--json", str(tmp_path / "eval.json")]) == 0
