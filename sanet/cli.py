@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from kukapick.io import write_json_atomic
@@ -80,6 +81,10 @@ def _eval(args: argparse.Namespace) -> int:
         print()
         print(format_table(rows, f"robustness: accuracy (%) of {first}'s fold models and the centroid baseline"))
     if args.json:
+        if args.merge and Path(args.json).is_file():
+            # Runs evaluated earlier whose folders are gone keep their rows; these runs' rows replace theirs.
+            earlier = json.loads(Path(args.json).read_text())["runs"]
+            payload["runs"] |= {run: result for run, result in earlier.items() if run not in payload["runs"]}
         write_json_atomic(Path(args.json), payload)
     return 0
 
@@ -161,6 +166,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--test-data", nargs="*", metavar="DIR", help="robustness sets (with the centroid baseline)")
     evaluate.add_argument("--confusion-dir", metavar="DIR", help="write sanet_confusion_<head>.png here")
     evaluate.add_argument("--json", metavar="PATH")
+    evaluate.add_argument("--merge", action="store_true",
+                          help="keep the runs already in --json that these --run do not replace (their folders may be gone)")
     evaluate.add_argument("--device", default="cpu")
     evaluate.set_defaults(func=_eval)
 
