@@ -586,6 +586,11 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
     return ""
 
 
+def _precision(report: dict[str, Any]) -> str:
+    """What a run's training steps computed in (runs from before ``--precision`` existed: float32)."""
+    return {"bf16": "bfloat16", "fp32": "float32"}[report["settings"].get("precision", "fp32")]
+
+
 def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[Any]]:
     """One row per run of an ``kukapick sanet eval --json`` report: mean +- SD over its folds; a run
     trained for more epochs or on more episodes than the ``reference`` run says so."""
@@ -599,6 +604,8 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
         if _sanet_data(report) != _sanet_data(reference):
             label += f", {_sanet_data_text(report)}"
         label += _design_note(report, reference)
+        if _precision(report) != _precision(reference):
+            label += f", trained in {_precision(report)}"
         rows.append([f"{label} ({report['folds_run']} fold{'s' if report['folds_run'] > 1 else ''})",
                      *(f"{mean[name]:.1f} ± {sd[name]:.1f}" if report["folds_run"] > 1 else f"{mean[name]:.1f}"
                        for name in SANET_HEADS)])
@@ -671,7 +678,9 @@ def _sanet(results: Results) -> str:
     time_text = (f"Training time {minutes(time_goal)} for the {run['folds_run']} folds"
                  + (f", the whole `sanet train` command ({minutes(run['train_seconds'])} of it in the epochs)"
                     if "wall_seconds" in run else " (the epochs only)")
-                 + (f", with {threads} torch thread{'s' if threads != 1 else ''}" if threads else ""))
+                 + (f", with {threads} torch thread{'s' if threads != 1 else ''}" if threads else "")
+                 + (", the training steps in bfloat16 (`--precision auto` picks it where the CPU has bfloat16 instructions, as this one does)"
+                    if settings.get("precision") == "bf16" else ""))
     lines = [f"""## SA-Net: the arm's state and action from RGB-D frames (`kukapick sanet ...`)
 
 Machine: {machine_text(results, main)}.

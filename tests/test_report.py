@@ -198,3 +198,8 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
         "without the dense vote loss (every vote trained, not only their mean) (1 fold)",
         "SA-Net, trained before the dense vote loss existed (1 fold)",
         "SA-Net, trained before the vote branch saw the heading (1 fold)"]
+    # a run trained in another precision than the reference says so
+    bf16 = {**run("none", True), "model": dense}
+    bf16["settings"] = {**bf16["settings"], "precision": "bf16"}
+    rows = report._sanet_rows({"m": bf16}, reference={**run("none", True), "model": dense})
+    assert [row[0] for row in rows] == ["SA-Net, trained in bfloat16 (1 fold)"]
