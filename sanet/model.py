@@ -29,9 +29,10 @@ TCP to about 4 mm): the *vote branch* (:class:`PointVotes`) looks at frame t's c
 points its depth back-projects to, lets every pixel vote for the TCP (its point plus a learned
 offset) and adds the X, Y, Z logits of the voted TCP's cell to the state heads'. Where the TCP lies
 from a pixel depends on the whole gripper's pose, which a pixel's neighbourhood does not show, so the
-branch is conditioned on the top stream's heading features of frame t (``vote_heading``). The
-``no_point_votes`` ablation drops the branch; so does ``rgb_only`` (the points are the depth);
-``no_vote_heading`` keeps it without the heading features.
+branch is conditioned on the top stream's heading features of frame t (``vote_heading``), and
+training supervises every vote, not only their mean (``dense_votes``). The ``no_point_votes``
+ablation drops the branch; so does ``rgb_only`` (the points are the depth); ``no_vote_heading`` keeps
+it without the heading features, ``no_dense_votes`` trains only the votes' mean.
 
 Where the sizes differ from the thesis, and why: the thesis's frame is 640 x 480 and every layer
 strides by 3; our frame is 160 x 120 (a quarter in each direction, the observer renders at 320 x 240
@@ -166,6 +167,12 @@ class PointVotes(nn.Module):
     context X, Y and Z gain 2-4 points on the same fold of the quick set (``--ablation
     no_vote_heading`` in ``docs/RESULTS.md``). The modulation starts at zero, so an untrained branch
     votes as it would without it.
+
+    ``cast`` gives every vote beside the point that cast it and its weight, and ``tally`` their
+    weighted mean, in float32 whatever autocast computes the convolutions in (bfloat16 keeps 8 bits of
+    mantissa: millimetres at a metre). Training pulls every single vote within reach of the TCP towards
+    it as well as their mean (:func:`kukapick.sanet.train.dense_vote_loss`, as VoteNet and PVN3D
+    supervise their votes), so that each pixel learns its offset, not only the mix.
     """
 
     def __init__(self, in_channels: int, context_size: int = 0) -> None:

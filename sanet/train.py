@@ -93,7 +93,8 @@ def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: 
                relative_mean: torch.Tensor, relative_std: torch.Tensor) -> torch.Tensor:
     """Sum of the five heads' cross-entropies, the approach axis's MSE, the intercept branch's MSE on
     standardised metres and the vote branch's Huber loss on the TCP in centimetres (linear beyond a
-    centimetre, so a few far-off votes do not swamp the rest); ``targets (B, TARGET_SIZE)`` as
+    centimetre, so a few far-off votes do not swamp the rest), plus, with ``dense_votes``, every
+    single vote's (:func:`dense_vote_loss`); ``targets (B, TARGET_SIZE)`` as
     :class:`~kukapick.sanet.inputs.ShardStream` yields them."""
     classes = labels_by_head(labels)
     loss = sum(nn.functional.cross_entropy(outputs[name], classes[name]) for name in HEAD_NAMES)
@@ -108,8 +109,9 @@ def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: 
 
 
 def dense_vote_loss(votes_m: torch.Tensor, sources_m: torch.Tensor, tcp_m: torch.Tensor) -> torch.Tensor:
-    """Huber loss (cm) of every single vote ``(B, 3, n)`` whose source point ``(B, 3, n)`` lies within
-    :data:`VOTE_REACH_M` of the true TCP ``(B, 3)``."""
+    """Huber loss (cm), averaged over the axes and the votes, of every single vote ``(B, 3, n)`` whose
+    source point ``(B, 3, n)`` lies within :data:`VOTE_REACH_M` of the true TCP ``(B, 3)`` (a vote
+    from farther away cannot reach it: the table, the floor, the arm's upper links)."""
     target = tcp_m[:, :, None]
     reachable = ((sources_m - target).norm(dim=1) < VOTE_REACH_M).to(votes_m.dtype)
     error = nn.functional.smooth_l1_loss(votes_m * 100, (target * 100).expand_as(votes_m), reduction="none").mean(1)
