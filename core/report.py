@@ -551,15 +551,20 @@ def _ablation_reference(runs: dict[str, Any], main_run: dict[str, Any]) -> dict[
 def _ablation_groups(runs: dict[str, Any], main_run: dict[str, Any]) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
     """The ablation tables as (runs, reference), one per dataset that ablations were trained on: the
     main run's first (against the main run), then the others (against the full model on that data,
-    :func:`_ablation_reference`). Runs on a dataset without ablations (other sizes) join the last table."""
+    :func:`_ablation_reference`). Runs on a dataset without ablations (other sizes) join the main run's
+    table if they share its design (:func:`_design_note`), else the last table."""
     def data(report: dict[str, Any]) -> str:
         return report["settings"]["data"]
     ablated = {data(report) for report in runs.values() if report["settings"]["ablation"] != "none"}
     order = sorted(ablated, key=lambda path: path != data(main_run))
+
+    def table_of(report: dict[str, Any]) -> str:
+        if data(report) in ablated:
+            return data(report)
+        return data(main_run) if data(main_run) in ablated and not _design_note(report, main_run) else order[-1]
     groups: list[tuple[dict[str, Any], dict[str, Any] | None]] = []
-    for position, path in enumerate(order):
-        last = position == len(order) - 1
-        members = {name: report for name, report in runs.items() if data(report) == path or (last and data(report) not in ablated)}
+    for path in order:
+        members = {name: report for name, report in runs.items() if table_of(report) == path}
         reference = main_run if path == data(main_run) else _ablation_reference(members, main_run)
         groups.append((members, reference))
     return groups or [(runs, None)]

@@ -150,12 +150,14 @@ def _sanet_run(data: str, ablation: str = "none", folds: int = 1, episodes: int 
 
 
 def test_sanet_ablations_are_tabled_per_dataset_against_the_full_model_on_it():
-    main_run = _sanet_run("/d/short", folds=5, episodes=2400, frames=12)  # the main table's run
+    design = {"model": {"point_votes": True, "vote_heading": True, "dense_votes": True}}
+    main_run = {**_sanet_run("/d/short", folds=5, episodes=2400, frames=12), **design}  # the main table's run
     runs = {"a": _sanet_run("/d/long", "rgb_only"), "b": _sanet_run("/d/long", folds=5), "c": _sanet_run("/d/long"),
-            "d": _sanet_run("/d/short", "no_vote_heading", episodes=2400, frames=12),
-            "e": _sanet_run("/d/big", episodes=1200)}
+            "d": {**_sanet_run("/d/short", "no_vote_heading", episodes=2400, frames=12), **design},
+            "e": _sanet_run("/d/big", episodes=1200), "f": {**_sanet_run("/d/bigger", episodes=3600, frames=12), **design}}
     (first, first_reference), (second, second_reference) = report._ablation_groups(runs, main_run)
-    assert set(first) == {"d"} and first_reference is main_run
+    # another size of the main run's design joins its table; one of an earlier design, the last table
+    assert set(first) == {"d", "f"} and first_reference is main_run
     assert set(second) == {"a", "b", "c", "e"} and second_reference is runs["b"]  # the ablations' data, most folds
     rows = report._sanet_rows(second, second_reference)
     assert [row[0] for row in rows] == ["without depth (RGB only) (1 fold)", "SA-Net (5 folds)", "SA-Net (1 fold)",
