@@ -550,13 +550,15 @@ def _ablation_reference(runs: dict[str, Any], main_run: dict[str, Any]) -> dict[
 
 def _ablation_groups(runs: dict[str, Any], main_run: dict[str, Any]) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
     """The ablation tables as (runs, reference), one per dataset that ablations were trained on: the
-    main run's first (against the main run), then the others (against the full model on that data,
-    :func:`_ablation_reference`). Runs on a dataset without ablations (other sizes) join the main run's
+    main run's first (against the main run), then the others, most episodes first (against the full
+    model on that data, :func:`_ablation_reference`). Runs on a dataset without ablations (other sizes) join the main run's
     table if they share its design (:func:`_design_note`), else the last table."""
     def data(report: dict[str, Any]) -> str:
         return report["settings"]["data"]
     ablated = {data(report) for report in runs.values() if report["settings"]["ablation"] != "none"}
-    order = sorted(ablated, key=lambda path: path != data(main_run))
+    episodes = {data(report): _sanet_data(report)[0] for report in runs.values()}
+    # the main run's data first, then the larger datasets (the later designs trained on them)
+    order = sorted(ablated, key=lambda path: (path != data(main_run), -episodes[path], path))
 
     def table_of(report: dict[str, Any]) -> str:
         if data(report) in ablated:

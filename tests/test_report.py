@@ -163,6 +163,10 @@ def test_sanet_ablations_are_tabled_per_dataset_against_the_full_model_on_it():
     assert [row[0] for row in rows] == ["without depth (RGB only) (1 fold)", "SA-Net (5 folds)", "SA-Net (1 fold)",
                                         "SA-Net, 1200 episodes of 40 frames (1 fold)"]
     assert report._ablation_groups({"e": runs["e"]}, main_run) == [({"e": runs["e"]}, None)]
+    # after the main run's data, the larger datasets first; earlier designs' other sizes join the last table
+    middle = {**runs, "g": _sanet_run("/d/mid", "rgb_only", episodes=1200)}
+    assert [set(members) for members, _ in report._ablation_groups(middle, main_run)] == [
+        {"d", "f"}, {"g"}, {"a", "b", "c", "e"}]
 
 
 def test_sanet_rows_say_which_runs_predate_the_vote_branch():

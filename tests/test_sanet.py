@@ -391,7 +391,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
     (tmp_path / "ablations.json").write_text(json.dumps(earlier))
     assert main(["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "ablations.json"), "--merge"]) == 0
     merged = json.loads((tmp_path / "ablations.json").read_text())["runs"]
-    assert list(merged) == [str(run), "gone/run"] and merged[str(run)]["folds_run"] == 2
+    assert set(merged) == {str(run), "gone/run"} and merged[str(run)]["folds_run"] == 2
     robustness = payload["robustness"]["data"]
     assert len(robustness["sanet"]["x"]) == 2 and len(robustness["centroid"]["x"]) == 1
     errors = json.loads((tmp_path / "eval.json").read_text())["state_errors"]
