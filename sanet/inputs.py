@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from kukapick.envs.camera import Camera
 from kukapick.sanet.labels import HEAD_NAMES
-from kukapick.sanet.recording import LABEL_FIELDS, camera_dict, dataset_camera, load_shard
+from kukapick.sanet.recording import LABEL_FIELDS, camera_dict, dataset_camera, load_shard, occlude_gripper
 
 CROP_MIN_PX = 10.0
 CROP_FACTOR = 0.1
@@ -169,6 +169,17 @@ def make_inputs(rgb: np.ndarray, depth_mm: np.ndarray, frames: Sequence[int], bo
             np.ascontiguousarray(np.stack(crops).transpose(0, 3, 1, 2)), geometry, points)
 
 
+def occluded_frames(arrays: dict[str, np.ndarray], frames: Sequence[int], side: int) -> tuple[np.ndarray, np.ndarray]:
+    """A shard's ``rgb`` and ``depth_mm`` at ``frames``, copied, with the ``occlusion`` test set's patch
+    over half of each frame's gripper box (:func:`~kukapick.sanet.recording.occlude_gripper`, ``side``
+    0-3): training's occlusion augmentation."""
+    rgb = arrays["rgb"][list(frames)].copy()
+    depth_m = arrays["depth_mm"][list(frames)].astype(np.float32) / 1000.0
+    for row, frame in enumerate(frames):
+        occlude_gripper(rgb[row], depth_m[row], arrays["gripper_mask"][frame].copy(), arrays["gripper_box_xyxy"][frame], side)
+    return rgb, np.round(depth_m * 1000).astype(np.uint16)
+
+
 def brighten(frame: np.ndarray, crops: np.ndarray, factor: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The RGB channels of a sample's frame ``(C + 2, H, W)`` and crops ``(3, C, h, w)`` (or of a
     batch of them, with one factor per sample) times ``factor``, clipped to 1: training's lighting
@@ -297,9 +308,12 @@ class InputCache:
 
     @classmethod
     def build(cls, data: Path, shards: Sequence[Path], samples: Sequence[Sample], frame_hw: tuple[int, int],
-              crop_hw: tuple[int, int], detection: bool = True, progress: bool = True) -> InputCache:
-        """The cache of ``samples`` (in that order), reused when it exists for the same samples and sizes."""
-        kind = "box" if detection else "full"
+              crop_hw: tuple[int, int], detection: bool = True, progress: bool = True, occluded: bool = False
+              ) -> InputCache:
+        """The cache of ``samples`` (in that order), reused when it exists for the same samples and sizes.
+        ``occluded``: every sample's frames half-occluded (:func:`occluded_frames`, the side drawn from
+        the sample's row), for training's occlusion augmentation."""
+        kind = ("box" if detection else "full") + ("_occluded" if occluded else "")
         folder = Path(data) / ".sanet_cache" / f"{frame_hw[0]}x{frame_hw[1]}_{crop_hw[0]}x{crop_hw[1]}_{kind}"
         camera = dataset_camera(data)
         key = hashlib.sha256(json.dumps([[Path(path).name for path in shards], [(s.shard, s.frames) for s in samples],
@@ -321,9 +335,12 @@ class InputCache:
             shard_arrays = load_shard(shards[shard])
             for row in rows:
                 frames = samples[row].frames
-                inputs = make_inputs(shard_arrays["rgb"], shard_arrays["depth_mm"], frames,
-                                     shard_arrays["gripper_box_xyxy"][frames[-1]], frame_hw, crop_hw, camera, True,
-                                     detection)
+                rgb, depth_mm, at = shard_arrays["rgb"], shard_arrays["depth_mm"], frames
+                if occluded:
+                    rgb, depth_mm = occluded_frames(shard_arrays, frames, int(np.random.default_rng(row).integers(4)))
+                    at = (0, 1, 2)
+                inputs = make_inputs(rgb, depth_mm, at, shard_arrays["gripper_box_xyxy"][frames[-1]], frame_hw, crop_hw,
+                                     camera, True, detection)
                 for name, value in zip(cls.ARRAYS, inputs):
                     arrays[name][row] = value
         for array in arrays.values():
@@ -341,10 +358,13 @@ class CachedStream(torch.utils.data.IterableDataset):
     """Batches of the cache's rows ``indices``, in the same form as :class:`ShardStream`'s, shuffled
     anew each epoch if ``shuffle``. ``use_depth=False`` drops the depth channel (the RGB-only
     ablation); with ``brightness_range`` each sample's RGB is scaled by a factor drawn uniformly from
-    it (training's lighting augmentation, :func:`brighten`; a sample's three frames share it)."""
+    it (training's lighting augmentation, :func:`brighten`; a sample's three frames share it); with
+    ``occluded`` (the same rows' :meth:`InputCache.build` with ``occluded=True``) each sample is taken
+    from it with probability ``occlusion_fraction`` (training's occlusion augmentation)."""
 
     def __init__(self, cache: InputCache, indices: Sequence[int], batch_size: int, use_depth: bool = True,
-                 shuffle: bool = True, seed: int = 0, brightness_range: tuple[float, float] | None = None) -> None:
+                 shuffle: bool = True, seed: int = 0, brightness_range: tuple[float, float] | None = None,
+                 occluded: InputCache | None = None, occlusion_fraction: float = 0.0) -> None:
         self.cache = cache
         self.indices = np.asarray(indices, dtype=np.int64)
         self.batch_size = batch_size
@@ -352,6 +372,8 @@ class CachedStream(torch.utils.data.IterableDataset):
         self.shuffle = shuffle
         self.seed = seed
         self.brightness_range = brightness_range
+        self.occluded = occluded
+        self.occlusion_fraction = occlusion_fraction
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -365,12 +387,17 @@ class CachedStream(torch.utils.data.IterableDataset):
         crop_channels = 4 if self.use_depth else 3
         for start in range(0, len(order), self.batch_size):
             rows = np.sort(order[start:start + self.batch_size])  # sorted: the memory map reads forwards
-            frames = self.cache.frames[rows][:, frame_channels].astype(np.float32)
-            crops = self.cache.crops[rows][:, :, :crop_channels].astype(np.float32)
+            arrays = {name: getattr(self.cache, name)[rows] for name in InputCache.ARRAYS}
+            if self.occluded is not None:
+                hidden = rng.random(len(rows)) < self.occlusion_fraction
+                for name in InputCache.ARRAYS:
+                    arrays[name][hidden] = getattr(self.occluded, name)[rows[hidden]]
+            frames = arrays["frames"][:, frame_channels].astype(np.float32)
+            crops = arrays["crops"][:, :, :crop_channels].astype(np.float32)
             if self.brightness_range is not None:
                 frames, crops = brighten(frames, crops, rng.uniform(*self.brightness_range, size=len(rows)))
-            yield (torch.from_numpy(frames), torch.from_numpy(crops), torch.from_numpy(self.cache.geometry[rows].copy()),
-                   torch.from_numpy(self.cache.points[rows].copy()), torch.from_numpy(self.cache.labels[rows]),
+            yield (torch.from_numpy(frames), torch.from_numpy(crops), torch.from_numpy(arrays["geometry"]),
+                   torch.from_numpy(arrays["points"]), torch.from_numpy(self.cache.labels[rows]),
                    torch.from_numpy(self.cache.targets[rows]))
 
 

@@ -251,7 +251,7 @@ class EpisodeRecorder:
         box = gripper_box_xyxy(self.env, self.camera)
         rgb, depth_m = frame.rgb.copy(), np.clip(frame.depth_m, 0.0, 65.0)
         if self.config.condition == "occlusion":
-            self._occlude(rgb, depth_m, gripper_mask, box, occluder_side)
+            occlude_gripper(rgb, depth_m, gripper_mask, box, occluder_side)
         cell = GRID.cell(tcp)
         axis = self.env.arm.approach_axis()
         return {
@@ -260,23 +260,6 @@ class EpisodeRecorder:
             "relative_xyz_m": tcp - self.camera.eye_m, "action": np.int8(action),
             "cell_xyz": np.array(cell), "theta": np.int8(heading_label(axis)),
         }
-
-    @staticmethod
-    def _occlude(rgb: np.ndarray, depth_m: np.ndarray, gripper_mask: np.ndarray, box: np.ndarray, side: int) -> None:
-        """Paint a patch over half the gripper's box (left, right, top or bottom half), in front of it."""
-        x1, y1, x2, y2 = np.round(box).astype(int)
-        if x2 <= x1 or y2 <= y1:
-            return
-        xm, ym = (x1 + x2) // 2, (y1 + y2) // 2
-        x1, x2, y1, y2 = [(x1, xm, y1, y2), (xm, x2, y1, y2), (x1, x2, y1, ym), (x1, x2, ym, y2)][side]
-        region = (slice(y1, y2), slice(x1, x2))
-        if gripper_mask[region].any():
-            front_m = float(depth_m[region][gripper_mask[region]].min()) - 0.05
-        else:
-            front_m = float(depth_m[region].min()) - 0.05
-        rgb[region] = OCCLUDER_RGB
-        depth_m[region] = np.minimum(depth_m[region], front_m)
-        gripper_mask[region] = False
 
     def _place_distractor(self, rng: np.random.Generator) -> None:
         """The look-alike: a loose WSG-50 gripper (the arm's own gripper model) lying on the table."""
@@ -288,6 +271,24 @@ class EpisodeRecorder:
         position = (rng.uniform(0.45, 0.8), rng.uniform(-0.25, 0.35), -0.1 + rng.uniform(0.0, 0.25))
         orientation = p.getQuaternionFromEuler(tuple(rng.uniform(-math.pi, math.pi, size=3)))
         sim.set_body_pose(self._distractor_id, np.array(position), np.array(orientation))
+
+
+def occlude_gripper(rgb: np.ndarray, depth_m: np.ndarray, gripper_mask: np.ndarray, box: np.ndarray, side: int) -> None:
+    """Paint a patch over half the gripper's box (``side`` 0-3: left, right, top or bottom half), 5 cm
+    in front of the gripper, in place: the ``occlusion`` condition, and training's occlusion augmentation."""
+    x1, y1, x2, y2 = np.round(box).astype(int)
+    if x2 <= x1 or y2 <= y1:
+        return
+    xm, ym = (x1 + x2) // 2, (y1 + y2) // 2
+    x1, x2, y1, y2 = [(x1, xm, y1, y2), (xm, x2, y1, y2), (x1, x2, y1, ym), (x1, x2, ym, y2)][side]
+    region = (slice(y1, y2), slice(x1, x2))
+    if gripper_mask[region].any():
+        front_m = float(depth_m[region][gripper_mask[region]].min()) - 0.05
+    else:
+        front_m = float(depth_m[region].min()) - 0.05
+    rgb[region] = OCCLUDER_RGB
+    depth_m[region] = np.minimum(depth_m[region], front_m)
+    gripper_mask[region] = False
 
 
 # --- shards ----------------------------------------------------------------------------------

@@ -53,6 +53,9 @@ class TrainPreset:
     #: Training samples' RGB is scaled by a factor drawn from this range, so that dimmer light than
     #: the recording's is not new to the net (the ``dim`` test set halves the light).
     brightness_range: tuple[float, float] | None = (0.5, 1.1)
+    #: This share of the training samples is taken with the gripper half-occluded as in the
+    #: ``occlusion`` test set (:func:`~kukapick.sanet.inputs.occluded_frames`); 0 turns it off.
+    occlusion_fraction: float = 0.0
 
 
 #: ``quick`` halves the crop (75 x 50): the gripper spans about 40 px of the 320 x 240 observer frame,
@@ -174,18 +177,23 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
 
 def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ablation: str = "none",
                 seed: int = 0, device: str = "cpu", max_epochs: int | None = None,
-                only_folds: int | None = None, precision: str = "auto") -> dict:
+                only_folds: int | None = None, precision: str = "auto", occlusion_fraction: float | None = None) -> dict:
     """Cross-validated training; writes ``out/fold_k/{checkpoint.pt,model.pt,result.json}`` and
     ``out/report.json`` and returns the report. ``only_folds`` trains the first folds only (the
     ablations, where time is short); the report says how many ran. ``precision``: see
-    :func:`autocast_dtype` (validation and scoring run in float32)."""
+    :func:`autocast_dtype` (validation and scoring run in float32). ``max_epochs`` and
+    ``occlusion_fraction`` override the preset's."""
     if ablation not in ABLATIONS:
         raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     if folds < 2:
         raise ValueError(f"folds must be at least 2, got {folds}")
-    settings = PRESETS[preset] if max_epochs is None else replace(PRESETS[preset], max_epochs=max_epochs)
+    overrides = {name: value for name, value in (("max_epochs", max_epochs), ("occlusion_fraction", occlusion_fraction))
+                 if value is not None}
+    settings = replace(PRESETS[preset], **overrides)
+    if not 0.0 <= settings.occlusion_fraction <= 1.0:
+        raise ValueError(f"occlusion_fraction must lie in [0, 1], got {settings.occlusion_fraction}")
     compute_dtype = autocast_dtype(precision, device)
     out = Path(out)
     run_settings = json.loads(json.dumps({"data": str(Path(data).resolve()), "folds": folds, "preset": preset,
@@ -209,6 +217,9 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     config = SANetConfig.for_ablation(ablation, frame_hw=settings.frame_hw, crop_hw=settings.crop_hw)
     cache = InputCache.build(data, shards, samples, settings.frame_hw, settings.crop_hw,
                              detection=ablation != "no_detection")
+    occluded = (InputCache.build(data, shards, samples, settings.frame_hw, settings.crop_hw,
+                                 detection=ablation != "no_detection", occluded=True)
+                if settings.occlusion_fraction > 0 else None)
     fold_results = []
     for fold, (train_index, test_index) in enumerate(splitter.split(np.zeros(len(samples)), actions, groups)):
         if only_folds is not None and fold >= only_folds:
@@ -230,7 +241,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         relative_mean = torch.tensor(relative.mean(0), dtype=torch.float32)
         relative_std = torch.tensor(relative.std(0) + 1e-6, dtype=torch.float32)
         fit = CachedStream(cache, fit_index, settings.batch_size, config.use_depth, seed=seed * 1000 + fold,
-                           brightness_range=settings.brightness_range)
+                           brightness_range=settings.brightness_range, occluded=occluded,
+                           occlusion_fraction=settings.occlusion_fraction)
         validation = CachedStream(cache, validation_index, settings.batch_size, config.use_depth, shuffle=False)
 
         # 3. model, optimiser, and the epoch checkpoint to resume from

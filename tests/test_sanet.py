@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
 from kukapick.sanet.inputs import (BOX_GEOMETRY_SIZE, CachedStream, InputCache, ShardStream, brighten, buffered_box,
-                                   index_samples, make_inputs, samples_of_shard)
+                                   index_samples, make_inputs, occluded_frames, samples_of_shard)
 from kukapick.sanet.labels import GRID, HEADING_NAMES, heading_label
 from kukapick.sanet.model import ConvLSTMCell, PointVotes, SANet, SANetConfig
 from kukapick.sanet.recording import (
@@ -369,6 +370,35 @@ def test_the_input_cache_matches_the_shard_stream_and_is_reused(tiny_dataset):
     assert len(fewer) == len(samples) - 1 and meta.stat().st_mtime_ns != built_ns    # samples changed: rebuilt
 
 
+def test_occlusion_augmentation_reproduces_the_occlusion_test_sets_frames(tiny_dataset, tmp_path):
+    config = RecordingConfig(frames_per_episode=8, dqn_fraction=0.0, segment_steps=(12, 16))
+    seed = 11
+    recorded = {}
+    for condition in ("normal", "occlusion"):
+        recorder = EpisodeRecorder(replace(config, condition=condition))
+        recorded[condition] = recorder.record(seed)
+        recorder.close()
+    side = int(np.random.default_rng(seed).integers(4))  # the episode's first draw: the occluder's side
+    frames = (2, 4, 6)
+    rgb, depth_mm = occluded_frames(recorded["normal"], frames, side)
+    assert np.array_equal(rgb, recorded["occlusion"]["rgb"][list(frames)])
+    assert np.abs(depth_mm.astype(int) - recorded["occlusion"]["depth_mm"][list(frames)]).max() <= 1  # mm rounding
+    assert not np.array_equal(rgb, recorded["normal"]["rgb"][list(frames)])
+    # the occluded cache holds the same samples half-hidden; the stream takes each from it at the given rate
+    root, _ = tiny_dataset
+    shards = list_shards(root)
+    samples = index_samples(shards)
+    plain = InputCache.build(root, shards, samples, **TINY, progress=False)
+    hidden = InputCache.build(root, shards, samples, **TINY, progress=False, occluded=True)
+    assert hidden.folder != plain.folder and len(hidden) == len(plain)
+    rows = np.arange(len(samples))
+    always = next(iter(CachedStream(plain, rows, 8, shuffle=False, occluded=hidden, occlusion_fraction=1.0)))
+    never = next(iter(CachedStream(plain, rows, 8, shuffle=False, occluded=hidden, occlusion_fraction=0.0)))
+    assert torch.equal(always[1], torch.from_numpy(hidden.crops[:8].astype(np.float32)))
+    assert torch.equal(never[1], torch.from_numpy(plain.crops[:8].astype(np.float32)))
+    assert torch.equal(always[4], never[4]) and torch.equal(always[5], never[5])  # the labels stay
+
+
 def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
     from kukapick.cli import main
     from kukapick.sanet.evaluate import held_out_predictions, held_out_tcp
@@ -377,9 +407,9 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
     root, _ = tiny_dataset
     run = tmp_path / "run"
     assert main(["sanet", "train", "--data", str(root), "--out", str(run), "--folds", "2", "--max-epochs", "1",
-                 "--precision", "bf16"]) == 0
+                 "--precision", "bf16", "--occlusion-fraction", "0.5"]) == 0
     report = json.loads((run / "report.json").read_text())
-    assert report["settings"]["precision"] == "bf16"
+    assert report["settings"]["precision"] == "bf16" and report["settings"]["train"]["occlusion_fraction"] == 0.5
     assert report["folds_run"] == 2 and set(report["mean_accuracy_percent"]) == {"x", "y", "z", "theta", "action"}
     assert main(["sanet", "eval", "--run", str(run), "--confusion-dir", str(tmp_path / "png"),
                  "--test-data", str(root), "--json", str(tmp_path / "eval.json")]) == 0
