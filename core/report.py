@@ -613,6 +613,9 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
         label += _design_note(report, reference)
         if _precision(report) != _precision(reference):
             label += f", trained in {_precision(report)}"
+        occluded = report["settings"]["train"].get("occlusion_fraction", 0.0)
+        if occluded != reference["settings"]["train"].get("occlusion_fraction", 0.0):
+            label += f", {occluded:.0%} of the training samples half-occluded (`--occlusion-fraction {occluded:g}`)"
         rows.append([f"{label} ({report['folds_run']} fold{'s' if report['folds_run'] > 1 else ''})",
                      *(f"{mean[name]:.1f} ± {sd[name]:.1f}" if report["folds_run"] > 1 else f"{mean[name]:.1f}"
                        for name in SANET_HEADS)])
@@ -639,6 +642,25 @@ def _sanet_state_errors(errors: dict | None) -> str:
                + " / ".join(f"{axis['voted_cell_accuracy_percent']:.1f}" for axis in errors.values())
                + "% (the heads add the bottom stream's logits to it)." if "tcp_error_mm_mean" in next(iter(errors.values()))
                else ""))
+
+
+def _other_run_robustness(ablations: dict[str, Any] | None, robustness: dict[str, Any], main_run: dict[str, Any]
+                          ) -> list[str]:
+    """The robustness sets' scores of an ablation-table run (``sanet eval --test-data`` into the ablations'
+    JSON), each beside the main run's fold 1 model, the same split: lines of the page, or none."""
+    name = (ablations or {}).get("robustness_run")
+    if name not in (ablations or {}).get("runs", {}):
+        return []
+    label = _sanet_rows({name: ablations["runs"][name]}, main_run)[0][0]
+    rows = []
+    for test_set, result in sorted(ablations["robustness"].items(), key=lambda item: _condition_order(item[0])):
+        if test_set in robustness:
+            rows.append([f"SA-Net, fold 1, {test_set}", *(f"{robustness[test_set]['sanet'][head][0]:.1f}" for head in SANET_HEADS)])
+        rows.append([f"{label}, {test_set}", *(f"{np.mean(result['sanet'][head]):.1f}" for head in SANET_HEADS)])
+    return ["", f"The same sets scored by `{name}` of the ablation tables, beside the main run's fold 1 model"
+                f" (the same split): `kukapick sanet eval --run {name} --test-data test_normal test_distractor"
+                " test_occlusion test_dim --json docs/results/sanet_ablations.json --merge`.", "",
+            table(["", *SANET_HEADS], rows)]
 
 
 def _condition_order(test_set: str) -> int:
@@ -770,6 +792,7 @@ Machine: {machine_text(results, main)}.
                   " --condition CONDITION`, seeds 1-4 for normal, distractor, occlusion, dim):"
                   " a look-alike WSG-50 gripper on the table, a cardboard patch over about half the gripper, light"
                   " halved. SA-Net: mean ± SD over the fold models.", "", table(["", *SANET_HEADS], rows)]
+        lines += _other_run_robustness(ablations, robustness, run)
     if observe:
         lines += ["", "### Resources and the observer (Tables 4.12 and 4.13)", "",
                   f"    kukapick sanet observe --model {run_name}/fold_0/model.pt --seed {observe.get('seed', 0)} "

@@ -74,7 +74,7 @@ def _eval(args: argparse.Namespace) -> int:
                   f"{errors['tcp_error_mm_median']:.1f}); its cell alone is right for {errors['voted_cell_accuracy_percent']:.1f}%")
     if args.test_data:
         results = robustness(Path(first), [Path(path) for path in args.test_data], device=args.device)
-        payload["robustness"] = results
+        payload["robustness"], payload["robustness_run"] = results, first
         rows = {}
         for name, result in results.items():
             rows[f"SA-Net, {name} ({result['samples']} samples)"] = result["sanet"]
@@ -83,9 +83,13 @@ def _eval(args: argparse.Namespace) -> int:
         print(format_table(rows, f"robustness: accuracy (%) of {first}'s fold models and the centroid baseline"))
     if args.json:
         if args.merge and Path(args.json).is_file():
-            # Runs evaluated earlier whose folders are gone keep their rows; these runs' rows replace theirs.
-            earlier = json.loads(Path(args.json).read_text())["runs"]
-            payload["runs"] |= {run: result for run, result in earlier.items() if run not in payload["runs"]}
+            # Runs evaluated earlier whose folders are gone keep their rows (and the robustness sets their
+            # scores, unless scored again); these runs' rows replace theirs.
+            earlier = json.loads(Path(args.json).read_text())
+            payload["runs"] |= {run: result for run, result in earlier["runs"].items() if run not in payload["runs"]}
+            for key in ("robustness", "robustness_run"):
+                if key in earlier and "robustness" not in payload:
+                    payload[key] = earlier[key]
         write_json_atomic(Path(args.json), payload)
     return 0
 
@@ -170,7 +174,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--confusion-dir", metavar="DIR", help="write sanet_confusion_<head>.png here")
     evaluate.add_argument("--json", metavar="PATH")
     evaluate.add_argument("--merge", action="store_true",
-                          help="keep the runs already in --json that these --run do not replace (their folders may be gone)")
+                          help="keep the runs (and robustness scores) already in --json that this call does not replace")
     evaluate.add_argument("--device", default="cpu")
     evaluate.set_defaults(func=_eval)
 

@@ -127,6 +127,27 @@ def test_from_scratch_time_comes_from_the_pipelines_own_stage_timer(root: Path):
     assert "Goal under 30 minutes: **met**" in page
 
 
+def test_an_ablation_runs_robustness_scores_sit_beside_the_main_runs_fold_1(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    main_name = next(iter(main_json["runs"]))
+    heads = ("x", "y", "z", "theta", "action")
+
+    def scored(data):
+        other = {**data["runs"][main_name], "folds_run": 1}
+        other["settings"] = {**other["settings"], "train": {**other["settings"]["train"], "occlusion_fraction": 0.25}}
+        data["runs"]["runs/occluded"] = other
+        data["robustness"] = {"test_occlusion": {"samples": 10, "sanet": {head: [77.7] for head in heads},
+                                                 "centroid": {head: [1.0] for head in heads}}}
+        data["robustness_run"] = "runs/occluded"
+
+    _edit(root, "sanet_ablations.json", scored)
+    page = report.results_markdown(root)
+    fold_1 = main_json["robustness"]["test_occlusion"]["sanet"]["x"][0]
+    assert f"| SA-Net, fold 1, test_occlusion | {fold_1:.1f} |" in page
+    assert ("| SA-Net, 25% of the training samples half-occluded (`--occlusion-fraction 0.25`) (1 fold), test_occlusion"
+            " | 77.7 | 77.7 |") in page
+
+
 def test_sanet_rows_name_the_ablation_and_a_longer_run():
     heads = ("x", "y", "z", "theta", "action")
 
@@ -209,3 +230,8 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
     bf16["settings"] = {**bf16["settings"], "precision": "bf16"}
     rows = report._sanet_rows({"m": bf16}, reference={**run("none", True), "model": dense})
     assert [row[0] for row in rows] == ["SA-Net, trained in bfloat16 (1 fold)"]
+    occluded = {**run("none", True), "model": dense}
+    occluded["settings"] = {**occluded["settings"], "train": {"max_epochs": 10, "occlusion_fraction": 0.25}}
+    rows = report._sanet_rows({"n": occluded}, reference={**run("none", True), "model": dense})
+    assert [row[0] for row in rows] == [
+        "SA-Net, 25% of the training samples half-occluded (`--occlusion-fraction 0.25`) (1 fold)"]

@@ -416,12 +416,17 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
     assert len(list((tmp_path / "png").glob("sanet_confusion_*.png"))) == 5
     payload = json.loads((tmp_path / "eval.json").read_text())
     assert payload["runs"][str(run)]["recording"]["frames_per_episode"] == 16  # how the run's data was recorded
+    assert payload["robustness_run"] == str(run)                              # whose fold models scored the sets
     # --merge keeps the rows of runs evaluated earlier (their folders may be gone) and replaces re-evaluated ones
     earlier = {"runs": {"gone/run": {"folds_run": 1}, str(run): {"folds_run": 0}}}
     (tmp_path / "ablations.json").write_text(json.dumps(earlier))
     assert main(["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "ablations.json"), "--merge"]) == 0
     merged = json.loads((tmp_path / "ablations.json").read_text())["runs"]
     assert set(merged) == {str(run), "gone/run"} and merged[str(run)]["folds_run"] == 2
+    earlier["robustness"], earlier["robustness_run"] = {"kept": {}}, "gone/run"  # not scored again: kept
+    (tmp_path / "ablations.json").write_text(json.dumps(earlier))
+    assert main(["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "ablations.json"), "--merge"]) == 0
+    assert json.loads((tmp_path / "ablations.json").read_text())["robustness_run"] == "gone/run"
     robustness = payload["robustness"]["data"]
     assert len(robustness["sanet"]["x"]) == 2 and len(robustness["centroid"]["x"]) == 1
     errors = json.loads((tmp_path / "eval.json").read_text())["state_errors"]
