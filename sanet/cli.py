@@ -87,9 +87,8 @@ def _eval(args: argparse.Namespace) -> int:
             # scores, unless scored again); these runs' rows replace theirs.
             earlier = json.loads(Path(args.json).read_text())
             payload["runs"] |= {run: result for run, result in earlier["runs"].items() if run not in payload["runs"]}
-            for key in ("robustness", "robustness_run"):
-                if key in earlier and "robustness" not in payload:
-                    payload[key] = earlier[key]
+            if "robustness" not in payload:
+                payload |= {key: earlier[key] for key in ("robustness", "robustness_run") if key in earlier}
         write_json_atomic(Path(args.json), payload)
     return 0
 
