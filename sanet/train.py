@@ -24,6 +24,7 @@ import re
 import time
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -194,7 +195,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     settings = replace(PRESETS[preset], **overrides)
     if not 0.0 <= settings.occlusion_fraction <= 1.0:
         raise ValueError(f"occlusion_fraction must lie in [0, 1], got {settings.occlusion_fraction}")
-    compute_dtype = autocast_dtype(precision, device)
+    compute_dtype, device_type = autocast_dtype(precision, device), torch.device(device).type
     out = Path(out)
     run_settings = json.loads(json.dumps({"data": str(Path(data).resolve()), "folds": folds, "preset": preset,
                                           "ablation": ablation, "seed": seed, "train": asdict(settings),
@@ -215,11 +216,10 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     groups = np.array([sample.shard for sample in samples])
     splitter = StratifiedGroupKFold(n_splits=folds, shuffle=True, random_state=seed)
     config = SANetConfig.for_ablation(ablation, frame_hw=settings.frame_hw, crop_hw=settings.crop_hw)
-    cache = InputCache.build(data, shards, samples, settings.frame_hw, settings.crop_hw,
-                             detection=ablation != "no_detection")
-    occluded = (InputCache.build(data, shards, samples, settings.frame_hw, settings.crop_hw,
-                                 detection=ablation != "no_detection", occluded=True)
-                if settings.occlusion_fraction > 0 else None)
+    build_cache = partial(InputCache.build, data, shards, samples, settings.frame_hw, settings.crop_hw,
+                          detection=ablation != "no_detection")
+    cache = build_cache()
+    occluded = build_cache(occluded=True) if settings.occlusion_fraction > 0 else None
     fold_results = []
     for fold, (train_index, test_index) in enumerate(splitter.split(np.zeros(len(samples)), actions, groups)):
         if only_folds is not None and fold >= only_folds:
@@ -265,7 +265,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             model.train()
             bar = tqdm(fit, total=len(fit), desc=f"fold {fold + 1}/{folds} epoch {state['epoch'] + 1}", unit="batch")
             for *inputs, labels, targets in bar:
-                with torch.autocast(torch.device(device).type, dtype=compute_dtype, enabled=compute_dtype is not None):
+                with torch.autocast(device_type, dtype=compute_dtype, enabled=compute_dtype is not None):
                     outputs = model(*(tensor.to(device) for tensor in inputs))
                 loss = sanet_loss(outputs, labels.to(device), targets.to(device),
                                   relative_mean.to(device), relative_std.to(device))
