@@ -159,7 +159,11 @@ class PointVotes(nn.Module):
     surface points keeps the depth's precision, which pooled features lose; the offsets reach the TCP
     between the fingers, which no pixel sees (``kukapick sanet eval`` prints the voted TCP's error).
     ``cell_logits`` turns the TCP into X, Y, Z logits: minus the squared distance (in cells) to each
-    cell's centre, times a learned sharpness per axis.
+    cell's centre, times a learned sharpness per axis. The sharpness starts at 20: the state heads learn
+    only a residual to these logits (alone they score 15-60 %), and at 4, as first chosen, the logits
+    of two neighbouring cells differed so little near the face between them that the residual, less
+    precise than the TCP, decided there (with the same weights, 20 instead of 4 gains 1-1.5 points on
+    X, Y and Z; the sharpness itself barely moves in a run's few thousand steps).
 
     With ``context_size``, a context vector (SA-Net gives the top stream's heading features of frame t)
     scales and shifts each channel of the second and third convolutions' inputs (FiLM, Perez et al.
@@ -187,7 +191,7 @@ class PointVotes(nn.Module):
         self.register_buffer("grid_low_m", torch.tensor(GRID.low_m, dtype=torch.float32))
         self.register_buffer("cell_size_m", torch.tensor(GRID.cell_size_m, dtype=torch.float32))
         self.register_buffer("grid_centre_m", torch.tensor((np.array(GRID.low_m) + GRID.high_m) / 2, dtype=torch.float32))
-        self.sharpness = nn.Parameter(torch.full((3,), 4.0))
+        self.sharpness = nn.Parameter(torch.full((3,), 20.0))
 
     def forward(self, crop: torch.Tensor, points_m: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
         """``crop (B, C, h, w)``, ``points_m (B, 3, h, w)`` and, with ``context_size``, ``context
