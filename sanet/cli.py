@@ -4,19 +4,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 from kukapick.io import write_json_atomic
 
 
 def _dataset(args: argparse.Namespace) -> int:
-    from kukapick.sanet.recording import CONDITIONS, RecordingConfig, record_dataset
+    from kukapick.sanet.recording import CONDITIONS, SANET_CAMERA, RecordingConfig, record_dataset
 
     if args.condition not in CONDITIONS:
         raise ValueError(f"--condition must be one of {CONDITIONS}")
+    match = re.fullmatch(r"(\d+)x(\d+)", args.image_size)
+    if not match or min(int(match[1]), int(match[2])) < 16:
+        raise ValueError(f"--image-size must be WIDTHxHEIGHT in pixels, each at least 16, e.g. 480x360; got {args.image_size!r}")
+    camera = SANET_CAMERA.resized(int(match[1]), int(match[2]))
     config = RecordingConfig(frames_per_episode=args.frames, dqn_fraction=args.dqn_fraction, condition=args.condition)
     dqn = None if args.dqn_fraction == 0 else Path(args.dqn)
-    manifest = record_dataset(Path(args.out), args.episodes, args.seed, config, dqn)
+    manifest = record_dataset(Path(args.out), args.episodes, args.seed, config, dqn, camera, args.workers)
     print(f"{args.out}: {manifest['episodes']} episodes, {manifest['frames']} frames; frames per action "
           f"{manifest['frames_per_action']}, per heading {manifest['frames_per_theta']}")
     return 0
@@ -93,10 +98,10 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _record_episode(frames: int, seed: int) -> dict:
+def _record_episode(frames: int, seed: int, camera) -> dict:
     from kukapick.sanet.recording import EpisodeRecorder, RecordingConfig
 
-    recorder = EpisodeRecorder(RecordingConfig(frames_per_episode=frames, dqn_fraction=0.0))
+    recorder = EpisodeRecorder(RecordingConfig(frames_per_episode=frames, dqn_fraction=0.0), camera=camera)
     arrays = recorder.record(seed)
     recorder.close()
     return arrays
@@ -107,10 +112,11 @@ def _observe(args: argparse.Namespace) -> int:
     from concurrent.futures import ProcessPoolExecutor
 
     from kukapick.sanet.observer import SANetObserver, rows_to_csv
-    from kukapick.sanet.recording import SANET_CAMERA, dataset_camera, load_shard
+    from kukapick.sanet.recording import dataset_camera, load_shard
 
-    # the camera that rendered the frames: the shard's dataset's, or the one the episode is recorded with
-    camera = dataset_camera(Path(args.shard).parent) if args.shard else SANET_CAMERA
+    # the camera that rendered the frames: the shard's dataset's, or else the model's training data's,
+    # with which the episode is recorded
+    camera = dataset_camera(Path(args.shard).parent) if args.shard else None
     observer = SANetObserver(Path(args.model), gap=args.gap, device=args.device, camera=camera)
     if args.shard:
         arrays = load_shard(Path(args.shard))
@@ -118,7 +124,7 @@ def _observe(args: argparse.Namespace) -> int:
         # Recorded in a child process, so that the observing process holds SA-Net and the frames, not
         # PyBullet and its renderer: its peak memory is then the observer's own (the thesis's Table 4.13).
         with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            arrays = pool.submit(_record_episode, args.frames, args.seed).result()
+            arrays = pool.submit(_record_episode, args.frames, args.seed, observer.camera).result()
     rows, summary = observer.observe(arrays)
     summary["seed"] = None if args.shard else args.seed
     rows_to_csv(rows, Path(args.out))
@@ -148,6 +154,9 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
                          help="robustness sets: a look-alike distractor, ~50%% occlusion, light halved")
     dataset.add_argument("--dqn", default="models/dqn_default.zip", metavar="ZIP", help="DQN driving some episodes")
     dataset.add_argument("--dqn-fraction", type=float, default=0.2, help="share of episodes the DQN drives")
+    dataset.add_argument("--image-size", default="320x240", metavar="WxH",
+                         help="the observer camera's frame size (default: %(default)s)")
+    dataset.add_argument("--workers", type=int, default=1, help="episodes recorded at once, one process each")
     dataset.set_defaults(func=_dataset)
 
     train = sanet.add_parser("train", help="stratified k-fold training with early stopping")

@@ -159,11 +159,15 @@ def robustness(run: Path, test_sets: Sequence[Path], device: str = "cpu",
     train_shards = list_shards(Path(settings["data"]))
     tracker = CentroidTracker.calibrate(train_shards[:calibration_episodes])
     models = [load_model(path, device)[0] for path in sorted(Path(run).glob("fold_*/model.pt"))]
+    trained_on = dataset_camera(Path(settings["data"]))
     results = {}
     for test_set in test_sets:
         shards = list_shards(test_set)
         samples = index_samples(shards, settings["seed"])
         camera = dataset_camera(test_set)
+        if (camera.width, camera.height) != (trained_on.width, trained_on.height):
+            raise ValueError(f"{test_set} was recorded at {camera.width} x {camera.height}, {run}'s training data "
+                             f"at {trained_on.width} x {trained_on.height}: record it with the same --image-size")
         per_fold = []
         for model in models:
             config = model.config

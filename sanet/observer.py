@@ -22,8 +22,7 @@ from kukapick.envs.kuka_pick_env import ACTION_NAMES
 from kukapick.io import write_bytes_atomic
 from kukapick.sanet.inputs import make_inputs
 from kukapick.sanet.labels import HEAD_NAMES, HEADING_NAMES
-from kukapick.sanet.recording import SANET_CAMERA
-from kukapick.sanet.train import load_model
+from kukapick.sanet.train import checkpoint_camera, load_model
 
 
 @dataclass(frozen=True)
@@ -41,14 +40,20 @@ class StepEstimate:
 class SANetObserver:
     """Wraps a trained SA-Net checkpoint (``fold_k/model.pt``) for whole episodes."""
 
-    def __init__(self, model_path: Path, gap: int = 4, device: str = "cpu", camera: Camera = SANET_CAMERA) -> None:
-        """``camera``: the one that renders the frames it is given (phase I back-projects the box with it)."""
+    def __init__(self, model_path: Path, gap: int = 4, device: str = "cpu", camera: Camera | None = None) -> None:
+        """``camera``: the one that renders the frames it is given (phase I back-projects the box with it);
+        by default the one that rendered the model's training data. Its image size must be the
+        training data's: the crops would show the gripper at another scale."""
         if not 2 <= gap <= 6:
             raise ValueError(f"gap must be in 2..6 (the thesis's range), got {gap}")
-        self.model, _ = load_model(model_path, device)
+        self.model, checkpoint = load_model(model_path, device)
+        trained_on = checkpoint_camera(checkpoint)
+        self.camera = trained_on if camera is None else camera
+        if (self.camera.width, self.camera.height) != (trained_on.width, trained_on.height):
+            raise ValueError(f"{model_path} was trained on {trained_on.width} x {trained_on.height} frames; "
+                             f"the camera renders {self.camera.width} x {self.camera.height}")
         self.gap = gap
         self.device = device
-        self.camera = camera
         self.detection = True  # phase I: the buffered gripper box; see kukapick.sanet.inputs
 
     def estimate(self, rgb: np.ndarray, depth_mm: np.ndarray, boxes_xyxy: np.ndarray, step: int) -> StepEstimate:

@@ -29,9 +29,11 @@ from __future__ import annotations
 import io
 import json
 import math
+import multiprocessing
 import zipfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -336,9 +338,13 @@ def load_shard(path: Path, fields: Sequence[str] | None = None) -> dict[str, np.
 
 
 def record_dataset(out: Path, episodes: int, seed: int, config: RecordingConfig,
-                   dqn_model_path: Path | None = None, camera: Camera = SANET_CAMERA) -> dict:
+                   dqn_model_path: Path | None = None, camera: Camera = SANET_CAMERA, workers: int = 1) -> dict:
     """Record ``episodes`` shards into ``out`` (resuming: existing valid shards are kept) and write
-    ``dataset.json``; returns that manifest."""
+    ``dataset.json``; returns that manifest. ``workers`` processes record at once, each with its own
+    :class:`EpisodeRecorder`; episode ``k``'s seed depends only on ``k``, so the shards are the same
+    for any number of workers."""
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
     out = Path(out)
     manifest_path = out / "dataset.json"
     # Through JSON and back, so that it compares equal to what an earlier run wrote.
@@ -350,23 +356,51 @@ def record_dataset(out: Path, episodes: int, seed: int, config: RecordingConfig,
                                   f"({manifest_path}); choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(manifest_path, {"settings": settings, "episodes": 0, "complete": False})
-    recorder = EpisodeRecorder(config, dqn_model_path, camera)
-    try:
-        for index in tqdm(range(episodes), desc=f"sanet dataset ({config.condition})", unit="episode"):
-            path = shard_path(out, index)
-            if path.exists():
-                try:
-                    load_shard(path)
-                    continue
-                except SANetDataError:
-                    pass  # a shard from an interrupted write: record it again
-            write_shard(path, recorder.record(seed * 100_003 + index))
-    finally:
-        recorder.close()
+    recorded = [index for index in range(episodes) if shard_path(out, index).exists()]
+    valid = {index for index in tqdm(recorded, desc="checking recorded shards", unit="shard", disable=not recorded)
+             if _is_valid_shard(shard_path(out, index))}  # an invalid one is from an interrupted write
+    todo = [index for index in range(episodes) if index not in valid]
+    bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"sanet dataset ({config.condition})", unit="episode")
+    if workers == 1:
+        _start_worker(config, dqn_model_path, camera)
+        try:
+            for index in todo:
+                _record_episode(out, seed, index)
+                bar.update()
+        finally:
+            _worker_recorder.close()
+    else:
+        # spawn, not fork: each worker opens its own PyBullet client from a clean interpreter
+        with multiprocessing.get_context("spawn").Pool(workers, _start_worker, (config, dqn_model_path, camera)) as pool:
+            for _ in pool.imap_unordered(partial(_record_episode, out, seed), todo):
+                bar.update()
+    bar.close()
     counts = summarise_shards([shard_path(out, index) for index in range(episodes)])
     manifest = {"settings": settings, "episodes": episodes, "complete": True, **counts}
     write_json_atomic(manifest_path, manifest)
     return manifest
+
+
+#: This process's recorder: a worker's of :func:`record_dataset`, or the main process's with one worker.
+_worker_recorder: EpisodeRecorder | None = None
+
+
+def _start_worker(config: RecordingConfig, dqn_model_path: Path | None, camera: Camera) -> None:
+    global _worker_recorder
+    _worker_recorder = EpisodeRecorder(config, dqn_model_path, camera)
+
+
+def _record_episode(out: Path, seed: int, index: int) -> int:
+    write_shard(shard_path(out, index), _worker_recorder.record(seed * 100_003 + index))
+    return index
+
+
+def _is_valid_shard(path: Path) -> bool:
+    try:
+        load_shard(path)
+    except SANetDataError:
+        return False
+    return True
 
 
 def summarise_shards(paths: list[Path]) -> dict:

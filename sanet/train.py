@@ -37,7 +37,8 @@ from kukapick.io import write_bytes_atomic, write_json_atomic
 from kukapick.sanet.inputs import CachedStream, InputCache, index_samples, labels_by_head
 from kukapick.sanet.labels import HEAD_NAMES
 from kukapick.sanet.model import ABLATIONS, VOTE_REACH_M, SANet, SANetConfig
-from kukapick.sanet.recording import list_shards
+from kukapick.envs.camera import Camera
+from kukapick.sanet.recording import SANET_CAMERA, camera_dict, camera_from_dict, dataset_camera, list_shards
 
 
 @dataclass(frozen=True)
@@ -176,6 +177,12 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
     return model, checkpoint
 
 
+def checkpoint_camera(checkpoint: dict) -> Camera:
+    """The camera that rendered a checkpoint's training data (its pose and image size); checkpoints
+    saved before it was recorded in them were all trained on :data:`SANET_CAMERA`'s frames."""
+    return camera_from_dict(checkpoint["camera"]) if "camera" in checkpoint else SANET_CAMERA
+
+
 def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ablation: str = "none",
                 seed: int = 0, device: str = "cpu", max_epochs: int | None = None,
                 only_folds: int | None = None, precision: str = "auto", occlusion_fraction: float | None = None) -> dict:
@@ -209,6 +216,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
 
     # 1. samples and folds
     shards = list_shards(data)
+    data_camera = camera_dict(dataset_camera(data))  # saved with the weights: the observer renders as the data did
     samples = index_samples(shards, seed)
     if len(samples) < folds * 2:
         raise ValueError(f"{data}: only {len(samples)} usable samples, too few for {folds} folds")
@@ -284,7 +292,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
                                      "validation_accuracy": accuracy})
             print(f"fold {fold + 1} epoch {state['epoch']}: validation loss {validation_loss:.4f}, "
                   + ", ".join(f"{name} {value:.3f}" for name, value in accuracy.items()))
-            extra = {"relative_mean": relative_mean, "relative_std": relative_std}
+            extra = {"relative_mean": relative_mean, "relative_std": relative_std, "camera": data_camera}
             if validation_loss < state["best_loss"]:
                 state["best_loss"], state["best_epoch"] = validation_loss, state["epoch"]
                 save_checkpoint(fold_dir / "model.pt", model, extra)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -250,6 +251,18 @@ def test_dataset_shards_and_manifest(tiny_dataset, tmp_path):
         dataset_camera(tmp_path)
 
 
+def test_two_workers_record_the_same_shards_as_one(tiny_dataset, tmp_path):
+    root, manifest = tiny_dataset
+    config = RecordingConfig(frames_per_episode=16, dqn_fraction=0.0, segment_steps=(12, 16))
+    parallel = record_dataset(tmp_path / "parallel", 4, seed=3, config=config, workers=2)
+    assert parallel == manifest
+    for one, two in zip(list_shards(root), list_shards(tmp_path / "parallel")):
+        a, b = load_shard(one), load_shard(two)
+        assert all(np.array_equal(a[name], b[name]) for name in a), one.name
+    with pytest.raises(ValueError, match="workers must be at least 1"):
+        record_dataset(tmp_path / "none", 1, seed=3, config=config, workers=0)
+
+
 def test_episodes_are_reproducible_from_their_seed():
     config = RecordingConfig(frames_per_episode=5, dqn_fraction=0.0)
     first, second = EpisodeRecorder(config), EpisodeRecorder(config)
@@ -399,7 +412,7 @@ def test_occlusion_augmentation_reproduces_the_occlusion_test_sets_frames(tiny_d
     assert torch.equal(always[4], never[4]) and torch.equal(always[5], never[5])  # the labels stay
 
 
-def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
+def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     from kukapick.cli import main
     from kukapick.sanet.evaluate import held_out_predictions, held_out_tcp
     from kukapick.sanet.observer import SANetObserver
@@ -414,6 +427,15 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
     assert main(["sanet", "eval", "--run", str(run), "--confusion-dir", str(tmp_path / "png"),
                  "--test-data", str(root), "--json", str(tmp_path / "eval.json")]) == 0
     assert len(list((tmp_path / "png").glob("sanet_confusion_*.png"))) == 5
+    larger = tmp_path / "larger"                               # test sets must share the training data's frame size
+    larger.mkdir()
+    for shard in list_shards(root):
+        (larger / shard.name).symlink_to(shard)
+    settings = json.loads((root / "dataset.json").read_text())
+    settings["settings"]["camera"]["width"] = 480
+    (larger / "dataset.json").write_text(json.dumps(settings))
+    assert main(["sanet", "eval", "--run", str(run), "--test-data", str(larger)]) == 2
+    assert re.search("larger was recorded at 480 x 240, .* at 320 x 240", capsys.readouterr().err)
     payload = json.loads((tmp_path / "eval.json").read_text())
     assert payload["runs"][str(run)]["recording"]["frames_per_episode"] == 16  # how the run's data was recorded
     assert payload["robustness_run"] == str(run)                              # whose fold models scored the sets
@@ -439,6 +461,9 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
     assert errors["x"]["voted_cell_accuracy_percent"] == pytest.approx(
         100 * np.mean([GRID.cell(point)[0] == cell for point, cell in zip(voted, truth[:, 0])]))
     observer = SANetObserver(run / "fold_0" / "model.pt", gap=3)
+    assert observer.camera == SANET_CAMERA                     # the training data's, saved with the weights
+    with pytest.raises(ValueError, match="trained on 320 x 240 frames; the camera renders 480 x 360"):
+        SANetObserver(run / "fold_0" / "model.pt", camera=SANET_CAMERA.resized(480, 360))
     rows, summary = observer.observe(load_shard(list_shards(root)[0]))
     assert len(rows) == 16 - 6 and summary["steps"] == 10
     assert 0.0 <= summary["agreement"]["x"] <= 1.0 and summary["peak_memory_mb"] > 0
@@ -447,3 +472,15 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path):
                  str(list_shards(root)[1]), "--out", str(tmp_path / "obs.csv")]) == 0
     assert (tmp_path / "obs.csv").read_text().count("\n") == 1 + 16 - 8
 
+
+
+def test_dataset_command_records_at_the_image_size_asked(tmp_path, capsys):
+    from kukapick.cli import main
+
+    out = tmp_path / "small"
+    assert main(["sanet", "dataset", "--out", str(out), "--episodes", "1", "--frames", "3", "--dqn-fraction", "0",
+                 "--image-size", "80x60"]) == 0
+    assert dataset_camera(out) == SANET_CAMERA.resized(80, 60)
+    assert load_shard(list_shards(out)[0])["rgb"].shape == (3, 60, 80, 3)
+    assert main(["sanet", "dataset", "--out", str(tmp_path / "bad"), "--episodes", "1", "--image-size", "480"]) == 2
+    assert "--image-size must be WIDTHxHEIGHT in pixels, each at least 16, e.g. 480x360; got '480'" in capsys.readouterr().err
