@@ -512,14 +512,16 @@ mapping runs above, stage 5 the shipped `models/dqn_default.zip`. Evaluation on 
     return "\n".join(lines)
 
 
-def _sanet_data(report: dict[str, Any]) -> tuple[int, int | None]:
-    """A run's dataset size: episodes and frames per episode (None where the report predates recording it)."""
-    return report["episodes"], report.get("recording", {}).get("frames_per_episode")
+def _sanet_data(report: dict[str, Any]) -> tuple[int, int | None, tuple[int, int]]:
+    """A run's dataset size: episodes, frames per episode (None where the report predates recording it)
+    and the frames' width and height (px; reports from before ``--image-size`` were all 320 x 240)."""
+    recording = report.get("recording", {})
+    return report["episodes"], recording.get("frames_per_episode"), tuple(recording.get("image_size", (320, 240)))
 
 
 def _sanet_data_text(report: dict[str, Any]) -> str:
-    episodes, frames = _sanet_data(report)
-    return f"{episodes} episodes" + (f" of {frames} frames" if frames else "")
+    episodes, frames, (width, height) = _sanet_data(report)
+    return f"{episodes} episodes" + (f" of {frames} frames" if frames else "") + f" at {width} x {height}"
 
 
 def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple[int, float, float, bool]:
@@ -534,7 +536,7 @@ def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple
         return 0, rank, 0, other_design
     if _sanet_data(report) == _sanet_data(reference):
         return 1, -report["folds_run"], 0, other_design
-    episodes, frames = _sanet_data(report)
+    episodes, frames, _ = _sanet_data(report)
     return 2, episodes, frames or 0, other_design
 
 
@@ -700,8 +702,8 @@ def _sanet(results: Results) -> str:
     threads, brightness = run.get("torch_threads"), settings["train"].get("brightness_range")
     threads_flag = f" --threads {threads}" if threads == 1 else ""
     data_name = Path(settings["data"]).name
-    frames = _sanet_data(run)[1]
-    frames_flag = f" --frames {frames}" if frames else ""
+    _, frames, (width, height) = _sanet_data(run)
+    frames_flag = (f" --frames {frames}" if frames else "") + (f" --image-size {width}x{height}" if (width, height) != (320, 240) else "")
     # wall_seconds: the whole command (indexing, the input cache, the epochs, the held-out scoring)
     time_goal = run.get("wall_seconds", run["train_seconds"])
     time_text = (f"Training time {minutes(time_goal)} for the {run['folds_run']} folds"

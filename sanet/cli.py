@@ -60,7 +60,9 @@ def _eval(args: argparse.Namespace) -> int:
                                                              "sd_accuracy_percent", "train_seconds", "wall_seconds",
                                                              "torch_threads") if key in report}
         payload["runs"][run]["model"] = run_model_config(Path(run))
-        payload["runs"][run]["recording"] = dataset_settings(Path(report["settings"]["data"]))["config"]
+        recorded = dataset_settings(Path(report["settings"]["data"]))
+        payload["runs"][run]["recording"] = recorded["config"] | {"image_size": [recorded["camera"]["width"],
+                                                                                 recorded["camera"]["height"]]}
     if len(reports) > 1:
         rows = {f"{run}: {report['settings']['ablation']}, {report['episodes']} episodes ({report['folds_run']} fold{'s' if report['folds_run'] > 1 else ''})":
                 report["per_fold_accuracy_percent"] for run, report in reports.items()}

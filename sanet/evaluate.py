@@ -157,9 +157,9 @@ def robustness(run: Path, test_sets: Sequence[Path], device: str = "cpu",
     report = read_report(run)
     settings = report["settings"]
     train_shards = list_shards(Path(settings["data"]))
-    tracker = CentroidTracker.calibrate(train_shards[:calibration_episodes])
-    models = [load_model(path, device)[0] for path in sorted(Path(run).glob("fold_*/model.pt"))]
     trained_on = dataset_camera(Path(settings["data"]))
+    tracker = CentroidTracker.calibrate(train_shards[:calibration_episodes], trained_on)
+    models = [load_model(path, device)[0] for path in sorted(Path(run).glob("fold_*/model.pt"))]
     results = {}
     for test_set in test_sets:
         shards = list_shards(test_set)
