@@ -519,9 +519,11 @@ def _sanet_data(report: dict[str, Any]) -> tuple[int, int | None, tuple[int, int
     return report["episodes"], recording.get("frames_per_episode"), tuple(recording.get("image_size", (320, 240)))
 
 
-def _sanet_data_text(report: dict[str, Any]) -> str:
+def _sanet_data_text(report: dict[str, Any], reference: dict[str, Any] | None = None) -> str:
+    """"N episodes of F frames at W x H", the frame size left out where it is the ``reference``'s."""
     episodes, frames, (width, height) = _sanet_data(report)
-    return f"{episodes} episodes" + (f" of {frames} frames" if frames else "") + f" at {width} x {height}"
+    same_size = reference is not None and _sanet_data(reference)[2] == (width, height)
+    return f"{episodes} episodes" + (f" of {frames} frames" if frames else "") + ("" if same_size else f" at {width} x {height}")
 
 
 def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple[int, float, float, bool]:
@@ -611,7 +613,7 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
         if report["settings"]["train"]["max_epochs"] != reference["settings"]["train"]["max_epochs"]:
             label += f", up to {report['settings']['train']['max_epochs']} epochs"
         if _sanet_data(report) != _sanet_data(reference):
-            label += f", {_sanet_data_text(report)}"
+            label += f", {_sanet_data_text(report, reference)}"
         label += _design_note(report, reference)
         if _precision(report) != _precision(reference):
             label += f", trained in {_precision(report)}"

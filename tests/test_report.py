@@ -75,7 +75,7 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
            "samples": 100, "episodes": 10, "folds_run": 2, "train_seconds": 600.0, "wall_seconds": 660.0, "torch_threads": 2,
            "per_fold_accuracy_percent": {name: [87.5, 92.5] for name in heads},
            "mean_accuracy_percent": {name: 90.0 for name in heads}, "sd_accuracy_percent": {name: 3.54 for name in heads},
-           "recording": {"frames_per_episode": 12}}
+           "recording": {"frames_per_episode": 12, "image_size": [480, 360]}}
     thesis = {"arm_percent": {name: 95.0 for name in heads} | {"x": 80.0}, "memory_mb": 742, "prediction_s_yolo": 1.1}
     state_errors = {name: {"error_percent": 10.0, "neighbour_percent_of_errors": 97.0, "near_face_percent_of_samples": 20.0,
                            "tcp_error_mm_mean": 18.4, "tcp_error_mm_median": 13.0, "voted_cell_accuracy_percent": 88.25}
@@ -87,8 +87,8 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     assert "met for x; **not met** for y, z, theta, action" in page
     assert "Training time 11 min 0 s for the 2 folds, the whole `sanet train` command (10 min 0 s of it" in page
     assert "with 2 torch threads; goal under 45 minutes for the quick preset: **met**" in page
-    assert "kukapick sanet dataset --out sanet10 --episodes 10 --frames 12 --seed 0" in page
-    assert "100 samples (frame triples with gaps of 2-6 inside one action) from 10 episodes of 12 frames;" in page
+    assert "kukapick sanet dataset --out sanet10 --episodes 10 --frames 12 --image-size 480x360 --seed 0" in page
+    assert "100 samples (frame triples with gaps of 2-6 inside one action) from 10 episodes of 12 frames at 480 x 360;" in page
     assert "y 10.0% wrong, 97% of those the neighbouring cell" in page and "20%, 20%, 20% of the samples" in page
     assert "TCP is off by 18, 18, 18 mm on average (median 13, 13, 13)" in page and "88.2 / 88.2 / 88.2%" in page
 
