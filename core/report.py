@@ -626,10 +626,13 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
     return rows
 
 
-def _sanet_state_errors(errors: dict | None) -> str:
-    """One bullet: how the grid-cell heads' errors lie (``sanet eval``'s ``state_errors``)."""
+def _sanet_state_errors(errors: dict | None, image_size: tuple[int, int]) -> str:
+    """One bullet: how the grid-cell heads' errors lie (``sanet eval``'s ``state_errors``) in frames of
+    ``image_size`` (width, height; px)."""
     if not errors:
         return ""
+    width, height = image_size
+    pixel_mm = 2 * 1600 * np.tan(np.radians(45 / 2)) / height  # SANET_CAMERA: 1.6 m away, 45 degrees of view
     return ("\n- Where X, Y and Z go wrong (all held-out folds): "
             + "; ".join(f"{name} {axis['error_percent']:.1f}% wrong, {axis['neighbour_percent_of_errors']:.0f}% of"
                         f" those the neighbouring cell" for name, axis in errors.items())
@@ -638,8 +641,8 @@ def _sanet_state_errors(errors: dict | None) -> str:
             + " of the samples (x, y, z) lie within 1 cm of a face between two cells, where an estimate a"
               " centimetre off names the neighbour. An estimate off by e along an axis names the wrong cell"
               " for about e / (cell size) of uniformly placed samples, so the thesis's 95% on cells 9 cm wide"
-              " needs the TCP to within about 4 mm on average, from a 320 x 240 view in which a pixel spans"
-              " 5.5 mm at the workspace's centre, 1.6 m away."
+              f" needs the TCP to within about 4 mm on average, from a {width} x {height} view in which a pixel spans"
+              f" {pixel_mm:.1f} mm at the workspace's centre, 1.6 m away."
             + (" The vote branch's TCP is off by " + ", ".join(f"{axis['tcp_error_mm_mean']:.0f}" for axis in errors.values())
                + " mm on average (median " + ", ".join(f"{axis['tcp_error_mm_median']:.0f}" for axis in errors.values())
                + "), x, y, z; the voted TCP's cell alone would score "
@@ -732,13 +735,14 @@ Machine: {machine_text(results, main)}.
 - Goals, at least the thesis's arm figures: {'met for ' + ', '.join(reached) if reached else 'met for no head'}"""
              + (f"; **not met** for {', '.join(missed)}." if missed else ".")
              + f"\n- {time_text}; goal under 45 minutes for the quick preset: {met(time_goal <= 45 * 60)}."
-             + _sanet_state_errors(main.get("state_errors")),
+             + _sanet_state_errors(main.get("state_errors"), _sanet_data(run)[2]),
              "- Scope, and where it departs from the thesis: the simulated Kuka iiwa replaces the PhantomX arm;"
              " the 5 x 9 x 7 grid spans the arm's workspace above the table (cells of 13 x 9 x 9 cm, reaching back"
              " to where the gripper can point South and up to where it can point Up); phase I is the documented"
              " fallback, the projection of the known gripper links (no detector with a `gripper` class was"
              " trained); inputs are 160 x 120 (frame) and 50 x 75 (crops) in the quick preset, half the thesis's"
-             " crop, because the gripper spans about 30 px of the 320 x 240 observer frame. Added to the thesis's"
+             " crop, because the gripper's buffered box spans about 95 x 105 px of a 480 x 360 frame (70 x 80 at"
+             " 320 x 240). Added to the thesis's"
              " network (see `sanet/model.py`): two coordinate channels in the masked frame, the *box branch*"
              " (phase I's box centre, size and depth percentiles, and the extent of the gripper's surface back-projected"
              " from the depth into world metres, into the state heads), "
