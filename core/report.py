@@ -654,19 +654,24 @@ def _sanet_state_errors(errors: dict | None, image_size: tuple[int, int]) -> str
 def _other_run_robustness(ablations: dict[str, Any] | None, robustness: dict[str, Any], main_run: dict[str, Any]
                           ) -> list[str]:
     """The robustness sets' scores of an ablation-table run (``sanet eval --test-data`` into the ablations'
-    JSON), each beside the main run's fold 1 model, the same split: lines of the page, or none."""
+    JSON), each beside the main run's fold 1 model where that run trained on the same data (the same
+    split, the same sets): lines of the page, or none."""
     name = (ablations or {}).get("robustness_run")
     if name not in (ablations or {}).get("runs", {}):
         return []
-    label = _sanet_rows({name: ablations["runs"][name]}, main_run)[0][0]
+    run = ablations["runs"][name]
+    same_data = run["settings"]["data"] == main_run["settings"]["data"]
+    label = _sanet_rows({name: run}, main_run)[0][0]
     rows = []
     for test_set, result in sorted(ablations["robustness"].items(), key=lambda item: _condition_order(item[0])):
-        if test_set in robustness:
+        if same_data and test_set in robustness:
             rows.append([f"SA-Net, fold 1, {test_set}", *(f"{robustness[test_set]['sanet'][head][0]:.1f}" for head in SANET_HEADS)])
         rows.append([f"{label}, {test_set}", *(f"{np.mean(result['sanet'][head]):.1f}" for head in SANET_HEADS)])
-    return ["", f"The same sets scored by `{name}` of the ablation tables, beside the main run's fold 1 model"
-                f" (the same split): `kukapick sanet eval --run {name} --test-data test_normal test_distractor"
-                " test_occlusion test_dim --json docs/results/sanet_ablations.json --merge`.", "",
+    sets = " ".join(sorted(ablations["robustness"], key=_condition_order))
+    where = (" beside the main run's fold 1 model (the same split)" if same_data else
+             f", on the robustness sets of its own data ({_sanet_data_text(run)}), not the main run's")
+    return ["", f"Robustness sets scored by `{name}` of the ablation tables{where}: `kukapick sanet eval --run {name}"
+                f" --test-data {sets} --json docs/results/sanet_ablations.json --merge`.", "",
             table(["", *SANET_HEADS], rows)]
 
 

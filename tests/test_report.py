@@ -130,22 +130,28 @@ def test_from_scratch_time_comes_from_the_pipelines_own_stage_timer(root: Path):
 def test_an_ablation_runs_robustness_scores_sit_beside_the_main_runs_fold_1(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
     main_name = next(iter(main_json["runs"]))
+    occlusion_set = next(name for name in main_json["robustness"] if "occlusion" in name)
     heads = ("x", "y", "z", "theta", "action")
 
-    def scored(data):
+    def scored(data, data_folder=None):
         other = {**data["runs"][main_name], "folds_run": 1}
-        other["settings"] = {**other["settings"], "train": {**other["settings"]["train"], "occlusion_fraction": 0.25}}
+        other["settings"] = {**other["settings"], "train": {**other["settings"]["train"], "occlusion_fraction": 0.25},
+                             "data": data_folder or other["settings"]["data"]}
         data["runs"]["runs/occluded"] = other
-        data["robustness"] = {"test_occlusion": {"samples": 10, "sanet": {head: [77.7] for head in heads},
-                                                 "centroid": {head: [1.0] for head in heads}}}
+        data["robustness"] = {occlusion_set: {"samples": 10, "sanet": {head: [77.7] for head in heads},
+                                              "centroid": {head: [1.0] for head in heads}}}
         data["robustness_run"] = "runs/occluded"
 
     _edit(root, "sanet_ablations.json", scored)
     page = report.results_markdown(root)
-    fold_1 = main_json["robustness"]["test_occlusion"]["sanet"]["x"][0]
-    assert f"| SA-Net, fold 1, test_occlusion | {fold_1:.1f} |" in page
-    assert ("| SA-Net, 25% of the training samples half-occluded (`--occlusion-fraction 0.25`) (1 fold), test_occlusion"
-            " | 77.7 | 77.7 |") in page
+    fold_1 = main_json["robustness"][occlusion_set]["sanet"]["x"][0]
+    assert f"| SA-Net, fold 1, {occlusion_set} | {fold_1:.1f} |" in page and "fold 1 model (the same split)" in page
+    assert ("| SA-Net, 25% of the training samples half-occluded (`--occlusion-fraction 0.25`) (1 fold), " + occlusion_set
+            + " | 77.7 | 77.7 |") in page
+    # trained on other data: its own sets' scores, not beside the main run's fold 1 (another split, other sets)
+    _edit(root, "sanet_ablations.json", lambda data: scored(data, "/elsewhere/other"))
+    page = report.results_markdown(root)
+    assert f"| SA-Net, fold 1, {occlusion_set} |" not in page and "on the robustness sets of its own data" in page
 
 
 def test_sanet_rows_name_the_ablation_and_a_longer_run():
