@@ -580,8 +580,8 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
     """How a run's network differs from the ``reference``'s other than by its ablation (the vote branch,
     its heading context and its dense loss came later; runs trained before them are kept): a label
     suffix naming the first difference, or ""."""
-    def switch(run: dict[str, Any], name: str) -> bool:
-        return run.get("model", {}).get(name, False)
+    def switch(run: dict[str, Any], name: str, before: Any = False) -> Any:
+        return run.get("model", {}).get(name, before)
     ablation = report["settings"]["ablation"]
     if ablation in ("no_point_votes", "rgb_only"):
         return ""
@@ -590,10 +590,14 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
         return ", trained before the vote branch existed" if reference_votes else ", with the vote branch"
     if not votes:
         return ""
-    for name, before, added in (("vote_heading", "the vote branch saw the heading", "the vote branch's heading context"),
-                                ("dense_votes", "the dense vote loss existed", "the dense vote loss")):
-        if ablation != f"no_{name}" and switch(report, name) != switch(reference, name):
-            return f", trained before {before}" if switch(reference, name) else f", with {added}"
+    # (switch, its value in the runs from before it, what came, what a run of the older design lacks)
+    for name, old_value, before, added in (
+            ("vote_heading", False, "the vote branch saw the heading", "the vote branch's heading context"),
+            ("dense_votes", False, "the dense vote loss existed", "the dense vote loss"),
+            ("vote_sharpness", 4.0, "the vote logits started at sharpness 20 (they started at 4)",
+             "the vote logits starting at sharpness 20")):
+        if ablation != f"no_{name}" and switch(report, name, old_value) != switch(reference, name, old_value):
+            return f", trained before {before}" if switch(reference, name, old_value) != old_value else f", with {added}"
     return ""
 
 

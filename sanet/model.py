@@ -75,6 +75,8 @@ class SANetConfig:
     vote_heading: bool = True
     #: Training supervises every single vote, not only their weighted mean (:func:`~kukapick.sanet.train.dense_vote_loss`).
     dense_votes: bool = True
+    #: The vote branch's cell-logit sharpness at the start of training (learned; see :meth:`PointVotes.cell_logits`).
+    vote_sharpness: float = 20.0
 
     @property
     def in_channels(self) -> int:
@@ -159,7 +161,8 @@ class PointVotes(nn.Module):
     surface points keeps the depth's precision, which pooled features lose; the offsets reach the TCP
     between the fingers, which no pixel sees (``kukapick sanet eval`` prints the voted TCP's error).
     ``cell_logits`` turns the TCP into X, Y, Z logits: minus the squared distance (in cells) to each
-    cell's centre, times a learned sharpness per axis. The sharpness starts at 20: the state heads learn
+    cell's centre, times a learned sharpness per axis. The sharpness starts at ``sharpness`` (SA-Net's
+    ``SANetConfig.vote_sharpness``, 20): the state heads learn
     only a residual to these logits (alone they score 15-60 %), and at 4, as first chosen, the logits
     of two neighbouring cells differed so little near the face between them that the residual, less
     precise than the TCP, decided there (with the same weights, 20 instead of 4 gains 1-1.5 points on
@@ -179,7 +182,7 @@ class PointVotes(nn.Module):
     supervise their votes), so that each pixel learns its offset, not only the mix.
     """
 
-    def __init__(self, in_channels: int, context_size: int = 0) -> None:
+    def __init__(self, in_channels: int, context_size: int = 0, sharpness: float = 20.0) -> None:
         super().__init__()
         self.features = nn.Sequential(_conv(in_channels + 3, 32, (3, 3), 2), _conv(32, 32, (3, 3), 1, dilation=2),
                                       _conv(32, 32, (3, 3), 1, dilation=4), nn.Conv2d(32, 4, 1))
@@ -191,7 +194,7 @@ class PointVotes(nn.Module):
         self.register_buffer("grid_low_m", torch.tensor(GRID.low_m, dtype=torch.float32))
         self.register_buffer("cell_size_m", torch.tensor(GRID.cell_size_m, dtype=torch.float32))
         self.register_buffer("grid_centre_m", torch.tensor((np.array(GRID.low_m) + GRID.high_m) / 2, dtype=torch.float32))
-        self.sharpness = nn.Parameter(torch.full((3,), 20.0))
+        self.sharpness = nn.Parameter(torch.full((3,), float(sharpness)))
 
     def forward(self, crop: torch.Tensor, points_m: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
         """``crop (B, C, h, w)``, ``points_m (B, 3, h, w)`` and, with ``context_size``, ``context
@@ -273,7 +276,8 @@ class SANet(nn.Module):
             state_width += 32
         self.state_heads = nn.ModuleDict({name: nn.Linear(state_width, NUM_CLASSES[name]) for name in ("x", "y", "z")})
         if config.point_votes:
-            self.point_votes = PointVotes(channels, context_size=32 if config.vote_heading else 0)
+            self.point_votes = PointVotes(channels, context_size=32 if config.vote_heading else 0,
+                                          sharpness=config.vote_sharpness)
 
         self.time_distributed = nn.Sequential(
             _conv(channels, 32, (3, 3), 2),        # Timedistributed_CNN1

@@ -354,6 +354,12 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
     torch.save(saved, tmp_path / "older.pt")
     loaded_config = load_model(tmp_path / "older.pt")[0].config
     assert loaded_config.vote_heading and not loaded_config.dense_votes
+    # and one from before the vote logits started at sharpness 20 says it started at 4
+    saved = torch.load(tmp_path / "older.pt", weights_only=True)
+    del saved["config"]["vote_sharpness"]
+    torch.save(saved, tmp_path / "older.pt")
+    assert load_model(tmp_path / "older.pt")[0].config.vote_sharpness == 4.0
+    assert SANet(SANetConfig(**TINY, vote_sharpness=7.0)).point_votes.sharpness.tolist() == [7.0] * 3
     (tmp_path / "bad.pt").write_bytes(b"nonsense")
     with pytest.raises(ValueError, match="bad.pt is not an SA-Net checkpoint"):
         load_model(tmp_path / "bad.pt")
