@@ -733,7 +733,7 @@ Machine: {machine_text(results, main)}.
     kukapick sanet dataset --out {data_name} --episodes {run['episodes']}{frames_flag} --seed 0
     kukapick sanet train --data {data_name} --out {run_name} --folds {settings['folds']} --preset {settings['preset']}{threads_flag}
     kukapick sanet eval --run {run_name} --confusion-dir docs --json docs/results/sanet_quick.json \\
-        --test-data test_normal test_distractor test_occlusion test_dim
+        --test-data {" ".join(sorted(main.get("robustness") or ("test_normal", "test_distractor", "test_occlusion", "test_dim"), key=_condition_order))}
 
 {run['samples']} samples (frame triples with gaps of 2-6 inside one action) from {_sanet_data_text(run)};
 {settings['folds']} folds stratified by action and grouped by episode, early stopping with patience
@@ -797,6 +797,8 @@ Machine: {machine_text(results, main)}.
                       + ", so only differences well beyond that say something."]
     robustness = main.get("robustness")
     if robustness:
+        set_prefix = sorted(robustness, key=_condition_order)[0].removesuffix("normal")
+        size_flag = f" --image-size {width}x{height}" if (width, height) != (320, 240) else ""
         rows = []
         for name, result in sorted(robustness.items(), key=lambda item: _condition_order(item[0])):
             for method in ("sanet", "centroid"):
@@ -805,8 +807,8 @@ Machine: {machine_text(results, main)}.
                              *(f"{np.mean(values[head]):.1f}" + (f" ± {np.std(values[head], ddof=1):.1f}" if len(values[head]) > 1 else "")
                                for head in SANET_HEADS)])
         lines += ["", "### Robustness (Tables 4.5 and 4.6): the fold models on separately recorded test sets", "",
-                  "Each set is 40 new episodes (`kukapick sanet dataset --out test_CONDITION --episodes 40 --seed S"
-                  " --condition CONDITION`, seeds 1-4 for normal, distractor, occlusion, dim):"
+                  f"Each set is 40 new episodes (`kukapick sanet dataset --out {set_prefix}CONDITION --episodes 40 --seed S"
+                  f" --condition CONDITION{size_flag}`, seeds 1-4 for normal, distractor, occlusion, dim):"
                   " a look-alike WSG-50 gripper on the table, a cardboard patch over about half the gripper, light"
                   " halved. SA-Net: mean ± SD over the fold models.", "", table(["", *SANET_HEADS], rows)]
         lines += _other_run_robustness(ablations, robustness, run)
