@@ -35,8 +35,8 @@ ablation drops the branch; so does ``rgb_only`` (the points are the depth); ``no
 it without the heading features, ``no_dense_votes`` trains only the votes' mean.
 
 Where the sizes differ from the thesis, and why: the thesis's frame is 640 x 480 and every layer
-strides by 3; our frame is 160 x 120 (a quarter in each direction; the quick set is rendered at
-480 x 360 and SA-Net's input is a third of that), so the strides after the first layers are 2 or 1 and the later
+strides by 3; our frame is 160 x 120 (a quarter in each direction; the observer renders at 320 x 240
+and SA-Net's input is half that), so the strides after the first layers are 2 or 1 and the later
 convolutions are padded, otherwise the map would vanish before CNN5. The crops are 150 x 100
 (height x width) as in the thesis; ``Timedistributed_CNN3`` keeps stride 1 and the ConvLSTMs stride 1
 for the same reason (the map is 12 x 8 by then). Depths (32 channels, 20 LSTM filters), kernel shapes

@@ -49,8 +49,8 @@ from kukapick.sanet.labels import GRID, HEADING_DIRECTIONS, heading_label
 CONDITIONS = ("normal", "distractor", "occlusion", "dim")
 #: The observer's 45-degree view (yaw 45, pitch -45, as the env's ``OBSERVER_CAMERA``), aimed at the
 #: SA-Net's workspace grid, so that all of it is in view; the gripper's box spans about 40 x 50 px of its
-#: 320 x 240 frame. ``kukapick sanet dataset --image-size`` renders the same view at another size (the
-#: quick set: 480 x 360, where a pixel spans 3.7 mm at the workspace's centre instead of 5.5).
+#: 320 x 240 frame, where a pixel spans 5.5 mm at the workspace's centre. ``kukapick sanet dataset
+#: --image-size`` renders the same view at another size (at 480 x 360 a pixel spans 3.7 mm).
 SANET_CAMERA = Camera(target_m=(0.45, 0.0, 0.18), distance_m=1.6, yaw_deg=45.0, pitch_deg=-45.0,
                       width=320, height=240)
 NORMAL_LIGHT = Lighting()

@@ -61,10 +61,10 @@ class TrainPreset:
 
 
 #: ``quick`` halves the crop (75 x 50): the gripper's buffered box spans about 70 x 80 px (width x
-#: height) of a 320 x 240 observer frame and 95 x 105 of the quick set's 480 x 360, so the thesis's 150 x
+#: height) of the quick set's 320 x 240 observer frames and 95 x 105 at 480 x 360, so the thesis's 150 x
 #: 100 would only upsample it, at twice the cost. ``full`` is the thesis's crop on a 240 x 320 input
 #: frame. ``quick``'s 8 epochs keep its five folds on the quick set (3000 episodes of 12 frames) inside
-#: 45 minutes on this 2-core CPU with bfloat16 steps (35 minutes at 320 x 240; in float32 the steps take
+#: 45 minutes on this 2-core CPU with bfloat16 steps (35 minutes; in float32 the steps take
 #: about 1.5 times as long, and 2400 episodes took 41).
 PRESETS = {
     "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=1e-3, max_epochs=8),
