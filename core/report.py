@@ -556,7 +556,7 @@ def _ablation_groups(runs: dict[str, Any], main_run: dict[str, Any]) -> list[tup
     """The ablation tables as (runs, reference), one per dataset that ablations were trained on: the
     main run's first (against the main run), then the others, most episodes first (against the full
     model on that data, :func:`_ablation_reference`). Runs on a dataset without ablations (other sizes) join the main run's
-    table if they share its design (:func:`_design_note`), else the last table."""
+    table unless they predate its design (:func:`_design_note`), which sends them to the last table."""
     def data(report: dict[str, Any]) -> str:
         return report["settings"]["data"]
     ablated = {data(report) for report in runs.values() if report["settings"]["ablation"] != "none"}
@@ -567,7 +567,8 @@ def _ablation_groups(runs: dict[str, Any], main_run: dict[str, Any]) -> list[tup
     def table_of(report: dict[str, Any]) -> str:
         if data(report) in ablated:
             return data(report)
-        return data(main_run) if data(main_run) in ablated and not _design_note(report, main_run) else order[-1]
+        older_design = _design_note(report, main_run).startswith(", trained before")
+        return data(main_run) if data(main_run) in ablated and not older_design else order[-1]
     groups: list[tuple[dict[str, Any], dict[str, Any] | None]] = []
     for path in order:
         members = {name: report for name, report in runs.items() if table_of(report) == path}
@@ -595,7 +596,7 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
             ("vote_heading", False, "the vote branch saw the heading", "the vote branch's heading context"),
             ("dense_votes", False, "the dense vote loss existed", "the dense vote loss"),
             ("vote_sharpness", 4.0, "the vote logits started at sharpness 20 (they started at 4)",
-             "the vote logits starting at sharpness 20")):
+             "the vote logits starting at sharpness 20, not 4")):
         if ablation != f"no_{name}" and switch(report, name, old_value) != switch(reference, name, old_value):
             return f", trained before {before}" if switch(reference, name, old_value) != old_value else f", with {added}"
     return ""

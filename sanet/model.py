@@ -76,7 +76,7 @@ class SANetConfig:
     #: Training supervises every single vote, not only their weighted mean (:func:`~kukapick.sanet.train.dense_vote_loss`).
     dense_votes: bool = True
     #: The vote branch's cell-logit sharpness at the start of training (learned; see :meth:`PointVotes.cell_logits`).
-    vote_sharpness: float = 20.0
+    vote_sharpness: float = 4.0
 
     @property
     def in_channels(self) -> int:
@@ -161,12 +161,10 @@ class PointVotes(nn.Module):
     surface points keeps the depth's precision, which pooled features lose; the offsets reach the TCP
     between the fingers, which no pixel sees (``kukapick sanet eval`` prints the voted TCP's error).
     ``cell_logits`` turns the TCP into X, Y, Z logits: minus the squared distance (in cells) to each
-    cell's centre, times a learned sharpness per axis. The sharpness starts at ``sharpness`` (SA-Net's
-    ``SANetConfig.vote_sharpness``, 20): the state heads learn
-    only a residual to these logits (alone they score 15-60 %), and at 4, as first chosen, the logits
-    of two neighbouring cells differed so little near the face between them that the residual, less
-    precise than the TCP, decided there (with the same weights, 20 instead of 4 gains 1-1.5 points on
-    X, Y and Z; the sharpness itself barely moves in a run's few thousand steps).
+    cell's centre, times a learned sharpness per axis, which starts at ``sharpness`` (SA-Net's
+    ``SANetConfig.vote_sharpness``, 4) and barely moves in a run's few thousand steps. The state heads
+    learn only a residual to these logits (alone they score 15-60 %). Started at 20, the residual
+    learns otherwise and the held-out X, Y, Z come out no better (``docs/RESULTS.md``).
 
     With ``context_size``, a context vector (SA-Net gives the top stream's heading features of frame t)
     scales and shifts each channel of the second and third convolutions' inputs (FiLM, Perez et al.
@@ -182,7 +180,7 @@ class PointVotes(nn.Module):
     supervise their votes), so that each pixel learns its offset, not only the mix.
     """
 
-    def __init__(self, in_channels: int, context_size: int = 0, sharpness: float = 20.0) -> None:
+    def __init__(self, in_channels: int, context_size: int = 0, sharpness: float = 4.0) -> None:
         super().__init__()
         self.features = nn.Sequential(_conv(in_channels + 3, 32, (3, 3), 2), _conv(32, 32, (3, 3), 1, dilation=2),
                                       _conv(32, 32, (3, 3), 1, dilation=4), nn.Conv2d(32, 4, 1))

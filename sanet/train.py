@@ -166,8 +166,8 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
         raise FileNotFoundError(f"SA-Net checkpoint not found: {path}")
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
-        # Checkpoints saved before the vote branch (its heading context, its dense loss, its starting
-        # sharpness) existed lack the switch: they were without it (the sharpness started at 4).
+        # Checkpoints saved before the vote branch (its heading context, its dense loss) existed lack the
+        # switch: they were without it; those saved before the starting sharpness was a setting started at 4.
         saved = {"point_votes": False, "vote_heading": False, "dense_votes": False, "vote_sharpness": 4.0,
                  **checkpoint["config"]}
         config = SANetConfig(**{key: tuple(value) if isinstance(value, list) else value for key, value in saved.items()})

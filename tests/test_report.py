@@ -231,12 +231,13 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
         "without the dense vote loss (every vote trained, not only their mean) (1 fold)",
         "SA-Net, trained before the dense vote loss existed (1 fold)",
         "SA-Net, trained before the vote branch saw the heading (1 fold)"]
-    # the vote logits' starting sharpness: runs from before it was 20 (their JSON lacks it) say so
+    # the vote logits' starting sharpness (runs whose JSON lacks it started at 4): a run of the other start says so
     sharper = {**dense, "vote_sharpness": 20.0}
     rows = report._sanet_rows({"n": {**run("none", True), "model": dense}, "o": {**run("none", True), "model": sharper}},
-                              reference={**run("none", True), "model": sharper})
-    assert [row[0] for row in rows] == [
-        "SA-Net, trained before the vote logits started at sharpness 20 (they started at 4) (1 fold)", "SA-Net (1 fold)"]
+                              reference={**run("none", True), "model": dense})
+    assert [row[0] for row in rows] == ["SA-Net (1 fold)", "SA-Net, with the vote logits starting at sharpness 20, not 4 (1 fold)"]
+    rows = report._sanet_rows({"n": {**run("none", True), "model": dense}}, reference={**run("none", True), "model": sharper})
+    assert [row[0] for row in rows] == ["SA-Net, trained before the vote logits started at sharpness 20 (they started at 4) (1 fold)"]
     # a run trained in another precision than the reference says so
     bf16 = {**run("none", True), "model": dense}
     bf16["settings"] = {**bf16["settings"], "precision": "bf16"}
