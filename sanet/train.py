@@ -256,8 +256,9 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         validation = CachedStream(cache, validation_index, settings.batch_size, config.use_depth, shuffle=False)
 
         # 3. model, optimiser, and the epoch checkpoint to resume from
-        # channels-last convolutions (the input tensors follow the weights) make a step about 15 %
-        # faster on this CPU, most of it in the bottom stream's first convolution and pool.
+        # Channels-last convolutions (the input tensors follow the weights): a training step about 15 %
+        # faster on this CPU, most of it in the bottom stream's first convolution and pool; the quick
+        # preset's 5-fold epochs 6 % faster (31.1 against 33.1 minutes).
         model = SANet(config).to(device, memory_format=torch.channels_last)
         optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
         scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=settings.max_epochs)
