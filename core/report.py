@@ -512,11 +512,16 @@ mapping runs above, stage 5 the shipped `models/dqn_default.zip`. Evaluation on 
     return "\n".join(lines)
 
 
+#: ``kukapick sanet dataset``'s default frame size (width, height; px), which reports from before
+#: ``--image-size`` all had.
+SANET_DEFAULT_IMAGE_SIZE = (320, 240)
+
+
 def _sanet_data(report: dict[str, Any]) -> tuple[int, int | None, tuple[int, int]]:
     """A run's dataset size: episodes, frames per episode (None where the report predates recording it)
     and the frames' width and height (px; reports from before ``--image-size`` were all 320 x 240)."""
     recording = report.get("recording", {})
-    return report["episodes"], recording.get("frames_per_episode"), tuple(recording.get("image_size", (320, 240)))
+    return report["episodes"], recording.get("frames_per_episode"), tuple(recording.get("image_size", SANET_DEFAULT_IMAGE_SIZE))
 
 
 def _sanet_data_text(report: dict[str, Any], reference: dict[str, Any] | None = None) -> str:
@@ -718,7 +723,10 @@ def _sanet(results: Results) -> str:
     threads_flag = f" --threads {threads}" if threads == 1 else ""
     data_name = Path(settings["data"]).name
     _, frames, (width, height) = _sanet_data(run)
-    frames_flag = (f" --frames {frames}" if frames else "") + (f" --image-size {width}x{height}" if (width, height) != (320, 240) else "")
+    size_flag = f" --image-size {width}x{height}" if (width, height) != SANET_DEFAULT_IMAGE_SIZE else ""
+    frames_flag = (f" --frames {frames}" if frames else "") + size_flag
+    robustness = main.get("robustness")
+    test_sets = sorted(robustness or ("test_normal", "test_distractor", "test_occlusion", "test_dim"), key=_condition_order)
     # wall_seconds: the whole command (indexing, the input cache, the epochs, the held-out scoring)
     time_goal = run.get("wall_seconds", run["train_seconds"])
     time_text = (f"Training time {minutes(time_goal)} for the {run['folds_run']} folds"
@@ -734,7 +742,7 @@ Machine: {machine_text(results, main)}.
     kukapick sanet dataset --out {data_name} --episodes {run['episodes']}{frames_flag} --seed 0
     kukapick sanet train --data {data_name} --out {run_name} --folds {settings['folds']} --preset {settings['preset']}{threads_flag}
     kukapick sanet eval --run {run_name} --confusion-dir docs --json docs/results/sanet_quick.json \\
-        --test-data {" ".join(sorted(main.get("robustness") or ("test_normal", "test_distractor", "test_occlusion", "test_dim"), key=_condition_order))}
+        --test-data {" ".join(test_sets)}
 
 {run['samples']} samples (frame triples with gaps of 2-6 inside one action) from {_sanet_data_text(run)};
 {settings['folds']} folds stratified by action and grouped by episode, early stopping with patience
@@ -796,10 +804,8 @@ Machine: {machine_text(results, main)}.
             lines += ["", "One fold is one draw: the full model's folds spread by "
                       + ", ".join(f"{min(sd):.1f}-{max(sd):.1f} points (SD) on {data}" for data, sd in spreads)
                       + ", so only differences well beyond that say something."]
-    robustness = main.get("robustness")
     if robustness:
-        set_prefix = sorted(robustness, key=_condition_order)[0].removesuffix("normal")
-        size_flag = f" --image-size {width}x{height}" if (width, height) != (320, 240) else ""
+        set_prefix = test_sets[0].removesuffix("normal")
         rows = []
         for name, result in sorted(robustness.items(), key=lambda item: _condition_order(item[0])):
             for method in ("sanet", "centroid"):
