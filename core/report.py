@@ -612,11 +612,25 @@ def _precision(report: dict[str, Any]) -> str:
     return {"bf16": "bfloat16", "fp32": "float32"}[report["settings"].get("precision", "fp32")]
 
 
+def _as_trained(report: dict[str, Any]) -> dict[str, Any]:
+    """A run's accuracy before its vote sharpness was chosen on validation (``sanet train`` does it after
+    the epochs, ``sanet calibrate`` for runs from before): what the ablation tables compare, because runs
+    without the vote branch have nothing to calibrate and most of the tables' runs predate it."""
+    folds = report.get("per_fold_accuracy_as_trained_percent")
+    if folds is None:
+        return report
+    return report | {"per_fold_accuracy_percent": folds,
+                     "mean_accuracy_percent": {name: float(np.mean(values)) for name, values in folds.items()},
+                     "sd_accuracy_percent": {name: float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+                                             for name, values in folds.items()}}
+
+
 def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[Any]]:
-    """One row per run of an ``kukapick sanet eval --json`` report: mean +- SD over its folds; a run
-    trained for more epochs or on more episodes than the ``reference`` run says so."""
+    """One row per run of an ``kukapick sanet eval --json`` report: mean +- SD over its folds, as trained
+    (:func:`_as_trained`); a run trained for more epochs or on more episodes than the ``reference`` run
+    says so."""
     rows = []
-    for report in runs.values():
+    for report in map(_as_trained, runs.values()):
         mean, sd = report["mean_accuracy_percent"], report["sd_accuracy_percent"]
         label = report["settings"]["ablation"]
         label = "SA-Net" if label == "none" else f"without {SANET_ABLATION_LABELS.get(label, label)}"
@@ -659,6 +673,25 @@ def _sanet_state_errors(errors: dict | None, image_size: tuple[int, int]) -> str
                + " / ".join(f"{axis['voted_cell_accuracy_percent']:.1f}" for axis in errors.values())
                + "% (the heads add the bottom stream's logits to it)." if "tcp_error_mm_mean" in next(iter(errors.values()))
                else ""))
+
+
+def _sanet_calibration(run: dict[str, Any], run_name: str) -> str:
+    """One bullet: what choosing the vote sharpness on each fold's validation slice changed, or ""."""
+    before = run.get("per_fold_accuracy_as_trained_percent")
+    if before is None:
+        return ""
+    after = run["per_fold_accuracy_percent"]
+
+    def axes(folds: dict[str, list[float]]) -> str:
+        return " / ".join(f"{np.mean(folds[name]):.1f}" for name in ("x", "y", "z"))
+    chosen = "; ".join("/".join(f"{value:g}" for value in fold) for fold in run["vote_sharpness_per_fold"])
+    later = (f" This run was trained before training did it; `kukapick sanet calibrate --run {run_name}` did it"
+             f" afterwards, in {minutes(run['calibration_seconds'])}." if "calibration_seconds" in run else "")
+    return ("\n- After the epochs, each fold's vote sharpness (how steeply the voted TCP's cell logits fall off"
+            " with distance, per axis) is chosen on the fold's validation slice, among `SHARPNESS_CANDIDATES` and"
+            " the value it trained to (`calibrate_vote_sharpness` in `sanet/train.py`; the test folds play no"
+            f" part): held-out X / Y / Z {axes(before)} as trained, {axes(after)} so calibrated (the table). Chosen"
+            f" per fold (x/y/z): {chosen}.{later}")
 
 
 def _other_run_robustness(ablations: dict[str, Any] | None, robustness: dict[str, Any], main_run: dict[str, Any]
@@ -725,6 +758,7 @@ def _sanet(results: Results) -> str:
     _, frames, (width, height) = _sanet_data(run)
     size_flag = f" --image-size {width}x{height}" if (width, height) != SANET_DEFAULT_IMAGE_SIZE else ""
     frames_flag = (f" --frames {frames}" if frames else "") + size_flag
+    calibrate_line = f"\n    kukapick sanet calibrate --run {run_name}" if "calibration_seconds" in run else ""
     robustness = main.get("robustness")
     test_sets = sorted(robustness or ("test_normal", "test_distractor", "test_occlusion", "test_dim"), key=_condition_order)
     # wall_seconds: the whole command (indexing, the input cache, the epochs, the held-out scoring)
@@ -740,7 +774,7 @@ def _sanet(results: Results) -> str:
 Machine: {machine_text(results, main)}.
 
     kukapick sanet dataset --out {data_name} --episodes {run['episodes']}{frames_flag} --seed 0
-    kukapick sanet train --data {data_name} --out {run_name} --folds {settings['folds']} --preset {settings['preset']}{threads_flag}
+    kukapick sanet train --data {data_name} --out {run_name} --folds {settings['folds']} --preset {settings['preset']}{threads_flag}{calibrate_line}
     kukapick sanet eval --run {run_name} --confusion-dir docs --json docs/results/sanet_quick.json \\
         --test-data {" ".join(test_sets)}
 
@@ -753,7 +787,7 @@ Machine: {machine_text(results, main)}.
 - Goals, at least the thesis's arm figures: {'met for ' + ', '.join(reached) if reached else 'met for no head'}"""
              + (f"; **not met** for {', '.join(missed)}." if missed else ".")
              + f"\n- {time_text}; goal under 45 minutes for the quick preset: {met(time_goal <= 45 * 60)}."
-             + _sanet_state_errors(main.get("state_errors"), _sanet_data(run)[2]),
+             + _sanet_state_errors(main.get("state_errors"), _sanet_data(run)[2]) + _sanet_calibration(run, run_name),
              "- Scope, and where it departs from the thesis: the simulated Kuka iiwa replaces the PhantomX arm;"
              " the 5 x 9 x 7 grid spans the arm's workspace above the table (cells of 13 x 9 x 9 cm, reaching back"
              " to where the gripper can point South and up to where it can point Up); phase I is the documented"
@@ -789,16 +823,22 @@ Machine: {machine_text(results, main)}.
                   " --episodes N --frames F --seed 0`: episode k's seed depends on k alone, so a smaller set is a"
                   " larger's first episodes and a set of shorter episodes holds the same episodes' first frames; its"
                   " fold 1 is another split): what more data is worth. A row \"trained before ...\" is an earlier"
-                  " design, kept beside the current one."]
+                  " design, kept beside the current one. All rows are the networks as trained, before the vote"
+                  " sharpness is chosen on validation (runs without the vote branch have none to choose, and most"
+                  " runs here predate the step)."]
         for runs, reference in groups:
-            same_split = ([["SA-Net, fold 1 (same split as the ablations)",
-                            *(f"{reference['per_fold_accuracy_percent'][name][0]:.1f}" for name in SANET_HEADS)]]
-                          if reference else [])
+            same_split = []
+            if reference:
+                same_split.append(["SA-Net, fold 1 (same split as the ablations)",
+                                   *(f"{_as_trained(reference)['per_fold_accuracy_percent'][name][0]:.1f}" for name in SANET_HEADS)])
+                if "per_fold_accuracy_as_trained_percent" in reference:
+                    same_split.append(["SA-Net, fold 1, its vote sharpness then chosen on validation (as in the main table)",
+                                       *(f"{reference['per_fold_accuracy_percent'][name][0]:.1f}" for name in SANET_HEADS)])
             if reference:
                 lines += ["", f"On {_sanet_data_text(reference)} (`{Path(reference['settings']['data']).name}`)"
                               f"{_design_note(reference, run)}:"]
             lines += ["", table(["model", *SANET_HEADS], same_split + _sanet_rows(runs, reference or run))]
-        spreads = [(_sanet_data_text(reference), reference["sd_accuracy_percent"].values())
+        spreads = [(_sanet_data_text(reference), _as_trained(reference)["sd_accuracy_percent"].values())
                    for _, reference in groups if reference and reference["folds_run"] > 1]
         if spreads:
             lines += ["", "One fold is one draw: the full model's folds spread by "

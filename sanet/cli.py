@@ -1,4 +1,4 @@
-"""``kukapick sanet dataset|train|eval|observe``: registered on the main parser by :func:`add_sanet_commands`."""
+"""``kukapick sanet dataset|train|calibrate|eval|observe``: registered on the main parser by :func:`add_sanet_commands`."""
 
 from __future__ import annotations
 
@@ -45,6 +45,19 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    import torch
+
+    from kukapick.sanet.evaluate import fold_table
+    from kukapick.sanet.train import calibrate_run
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    for run in args.run:
+        print(fold_table(calibrate_run(Path(run), args.device)))
+    return 0
+
+
 def _eval(args: argparse.Namespace) -> int:
     from kukapick.sanet.evaluate import (THESIS, fold_table, format_table, plot_confusions, read_report, robustness,
                                          run_model_config, state_errors)
@@ -58,7 +71,9 @@ def _eval(args: argparse.Namespace) -> int:
         payload["runs"][run] = {key: report[key] for key in ("settings", "samples", "episodes", "folds_run",
                                                              "per_fold_accuracy_percent", "mean_accuracy_percent",
                                                              "sd_accuracy_percent", "train_seconds", "wall_seconds",
-                                                             "torch_threads") if key in report}
+                                                             "torch_threads", "per_fold_accuracy_as_trained_percent",
+                                                             "vote_sharpness_per_fold", "calibration_seconds")
+                                     if key in report}
         payload["runs"][run]["model"] = run_model_config(Path(run))
         recorded = dataset_settings(Path(report["settings"]["data"]))
         payload["runs"][run]["recording"] = recorded["config"] | {"image_size": [recorded["camera"]["width"],
@@ -177,6 +192,12 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--precision", choices=PRECISIONS, default="auto",
                        help="the training step's compute type; auto: bf16 where the CPU or GPU has it natively")
     train.set_defaults(func=_train)
+
+    calibrate = sanet.add_parser("calibrate", help="choose the vote sharpness of runs trained before training did it")
+    calibrate.add_argument("--run", required=True, nargs="+", metavar="RUN")
+    calibrate.add_argument("--device", default="cpu")
+    calibrate.add_argument("--threads", type=int, help="torch CPU threads")
+    calibrate.set_defaults(func=_calibrate)
 
     evaluate = sanet.add_parser("eval", help="accuracy tables per fold, ablations, robustness, confusion PNGs")
     evaluate.add_argument("--run", required=True, nargs="+", metavar="RUN", help="one run, or several for the ablation table")

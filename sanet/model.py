@@ -164,7 +164,8 @@ class PointVotes(nn.Module):
     cell's centre, times a learned sharpness per axis, which starts at ``sharpness`` (SA-Net's
     ``SANetConfig.vote_sharpness``, 4) and barely moves in a run's few thousand steps. The state heads
     learn only a residual to these logits (alone they score 15-60 %). Started at 20, the residual
-    learns otherwise and the held-out X, Y, Z come out no better (``docs/RESULTS.md``).
+    learns otherwise and the held-out X, Y, Z come out no better (``docs/RESULTS.md``), so training
+    chooses it per axis once the weights are fixed (:func:`kukapick.sanet.train.calibrate_vote_sharpness`).
 
     With ``context_size``, a context vector (SA-Net gives the top stream's heading features of frame t)
     scales and shifts each channel of the second and third convolutions' inputs (FiLM, Perez et al.

@@ -1,7 +1,8 @@
 """``kukapick sanet train``: SA-Net with stratified 5-fold cross-validation and early stopping.
 
 Read top to bottom: index the samples, cut the folds, and for each fold train on the other folds
-(less a validation slice for early stopping), keep the best epoch, and score the held-out fold.
+(less a validation slice for early stopping), keep the best epoch, choose its vote sharpness on the
+validation slice (:func:`calibrate_vote_sharpness`), and score the held-out fold.
 
 Folds are stratified by action (the thesis used scikit-learn's stratified folds for the same
 reason: long runs of one action) and *grouped by episode*: consecutive frames of one episode are
@@ -22,7 +23,7 @@ import json
 import pickle
 import re
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, replace
 from functools import partial
 from pathlib import Path
@@ -34,7 +35,7 @@ from torch import nn
 from tqdm import tqdm
 
 from kukapick.io import write_bytes_atomic, write_json_atomic
-from kukapick.sanet.inputs import CachedStream, InputCache, index_samples, labels_by_head
+from kukapick.sanet.inputs import CachedStream, InputCache, Sample, index_samples, labels_by_head
 from kukapick.sanet.labels import HEAD_NAMES
 from kukapick.sanet.model import ABLATIONS, VOTE_REACH_M, SANet, SANetConfig
 from kukapick.envs.camera import Camera
@@ -185,6 +186,147 @@ def checkpoint_camera(checkpoint: dict) -> Camera:
     return camera_from_dict(checkpoint["camera"]) if "camera" in checkpoint else SANET_CAMERA
 
 
+def fold_splits(samples: Sequence[Sample], folds: int, seed: int, validation_fraction: float
+                ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Each fold's ``(fit, validation, test)`` sample rows: stratified by action and grouped by episode
+    (see the module doc), the validation slice a ``validation_fraction`` of the training episodes
+    drawn from ``[seed, fold]``. Training and :func:`calibrate_run` cut the same folds from it."""
+    actions = np.array([sample.labels[4] for sample in samples])
+    groups = np.array([sample.shard for sample in samples])
+    splitter = StratifiedGroupKFold(n_splits=folds, shuffle=True, random_state=seed)
+    for fold, (train_index, test_index) in enumerate(splitter.split(np.zeros(len(samples)), actions, groups)):
+        train_groups = np.unique(groups[train_index])
+        validation_groups = np.random.default_rng([seed, fold]).choice(
+            train_groups, max(1, int(len(train_groups) * validation_fraction)), replace=False)
+        is_validation = np.isin(groups[train_index], validation_groups)
+        yield train_index[~is_validation], train_index[is_validation], test_index
+
+
+#: The vote logits' sharpness per axis is chosen after training among these and the trained value
+#: (:func:`calibrate_vote_sharpness`).
+SHARPNESS_CANDIDATES = (4.0, 8.0, 16.0, 32.0, 64.0)
+
+
+def calibrate_vote_sharpness(model: SANet, validation: Iterable, device: str) -> dict:
+    """Set the vote branch's cell-logit sharpness, per axis, to the value that scores best on the
+    ``validation`` stream among the trained one and :data:`SHARPNESS_CANDIDATES` (ties keep the trained
+    one), and return the choice: ``trained_sharpness`` and ``sharpness`` (X, Y, Z), ``candidates`` and
+    ``validation_accuracy`` per axis (one per candidate, the trained value first).
+
+    The learned sharpness barely moves from where it starts in a run's few thousand steps
+    (:class:`~kukapick.sanet.model.PointVotes`), and starting it higher trains a worse net, so it is
+    chosen once the weights are fixed. The heads' residual logits do not depend on it: one pass suffices.
+    """
+    votes = model.point_votes
+    residual: dict[str, list[torch.Tensor]] = {name: [] for name in ("x", "y", "z")}
+    tcp, truth = [], []
+    model.eval()
+    with torch.no_grad():
+        for *inputs, labels, _ in validation:
+            outputs = model(*(tensor.to(device) for tensor in inputs))
+            voted = votes.cell_logits(outputs["tcp_m"])
+            for name, parts in residual.items():
+                parts.append(outputs[name] - voted[name])
+            tcp.append(outputs["tcp_m"])
+            truth.append(labels[:, :3].to(device))
+        tcp_m, cells = torch.cat(tcp), torch.cat(truth)
+        trained = votes.sharpness.detach().cpu().tolist()
+        chosen, scores = [], {}
+        for axis, name in enumerate(residual):
+            candidates = [trained[axis], *SHARPNESS_CANDIDATES]
+            accuracy = []
+            for sharpness in candidates:
+                votes.sharpness[axis] = sharpness
+                logits = torch.cat(residual[name]) + votes.cell_logits(tcp_m)[name]
+                accuracy.append(float((logits.argmax(1) == cells[:, axis]).float().mean()))
+            chosen.append(candidates[int(np.argmax(accuracy))])
+            votes.sharpness[axis] = chosen[-1]
+            scores[name] = accuracy
+    return {"trained_sharpness": trained, "sharpness": chosen, "candidates": list(SHARPNESS_CANDIDATES),
+            "validation_accuracy": scores}
+
+
+def score_fold(fold_dir: Path, validation: Iterable, test: Iterable, device: str) -> dict:
+    """Score a trained fold's ``model.pt`` on its held-out ``test`` stream: ``accuracy`` per head, and
+    with the vote branch its sharpness calibrated on ``validation`` first (saved back into model.pt),
+    ``accuracy_as_trained`` and ``vote_calibration``. Writes ``test_predictions.npz``. Scoring twice
+    gives the same result: a calibrated model.pt is scored as trained from the sharpness it records."""
+    model, checkpoint = load_model(fold_dir / "model.pt", device)
+    scores = {}
+    if model.config.point_votes:
+        if "vote_calibration" in checkpoint:
+            with torch.no_grad():
+                model.point_votes.sharpness[:] = torch.tensor(checkpoint["vote_calibration"]["trained_sharpness"],
+                                                              device=device)
+        scores["accuracy_as_trained"] = _accuracy(*predict_stream(model, test, device))
+        scores["vote_calibration"] = calibrate_vote_sharpness(model, validation, device)
+        extra = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "config")}
+        save_checkpoint(fold_dir / "model.pt", model, extra | {"vote_calibration": scores["vote_calibration"]})
+    arrays = predict_arrays(model, test, device)  # labels and, with the vote branch, the voted TCP
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    write_bytes_atomic(fold_dir / "test_predictions.npz", buffer.getvalue())
+    return scores | {"accuracy": _accuracy(arrays["predicted"], arrays["truth"])}
+
+
+def _accuracy(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    return {name: float((predicted[:, i] == truth[:, i]).mean()) for i, name in enumerate(HEAD_NAMES)}
+
+
+def calibrate_run(run: Path, device: str = "cpu") -> dict:
+    """Calibrate the vote sharpness of a run trained before :func:`train_sanet` did (``kukapick sanet
+    calibrate``): every finished fold whose result lacks ``vote_calibration`` is scored again by
+    :func:`score_fold` on the same folds (its ``accuracy_as_trained`` is what the run scored), and the run's
+    report is summarised again; its ``wall_seconds`` (the training's) stay, ``calibration_seconds``
+    says what this took. Runs without the vote branch, or calibrated already, are left as they are.
+    Returns the report."""
+    started = time.perf_counter()
+    run = Path(run)
+    report_path = run / "report.json"
+    if not report_path.is_file():
+        raise FileNotFoundError(f"{report_path} not found: only a trained run can be calibrated")
+    previous = json.loads(report_path.read_text())
+    run_settings = previous["settings"]
+    settings = TrainPreset(**{key: tuple(value) if isinstance(value, list) else value
+                              for key, value in run_settings["train"].items()})
+    data = Path(run_settings["data"])
+    shards = list_shards(data)
+    samples = index_samples(shards, run_settings["seed"])
+    cache = None
+    fold_results = []
+    for fold, (_, validation_index, test_index) in enumerate(
+            fold_splits(samples, run_settings["folds"], run_settings["seed"], settings.validation_fraction)):
+        result_path = run / f"fold_{fold}" / "result.json"
+        if not result_path.is_file():
+            break
+        result = json.loads(result_path.read_text())
+        fold_results.append(result)
+        if "vote_calibration" in result or not load_model(result_path.parent / "model.pt")[0].config.point_votes:
+            continue
+        if result["test_samples"] != len(test_index):
+            raise ValueError(f"{data} no longer holds {run}'s samples: fold {fold + 1} had {result['test_samples']} "
+                             f"held-out samples, now {len(test_index)}")
+        if cache is None:
+            cache = InputCache.build(data, shards, samples, settings.frame_hw, settings.crop_hw,
+                                     detection=run_settings["ablation"] != "no_detection")
+        use_depth = run_settings["ablation"] != "rgb_only"
+        streams = [CachedStream(cache, rows, settings.batch_size, use_depth, shuffle=False)
+                   for rows in (validation_index, test_index)]
+        scores = score_fold(result_path.parent, *streams, device)
+        result |= scores
+        write_json_atomic(result_path, result)
+        print(f"{run} fold {fold + 1}: vote sharpness {scores['vote_calibration']['sharpness']}; held-out "
+              + ", ".join(f"{name} {result['accuracy_as_trained'][name]:.3f} -> {result['accuracy'][name]:.3f}"
+                          for name in ("x", "y", "z")))
+    if cache is None:  # no fold needed it
+        return previous
+    report = summarise_folds(fold_results, run_settings, previous["samples"], previous["episodes"])
+    report |= {key: previous[key] for key in ("wall_seconds", "torch_threads") if key in previous}
+    report["calibration_seconds"] = previous.get("calibration_seconds", 0.0) + time.perf_counter() - started
+    write_json_atomic(report_path, report)
+    return report
+
+
 def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ablation: str = "none",
                 seed: int = 0, device: str = "cpu", max_epochs: int | None = None,
                 only_folds: int | None = None, precision: str = "auto", occlusion_fraction: float | None = None) -> dict:
@@ -222,16 +364,14 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     samples = index_samples(shards, seed)
     if len(samples) < folds * 2:
         raise ValueError(f"{data}: only {len(samples)} usable samples, too few for {folds} folds")
-    actions = np.array([sample.labels[4] for sample in samples])
-    groups = np.array([sample.shard for sample in samples])
-    splitter = StratifiedGroupKFold(n_splits=folds, shuffle=True, random_state=seed)
     config = SANetConfig.for_ablation(ablation, frame_hw=settings.frame_hw, crop_hw=settings.crop_hw)
     build_cache = partial(InputCache.build, data, shards, samples, settings.frame_hw, settings.crop_hw,
                           detection=ablation != "no_detection")
     cache = build_cache()
     occluded = build_cache(occluded=True) if settings.occlusion_fraction > 0 else None
     fold_results = []
-    for fold, (train_index, test_index) in enumerate(splitter.split(np.zeros(len(samples)), actions, groups)):
+    for fold, (fit_index, validation_index, test_index) in enumerate(
+            fold_splits(samples, folds, seed, settings.validation_fraction)):
         if only_folds is not None and fold >= only_folds:
             break
         fold_dir = out / f"fold_{fold}"
@@ -240,13 +380,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             fold_results.append(json.loads(result_path.read_text()))
             continue
 
-        # 2. a validation slice of the training episodes, for early stopping
-        rng = np.random.default_rng([seed, fold])
-        train_groups = np.unique(groups[train_index])
-        validation_groups = rng.choice(train_groups, max(1, int(len(train_groups) * settings.validation_fraction)),
-                                       replace=False)
-        is_validation = np.isin(groups[train_index], validation_groups)
-        fit_index, validation_index = train_index[~is_validation], train_index[is_validation]
+        # 2. the fit and validation (early stopping, calibration) slices of the training episodes
         relative = cache.targets[fit_index, :3]
         relative_mean = torch.tensor(relative.mean(0), dtype=torch.float32)
         relative_std = torch.tensor(relative.std(0) + 1e-6, dtype=torch.float32)
@@ -302,18 +436,13 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             save_checkpoint(checkpoint_path, model, {**extra, "optimiser": optimiser.state_dict(),
                                                      "scheduler": scheduler.state_dict(), "state": state})
 
-        # 5. the held-out fold, scored with the best epoch's weights
-        best, _ = load_model(fold_dir / "model.pt", device)
+        # 5. the best epoch's weights, their vote sharpness chosen on the validation slice, score the held-out fold
         test = CachedStream(cache, test_index, settings.batch_size, config.use_depth, shuffle=False)
-        arrays = predict_arrays(best, test, device)  # labels and, with the vote branch, the voted TCP
-        predicted, truth = arrays["predicted"], arrays["truth"]
-        np.savez_compressed(fold_dir / "test_predictions.npz", **arrays)
         result = {
             "fold": fold, "train_samples": len(fit_index), "validation_samples": len(validation_index),
-            "test_samples": len(test_index), "test_episodes": int(len(np.unique(groups[test_index]))),
-            "accuracy": {name: float((predicted[:, i] == truth[:, i]).mean()) for i, name in enumerate(HEAD_NAMES)},
+            "test_samples": len(test_index), "test_episodes": len({samples[row].shard for row in test_index}),
             "best_epoch": state["best_epoch"], "epochs": state["epoch"], "train_seconds": state["seconds"],
-            "history": state["history"],
+            "history": state["history"], **score_fold(fold_dir, validation, test, device),
         }
         write_json_atomic(result_path, result)
         checkpoint_path.unlink(missing_ok=True)  # model.pt holds the weights that count
@@ -329,9 +458,10 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
 
 
 def summarise_folds(fold_results: list[dict], run_settings: dict, samples: int, episodes: int) -> dict:
-    """Per-fold and mean +- SD accuracy (percent) per head."""
+    """Per-fold and mean +- SD accuracy (percent) per head, and with the vote branch also before its
+    sharpness was calibrated (``per_fold_accuracy_as_trained_percent``)."""
     table = {name: [100 * result["accuracy"][name] for result in fold_results] for name in HEAD_NAMES}
-    return {
+    report = {
         "settings": run_settings, "samples": samples, "episodes": episodes, "folds_run": len(fold_results),
         "per_fold_accuracy_percent": table,
         "mean_accuracy_percent": {name: float(np.mean(values)) for name, values in table.items()},
@@ -339,6 +469,11 @@ def summarise_folds(fold_results: list[dict], run_settings: dict, samples: int, 
                                 for name, values in table.items()},
         "train_seconds": float(sum(result["train_seconds"] for result in fold_results)),
     }
+    if fold_results and all("accuracy_as_trained" in result for result in fold_results):
+        report["per_fold_accuracy_as_trained_percent"] = {
+            name: [100 * result["accuracy_as_trained"][name] for result in fold_results] for name in HEAD_NAMES}
+        report["vote_sharpness_per_fold"] = [result["vote_calibration"]["sharpness"] for result in fold_results]
+    return report
 
 
 def _validate(model: SANet, stream: Iterable, device: str, mean: torch.Tensor, std: torch.Tensor

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import shutil
 from dataclasses import replace
 
 import numpy as np
@@ -365,6 +366,43 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
         load_model(tmp_path / "bad.pt")
 
 
+def test_the_vote_sharpness_chosen_on_validation_scores_best_there(tiny_dataset):
+    from kukapick.sanet.train import SHARPNESS_CANDIDATES, calibrate_vote_sharpness, predict_stream
+
+    root, _ = tiny_dataset
+    shards = list_shards(root)
+    stream = ShardStream(shards, index_samples(shards)[:24], 8, camera=dataset_camera(root), shuffle=False, **TINY)
+    torch.manual_seed(0)
+    model = SANet(SANetConfig(**TINY, vote_sharpness=5.0)).eval()
+    validation = []
+    with torch.no_grad():
+        for head in model.state_heads.values():  # residuals that favour low cells: a sharper vote overrules them
+            head.weight.zero_()
+            head.bias.copy_(torch.arange(len(head.bias), 0, -1) * 10.0)
+        model.point_votes.sharpness.fill_(16.0)
+        for *inputs, labels, targets in stream:  # the untrained net is right nowhere: label its cells at 16
+            outputs = model(*inputs)
+            labels = labels.clone()
+            labels[:, :3] = torch.stack([outputs[name].argmax(1) for name in ("x", "y", "z")], 1)
+            validation.append((*inputs, labels, targets))
+    candidates = [5.0, *SHARPNESS_CANDIDATES]
+    scored = []
+    for sharpness in candidates:  # each candidate through the whole network
+        with torch.no_grad():
+            model.point_votes.sharpness.fill_(sharpness)
+        predicted, truth = predict_stream(model, validation, "cpu")
+        scored.append((predicted[:, :3] == truth[:, :3]).mean(0))
+    assert len({tuple(row) for row in scored}) > 2  # the candidates differ here, so the choice is tested
+    with torch.no_grad():
+        model.point_votes.sharpness.fill_(5.0)
+    choice = calibrate_vote_sharpness(model, validation, "cpu")
+    assert choice["trained_sharpness"] == [5.0] * 3 and choice["candidates"] == list(SHARPNESS_CANDIDATES)
+    for axis, name in enumerate(("x", "y", "z")):
+        assert choice["validation_accuracy"][name] == pytest.approx([row[axis] for row in scored])
+        assert choice["sharpness"][axis] == candidates[int(np.argmax([row[axis] for row in scored]))]
+    assert model.point_votes.sharpness.tolist() == choice["sharpness"]
+
+
 def test_the_input_cache_matches_the_shard_stream_and_is_reused(tiny_dataset):
     root, _ = tiny_dataset
     shards = list_shards(root)
@@ -430,6 +468,36 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     report = json.loads((run / "report.json").read_text())
     assert report["settings"]["precision"] == "bf16" and report["settings"]["train"]["occlusion_fraction"] == 0.5
     assert report["folds_run"] == 2 and set(report["mean_accuracy_percent"]) == {"x", "y", "z", "theta", "action"}
+    # each fold's vote sharpness was chosen on its validation slice and saved with the weights
+    calibration = json.loads((run / "fold_0" / "result.json").read_text())["vote_calibration"]
+    saved = torch.load(run / "fold_0" / "model.pt", weights_only=True)
+    assert saved["vote_calibration"] == calibration and report["vote_sharpness_per_fold"][0] == calibration["sharpness"]
+    assert saved["state_dict"]["point_votes.sharpness"].tolist() == calibration["sharpness"]
+    assert set(report["per_fold_accuracy_as_trained_percent"]) == set(report["per_fold_accuracy_percent"])
+    # a run trained before training calibrated: `sanet calibrate` scores it again on the same folds
+    older = tmp_path / "older"
+    shutil.copytree(run, older)
+    for fold_dir in older.glob("fold_*"):
+        checkpoint = torch.load(fold_dir / "model.pt", weights_only=True)
+        checkpoint["state_dict"]["point_votes.sharpness"] = torch.tensor(checkpoint.pop("vote_calibration")["trained_sharpness"])
+        torch.save(checkpoint, fold_dir / "model.pt")
+        result = json.loads((fold_dir / "result.json").read_text())
+        result["accuracy"] = result.pop("accuracy_as_trained")
+        del result["vote_calibration"]
+        (fold_dir / "result.json").write_text(json.dumps(result))
+    older_report = {key: value for key, value in report.items() if key not in ("per_fold_accuracy_as_trained_percent",
+                                                                                  "vote_sharpness_per_fold")}
+    (older / "report.json").write_text(json.dumps(older_report | {"per_fold_accuracy_percent":
+                                                                  report["per_fold_accuracy_as_trained_percent"]}))
+    assert main(["sanet", "calibrate", "--run", str(older)]) == 0
+    calibrated = json.loads((older / "report.json").read_text())
+    for key in ("per_fold_accuracy_percent", "per_fold_accuracy_as_trained_percent", "vote_sharpness_per_fold", "wall_seconds"):
+        assert calibrated[key] == report[key], key
+    assert calibrated["calibration_seconds"] > 0
+    assert torch.equal(torch.load(older / "fold_0" / "model.pt", weights_only=True)["state_dict"]["point_votes.sharpness"],
+                       saved["state_dict"]["point_votes.sharpness"])
+    assert main(["sanet", "calibrate", "--run", str(run)]) == 0  # a calibrated run is left as it was
+    assert json.loads((run / "report.json").read_text())["per_fold_accuracy_percent"] == report["per_fold_accuracy_percent"]
     assert main(["sanet", "eval", "--run", str(run), "--confusion-dir", str(tmp_path / "png"),
                  "--test-data", str(root), "--json", str(tmp_path / "eval.json")]) == 0
     assert len(list((tmp_path / "png").glob("sanet_confusion_*.png"))) == 5
