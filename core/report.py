@@ -607,6 +607,11 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
     return ""
 
 
+def _approach_axis_weight(report: dict[str, Any]) -> float:
+    """The approach axis's loss weight a run trained with (runs from before it was a setting: 1)."""
+    return report["settings"]["train"].get("approach_axis_weight", 1.0)
+
+
 def _precision(report: dict[str, Any]) -> str:
     """What a run's training steps computed in (runs from before ``--precision`` existed: float32)."""
     return {"bf16": "bfloat16", "fp32": "float32"}[report["settings"].get("precision", "fp32")]
@@ -641,6 +646,9 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
         label += _design_note(report, reference)
         if _precision(report) != _precision(reference):
             label += f", trained in {_precision(report)}"
+        weight = _approach_axis_weight(report)
+        if weight != _approach_axis_weight(reference):
+            label += f", approach-axis loss weight {weight:g} (not {_approach_axis_weight(reference):g})"
         occluded = report["settings"]["train"].get("occlusion_fraction", 0.0)
         if occluded != reference["settings"]["train"].get("occlusion_fraction", 0.0):
             label += f", {occluded:.0%} of the training samples half-occluded (`--occlusion-fraction {occluded:g}`)"
@@ -802,8 +810,8 @@ Machine: {machine_text(results, main)}.
                 + (", the votes steered by the top stream's heading features of frame t" if run.get("model", {}).get("vote_heading") else "")
                 + (", every vote trained towards the TCP as well as their weighted mean" if run.get("model", {}).get("dense_votes") else "")
                 + ", and the voted TCP's cell adds to the X, Y, Z logits), " if run.get("model", {}).get("point_votes") else "")
-             + "the approach axis as an"
-             " auxiliary regression target of the theta branch"
+             + f"the approach axis as an auxiliary regression target of the theta branch (its MSE weighted"
+             f" {_approach_axis_weight(run):g})"
              + (" and training's lighting augmentation (RGB times a factor drawn from [{}, {}])".format(*brightness)
                 if brightness else "") + "."
              f" The thesis trained 26 hours per fold on a GPU; the quick preset trains each fold for at most"

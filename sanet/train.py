@@ -42,6 +42,14 @@ from kukapick.envs.camera import Camera
 from kukapick.sanet.recording import SANET_CAMERA, camera_dict, camera_from_dict, dataset_camera, list_shards
 
 
+#: The approach axis's loss weight. The MSE of a unit vector is small (10 degrees off: 0.01): at weight 1
+#: the axis came out 10.6 degrees off on average (fold 1 of the quick set), at 100 5.6 degrees. The
+#: heading features it trains are shared by the theta, action and state heads and the vote branch; over
+#: the quick set's 5 folds, as trained, theta rose from 98.9 to 99.4 and action from 98.5 to 98.8, X, Y
+#: and Z stayed within 0.3 points (``docs/RESULTS.md``).
+APPROACH_AXIS_WEIGHT = 100.0
+
+
 @dataclass(frozen=True)
 class TrainPreset:
     """Input sizes (pixels) and optimisation settings of one training run."""
@@ -59,6 +67,7 @@ class TrainPreset:
     #: This share of the training samples is taken with the gripper half-occluded as in the
     #: ``occlusion`` test set (:func:`~kukapick.sanet.inputs.occluded_frames`); 0 turns it off.
     occlusion_fraction: float = 0.0
+    approach_axis_weight: float = APPROACH_AXIS_WEIGHT
 
 
 #: ``quick`` halves the crop (75 x 50): the gripper's buffered box spans about 70 x 80 px (width x
@@ -98,15 +107,16 @@ def autocast_dtype(precision: str, device: str) -> torch.dtype | None:
 
 
 def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: torch.Tensor,
-               relative_mean: torch.Tensor, relative_std: torch.Tensor) -> torch.Tensor:
-    """Sum of the five heads' cross-entropies, the approach axis's MSE, the intercept branch's MSE on
-    standardised metres and the vote branch's Huber loss on the TCP in centimetres (linear beyond a
-    centimetre, so a few far-off votes do not swamp the rest), plus, with ``dense_votes``, every
-    single vote's (:func:`dense_vote_loss`); ``targets (B, TARGET_SIZE)`` as
+               relative_mean: torch.Tensor, relative_std: torch.Tensor,
+               approach_axis_weight: float = APPROACH_AXIS_WEIGHT) -> torch.Tensor:
+    """Sum of the five heads' cross-entropies, the approach axis's MSE times ``approach_axis_weight``,
+    the intercept branch's MSE on standardised metres and the vote branch's Huber loss on the TCP in
+    centimetres (linear beyond a centimetre, so a few far-off votes do not swamp the rest), plus, with
+    ``dense_votes``, every single vote's (:func:`dense_vote_loss`); ``targets (B, TARGET_SIZE)`` as
     :class:`~kukapick.sanet.inputs.ShardStream` yields them."""
     classes = labels_by_head(labels)
     loss = sum(nn.functional.cross_entropy(outputs[name], classes[name]) for name in HEAD_NAMES)
-    loss = loss + nn.functional.mse_loss(outputs["approach_axis"], targets[:, 3:6])
+    loss = loss + approach_axis_weight * nn.functional.mse_loss(outputs["approach_axis"], targets[:, 3:6])
     if "relative_xyz" in outputs:
         loss = loss + nn.functional.mse_loss(outputs["relative_xyz"], (targets[:, :3] - relative_mean) / relative_std)
     if "tcp_m" in outputs:
@@ -415,13 +425,14 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
                 with torch.autocast(device_type, dtype=compute_dtype, enabled=compute_dtype is not None):
                     outputs = model(*(tensor.to(device) for tensor in inputs))
                 loss = sanet_loss(outputs, labels.to(device), targets.to(device),
-                                  relative_mean.to(device), relative_std.to(device))
+                                  relative_mean.to(device), relative_std.to(device), settings.approach_axis_weight)
                 optimiser.zero_grad()
                 loss.backward()
                 optimiser.step()
                 bar.set_postfix(loss=f"{loss.item():.3f}")
             scheduler.step()
-            validation_loss, predicted, truth = _validate(model, validation, device, relative_mean, relative_std)
+            validation_loss, predicted, truth = _validate(model, validation, device, relative_mean, relative_std,
+                                                          settings.approach_axis_weight)
             accuracy = {name: float((predicted[:, i] == truth[:, i]).mean()) for i, name in enumerate(HEAD_NAMES)}
             state["epoch"] += 1
             state["seconds"] += time.perf_counter() - started
@@ -476,15 +487,16 @@ def summarise_folds(fold_results: list[dict], run_settings: dict, samples: int, 
     return report
 
 
-def _validate(model: SANet, stream: Iterable, device: str, mean: torch.Tensor, std: torch.Tensor
-              ) -> tuple[float, np.ndarray, np.ndarray]:
+def _validate(model: SANet, stream: Iterable, device: str, mean: torch.Tensor, std: torch.Tensor,
+              approach_axis_weight: float) -> tuple[float, np.ndarray, np.ndarray]:
     """Mean loss, predicted and true labels over a stream, in one pass."""
     model.eval()
     total, count, predicted, truth = 0.0, 0, [], []
     with torch.no_grad():
         for *inputs, labels, targets in stream:
             outputs = model(*(tensor.to(device) for tensor in inputs))
-            loss = sanet_loss(outputs, labels.to(device), targets.to(device), mean.to(device), std.to(device))
+            loss = sanet_loss(outputs, labels.to(device), targets.to(device), mean.to(device), std.to(device),
+                              approach_axis_weight)
             total += loss.item() * len(labels)
             count += len(labels)
             predicted.append(_predicted_labels(outputs))

@@ -134,7 +134,7 @@ def test_an_ablation_runs_robustness_scores_sit_beside_the_main_runs_fold_1(root
     heads = ("x", "y", "z", "theta", "action")
 
     def scored(data, data_folder=None):
-        other = {**data["runs"][main_name], "folds_run": 1}
+        other = {**main_json["runs"][main_name], "folds_run": 1}
         other["settings"] = {**other["settings"], "train": {**other["settings"]["train"], "occlusion_fraction": 0.25},
                              "data": data_folder or other["settings"]["data"]}
         data["runs"]["runs/occluded"] = other
@@ -248,3 +248,21 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
     rows = report._sanet_rows({"n": occluded}, reference={**run("none", True), "model": dense})
     assert [row[0] for row in rows] == [
         "SA-Net, 25% of the training samples half-occluded (`--occlusion-fraction 0.25`) (1 fold)"]
+
+
+def test_sanet_rows_compare_runs_as_trained_and_name_the_approach_axis_weight():
+    heads = ("x", "y", "z", "theta", "action")
+
+    def run(train: dict, folds: dict[str, list[float]], as_trained: dict[str, list[float]] | None = None) -> dict:
+        summary = {"settings": {"ablation": "none", "train": {"max_epochs": 8, **train}}, "folds_run": 2,
+                   "episodes": 300, "per_fold_accuracy_percent": folds,
+                   "mean_accuracy_percent": {name: float(np.mean(values)) for name, values in folds.items()},
+                   "sd_accuracy_percent": {name: float(np.std(values, ddof=1)) for name, values in folds.items()}}
+        return summary | ({"per_fold_accuracy_as_trained_percent": as_trained} if as_trained else {})
+
+    calibrated = run({"approach_axis_weight": 100.0}, {name: [92.0, 94.0] for name in heads},
+                     as_trained={name: [90.0, 92.0] for name in heads})
+    older = run({}, {name: [80.0, 84.0] for name in heads})  # from before the weight was a setting: weight 1
+    rows = report._sanet_rows({"new": calibrated, "old": older}, reference=calibrated)
+    assert rows[0] == ["SA-Net (2 folds)", *["91.0 ± 1.4"] * 5]  # as trained, not as calibrated
+    assert rows[1] == ["SA-Net, approach-axis loss weight 1 (not 100) (2 folds)", *["82.0 ± 2.8"] * 5]

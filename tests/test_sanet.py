@@ -304,7 +304,7 @@ def test_bad_shards_are_named(tmp_path):
 
 
 def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_path):
-    from kukapick.sanet.train import load_model, predict_stream, sanet_loss, save_checkpoint
+    from kukapick.sanet.train import APPROACH_AXIS_WEIGHT, load_model, predict_stream, sanet_loss, save_checkpoint
 
     root, _ = tiny_dataset
     shards = list_shards(root)
@@ -326,6 +326,10 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
         optimiser.step()
         losses.append(loss.item())
     assert losses[-1] < 0.5 * losses[0]
+    outputs = model(*inputs)  # the approach axis's MSE enters the loss times its weight
+    axis_mse = torch.nn.functional.mse_loss(outputs["approach_axis"], targets[:, 3:6])
+    assert (sanet_loss(outputs, labels, targets, mean, std) - sanet_loss(outputs, labels, targets, mean, std, 0.0)
+            ).item() == pytest.approx(APPROACH_AXIS_WEIGHT * axis_mse.item(), rel=1e-4)
     save_checkpoint(tmp_path / "model.pt", model, {"relative_mean": mean, "relative_std": std})
     loaded, checkpoint = load_model(tmp_path / "model.pt")
     model.eval()
