@@ -607,9 +607,13 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
     return ""
 
 
-def _approach_axis_weight(report: dict[str, Any]) -> float:
-    """The approach axis's loss weight a run trained with (runs from before it was a setting: 1)."""
-    return report["settings"]["train"].get("approach_axis_weight", 1.0)
+#: ``sanet train``'s settings that came after its first runs, and the value those runs trained with.
+SANET_LATER_TRAIN_SETTINGS = {"approach_axis_weight": 1.0, "tcp_huber_beta_cm": 1.0}
+
+
+def _train_setting(report: dict[str, Any], name: str) -> float:
+    """One of :data:`SANET_LATER_TRAIN_SETTINGS` as a run trained with it."""
+    return report["settings"]["train"].get(name, SANET_LATER_TRAIN_SETTINGS[name])
 
 
 def _precision(report: dict[str, Any]) -> str:
@@ -646,9 +650,10 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
         label += _design_note(report, reference)
         if _precision(report) != _precision(reference):
             label += f", trained in {_precision(report)}"
-        weight = _approach_axis_weight(report)
-        if weight != _approach_axis_weight(reference):
-            label += f", approach-axis loss weight {weight:g} (not {_approach_axis_weight(reference):g})"
+        for name, text in (("approach_axis_weight", "approach-axis loss weight {:g}"),
+                           ("tcp_huber_beta_cm", "TCP losses linear beyond {:g} cm")):
+            if _train_setting(report, name) != _train_setting(reference, name):
+                label += ", " + text.format(_train_setting(report, name)) + f" (not {_train_setting(reference, name):g})"
         occluded = report["settings"]["train"].get("occlusion_fraction", 0.0)
         if occluded != reference["settings"]["train"].get("occlusion_fraction", 0.0):
             label += f", {occluded:.0%} of the training samples half-occluded (`--occlusion-fraction {occluded:g}`)"
@@ -809,9 +814,10 @@ Machine: {machine_text(results, main)}.
              + ("the *vote branch* (frame t's crop back-projected to world points; each pixel votes for the TCP"
                 + (", the votes steered by the top stream's heading features of frame t" if run.get("model", {}).get("vote_heading") else "")
                 + (", every vote trained towards the TCP as well as their weighted mean" if run.get("model", {}).get("dense_votes") else "")
+                + f" (Huber losses, linear beyond {_train_setting(run, 'tcp_huber_beta_cm'):g} cm)"
                 + ", and the voted TCP's cell adds to the X, Y, Z logits), " if run.get("model", {}).get("point_votes") else "")
              + f"the approach axis as an auxiliary regression target of the theta branch (its MSE weighted"
-             f" {_approach_axis_weight(run):g})"
+             f" {_train_setting(run, 'approach_axis_weight'):g})"
              + (" and training's lighting augmentation (RGB times a factor drawn from [{}, {}])".format(*brightness)
                 if brightness else "") + "."
              f" The thesis trained 26 hours per fold on a GPU; the quick preset trains each fold for at most"

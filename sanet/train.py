@@ -48,6 +48,10 @@ from kukapick.sanet.recording import SANET_CAMERA, camera_dict, camera_from_dict
 #: the quick set's 5 folds, as trained, theta rose from 98.9 to 99.4 and action from 98.5 to 98.8, X, Y
 #: and Z stayed within 0.3 points (``docs/RESULTS.md``).
 APPROACH_AXIS_WEIGHT = 100.0
+#: The TCP losses are linear beyond this error (cm). At 1 cm the gradient of a 5 mm error is half that of
+#: a 2 cm one, and the median error stalled at 5.5 mm (x, fold 1 of the quick set); at 1 mm it came out
+#: at 5.0 mm, the mean 7.6 -> 7.4 mm (x) and 7.5 -> 7.1 mm (y).
+TCP_HUBER_BETA_CM = 0.1
 
 
 @dataclass(frozen=True)
@@ -68,6 +72,9 @@ class TrainPreset:
     #: ``occlusion`` test set (:func:`~kukapick.sanet.inputs.occluded_frames`); 0 turns it off.
     occlusion_fraction: float = 0.0
     approach_axis_weight: float = APPROACH_AXIS_WEIGHT
+    #: Where the TCP losses (the voted TCP's and every vote's) turn from quadratic to linear, in cm
+    #: (:func:`sanet_loss`).
+    tcp_huber_beta_cm: float = TCP_HUBER_BETA_CM
 
 
 #: ``quick`` halves the crop (75 x 50): the gripper's buffered box spans about 70 x 80 px (width x
@@ -108,31 +115,35 @@ def autocast_dtype(precision: str, device: str) -> torch.dtype | None:
 
 def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: torch.Tensor,
                relative_mean: torch.Tensor, relative_std: torch.Tensor,
-               approach_axis_weight: float = APPROACH_AXIS_WEIGHT) -> torch.Tensor:
+               approach_axis_weight: float = APPROACH_AXIS_WEIGHT,
+               tcp_huber_beta_cm: float = TCP_HUBER_BETA_CM) -> torch.Tensor:
     """Sum of the five heads' cross-entropies, the approach axis's MSE times ``approach_axis_weight``,
     the intercept branch's MSE on standardised metres and the vote branch's Huber loss on the TCP in
-    centimetres (linear beyond a centimetre, so a few far-off votes do not swamp the rest), plus, with
-    ``dense_votes``, every single vote's (:func:`dense_vote_loss`); ``targets (B, TARGET_SIZE)`` as
-    :class:`~kukapick.sanet.inputs.ShardStream` yields them."""
+    centimetres (linear beyond ``tcp_huber_beta_cm``, so a few far-off votes do not swamp the rest),
+    plus, with ``dense_votes``, every single vote's (:func:`dense_vote_loss`); ``targets (B,
+    TARGET_SIZE)`` as :class:`~kukapick.sanet.inputs.ShardStream` yields them."""
     classes = labels_by_head(labels)
     loss = sum(nn.functional.cross_entropy(outputs[name], classes[name]) for name in HEAD_NAMES)
     loss = loss + approach_axis_weight * nn.functional.mse_loss(outputs["approach_axis"], targets[:, 3:6])
     if "relative_xyz" in outputs:
         loss = loss + nn.functional.mse_loss(outputs["relative_xyz"], (targets[:, :3] - relative_mean) / relative_std)
     if "tcp_m" in outputs:
-        loss = loss + nn.functional.smooth_l1_loss(outputs["tcp_m"] * 100, targets[:, 6:] * 100)
+        loss = loss + nn.functional.smooth_l1_loss(outputs["tcp_m"] * 100, targets[:, 6:] * 100, beta=tcp_huber_beta_cm)
     if "votes_m" in outputs:
-        loss = loss + dense_vote_loss(outputs["votes_m"], outputs["vote_sources_m"], targets[:, 6:])
+        loss = loss + dense_vote_loss(outputs["votes_m"], outputs["vote_sources_m"], targets[:, 6:], tcp_huber_beta_cm)
     return loss
 
 
-def dense_vote_loss(votes_m: torch.Tensor, sources_m: torch.Tensor, tcp_m: torch.Tensor) -> torch.Tensor:
-    """Huber loss (cm), averaged over the axes and the votes, of every single vote ``(B, 3, n)`` whose
-    source point ``(B, 3, n)`` lies within :data:`VOTE_REACH_M` of the true TCP ``(B, 3)`` (a vote
-    from farther away cannot reach it: the table, the floor, the arm's upper links)."""
+def dense_vote_loss(votes_m: torch.Tensor, sources_m: torch.Tensor, tcp_m: torch.Tensor,
+                    huber_beta_cm: float = TCP_HUBER_BETA_CM) -> torch.Tensor:
+    """Huber loss (cm, linear beyond ``huber_beta_cm``), averaged over the axes and the votes, of every
+    single vote ``(B, 3, n)`` whose source point ``(B, 3, n)`` lies within :data:`VOTE_REACH_M` of the
+    true TCP ``(B, 3)`` (a vote from farther away cannot reach it: the table, the floor, the arm's upper
+    links)."""
     target = tcp_m[:, :, None]
     reachable = ((sources_m - target).norm(dim=1) < VOTE_REACH_M).to(votes_m.dtype)
-    error = nn.functional.smooth_l1_loss(votes_m * 100, (target * 100).expand_as(votes_m), reduction="none").mean(1)
+    error = nn.functional.smooth_l1_loss(votes_m * 100, (target * 100).expand_as(votes_m), reduction="none",
+                                         beta=huber_beta_cm).mean(1)
     return (error * reachable).sum() / reachable.sum().clamp(min=1.0)
 
 
@@ -425,14 +436,15 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
                 with torch.autocast(device_type, dtype=compute_dtype, enabled=compute_dtype is not None):
                     outputs = model(*(tensor.to(device) for tensor in inputs))
                 loss = sanet_loss(outputs, labels.to(device), targets.to(device),
-                                  relative_mean.to(device), relative_std.to(device), settings.approach_axis_weight)
+                                  relative_mean.to(device), relative_std.to(device), settings.approach_axis_weight,
+                                  settings.tcp_huber_beta_cm)
                 optimiser.zero_grad()
                 loss.backward()
                 optimiser.step()
                 bar.set_postfix(loss=f"{loss.item():.3f}")
             scheduler.step()
             validation_loss, predicted, truth = _validate(model, validation, device, relative_mean, relative_std,
-                                                          settings.approach_axis_weight)
+                                                          settings.approach_axis_weight, settings.tcp_huber_beta_cm)
             accuracy = {name: float((predicted[:, i] == truth[:, i]).mean()) for i, name in enumerate(HEAD_NAMES)}
             state["epoch"] += 1
             state["seconds"] += time.perf_counter() - started
@@ -488,7 +500,7 @@ def summarise_folds(fold_results: list[dict], run_settings: dict, samples: int, 
 
 
 def _validate(model: SANet, stream: Iterable, device: str, mean: torch.Tensor, std: torch.Tensor,
-              approach_axis_weight: float) -> tuple[float, np.ndarray, np.ndarray]:
+              approach_axis_weight: float, tcp_huber_beta_cm: float) -> tuple[float, np.ndarray, np.ndarray]:
     """Mean loss, predicted and true labels over a stream, in one pass."""
     model.eval()
     total, count, predicted, truth = 0.0, 0, [], []
@@ -496,7 +508,7 @@ def _validate(model: SANet, stream: Iterable, device: str, mean: torch.Tensor, s
         for *inputs, labels, targets in stream:
             outputs = model(*(tensor.to(device) for tensor in inputs))
             loss = sanet_loss(outputs, labels.to(device), targets.to(device), mean.to(device), std.to(device),
-                              approach_axis_weight)
+                              approach_axis_weight, tcp_huber_beta_cm)
             total += loss.item() * len(labels)
             count += len(labels)
             predicted.append(_predicted_labels(outputs))

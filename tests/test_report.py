@@ -250,7 +250,7 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
         "SA-Net, 25% of the training samples half-occluded (`--occlusion-fraction 0.25`) (1 fold)"]
 
 
-def test_sanet_rows_compare_runs_as_trained_and_name_the_approach_axis_weight():
+def test_sanet_rows_compare_runs_as_trained_and_name_later_training_settings():
     heads = ("x", "y", "z", "theta", "action")
 
     def run(train: dict, folds: dict[str, list[float]], as_trained: dict[str, list[float]] | None = None) -> dict:
@@ -260,9 +260,10 @@ def test_sanet_rows_compare_runs_as_trained_and_name_the_approach_axis_weight():
                    "sd_accuracy_percent": {name: float(np.std(values, ddof=1)) for name, values in folds.items()}}
         return summary | ({"per_fold_accuracy_as_trained_percent": as_trained} if as_trained else {})
 
-    calibrated = run({"approach_axis_weight": 100.0}, {name: [92.0, 94.0] for name in heads},
+    calibrated = run({"approach_axis_weight": 100.0, "tcp_huber_beta_cm": 0.1}, {name: [92.0, 94.0] for name in heads},
                      as_trained={name: [90.0, 92.0] for name in heads})
     older = run({}, {name: [80.0, 84.0] for name in heads})  # from before the weight was a setting: weight 1
     rows = report._sanet_rows({"new": calibrated, "old": older}, reference=calibrated)
     assert rows[0] == ["SA-Net (2 folds)", *["91.0 ± 1.4"] * 5]  # as trained, not as calibrated
-    assert rows[1] == ["SA-Net, approach-axis loss weight 1 (not 100) (2 folds)", *["82.0 ± 2.8"] * 5]
+    assert rows[1] == ["SA-Net, approach-axis loss weight 1 (not 100), TCP losses linear beyond 1 cm (not 0.1) (2 folds)",
+                       *["82.0 ± 2.8"] * 5]

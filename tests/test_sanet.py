@@ -94,10 +94,12 @@ def test_the_dense_vote_loss_scores_each_vote_within_reach_of_the_tcp():
     far_off = exact.clone()
     far_off[0, :, 2] += 0.3
     assert dense_vote_loss(far_off, sources, tcp).item() == 0.0
-    # 3 cm off in x for one of the two reachable votes: Huber 2.5 (cm) over its 3 axes, over 2 votes
+    # 3 cm off in x for one of the two reachable votes: Huber 3 - 0.1 / 2 (cm, linear beyond 1 mm) over
+    # its 3 axes, over 2 votes; 3 - 1 / 2 where it turns linear at 1 cm
     off = exact.clone()
     off[0, 0, 0] += 0.03
-    assert dense_vote_loss(off, sources, tcp).item() == pytest.approx(2.5 / 3 / 2, rel=1e-4)
+    assert dense_vote_loss(off, sources, tcp).item() == pytest.approx(2.95 / 3 / 2, rel=1e-4)
+    assert dense_vote_loss(off, sources, tcp, huber_beta_cm=1.0).item() == pytest.approx(2.5 / 3 / 2, rel=1e-4)
 
 
 def test_point_votes_average_surface_points_and_score_the_nearest_cell():
