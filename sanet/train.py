@@ -49,8 +49,8 @@ from kukapick.sanet.recording import SANET_CAMERA, camera_dict, camera_from_dict
 #: and Z stayed within 0.3 points (``docs/RESULTS.md``).
 APPROACH_AXIS_WEIGHT = 100.0
 #: The TCP losses are linear beyond this error (cm). At 1 cm the gradient of a 5 mm error is half that of
-#: a 2 cm one, and the median error stalled at 5.5 mm (x, fold 1 of the quick set); at 1 mm it came out
-#: at 5.0 mm, the mean 7.6 -> 7.4 mm (x) and 7.5 -> 7.1 mm (y).
+#: a 2 cm one; at 1 mm, over the quick set's 5 folds, the voted TCP's mean error fell from 8.1 / 7.6 / 9.3
+#: to 7.9 / 7.5 / 9.1 mm (x, y, z) and held-out X, Y, Z rose from 94.8 / 91.2 / 90.7 to 95.1 / 91.4 / 91.1.
 TCP_HUBER_BETA_CM = 0.1
 
 
