@@ -69,6 +69,11 @@ class Camera:
                 np.array(self.projection_matrix).reshape(4, 4, order="F"))
 
     @property
+    def size_px(self) -> tuple[int, int]:
+        """The image's (width, height) in pixels."""
+        return self.width, self.height
+
+    @property
     def eye_m(self) -> np.ndarray:
         """The camera's position in the world (m)."""
         view, _ = self._matrices()

@@ -165,7 +165,7 @@ def robustness(run: Path, test_sets: Sequence[Path], device: str = "cpu",
         shards = list_shards(test_set)
         samples = index_samples(shards, settings["seed"])
         camera = dataset_camera(test_set)
-        if (camera.width, camera.height) != (trained_on.width, trained_on.height):
+        if camera.size_px != trained_on.size_px:
             raise ValueError(f"{test_set} was recorded at {camera.width} x {camera.height}, {run}'s training data "
                              f"at {trained_on.width} x {trained_on.height}: record it with the same --image-size")
         per_fold = []

@@ -112,7 +112,7 @@ def window_points(depth_mm: np.ndarray, window: tuple[slice, slice], camera: Cam
     """``(h, w, 3)``: the world points (m) that the pixel centres of a frame's ``window`` see, back-projected
     with ``camera`` (the one that rendered the frame, at any resolution)."""
     height, width = depth_mm.shape
-    if (camera.width, camera.height) != (width, height):
+    if camera.size_px != (width, height):
         camera = camera.resized(width, height)
     rows, columns = np.mgrid[window]
     return camera.back_project(columns + 0.5, rows + 0.5, depth_mm[window].astype(np.float32) / 1000.0)

@@ -49,7 +49,7 @@ class SANetObserver:
         self.model, checkpoint = load_model(model_path, device)
         trained_on = checkpoint_camera(checkpoint)
         self.camera = trained_on if camera is None else camera
-        if (self.camera.width, self.camera.height) != (trained_on.width, trained_on.height):
+        if self.camera.size_px != trained_on.size_px:
             raise ValueError(f"{model_path} was trained on {trained_on.width} x {trained_on.height} frames; "
                              f"the camera renders {self.camera.width} x {self.camera.height}")
         self.gap = gap

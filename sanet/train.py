@@ -81,7 +81,7 @@ class TrainPreset:
 #: height) of the quick set's 320 x 240 observer frames and 95 x 105 at 480 x 360, so the thesis's 150 x
 #: 100 would only upsample it, at twice the cost. ``full`` is the thesis's crop on a 240 x 320 input
 #: frame. ``quick``'s 8 epochs keep its five folds on the quick set (3000 episodes of 12 frames) inside
-#: 45 minutes on this 2-core CPU with bfloat16 steps (35 minutes; in float32 the steps take
+#: 45 minutes on this 2-core CPU with bfloat16 steps (32 minutes; in float32 the steps take
 #: about 1.5 times as long, and 2400 episodes took 41).
 PRESETS = {
     "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=1e-3, max_epochs=8),
@@ -322,7 +322,10 @@ def calibrate_run(run: Path, device: str = "cpu") -> dict:
             break
         result = json.loads(result_path.read_text())
         fold_results.append(result)
-        if "vote_calibration" in result or not load_model(result_path.parent / "model.pt")[0].config.point_votes:
+        if "vote_calibration" in result:
+            continue
+        config = load_model(result_path.parent / "model.pt")[0].config
+        if not config.point_votes:
             continue
         if result["test_samples"] != len(test_index):
             raise ValueError(f"{data} no longer holds {run}'s samples: fold {fold + 1} had {result['test_samples']} "
@@ -330,8 +333,7 @@ def calibrate_run(run: Path, device: str = "cpu") -> dict:
         if cache is None:
             cache = InputCache.build(data, shards, samples, settings.frame_hw, settings.crop_hw,
                                      detection=run_settings["ablation"] != "no_detection")
-        use_depth = run_settings["ablation"] != "rgb_only"
-        streams = [CachedStream(cache, rows, settings.batch_size, use_depth, shuffle=False)
+        streams = [CachedStream(cache, rows, settings.batch_size, config.use_depth, shuffle=False)
                    for rows in (validation_index, test_index)]
         scores = score_fold(result_path.parent, *streams, device)
         result |= scores
@@ -445,7 +447,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             scheduler.step()
             validation_loss, predicted, truth = _validate(model, validation, device, relative_mean, relative_std,
                                                           settings.approach_axis_weight, settings.tcp_huber_beta_cm)
-            accuracy = {name: float((predicted[:, i] == truth[:, i]).mean()) for i, name in enumerate(HEAD_NAMES)}
+            accuracy = _accuracy(predicted, truth)
             state["epoch"] += 1
             state["seconds"] += time.perf_counter() - started
             state["history"].append({"epoch": state["epoch"], "validation_loss": validation_loss,

@@ -15,6 +15,7 @@ def test_segmentation_contains_target_and_depth_is_metres(make_env, camera):
     env = make_env()
     _, info = env.reset(seed=0)
     small = camera.resized(160, 120)
+    assert small.size_px == (160, 120)
     frame = env.unwrapped.render_camera_frame(small)
     target_id = env.unwrapped.task.target_id
     mask = frame.segmentation == target_id
