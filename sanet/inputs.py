@@ -324,6 +324,20 @@ class InputCache:
             return cls(folder)
         folder.parent.mkdir(parents=True, exist_ok=True)
         partial = Path(tempfile.mkdtemp(prefix=f"{folder.name}.partial.", dir=folder.parent))
+        try:
+            cls._write(partial, shards, samples, frame_hw, crop_hw, camera, detection, progress, occluded)
+        except BaseException:  # an interrupt or a bad shard leaves no half-written folder behind
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
+        (partial / "meta.json").write_text(json.dumps({"key": key, "samples": len(samples)}))
+        shutil.rmtree(folder, ignore_errors=True)
+        partial.rename(folder)
+        return cls(folder)
+
+    @classmethod
+    def _write(cls, partial: Path, shards: Sequence[Path], samples: Sequence[Sample], frame_hw: tuple[int, int],
+               crop_hw: tuple[int, int], camera: Camera, detection: bool, progress: bool, occluded: bool) -> None:
+        """Fill the folder ``partial`` with the arrays and labels of :meth:`build` (all but ``meta.json``)."""
         shapes = {"frames": (len(samples), FRAME_CHANNELS_RGBD, *frame_hw), "crops": (len(samples), 3, 4, *crop_hw),
                   "geometry": (len(samples), BOX_GEOMETRY_SIZE), "points": (len(samples), 3, *crop_hw)}
         arrays = {name: np.lib.format.open_memmap(partial / f"{name}.npy", "w+", np.float16 if name in ("frames", "crops")
@@ -348,10 +362,6 @@ class InputCache:
         del arrays
         np.savez(partial / "labels.npz", labels=np.array([s.labels for s in samples], np.int64).reshape(-1, 5),
                  targets=np.array([_targets(s) for s in samples], np.float32).reshape(-1, TARGET_SIZE))
-        (partial / "meta.json").write_text(json.dumps({"key": key, "samples": len(samples)}))
-        shutil.rmtree(folder, ignore_errors=True)
-        partial.rename(folder)
-        return cls(folder)
 
 
 class CachedStream(torch.utils.data.IterableDataset):
@@ -387,11 +397,8 @@ class CachedStream(torch.utils.data.IterableDataset):
         crop_channels = 4 if self.use_depth else 3
         for start in range(0, len(order), self.batch_size):
             rows = np.sort(order[start:start + self.batch_size])  # sorted: the memory map reads forwards
-            arrays = {name: getattr(self.cache, name)[rows] for name in InputCache.ARRAYS}
-            if self.occluded is not None:
-                hidden = rng.random(len(rows)) < self.occlusion_fraction
-                for name in InputCache.ARRAYS:
-                    arrays[name][hidden] = getattr(self.occluded, name)[rows[hidden]]
+            hidden = None if self.occluded is None else rng.random(len(rows)) < self.occlusion_fraction
+            arrays = {name: self._read(name, rows, hidden) for name in InputCache.ARRAYS}
             frames = arrays["frames"][:, frame_channels].astype(np.float32)
             crops = arrays["crops"][:, :, :crop_channels].astype(np.float32)
             if self.brightness_range is not None:
@@ -399,6 +406,17 @@ class CachedStream(torch.utils.data.IterableDataset):
             yield (torch.from_numpy(frames), torch.from_numpy(crops), torch.from_numpy(arrays["geometry"]),
                    torch.from_numpy(arrays["points"]), torch.from_numpy(self.cache.labels[rows]),
                    torch.from_numpy(self.cache.targets[rows]))
+
+
+    def _read(self, name: str, rows: np.ndarray, hidden: np.ndarray | None) -> np.ndarray:
+        """The cache's array ``name`` at ``rows``, the ``hidden`` ones from the occluded cache (each row read once)."""
+        clean = getattr(self.cache, name)
+        if hidden is None or not hidden.any():
+            return clean[rows]
+        out = np.empty((len(rows), *clean.shape[1:]), clean.dtype)
+        out[~hidden] = clean[rows[~hidden]]
+        out[hidden] = getattr(self.occluded, name)[rows[hidden]]
+        return out
 
 
 def _collate(items: list[tuple[np.ndarray, ...]]) -> tuple[torch.Tensor, ...]:

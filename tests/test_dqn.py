@@ -136,6 +136,7 @@ def test_evaluation_video_is_a_gif_per_recorded_episode(tiny_run, tmp_path):
 
 
 def test_rl_zoo3_trains_our_env_with_our_yaml(tmp_path):
+    import os
     import subprocess
     import sys
 
@@ -143,9 +144,12 @@ def test_rl_zoo3_trains_our_env_with_our_yaml(tmp_path):
                "--gym-packages", "kukapick", "--conf-file", str(DEFAULT_HYPERPARAMS), "-n", "300",
                "-f", str(tmp_path), "--seed", "0", "--eval-freq", "-1",
                "--hyperparams", "learning_starts:100", "buffer_size:1000"]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    # SB3's logger writes into a new /tmp/SB3-<time> folder unless SB3_LOGDIR names one.
+    environment = {**os.environ, "SB3_LOGDIR": str(tmp_path / "sb3_log")}
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300, env=environment)
     assert result.returncode == 0, result.stderr[-2000:]
     assert list(tmp_path.glob("dqn/KukaPick-v0_1/KukaPick-v0.zip"))
+    assert (tmp_path / "sb3_log").is_dir()
 
 
 def test_ctrl_c_keeps_a_usable_model_and_checkpoint(tmp_path, monkeypatch):

@@ -460,6 +460,20 @@ def test_occlusion_augmentation_reproduces_the_occlusion_test_sets_frames(tiny_d
     assert torch.equal(always[1], torch.from_numpy(hidden.crops[:8].astype(np.float32)))
     assert torch.equal(never[1], torch.from_numpy(plain.crops[:8].astype(np.float32)))
     assert torch.equal(always[4], never[4]) and torch.equal(always[5], never[5])  # the labels stay
+    mixed = next(iter(CachedStream(plain, rows, len(rows), shuffle=False, occluded=hidden, occlusion_fraction=0.5)))
+    source = {name: [torch.equal(mixed[1][row], torch.from_numpy(cache.crops[row].astype(np.float32))) for row in rows]
+              for name, cache in (("hidden", hidden), ("plain", plain))}
+    assert all(a != b for a, b in zip(source["hidden"], source["plain"])) and any(source["hidden"]) and any(source["plain"])
+
+
+def test_a_failed_cache_build_leaves_no_partial_folder(tiny_dataset, tmp_path):
+    root, _ = tiny_dataset
+    shards = list_shards(root)
+    bad = tmp_path / shards[0].name
+    bad.write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(SANetDataError, match=f"{bad.name}: truncated"):
+        InputCache.build(root, [bad, *shards[1:]], index_samples(shards), **TINY, detection=False, progress=False)
+    assert not list((root / ".sanet_cache").glob("*.partial.*"))
 
 
 def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
