@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import sys
 from pathlib import Path
 
 from kukapick.io import write_json_atomic
@@ -131,23 +132,32 @@ def _observe(args: argparse.Namespace) -> int:
     from kukapick.sanet.observer import SANetObserver, rows_to_csv
     from kukapick.sanet.recording import dataset_camera, load_shard
 
-    # the camera that rendered the frames: the shard's dataset's, or else the model's training data's,
+    # the camera that rendered the frames: the shards' dataset's, or else the model's training data's,
     # with which the episode is recorded
-    camera = dataset_camera(Path(args.shard).parent) if args.shard else None
+    folders = {Path(shard).parent for shard in args.shard or ()}
+    if len(folders) > 1:
+        print(f"error: --shard takes episodes of one dataset folder, got {len(folders)}: "
+              f"{', '.join(sorted(map(str, folders)))}", file=sys.stderr)
+        return 2
+    camera = dataset_camera(folders.pop()) if folders else None
     observer = SANetObserver(Path(args.model), gap=args.gap, device=args.device, camera=camera)
     if args.shard:
-        arrays = load_shard(Path(args.shard))
+        episodes = ((Path(shard).stem, load_shard(Path(shard))) for shard in args.shard)
     else:
         # Recorded in a child process, so that the observing process holds SA-Net and the frames, not
         # PyBullet and its renderer: its peak memory is then the observer's own (the thesis's Table 4.13).
         with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            arrays = pool.submit(_record_episode, args.frames, args.seed, observer.camera).result()
-    rows, summary = observer.observe(arrays)
+            episodes = [(f"seed {args.seed}", pool.submit(_record_episode, args.frames, args.seed, observer.camera).result())]
+    rows, summary = observer.observe_episodes(episodes)
     summary["seed"] = None if args.shard else args.seed
+    summary["data"] = str(Path(args.shard[0]).parent) if args.shard else None
     rows_to_csv(rows, Path(args.out))
     agreement = ", ".join(f"{name} {value:.3f}" for name, value in summary["agreement"].items() if value is not None)
-    print(f"{args.out}: {summary['steps']} steps; agreement with the simulator: {agreement}; "
-          f"{summary['mean_ms_per_observation']:.1f} ms per observation, peak memory {summary['peak_memory_mb']:.0f} MB")
+    if summary["action_agreement_steady"] is not None:
+        agreement += f" (action {summary['action_agreement_steady']:.3f} over the {summary['steady_steps']} steps of one action)"
+    print(f"{args.out}: {summary['episodes']} episode(s), {summary['steps']} steps; agreement with the simulator: "
+          f"{agreement}; {summary['mean_ms_per_observation']:.1f} ms per observation, "
+          f"peak memory {summary['peak_memory_mb']:.0f} MB")
     if args.json:
         write_json_atomic(Path(args.json), summary)
     return 0
@@ -212,7 +222,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     observe = sanet.add_parser("observe", help="estimated (state, action) per step of an episode beside the truth, as CSV")
     observe.add_argument("--model", required=True, metavar="PT", help="a fold's model.pt")
     observe.add_argument("--out", required=True, metavar="CSV")
-    observe.add_argument("--shard", metavar="NPZ", help="an episode shard; by default a new episode is recorded")
+    observe.add_argument("--shard", nargs="+", metavar="NPZ",
+                         help="episode shards of one dataset; by default a new episode is recorded")
     observe.add_argument("--seed", type=int, default=1_000_000,
                          help="episode seed; datasets use seed * 100003 + index, so the default is none of theirs")
     observe.add_argument("--frames", type=int, default=40)

@@ -11,6 +11,7 @@ import csv
 import io
 import resource
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -69,37 +70,56 @@ class SANetObserver:
             outputs = self.model(*(torch.from_numpy(array)[None].to(self.device) for array in inputs))
         return StepEstimate(step, *(int(outputs[name].argmax(1)) for name in HEAD_NAMES))
 
-    def observe(self, arrays: dict[str, np.ndarray]) -> tuple[list[dict], dict]:
-        """Rows (estimate beside the simulator's truth, per step) and a summary for one episode's
-        shard arrays: agreement per head, ms per observation and the process's peak memory."""
-        rows, seconds = [], []
-        for step in range(2 * self.gap, len(arrays["rgb"])):
-            started = time.perf_counter()
-            estimate = self.estimate(arrays["rgb"], arrays["depth_mm"], arrays["gripper_box_xyxy"], step)
-            seconds.append(time.perf_counter() - started)
-            truth = dict(zip(("x", "y", "z"), (int(v) for v in arrays["cell_xyz"][step])))
-            truth |= {"theta": int(arrays["theta"][step]), "action": int(arrays["action"][step])}
-            row = {"step": step}
-            for name in HEAD_NAMES:
-                row[f"{name}_estimated"] = getattr(estimate, name)
-                row[f"{name}_true"] = truth[name]
-            row["theta_name"] = HEADING_NAMES[estimate.theta]
-            row["action_name"] = ACTION_NAMES[estimate.action]
-            rows.append(row)
-        agreement = {}
-        for name in HEAD_NAMES:
-            scored = [row for row in rows if row[f"{name}_true"] >= 0]  # action -1: no visible action
-            agreement[name] = float(np.mean([row[f"{name}_estimated"] == row[f"{name}_true"] for row in scored])) \
-                if scored else None
+    def observe(self, arrays: dict[str, np.ndarray], episode: str = "") -> tuple[list[dict], dict]:
+        """Rows (estimate beside the simulator's truth, per step) and a summary for one episode's shard
+        arrays: agreement per head, ms per observation and the process's peak memory."""
+        return self.observe_episodes([(episode, arrays)])
+
+    def observe_episodes(self, episodes: Iterable[tuple[str, dict[str, np.ndarray]]]) -> tuple[list[dict], dict]:
+        """:meth:`observe` over several ``(name, shard arrays)`` episodes: one row per step, each with its
+        episode's name, and one summary over all of them.
+
+        The summary's ``action_agreement_steady`` counts only the steps whose frames t-2g..t all show the
+        same action, as every training sample does: at the other steps the frames show the previous
+        action too, and the estimate lags the change by up to ``2g`` steps."""
+        rows, seconds, steady = [], [], []
+        for episode, arrays in episodes:
+            actions = arrays["action"]
+            for step in range(2 * self.gap, len(arrays["rgb"])):
+                started = time.perf_counter()
+                estimate = self.estimate(arrays["rgb"], arrays["depth_mm"], arrays["gripper_box_xyxy"], step)
+                seconds.append(time.perf_counter() - started)
+                truth = dict(zip(("x", "y", "z"), (int(v) for v in arrays["cell_xyz"][step])))
+                truth |= {"theta": int(arrays["theta"][step]), "action": int(actions[step])}
+                row = {"episode": episode, "step": step}
+                for name in HEAD_NAMES:
+                    row[f"{name}_estimated"] = getattr(estimate, name)
+                    row[f"{name}_true"] = truth[name]
+                row["theta_name"] = HEADING_NAMES[estimate.theta]
+                row["action_name"] = ACTION_NAMES[estimate.action]
+                rows.append(row)
+                steady.append(truth["action"] >= 0 and bool(np.all(actions[step - 2 * self.gap + 1:step + 1] == truth["action"])))
+        agreement = {name: _agreement([row for row in rows if row[f"{name}_true"] >= 0],  # action -1: no visible action
+                                      lambda row, name=name: row[f"{name}_estimated"] == row[f"{name}_true"])
+                     for name in HEAD_NAMES}
         both = [row for row in rows if row["action_true"] >= 0]
         summary = {
-            "steps": len(rows), "gap": self.gap, "agreement": agreement,
-            "state_action_agreement": float(np.mean([all(row[f"{n}_estimated"] == row[f"{n}_true"] for n in HEAD_NAMES)
-                                                     for row in both])) if both else None,
+            "episodes": len({row["episode"] for row in rows}), "steps": len(rows), "gap": self.gap,
+            "agreement": agreement,
+            "action_agreement_steady": _agreement([row for row, calm in zip(rows, steady) if calm],
+                                                  lambda row: row["action_estimated"] == row["action_true"]),
+            "steady_steps": int(sum(steady)),
+            "state_action_agreement": _agreement(both, lambda row: all(row[f"{n}_estimated"] == row[f"{n}_true"]
+                                                                        for n in HEAD_NAMES)),
             "mean_ms_per_observation": float(1000 * np.mean(seconds[1:] or seconds)) if seconds else None,
             "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         }
         return rows, summary
+
+
+def _agreement(rows: list[dict], agrees: Callable[[dict], bool]) -> float | None:
+    """The share of ``rows`` for which ``agrees`` holds; None without rows."""
+    return float(np.mean([agrees(row) for row in rows])) if rows else None
 
 
 def rows_to_csv(rows: list[dict], path: Path) -> None:

@@ -565,6 +565,24 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--shard",
                  str(list_shards(root)[1]), "--out", str(tmp_path / "obs.csv")]) == 0
     assert (tmp_path / "obs.csv").read_text().count("\n") == 1 + 16 - 8
+    # several episodes: one row per step with its episode's name, one summary over them all
+    episodes = [(path.stem, load_shard(path)) for path in list_shards(root)[:2]]
+    rows, summary = observer.observe_episodes(episodes)
+    assert summary["episodes"] == 2 and summary["steps"] == len(rows) == 2 * (16 - 6)
+    assert [row["episode"] for row in rows] == [episodes[0][0]] * 10 + [episodes[1][0]] * 10
+    steady = [row for row in rows if row["action_true"] >= 0 and np.all(
+        dict(episodes)[row["episode"]]["action"][row["step"] - 5:row["step"] + 1] == row["action_true"])]
+    assert summary["steady_steps"] == len(steady)
+    if steady:
+        assert summary["action_agreement_steady"] == pytest.approx(
+            np.mean([row["action_estimated"] == row["action_true"] for row in steady]))
+    assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--shard",
+                 *map(str, list_shards(root)[:2]), "--out", str(tmp_path / "two.csv"), "--json", str(tmp_path / "two.json")]) == 0
+    assert json.loads((tmp_path / "two.json").read_text())["episodes"] == 2
+    (tmp_path / "elsewhere").mkdir()
+    assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--shard", str(list_shards(root)[0]),
+                 str(tmp_path / "elsewhere" / "episode_00000.npz"), "--out", str(tmp_path / "mixed.csv")]) == 2
+    assert "--shard takes episodes of one dataset folder, got 2" in capsys.readouterr().err
 
 
 
