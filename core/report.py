@@ -887,7 +887,29 @@ Machine: {machine_text(results, main)}.
                   "- Agreement of the estimated trajectory with the simulator over that episode's "
                   f"{observe['steps']} steps: " + ", ".join(f"{name} {100 * value:.0f}%" for name, value in observe["agreement"].items()
                                                           if value is not None) + "."]
+    lines += _sanet_observer_gaps(results)
     return "\n".join(lines)
+
+
+def _sanet_observer_gaps(results: Results) -> list[str]:
+    """The observer over a recorded test set at each frame gap (``sanet_observe_gap*.json``)."""
+    reports = sorted((results.get(name) for name in results.names("sanet_observe_gap*.json")), key=lambda r: r["gap"])
+    if not reports:
+        return []
+    first = reports[0]
+    gaps = " ".join(str(report["gap"]) for report in reports)
+    rows = [[f"{report['gap']} (t-{2 * report['gap']}, t-{report['gap']}, t)",
+             *(f"{100 * report['agreement'][head]:.1f}" for head in SANET_HEADS),
+             f"{100 * report['action_agreement_steady']:.1f} ({report['steady_steps']} of {report['steps']} steps)"]
+            for report in reports]
+    return ["", f"The observer over the {first['episodes']} episodes of `{first['data']}` at each frame gap g (agreement "
+            "with the simulator, %; the first 2g steps of an episode get no estimate, so the step counts differ):", "",
+            f"    for g in {gaps}; do kukapick sanet observe --model {first['model']} --shard {first['data']}/episode_*.npz "
+            "--gap $g --out sanet_observe_gap$g.csv --json docs/results/sanet_observe_gap$g.json; done", "",
+            table(["gap", *SANET_HEADS, "action, steps of one action"], rows), "",
+            "- The action is what the arm did since the previous frame. At a step where it changed within the last "
+            "2g frames, the frames show the previous action as well: the estimate lags the change by up to 2g steps. "
+            "The last column counts only the steps whose frames show one action, as every training sample does."]
 
 
 SECTIONS: tuple[Callable[[Results], str], ...] = (_header, _environment, _ik_step, _oracle, _dqn, _detector, _mapping,

@@ -151,6 +151,7 @@ def _observe(args: argparse.Namespace) -> int:
     rows, summary = observer.observe_episodes(episodes)
     summary["seed"] = None if args.shard else args.seed
     summary["data"] = str(Path(args.shard[0]).parent) if args.shard else None
+    summary["model"] = args.model
     rows_to_csv(rows, Path(args.out))
     agreement = ", ".join(f"{name} {value:.3f}" for name, value in summary["agreement"].items() if value is not None)
     if summary["action_agreement_steady"] is not None:

@@ -267,3 +267,16 @@ def test_sanet_rows_compare_runs_as_trained_and_name_later_training_settings():
     assert rows[0] == ["SA-Net (2 folds)", *["91.0 ± 1.4"] * 5]  # as trained, not as calibrated
     assert rows[1] == ["SA-Net, approach-axis loss weight 1 (not 100), TCP losses linear beyond 1 cm (not 0.1) (2 folds)",
                        *["82.0 ± 2.8"] * 5]
+
+
+def test_sanet_observer_gap_table_reads_each_gaps_report(root: Path):
+    for gap, action in ((4, 0.7), (2, 0.9)):
+        summary = {"gap": gap, "episodes": 40, "steps": 1600 - 80 * gap, "steady_steps": 1000, "data": "test_normal",
+                   "model": "runs/r/fold_0/model.pt", "action_agreement_steady": 0.99,
+                   "agreement": {"x": 0.95, "y": 0.9, "z": 0.92, "theta": 1.0, "action": action}}
+        (root / "docs" / "results" / f"sanet_observe_gap{gap}.json").write_text(json.dumps(summary))
+    page = report.results_markdown(root)
+    assert "The observer over the 40 episodes of `test_normal` at each frame gap g" in page
+    assert "for g in 2 4; do kukapick sanet observe --model runs/r/fold_0/model.pt --shard test_normal/episode_*.npz" in page
+    assert page.index("| 2 (t-4, t-2, t) | 95.0 | 90.0 | 92.0 | 100.0 | 90.0 | 99.0 (1000 of 1440 steps) |") \
+        < page.index("| 4 (t-8, t-4, t) | 95.0 | 90.0 | 92.0 | 100.0 | 70.0 | 99.0 (1000 of 1280 steps) |")
