@@ -366,7 +366,7 @@ Quick preset (the `{settings['backbone']}` backbone: a five-layer CNN in torchvi
                        + ", ".join(f"{name} {value:.0f} ms" for name, value in times.items())
                        + f" per image. Goals: fast backbone at most {goals['detector_fast_ms_max']} ms "
                        f"{met(times[fast] <= goals['detector_fast_ms_max'])} by `{fast}`"
-                       + (f" (mobilenet_v3 misses it)" if times.get("mobilenet_v3", 0) > goals["detector_fast_ms_max"] else "")
+                       + (" (mobilenet_v3 misses it)" if times.get("mobilenet_v3", 0) > goals["detector_fast_ms_max"] else "")
                        + f"; ResNet-50 at most {goals['detector_resnet50_ms_max']} ms "
                        f"{met(times['resnet50'] <= goals['detector_resnet50_ms_max'])} ({times['resnet50']:.0f} ms).")
     lines.append(speed_line)
@@ -469,7 +469,7 @@ def _pipeline(results: Results) -> str:
     stages = dict(sorted(report["stage_ms_per_step"].items(), key=lambda item: (
         order.index(item[0]) if item[0] in order else len(order), item[0])))
     speed = results.get("env_speed.json")
-    stage_text = (f"- Per-stage time per env step, averaged over the evaluation: "
+    stage_text = ("- Per-stage time per env step, averaged over the evaluation: "
                   + ", ".join(f"{name} {value:.{2 if value < 1 else 1}f} ms" for name, value in stages.items())
                   + f"; mean step {report['mean_step_ms']:.1f} ms, {report['mean_episode_ms']:.0f} ms per episode. "
                   f"The original work reported {original['step_ms']} ms per step; our physics-only step is "

@@ -19,7 +19,6 @@ terminates, a success if the target's centre is at least ``TaskConfig.lift_succe
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import gymnasium as gym

@@ -12,7 +12,8 @@ from kukapick.io import write_json_atomic
 
 
 def _dataset(args: argparse.Namespace) -> int:
-    from kukapick.sanet.recording import CONDITIONS, SANET_CAMERA, RecordingConfig, record_dataset
+    from kukapick.sanet.recording import SANET_CAMERA, RecordingConfig, record_dataset
+    from kukapick.sanet.settings import CONDITIONS
 
     if args.condition not in CONDITIONS:
         raise ValueError(f"--condition must be one of {CONDITIONS}")
@@ -166,9 +167,7 @@ def _observe(args: argparse.Namespace) -> int:
 
 def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     """Add the ``sanet`` group to the main parser's groups."""
-    from kukapick.sanet.model import ABLATIONS
-    from kukapick.sanet.recording import CONDITIONS
-    from kukapick.sanet.train import PRECISIONS, PRESETS
+    from kukapick.sanet.settings import ABLATIONS, CONDITIONS, PRECISIONS, PRESETS
 
     sanet = groups.add_parser("sanet", help="SA-Net: the arm's state and action from RGB-D frames").add_subparsers(
         dest="command", required=True, metavar="COMMAND")

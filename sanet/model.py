@@ -53,9 +53,8 @@ from torch import nn
 
 from kukapick.sanet.inputs import BOX_GEOMETRY_SIZE
 from kukapick.sanet.labels import GRID, NUM_CLASSES
+from kukapick.sanet.settings import ABLATIONS
 
-ABLATIONS = ("none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_detection", "no_box_geometry",
-             "no_point_votes", "no_vote_heading", "no_dense_votes")
 #: The vote branch's offsets reach at most this far (m) from the surface point that casts them.
 VOTE_REACH_M = 0.25
 

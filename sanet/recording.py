@@ -45,8 +45,8 @@ from kukapick.envs.camera import Camera, Lighting
 from kukapick.envs.kuka_pick_env import ACTION_DIRECTIONS, KukaPickEnv
 from kukapick.envs.robot import GRIPPER_YAW_JOINT, RIGHT_TIP_JOINT
 from kukapick.sanet.labels import GRID, HEADING_DIRECTIONS, heading_label
+from kukapick.sanet.settings import CONDITIONS
 
-CONDITIONS = ("normal", "distractor", "occlusion", "dim")
 #: The observer's 45-degree view (yaw 45, pitch -45, as the env's ``OBSERVER_CAMERA``), aimed at the
 #: SA-Net's workspace grid, so that all of it is in view; the gripper's box spans about 40 x 50 px of its
 #: 320 x 240 frame, where a pixel spans 5.5 mm at the workspace's centre. ``kukapick sanet dataset

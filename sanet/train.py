@@ -24,7 +24,7 @@ import pickle
 import re
 import time
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from functools import partial
 from pathlib import Path
 
@@ -37,59 +37,12 @@ from tqdm import tqdm
 from kukapick.io import write_bytes_atomic, write_json_atomic
 from kukapick.sanet.inputs import CachedStream, InputCache, Sample, index_samples, labels_by_head
 from kukapick.sanet.labels import HEAD_NAMES
-from kukapick.sanet.model import ABLATIONS, VOTE_REACH_M, SANet, SANetConfig
+from kukapick.sanet.model import VOTE_REACH_M, SANet, SANetConfig
 from kukapick.envs.camera import Camera
 from kukapick.sanet.recording import SANET_CAMERA, camera_dict, camera_from_dict, dataset_camera, list_shards
+from kukapick.sanet.settings import ABLATIONS, APPROACH_AXIS_WEIGHT, PRECISIONS, PRESETS, TCP_HUBER_BETA_CM, TrainPreset
 
 
-#: The approach axis's loss weight. The MSE of a unit vector is small (10 degrees off: 0.01): at weight 1
-#: the axis came out 10.6 degrees off on average (fold 1 of the quick set), at 100 5.6 degrees. The
-#: heading features it trains are shared by the theta, action and state heads and the vote branch; over
-#: the quick set's 5 folds, as trained, theta rose from 98.9 to 99.4 and action from 98.5 to 98.8, X, Y
-#: and Z stayed within 0.3 points (``docs/RESULTS.md``).
-APPROACH_AXIS_WEIGHT = 100.0
-#: The TCP losses are linear beyond this error (cm). At 1 cm the gradient of a 5 mm error is half that of
-#: a 2 cm one; at 1 mm, over the quick set's 5 folds, the voted TCP's mean error fell from 8.1 / 7.6 / 9.3
-#: to 7.9 / 7.5 / 9.1 mm (x, y, z) and held-out X, Y, Z rose from 94.8 / 91.2 / 90.7 to 95.1 / 91.4 / 91.1.
-TCP_HUBER_BETA_CM = 0.1
-
-
-@dataclass(frozen=True)
-class TrainPreset:
-    """Input sizes (pixels) and optimisation settings of one training run."""
-
-    frame_hw: tuple[int, int]
-    crop_hw: tuple[int, int]
-    batch_size: int
-    lr: float
-    max_epochs: int
-    patience: int = 5  # the thesis's early stopping: 5 epochs without a better validation loss
-    validation_fraction: float = 0.1
-    #: Training samples' RGB is scaled by a factor drawn from this range, so that dimmer light than
-    #: the recording's is not new to the net (the ``dim`` test set halves the light).
-    brightness_range: tuple[float, float] | None = (0.5, 1.1)
-    #: This share of the training samples is taken with the gripper half-occluded as in the
-    #: ``occlusion`` test set (:func:`~kukapick.sanet.inputs.occluded_frames`); 0 turns it off.
-    occlusion_fraction: float = 0.0
-    approach_axis_weight: float = APPROACH_AXIS_WEIGHT
-    #: Where the TCP losses (the voted TCP's and every vote's) turn from quadratic to linear, in cm
-    #: (:func:`sanet_loss`).
-    tcp_huber_beta_cm: float = TCP_HUBER_BETA_CM
-
-
-#: ``quick`` halves the crop (75 x 50): the gripper's buffered box spans about 70 x 80 px (width x
-#: height) of the quick set's 320 x 240 observer frames and 95 x 105 at 480 x 360, so the thesis's 150 x
-#: 100 would only upsample it, at twice the cost. ``full`` is the thesis's crop on a 240 x 320 input
-#: frame. ``quick``'s 8 epochs keep its five folds on the quick set (3000 episodes of 12 frames) inside
-#: 45 minutes on this 2-core CPU with bfloat16 steps (32 minutes; in float32 the steps take
-#: about 1.5 times as long, and 2400 episodes took 41).
-PRESETS = {
-    "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=1e-3, max_epochs=8),
-    "full": TrainPreset(frame_hw=(240, 320), crop_hw=(150, 100), batch_size=64, lr=5e-4, max_epochs=60),
-}
-
-
-PRECISIONS = ("auto", "bf16", "fp32")
 
 
 def autocast_dtype(precision: str, device: str) -> torch.dtype | None:

@@ -1,6 +1,15 @@
 import json
+import subprocess
+import sys
 
 from kukapick.cli import main
+
+
+def test_building_the_parser_imports_neither_torch_nor_pybullet():
+    # every kukapick command builds the whole parser first: `kukapick report` must not wait for torch
+    code = ("import sys; from kukapick.cli import build_parser; build_parser(); "
+            "print(sorted(name for name in ('torch', 'pybullet', 'sklearn') if name in sys.modules))")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "[]"
 
 
 def test_env_demo_prints_success_count_and_writes_json(tmp_path, capsys):
