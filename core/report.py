@@ -909,7 +909,8 @@ def _sanet_observer_gaps(results: Results) -> list[str]:
             table(["gap", *SANET_HEADS, "action, steps of one action"], rows), "",
             "- The action is what the arm did since the previous frame. At a step where it changed within the last "
             "2g frames, the frames show the previous action as well: the estimate lags the change by up to 2g steps. "
-            "The last column counts only the steps whose frames show one action, as every training sample does."]
+            "The last column counts only the steps whose frames show one action, as every training sample does. "
+            "`sanet observe` and `SANetObserver` default to gap 2, whose lag is the shortest."]
 
 
 SECTIONS: tuple[Callable[[Results], str], ...] = (_header, _environment, _ik_step, _oracle, _dqn, _detector, _mapping,

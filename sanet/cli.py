@@ -227,7 +227,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     observe.add_argument("--seed", type=int, default=1_000_000,
                          help="episode seed; datasets use seed * 100003 + index, so the default is none of theirs")
     observe.add_argument("--frames", type=int, default=40)
-    observe.add_argument("--gap", type=int, default=4)
+    observe.add_argument("--gap", type=int, default=2,
+                         help="frames t-2g, t-g, t (2-6); the estimate lags an action change by up to 2g steps")
     observe.add_argument("--json", metavar="PATH")
     observe.add_argument("--device", default="cpu")
     observe.set_defaults(func=_observe)

@@ -2,7 +2,11 @@
 
 This is SA-Net's purpose: a camera's view of a robot becomes a state-action trajectory, the input of
 inverse reinforcement learning. At step t the observer looks at frames t-2g, t-g and t with a fixed
-gap ``g`` (default 4, the middle of the thesis's 2-6), so the first ``2g`` steps get no estimate.
+gap ``g``, so the first ``2g`` steps get no estimate. The default, 2, is the thesis's smallest: a frame's
+action is what the arm did since the previous frame, and at the steps after a change the three frames
+show both actions, so the estimate lags the change by up to ``2g`` steps. Over the 40 episodes of the
+``test_normal`` set the action agreed with the simulator at 80% of the steps at gap 2 and 64% at gap 4,
+and at 98% and 99.8% of the steps whose frames show one action (``docs/RESULTS.md``).
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ class StepEstimate:
 class SANetObserver:
     """Wraps a trained SA-Net checkpoint (``fold_k/model.pt``) for whole episodes."""
 
-    def __init__(self, model_path: Path, gap: int = 4, device: str = "cpu", camera: Camera | None = None) -> None:
+    def __init__(self, model_path: Path, gap: int = 2, device: str = "cpu", camera: Camera | None = None) -> None:
         """``camera``: the one that renders the frames it is given (phase I back-projects the box with it);
         by default the one that rendered the model's training data. Its image size must be the
         training data's: the crops would show the gripper at another scale."""

@@ -270,6 +270,9 @@ def test_sanet_rows_compare_runs_as_trained_and_name_later_training_settings():
 
 
 def test_sanet_observer_gap_table_reads_each_gaps_report(root: Path):
+    for path in (root / "docs" / "results").glob("sanet_observe_gap*.json"):
+        path.unlink()
+    assert "at each frame gap g" not in report.results_markdown(root)
     for gap, action in ((4, 0.7), (2, 0.9)):
         summary = {"gap": gap, "episodes": 40, "steps": 1600 - 80 * gap, "steady_steps": 1000, "data": "test_normal",
                    "model": "runs/r/fold_0/model.pt", "action_agreement_steady": 0.99,

@@ -564,7 +564,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     assert {"x_estimated", "x_true", "action_name"} <= set(rows[0])
     assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--shard",
                  str(list_shards(root)[1]), "--out", str(tmp_path / "obs.csv")]) == 0
-    assert (tmp_path / "obs.csv").read_text().count("\n") == 1 + 16 - 8
+    assert (tmp_path / "obs.csv").read_text().count("\n") == 1 + 16 - 4  # the default gap 2: steps 4-15
     # several episodes: one row per step with its episode's name, one summary over them all
     episodes = [(path.stem, load_shard(path)) for path in list_shards(root)[:2]]
     rows, summary = observer.observe_episodes(episodes)
