@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import sys
 from pathlib import Path
 
 from kukapick.io import write_json_atomic
@@ -137,10 +136,10 @@ def _observe(args: argparse.Namespace) -> int:
     # with which the episode is recorded
     folders = {Path(shard).parent for shard in args.shard or ()}
     if len(folders) > 1:
-        print(f"error: --shard takes episodes of one dataset folder, got {len(folders)}: "
-              f"{', '.join(sorted(map(str, folders)))}", file=sys.stderr)
-        return 2
-    camera = dataset_camera(folders.pop()) if folders else None
+        raise ValueError(f"--shard takes episodes of one dataset folder, got {len(folders)}: "
+                         f"{', '.join(sorted(map(str, folders)))}")
+    folder = folders.pop() if folders else None
+    camera = None if folder is None else dataset_camera(folder)
     observer = SANetObserver(Path(args.model), gap=args.gap, device=args.device, camera=camera)
     if args.shard:
         episodes = ((Path(shard).stem, load_shard(Path(shard))) for shard in args.shard)
@@ -151,7 +150,7 @@ def _observe(args: argparse.Namespace) -> int:
             episodes = [(f"seed {args.seed}", pool.submit(_record_episode, args.frames, args.seed, observer.camera).result())]
     rows, summary = observer.observe_episodes(episodes)
     summary["seed"] = None if args.shard else args.seed
-    summary["data"] = str(Path(args.shard[0]).parent) if args.shard else None
+    summary["data"] = None if folder is None else str(folder)
     summary["model"] = args.model
     rows_to_csv(rows, Path(args.out))
     agreement = ", ".join(f"{name} {value:.3f}" for name, value in summary["agreement"].items() if value is not None)

@@ -44,7 +44,7 @@ class TrainPreset:
     occlusion_fraction: float = 0.0
     approach_axis_weight: float = APPROACH_AXIS_WEIGHT
     #: Where the TCP losses (the voted TCP's and every vote's) turn from quadratic to linear, in cm
-    #: (:func:`sanet_loss`).
+    #: (:func:`kukapick.sanet.train.sanet_loss`).
     tcp_huber_beta_cm: float = TCP_HUBER_BETA_CM
 
 

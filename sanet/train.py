@@ -43,8 +43,6 @@ from kukapick.sanet.recording import SANET_CAMERA, camera_dict, camera_from_dict
 from kukapick.sanet.settings import ABLATIONS, APPROACH_AXIS_WEIGHT, PRECISIONS, PRESETS, TCP_HUBER_BETA_CM, TrainPreset
 
 
-
-
 def autocast_dtype(precision: str, device: str) -> torch.dtype | None:
     """What the training step's forward pass computes in under autocast: ``torch.bfloat16``, or None
     for float32 throughout. ``auto`` picks bfloat16 where the device has it natively: a CUDA GPU that
