@@ -654,6 +654,9 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
                            ("tcp_huber_beta_cm", "TCP losses linear beyond {:g} cm")):
             if _train_setting(report, name) != _train_setting(reference, name):
                 label += ", " + text.format(_train_setting(report, name)) + f" (not {_train_setting(reference, name):g})"
+        lr, reference_lr = report["settings"]["train"].get("lr"), reference["settings"]["train"].get("lr")
+        if None not in (lr, reference_lr) and lr != reference_lr:
+            label += f", learning rate {lr:g} (`--lr`; not {reference_lr:g})"
         occluded = report["settings"]["train"].get("occlusion_fraction", 0.0)
         if occluded != reference["settings"]["train"].get("occlusion_fraction", 0.0):
             label += f", {occluded:.0%} of the training samples half-occluded (`--occlusion-fraction {occluded:g}`)"

@@ -40,7 +40,7 @@ def _train(args: argparse.Namespace) -> int:
     report = train_sanet(Path(args.data), Path(args.out), folds=args.folds, preset=args.preset,
                          ablation=args.ablation, seed=args.seed, device=args.device, max_epochs=args.max_epochs,
                          only_folds=args.only_folds, precision=args.precision,
-                         occlusion_fraction=args.occlusion_fraction)
+                         occlusion_fraction=args.occlusion_fraction, lr=args.lr)
     print(fold_table(report))
     print(f"training time {report['train_seconds'] / 60:.1f} min over {report['folds_run']} fold(s)")
     return 0
@@ -195,6 +195,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--max-epochs", type=int, help="override the preset's epoch limit")
     train.add_argument("--occlusion-fraction", type=float, metavar="F",
                        help="train on this share of samples with the gripper half-occluded (override the preset's)")
+    train.add_argument("--lr", type=float, help="override the preset's learning rate (Adam)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
     train.add_argument("--threads", type=int, help="torch CPU threads; 1 is much faster when another job holds a core")

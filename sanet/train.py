@@ -303,23 +303,26 @@ def calibrate_run(run: Path, device: str = "cpu") -> dict:
 
 def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ablation: str = "none",
                 seed: int = 0, device: str = "cpu", max_epochs: int | None = None,
-                only_folds: int | None = None, precision: str = "auto", occlusion_fraction: float | None = None) -> dict:
+                only_folds: int | None = None, precision: str = "auto", occlusion_fraction: float | None = None,
+                lr: float | None = None) -> dict:
     """Cross-validated training; writes ``out/fold_k/{checkpoint.pt,model.pt,result.json}`` and
     ``out/report.json`` and returns the report. ``only_folds`` trains the first folds only (the
     ablations, where time is short); the report says how many ran. ``precision``: see
-    :func:`autocast_dtype` (validation and scoring run in float32). ``max_epochs`` and
-    ``occlusion_fraction`` override the preset's."""
+    :func:`autocast_dtype` (validation and scoring run in float32). ``max_epochs``,
+    ``occlusion_fraction`` and ``lr`` (Adam's learning rate) override the preset's."""
     if ablation not in ABLATIONS:
         raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     if folds < 2:
         raise ValueError(f"folds must be at least 2, got {folds}")
-    overrides = {name: value for name, value in (("max_epochs", max_epochs), ("occlusion_fraction", occlusion_fraction))
-                 if value is not None}
+    overrides = {name: value for name, value in (("max_epochs", max_epochs), ("occlusion_fraction", occlusion_fraction),
+                                                 ("lr", lr)) if value is not None}
     settings = replace(PRESETS[preset], **overrides)
     if not 0.0 <= settings.occlusion_fraction <= 1.0:
         raise ValueError(f"occlusion_fraction must lie in [0, 1], got {settings.occlusion_fraction}")
+    if not settings.lr > 0:
+        raise ValueError(f"lr must be positive, got {settings.lr}")
     compute_dtype, device_type = autocast_dtype(precision, device), torch.device(device).type
     out = Path(out)
     run_settings = json.loads(json.dumps({"data": str(Path(data).resolve()), "folds": folds, "preset": preset,

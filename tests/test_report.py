@@ -248,6 +248,13 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
     rows = report._sanet_rows({"n": occluded}, reference={**run("none", True), "model": dense})
     assert [row[0] for row in rows] == [
         "SA-Net, 25% of the training samples half-occluded (`--occlusion-fraction 0.25`) (1 fold)"]
+    # and one trained at another learning rate
+    slower = {**run("none", True), "model": dense}
+    slower["settings"] = {**slower["settings"], "train": {"max_epochs": 10, "lr": 0.001}}
+    faster = {**run("none", True), "model": dense}
+    faster["settings"] = {**faster["settings"], "train": {"max_epochs": 10, "lr": 0.003}}
+    rows = report._sanet_rows({"s": slower, "f": faster}, reference=faster)
+    assert [row[0] for row in rows] == ["SA-Net, learning rate 0.001 (`--lr`; not 0.003) (1 fold)", "SA-Net (1 fold)"]
 
 
 def test_sanet_rows_compare_runs_as_trained_and_name_later_training_settings():

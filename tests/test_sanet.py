@@ -65,6 +65,16 @@ def test_shapes_through_the_network(ablation):
         assert out["votes_m"].shape == out["vote_sources_m"].shape == (2, 3, 15 * 10)
 
 
+@pytest.mark.parametrize(("override", "message"), [({"lr": 0.0}, "lr must be positive, got 0.0"),
+                                                    ({"occlusion_fraction": 1.5}, r"occlusion_fraction must lie in \[0, 1\], got 1.5")])
+def test_training_rejects_a_bad_override_before_writing_anything(tmp_path, override, message):
+    from kukapick.sanet.train import train_sanet
+
+    with pytest.raises(ValueError, match=message):
+        train_sanet(tmp_path / "data", tmp_path / "run", **override)
+    assert not (tmp_path / "run").exists()
+
+
 def test_training_precision_and_the_votes_tally_in_float32_under_bfloat16():
     from kukapick.sanet.train import autocast_dtype
 
@@ -484,9 +494,10 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     root, _ = tiny_dataset
     run = tmp_path / "run"
     assert main(["sanet", "train", "--data", str(root), "--out", str(run), "--folds", "2", "--max-epochs", "1",
-                 "--precision", "bf16", "--occlusion-fraction", "0.5"]) == 0
+                 "--precision", "bf16", "--occlusion-fraction", "0.5", "--lr", "0.002"]) == 0
     report = json.loads((run / "report.json").read_text())
     assert report["settings"]["precision"] == "bf16" and report["settings"]["train"]["occlusion_fraction"] == 0.5
+    assert report["settings"]["train"]["lr"] == 0.002
     assert report["folds_run"] == 2 and set(report["mean_accuracy_percent"]) == {"x", "y", "z", "theta", "action"}
     # each fold's vote sharpness was chosen on its validation slice and saved with the weights
     calibration = json.loads((run / "fold_0" / "result.json").read_text())["vote_calibration"]
