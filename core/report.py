@@ -824,7 +824,7 @@ Machine: {machine_text(results, main)}.
              + (" and training's lighting augmentation (RGB times a factor drawn from [{}, {}])".format(*brightness)
                 if brightness else "") + "."
              f" The thesis trained 26 hours per fold on a GPU; the quick preset trains each fold for at most"
-             f" {settings['train']['max_epochs']} epochs on this CPU.",
+             f" {settings['train']['max_epochs']} epochs on this CPU, with Adam at a learning rate of {settings['train']['lr']:g}.",
              "", "Confusion matrices over all held-out folds (row-normalised):", "",
              " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS)]
     if ablations:
@@ -836,6 +836,8 @@ Machine: {machine_text(results, main)}.
                   "", "Each ablation trained fold 1 only (`--only-folds 1`, the CPU's budget); the row \"SA-Net, fold 1\""
                   " is the full model on the same split, the fair comparison. A row \"up to N epochs\" is the full"
                   " model trained with `--max-epochs N` on the same fold: whether longer training would help; a row"
+                  " \"learning rate L\" is the full model trained with `--lr L` on the same fold (the sweep that chose the"
+                  " preset's); a row"
                   " \"N episodes of F frames\" is the full model on a dataset of another size (`kukapick sanet dataset"
                   " --episodes N --frames F --seed 0`: episode k's seed depends on k alone, so a smaller set is a"
                   " larger's first episodes and a set of shorter episodes holds the same episodes' first frames; its"
