@@ -531,21 +531,23 @@ def _sanet_data_text(report: dict[str, Any], reference: dict[str, Any] | None = 
     return f"{episodes} episodes" + (f" of {frames} frames" if frames else "") + ("" if same_size else f" at {width} x {height}")
 
 
-def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple[int, float, float, float, bool]:
+def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple:
     """Ablation-table order: the ablations in :data:`SANET_ABLATION_LABELS` order, those at the
-    reference's learning rate first, then the full model on the reference's data (the 5-fold run, other
-    epochs; the learning-rate sweep, slowest first), then on datasets of other sizes, fewest episodes
-    first; among equals, runs of the reference's design before those of another (:func:`_design_note`)."""
+    reference's learning rate first, then the full model on the reference's data (most folds first;
+    among equals those at the reference's learning rate, then the others slowest first), then on
+    datasets of other sizes, fewest episodes first; among equals, runs of the reference's design before
+    those of another (:func:`_design_note`)."""
     ablation = report["settings"]["ablation"]
     other_design = bool(_design_note(report, reference))
     lr = report["settings"]["train"].get("lr", 0.0)
+    other_lr = lr != reference["settings"]["train"].get("lr", 0.0)
     if ablation != "none":
         rank = list(SANET_ABLATION_LABELS).index(ablation) if ablation in SANET_ABLATION_LABELS else len(SANET_ABLATION_LABELS)
-        return 0, lr != reference["settings"]["train"].get("lr", 0.0), rank, 0, other_design
+        return 0, other_lr, rank, 0, other_design
     if _sanet_data(report) == _sanet_data(reference):
-        return 1, -report["folds_run"], lr, 0, other_design
+        return 1, -report["folds_run"], other_lr, lr, other_design
     episodes, frames, _ = _sanet_data(report)
-    return 2, episodes, frames or 0, 0, other_design
+    return 2, episodes, frames or 0, other_design
 
 
 def _ablation_reference(runs: dict[str, Any], main_run: dict[str, Any]) -> dict[str, Any] | None:

@@ -203,9 +203,9 @@ def test_sanet_row_order_puts_the_reference_learning_rate_first_and_sweeps_slowe
         return run | {"settings": {**run["settings"], "train": {"max_epochs": 8, "lr": lr}}}
     reference = at(0.008) | {"folds_run": 5}
     runs = {"rgb slow": at(0.001, "rgb_only"), "votes": at(0.008, "no_point_votes"), "rgb": at(0.008, "rgb_only"),
-            "fast": at(0.015), "slow": at(0.001), "main": reference}
+            "fast": at(0.015), "slow": at(0.001), "main": reference, "longer": at(0.008) | {"folds_run": 1}}
     order = sorted(runs, key=lambda name: report._sanet_row_order(runs[name], reference))
-    assert order == ["rgb", "votes", "rgb slow", "main", "slow", "fast"]
+    assert order == ["rgb", "votes", "rgb slow", "main", "longer", "slow", "fast"]
 
 
 def test_sanet_rows_say_which_runs_predate_the_vote_branch():
