@@ -55,8 +55,8 @@ class TrainPreset:
 #: 45 minutes on this 2-core CPU with bfloat16 steps (32 minutes; in float32 the steps take
 #: about 1.5 times as long, and 2400 episodes took 41). Its learning rate is the one of 1e-3, 2e-3,
 #: 3e-3, 5e-3, 8e-3 and 1.5e-2 that scored best on fold 1's validation slice (``--lr``; the test fold
-#: played no part): at 1e-3 the net underfit in 8 epochs (the voted TCP was off by 6 mm on its own
-#: training samples). Over the 5 folds, 8e-3 against 1e-3: the voted TCP's held-out error 6.6 / 6.4 /
+#: played no part; X, Y, Z once calibrated): at 1e-3 the net underfit in 8 epochs (fold 1's validation
+#: loss still fell from 4.55 to 4.33 in the last epoch). Over the 5 folds, 8e-3 against 1e-3: the voted TCP's held-out error 6.6 / 6.4 /
 #: 7.8 mm (x, y, z) against 7.9 / 7.5 / 9.1, X / Y / Z 95.5 / 93.2 / 93.1 against 95.1 / 91.4 / 91.1.
 #: At 1.5e-2 the action head lost 3 points on fold 1 (``docs/RESULTS.md``, the ablation tables).
 PRESETS = {
