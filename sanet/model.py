@@ -45,6 +45,7 @@ for the same reason (the map is 12 x 8 by then). Depths (32 channels, 20 LSTM fi
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -76,6 +77,10 @@ class SANetConfig:
     dense_votes: bool = True
     #: The vote branch's cell-logit sharpness at the start of training (learned; see :meth:`PointVotes.cell_logits`).
     vote_sharpness: float = 4.0
+    #: Channels of the vote branch's convolutions (:class:`PointVotes`).
+    vote_channels: int = 64
+    #: Dilations of the vote branch's dilated convolutions, in order (:class:`PointVotes`).
+    vote_dilations: tuple[int, ...] = (2, 4, 8)
 
     @property
     def in_channels(self) -> int:
@@ -153,8 +158,8 @@ def _flat_size(module: nn.Module, channels: int, hw: tuple[int, int]) -> int:
 class PointVotes(nn.Module):
     """The vote branch: where the tool centre point is (world m), from frame t's crop and its points.
 
-    Four convolutions (the second and third dilated, for a wider view at the same cost) over the crop's
-    RGB-D and its surface points (:func:`kukapick.sanet.inputs.surface_points`) give, at half the crop's
+    A strided convolution, ``dilations`` dilated ones (for a wider view at the same cost) and a 1 x 1
+    convolution, ``channels`` wide, over the crop's RGB-D and its surface points (:func:`kukapick.sanet.inputs.surface_points`) give, at half the crop's
     size, a weight and an offset (at most :data:`VOTE_REACH_M`) per pixel; each pixel votes for its
     point plus its offset, and the TCP is the softmax-weighted mean of the votes. A weighted mean of
     surface points keeps the depth's precision, which pooled features lose; the offsets reach the TCP
@@ -167,7 +172,7 @@ class PointVotes(nn.Module):
     chooses it per axis once the weights are fixed (:func:`kukapick.sanet.train.calibrate_vote_sharpness`).
 
     With ``context_size``, a context vector (SA-Net gives the top stream's heading features of frame t)
-    scales and shifts each channel of the second and third convolutions' inputs (FiLM, Perez et al.
+    scales and shifts each channel of the dilated convolutions' inputs (FiLM, Perez et al.
     2018): the offset from a pixel to the TCP depends on the gripper's whole pose, and with that
     context X, Y and Z gain 2-4 points on the same fold of the quick set (``--ablation
     no_vote_heading`` in ``docs/RESULTS.md``). The modulation starts at zero, so an untrained branch
@@ -180,13 +185,15 @@ class PointVotes(nn.Module):
     supervise their votes), so that each pixel learns its offset, not only the mix.
     """
 
-    def __init__(self, in_channels: int, context_size: int = 0, sharpness: float = 4.0) -> None:
+    def __init__(self, in_channels: int, context_size: int = 0, sharpness: float = 4.0, channels: int = 64,
+                 dilations: Sequence[int] = (2, 4, 8)) -> None:
         super().__init__()
-        self.features = nn.Sequential(_conv(in_channels + 3, 32, (3, 3), 2), _conv(32, 32, (3, 3), 1, dilation=2),
-                                      _conv(32, 32, (3, 3), 1, dilation=4), nn.Conv2d(32, 4, 1))
+        self.features = nn.Sequential(_conv(in_channels + 3, channels, (3, 3), 2),
+                                      *(_conv(channels, channels, (3, 3), 1, dilation=d) for d in dilations),
+                                      nn.Conv2d(channels, 4, 1))
         self.film = None
-        if context_size:
-            self.film = nn.Linear(context_size, 2 * 2 * 32)  # (scale, shift) x 32 channels, for 2 convolutions
+        if context_size:  # (scale, shift) per channel of each dilated convolution
+            self.film = nn.Linear(context_size, len(dilations) * 2 * channels)
             nn.init.zeros_(self.film.weight)
             nn.init.zeros_(self.film.bias)
         self.register_buffer("grid_low_m", torch.tensor(GRID.low_m, dtype=torch.float32))
@@ -212,12 +219,13 @@ class PointVotes(nn.Module):
         points that cast them ``(B, 3, n)``, at half the crop's size (``n`` pixels)."""
         centred = (points_m - self.grid_centre_m[:, None, None]) / self.cell_size_m[:, None, None]
         hidden = self.features[0](torch.cat([crop, centred], dim=1))
-        film = None if self.film is None else self.film(context).unflatten(1, (2, 2, hidden.shape[1], 1, 1))
-        for step, conv in enumerate(self.features[1:3]):
+        dilated = self.features[1:-1]
+        film = None if self.film is None else self.film(context).unflatten(1, (len(dilated), 2, hidden.shape[1], 1, 1))
+        for step, conv in enumerate(dilated):
             if film is not None:
                 hidden = hidden * (1 + film[:, step, 0]) + film[:, step, 1]
             hidden = conv(hidden)
-        out = self.features[3](hidden).float()  # the votes and their weights in float32 (see tally)
+        out = self.features[-1](hidden).float()  # the votes and their weights in float32 (see tally)
         points = nn.functional.interpolate(points_m, size=out.shape[2:], mode="nearest")
         votes = points + VOTE_REACH_M * torch.tanh(out[:, 1:])
         weights = torch.softmax(out[:, 0].flatten(1), dim=1)
@@ -275,7 +283,8 @@ class SANet(nn.Module):
         self.state_heads = nn.ModuleDict({name: nn.Linear(state_width, NUM_CLASSES[name]) for name in ("x", "y", "z")})
         if config.point_votes:
             self.point_votes = PointVotes(channels, context_size=32 if config.vote_heading else 0,
-                                          sharpness=config.vote_sharpness)
+                                          sharpness=config.vote_sharpness, channels=config.vote_channels,
+                                          dilations=config.vote_dilations)
 
         self.time_distributed = nn.Sequential(
             _conv(channels, 32, (3, 3), 2),        # Timedistributed_CNN1

@@ -140,9 +140,10 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
         # Checkpoints saved before the vote branch (its heading context, its dense loss) existed lack the
-        # switch: they were without it; those saved before the starting sharpness was a setting started at 4.
+        # switch: they were without it; those saved before the starting sharpness and the vote branch's
+        # width and dilations were settings started at 4 and had 32 channels, dilated 2 and 4.
         saved = {"point_votes": False, "vote_heading": False, "dense_votes": False, "vote_sharpness": 4.0,
-                 **checkpoint["config"]}
+                 "vote_channels": 32, "vote_dilations": (2, 4), **checkpoint["config"]}
         config = SANetConfig(**{key: tuple(value) if isinstance(value, list) else value for key, value in saved.items()})
         model = SANet(config).to(device)
         model.load_state_dict(checkpoint["state_dict"])

@@ -377,6 +377,18 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
     torch.save(saved, tmp_path / "older.pt")
     assert load_model(tmp_path / "older.pt")[0].config.vote_sharpness == 4.0
     assert SANet(SANetConfig(**TINY, vote_sharpness=7.0)).point_votes.sharpness.tolist() == [7.0] * 3
+    # and one from before the vote branch's width and dilations were settings loads with its 32
+    # channels and two dilated convolutions
+    save_checkpoint(tmp_path / "narrow.pt", SANet(SANetConfig(**TINY, vote_channels=32, vote_dilations=(2, 4))), {})
+    saved = torch.load(tmp_path / "narrow.pt", weights_only=True)
+    del saved["config"]["vote_channels"], saved["config"]["vote_dilations"]
+    torch.save(saved, tmp_path / "narrow.pt")
+    narrow = load_model(tmp_path / "narrow.pt")[0]
+    assert (narrow.config.vote_channels, narrow.config.vote_dilations) == (32, (2, 4))
+    assert [layer[0].dilation for layer in narrow.point_votes.features[1:-1]] == [(2, 2), (4, 4)]
+    assert narrow.point_votes.features[0][0].out_channels == 32
+    wide = SANet(SANetConfig(**TINY)).point_votes
+    assert wide.features[0][0].out_channels == 64 and [layer[0].dilation[0] for layer in wide.features[1:-1]] == [2, 4, 8]
     (tmp_path / "bad.pt").write_bytes(b"nonsense")
     with pytest.raises(ValueError, match="bad.pt is not an SA-Net checkpoint"):
         load_model(tmp_path / "bad.pt")
