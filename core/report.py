@@ -604,11 +604,21 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
             ("vote_heading", False, "the vote branch saw the heading", "the vote branch's heading context"),
             ("dense_votes", False, "the dense vote loss existed", "the dense vote loss"),
             ("vote_sharpness", 4.0, "the vote logits started at sharpness 20 (they started at 4)",
-             "the vote logits starting at sharpness 20, not 4"),
-            ("vote_channels", 32, "the vote branch had 64 channels (it had 32)", "a vote branch of 64 channels, not 32")):
+             "the vote logits starting at sharpness 20, not 4")):
         if ablation != f"no_{name}" and switch(report, name, old_value) != switch(reference, name, old_value):
             return f", trained before {before}" if switch(reference, name, old_value) != old_value else f", with {added}"
+    # the vote branch's width and dilations (runs from before they were settings: 32 channels, dilated 2 and 4)
+    shape, reference_shape = ((switch(run, "vote_channels", 32), list(switch(run, "vote_dilations", [2, 4])))
+                              for run in (report, reference))
+    if shape != reference_shape:
+        return f", its vote branch {_vote_shape_text(*shape)} (not {_vote_shape_text(*reference_shape)})"
     return ""
+
+
+def _vote_shape_text(channels: int, dilations: list[int]) -> str:
+    """``64 channels wide, dilated 2, 4 and 8``."""
+    steps = [str(dilation) for dilation in dilations]
+    return f"{channels} channels wide, dilated " + (" and ".join([", ".join(steps[:-1]), steps[-1]]) if len(steps) > 1 else steps[0])
 
 
 #: ``sanet train``'s settings that came after its first runs, and the value those runs trained with.
@@ -818,8 +828,9 @@ Machine: {machine_text(results, main)}.
              " network (see `sanet/model.py`): two coordinate channels in the masked frame, the *box branch*"
              " (phase I's box centre, size and depth percentiles, and the extent of the gripper's surface back-projected"
              " from the depth into world metres, into the state heads), "
-             + (f"the *vote branch* ({run.get('model', {}).get('vote_channels', 32)}-channel convolutions over frame t's"
-                " crop back-projected to world points; each pixel votes for the TCP"
+             + ("the *vote branch* (convolutions " + _vote_shape_text(run.get("model", {}).get("vote_channels", 32),
+                                                                   run.get("model", {}).get("vote_dilations", [2, 4]))
+                + ", over frame t's crop back-projected to world points; each pixel votes for the TCP"
                 + (", the votes steered by the top stream's heading features of frame t" if run.get("model", {}).get("vote_heading") else "")
                 + (", every vote trained towards the TCP as well as their weighted mean" if run.get("model", {}).get("dense_votes") else "")
                 + f" (Huber losses, linear beyond {_train_setting(run, 'tcp_huber_beta_cm'):g} cm)"

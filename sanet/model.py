@@ -77,8 +77,8 @@ class SANetConfig:
     dense_votes: bool = True
     #: The vote branch's cell-logit sharpness at the start of training (learned; see :meth:`PointVotes.cell_logits`).
     vote_sharpness: float = 4.0
-    #: Channels of the vote branch's convolutions (:class:`PointVotes`).
-    vote_channels: int = 64
+    #: Channels of the vote branch's convolutions (:class:`PointVotes`; 64 doubles a training step's time).
+    vote_channels: int = 32
     #: Dilations of the vote branch's dilated convolutions, in order (:class:`PointVotes`).
     vote_dilations: tuple[int, ...] = (2, 4, 8)
 
@@ -185,7 +185,7 @@ class PointVotes(nn.Module):
     supervise their votes), so that each pixel learns its offset, not only the mix.
     """
 
-    def __init__(self, in_channels: int, context_size: int = 0, sharpness: float = 4.0, channels: int = 64,
+    def __init__(self, in_channels: int, context_size: int = 0, sharpness: float = 4.0, channels: int = 32,
                  dilations: Sequence[int] = (2, 4, 8)) -> None:
         super().__init__()
         self.features = nn.Sequential(_conv(in_channels + 3, channels, (3, 3), 2),

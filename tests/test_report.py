@@ -250,10 +250,16 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
     assert [row[0] for row in rows] == ["SA-Net (1 fold)", "SA-Net, with the vote logits starting at sharpness 20, not 4 (1 fold)"]
     rows = report._sanet_rows({"n": {**run("none", True), "model": dense}}, reference={**run("none", True), "model": sharper})
     assert [row[0] for row in rows] == ["SA-Net, trained before the vote logits started at sharpness 20 (they started at 4) (1 fold)"]
-    # the vote branch's width (runs whose JSON lacks it had 32 channels)
-    rows = report._sanet_rows({"n": {**run("none", True), "model": dense}},
-                              reference={**run("none", True), "model": {**dense, "vote_channels": 64}})
-    assert [row[0] for row in rows] == ["SA-Net, trained before the vote branch had 64 channels (it had 32) (1 fold)"]
+    # the vote branch's width and dilations (runs whose JSON lacks them had 32 channels, dilated 2 and 4)
+    wide = {**dense, "vote_channels": 64, "vote_dilations": [2, 4, 8]}
+    rows = report._sanet_rows({"n": {**run("none", True), "model": dense},
+                               "w": {**run("none", True), "model": {**wide, "vote_dilations": [2]}},
+                               "s": {**run("none", True), "model": wide}},
+                              reference={**run("none", True), "model": wide})
+    assert [row[0] for row in rows] == [
+        "SA-Net, its vote branch 32 channels wide, dilated 2 and 4 (not 64 channels wide, dilated 2, 4 and 8) (1 fold)",
+        "SA-Net, its vote branch 64 channels wide, dilated 2 (not 64 channels wide, dilated 2, 4 and 8) (1 fold)",
+        "SA-Net (1 fold)"]
     # a run trained in another precision than the reference says so
     bf16 = {**run("none", True), "model": dense}
     bf16["settings"] = {**bf16["settings"], "precision": "bf16"}

@@ -387,8 +387,9 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
     assert (narrow.config.vote_channels, narrow.config.vote_dilations) == (32, (2, 4))
     assert [layer[0].dilation for layer in narrow.point_votes.features[1:-1]] == [(2, 2), (4, 4)]
     assert narrow.point_votes.features[0][0].out_channels == 32
-    wide = SANet(SANetConfig(**TINY)).point_votes
-    assert wide.features[0][0].out_channels == 64 and [layer[0].dilation[0] for layer in wide.features[1:-1]] == [2, 4, 8]
+    current = SANet(SANetConfig(**TINY)).point_votes
+    assert [layer[0].dilation[0] for layer in current.features[1:-1]] == [2, 4, 8]
+    assert SANet(SANetConfig(**TINY, vote_channels=64)).point_votes.features[0][0].out_channels == 64
     (tmp_path / "bad.pt").write_bytes(b"nonsense")
     with pytest.raises(ValueError, match="bad.pt is not an SA-Net checkpoint"):
         load_model(tmp_path / "bad.pt")
