@@ -550,12 +550,18 @@ def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple
     return 2, episodes, frames or 0, other_design
 
 
+def _dataset(report: dict[str, Any]) -> str:
+    """The dataset a run trained on, by its folder's name: the same ``sanet dataset`` command records the
+    same data wherever it writes it, so runs on a set recorded again elsewhere share its tables."""
+    return Path(report["settings"]["data"]).name
+
+
 def _ablation_reference(runs: dict[str, Any], main_run: dict[str, Any]) -> dict[str, Any] | None:
     """The full model trained on the ablations' data, most folds first (its fold 1 is the ablations'
     split): the main run's, or another full-model run in the ablations' report. None if there is none."""
-    ablation_data = {report["settings"]["data"] for report in runs.values() if report["settings"]["ablation"] != "none"}
+    ablation_data = {_dataset(report) for report in runs.values() if report["settings"]["ablation"] != "none"}
     candidates = [report for report in (main_run, *runs.values())
-                  if report["settings"]["ablation"] == "none" and report["settings"]["data"] in ablation_data
+                  if report["settings"]["ablation"] == "none" and _dataset(report) in ablation_data
                   and report["settings"]["train"]["max_epochs"] == main_run["settings"]["train"]["max_epochs"]]
     return max(candidates, key=lambda report: report["folds_run"], default=None)
 
@@ -565,8 +571,7 @@ def _ablation_groups(runs: dict[str, Any], main_run: dict[str, Any]) -> list[tup
     main run's first (against the main run), then the others, most episodes first (against the full
     model on that data, :func:`_ablation_reference`). Runs on a dataset without ablations (other sizes) join the main run's
     table unless they predate its design (:func:`_design_note`), which sends them to the last table."""
-    def data(report: dict[str, Any]) -> str:
-        return report["settings"]["data"]
+    data = _dataset
     ablated = {data(report) for report in runs.values() if report["settings"]["ablation"] != "none"}
     episodes = {data(report): _sanet_data(report)[0] for report in runs.values()}
     # the main run's data first, then the larger datasets (the later designs trained on them)
@@ -610,15 +615,24 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
     # the vote branch's width and dilations (runs from before they were settings: 32 channels, dilated 2 and 4)
     shape, reference_shape = ((switch(run, "vote_channels", 32), list(switch(run, "vote_dilations", [2, 4])))
                               for run in (report, reference))
-    if shape != reference_shape:
+    if shape[0] != reference_shape[0] and shape[1] != reference_shape[1]:
         return f", its vote branch {_vote_shape_text(*shape)} (not {_vote_shape_text(*reference_shape)})"
+    if shape[0] != reference_shape[0]:
+        return f", its vote branch {shape[0]} channels wide (not {reference_shape[0]})"
+    if shape[1] != reference_shape[1]:
+        return f", its vote branch dilated {_series(shape[1])} (not {_series(reference_shape[1])})"
     return ""
+
+
+def _series(numbers: list[int]) -> str:
+    """``2, 4 and 8``."""
+    words = [str(number) for number in numbers]
+    return " and ".join([", ".join(words[:-1]), words[-1]]) if len(words) > 1 else words[0]
 
 
 def _vote_shape_text(channels: int, dilations: list[int]) -> str:
     """``64 channels wide, dilated 2, 4 and 8``."""
-    steps = [str(dilation) for dilation in dilations]
-    return f"{channels} channels wide, dilated " + (" and ".join([", ".join(steps[:-1]), steps[-1]]) if len(steps) > 1 else steps[0])
+    return f"{channels} channels wide, dilated {_series(dilations)}"
 
 
 #: ``sanet train``'s settings that came after its first runs, and the value those runs trained with.
@@ -733,7 +747,7 @@ def _other_run_robustness(ablations: dict[str, Any] | None, robustness: dict[str
     if name not in (ablations or {}).get("runs", {}):
         return []
     run = ablations["runs"][name]
-    same_data = run["settings"]["data"] == main_run["settings"]["data"]
+    same_data = _dataset(run) == _dataset(main_run)
     label = _sanet_rows({name: run}, main_run)[0][0]
     rows = []
     for test_set, result in sorted(ablations["robustness"].items(), key=lambda item: _condition_order(item[0])):

@@ -29,8 +29,9 @@ TCP to about 4 mm): the *vote branch* (:class:`PointVotes`) looks at frame t's c
 points its depth back-projects to, lets every pixel vote for the TCP (its point plus a learned
 offset) and adds the X, Y, Z logits of the voted TCP's cell to the state heads'. Where the TCP lies
 from a pixel depends on the whole gripper's pose, which a pixel's neighbourhood does not show, so the
-branch is conditioned on the top stream's heading features of frame t (``vote_heading``), and
-training supervises every vote, not only their mean (``dense_votes``). The ``no_point_votes``
+branch is conditioned on the top stream's heading features of frame t (``vote_heading``) and its
+dilated convolutions let every pixel see about the whole crop (``vote_dilations``), and training
+supervises every vote, not only their mean (``dense_votes``). The ``no_point_votes``
 ablation drops the branch; so does ``rgb_only`` (the points are the depth); ``no_vote_heading`` keeps
 it without the heading features, ``no_dense_votes`` trains only the votes' mean.
 
@@ -176,7 +177,12 @@ class PointVotes(nn.Module):
     2018): the offset from a pixel to the TCP depends on the gripper's whole pose, and with that
     context X, Y and Z gain 2-4 points on the same fold of the quick set (``--ablation
     no_vote_heading`` in ``docs/RESULTS.md``). The modulation starts at zero, so an untrained branch
-    votes as it would without it.
+    votes as it would without it. For the same reason each vote sees about the whole crop: the third
+    dilated convolution (dilation 8) widens a vote's view from 27 to 59 of the crop's pixels, and on
+    fold 1 of the quick set it cut the voted TCP's held-out error from 6.0 / 6.0 / 8.0 mm to 5.2 / 5.4 /
+    5.9 (x, y, z) and the validation loss from 3.93 to 3.44, for 9 % more time per epoch ("its vote
+    branch dilated 2 and 4" in ``docs/RESULTS.md``). Twice the channels (64) gained less with dilations
+    2 and 4 (5.4 / 5.8 / 6.6 mm) and, with the third dilation as well, halved the training steps' speed.
 
     ``cast`` gives every vote beside the point that cast it and its weight, and ``tally`` their
     weighted mean, in float32 whatever autocast computes the convolutions in (bfloat16 keeps 8 bits of

@@ -253,12 +253,14 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
     # the vote branch's width and dilations (runs whose JSON lacks them had 32 channels, dilated 2 and 4)
     wide = {**dense, "vote_channels": 64, "vote_dilations": [2, 4, 8]}
     rows = report._sanet_rows({"n": {**run("none", True), "model": dense},
-                               "w": {**run("none", True), "model": {**wide, "vote_dilations": [2]}},
+                               "d": {**run("none", True), "model": {**wide, "vote_dilations": [2]}},
+                               "c": {**run("none", True), "model": {**wide, "vote_channels": 32}},
                                "s": {**run("none", True), "model": wide}},
                               reference={**run("none", True), "model": wide})
     assert [row[0] for row in rows] == [
         "SA-Net, its vote branch 32 channels wide, dilated 2 and 4 (not 64 channels wide, dilated 2, 4 and 8) (1 fold)",
-        "SA-Net, its vote branch 64 channels wide, dilated 2 (not 64 channels wide, dilated 2, 4 and 8) (1 fold)",
+        "SA-Net, its vote branch dilated 2 (not 2, 4 and 8) (1 fold)",
+        "SA-Net, its vote branch 32 channels wide (not 64) (1 fold)",
         "SA-Net (1 fold)"]
     # a run trained in another precision than the reference says so
     bf16 = {**run("none", True), "model": dense}
