@@ -195,6 +195,10 @@ def test_sanet_ablations_are_tabled_per_dataset_against_the_full_model_on_it():
     middle = {**runs, "g": _sanet_run("/d/mid", "rgb_only", episodes=1200)}
     assert [set(members) for members, _ in report._ablation_groups(middle, main_run)] == [
         {"d", "f"}, {"g"}, {"a", "b", "c", "e"}]
+    # a main run on its data recorded again in another folder of the same name shares the ablations' table
+    moved = {**main_run, "settings": {**main_run["settings"], "data": "/elsewhere/short"}}
+    (members, reference), *_ = report._ablation_groups(runs, moved)
+    assert set(members) == {"d", "f"} and reference is moved
 
 
 def test_sanet_row_order_puts_the_reference_learning_rate_first_and_sweeps_slowest_first():
