@@ -571,21 +571,21 @@ def _ablation_groups(runs: dict[str, Any], main_run: dict[str, Any]) -> list[tup
     main run's first (against the main run), then the others, most episodes first (against the full
     model on that data, :func:`_ablation_reference`). Runs on a dataset without ablations (other sizes) join the main run's
     table unless they predate its design (:func:`_design_note`), which sends them to the last table."""
-    data = _dataset
-    ablated = {data(report) for report in runs.values() if report["settings"]["ablation"] != "none"}
-    episodes = {data(report): _sanet_data(report)[0] for report in runs.values()}
+    ablated = {_dataset(report) for report in runs.values() if report["settings"]["ablation"] != "none"}
+    episodes = {_dataset(report): _sanet_data(report)[0] for report in runs.values()}
+    main_data = _dataset(main_run)
     # the main run's data first, then the larger datasets (the later designs trained on them)
-    order = sorted(ablated, key=lambda path: (path != data(main_run), -episodes[path], path))
+    order = sorted(ablated, key=lambda dataset: (dataset != main_data, -episodes[dataset], dataset))
 
     def table_of(report: dict[str, Any]) -> str:
-        if data(report) in ablated:
-            return data(report)
+        if _dataset(report) in ablated:
+            return _dataset(report)
         older_design = _design_note(report, main_run).startswith(", trained before")
-        return data(main_run) if data(main_run) in ablated and not older_design else order[-1]
+        return main_data if main_data in ablated and not older_design else order[-1]
     groups: list[tuple[dict[str, Any], dict[str, Any] | None]] = []
-    for path in order:
-        members = {name: report for name, report in runs.items() if table_of(report) == path}
-        reference = main_run if path == data(main_run) else _ablation_reference(members, main_run)
+    for dataset in order:
+        members = {name: report for name, report in runs.items() if table_of(report) == dataset}
+        reference = main_run if dataset == main_data else _ablation_reference(members, main_run)
         groups.append((members, reference))
     return groups or [(runs, None)]
 
@@ -612,9 +612,7 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
              "the vote logits starting at sharpness 20, not 4")):
         if ablation != f"no_{name}" and switch(report, name, old_value) != switch(reference, name, old_value):
             return f", trained before {before}" if switch(reference, name, old_value) != old_value else f", with {added}"
-    # the vote branch's width and dilations (runs from before they were settings: 32 channels, dilated 2 and 4)
-    shape, reference_shape = ((switch(run, "vote_channels", 32), list(switch(run, "vote_dilations", [2, 4])))
-                              for run in (report, reference))
+    shape, reference_shape = _vote_shape(report), _vote_shape(reference)
     if shape[0] != reference_shape[0] and shape[1] != reference_shape[1]:
         return f", its vote branch {_vote_shape_text(*shape)} (not {_vote_shape_text(*reference_shape)})"
     if shape[0] != reference_shape[0]:
@@ -622,6 +620,13 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
     if shape[1] != reference_shape[1]:
         return f", its vote branch dilated {_series(shape[1])} (not {_series(reference_shape[1])})"
     return ""
+
+
+def _vote_shape(run: dict[str, Any]) -> tuple[int, list[int]]:
+    """A run's vote-branch width and dilations (runs from before they were settings: 32 channels,
+    dilated 2 and 4)."""
+    model = run.get("model", {})
+    return model.get("vote_channels", 32), list(model.get("vote_dilations", [2, 4]))
 
 
 def _series(numbers: list[int]) -> str:
@@ -842,8 +847,7 @@ Machine: {machine_text(results, main)}.
              " network (see `sanet/model.py`): two coordinate channels in the masked frame, the *box branch*"
              " (phase I's box centre, size and depth percentiles, and the extent of the gripper's surface back-projected"
              " from the depth into world metres, into the state heads), "
-             + ("the *vote branch* (convolutions " + _vote_shape_text(run.get("model", {}).get("vote_channels", 32),
-                                                                   run.get("model", {}).get("vote_dilations", [2, 4]))
+             + ("the *vote branch* (convolutions " + _vote_shape_text(*_vote_shape(run))
                 + ", over frame t's crop back-projected to world points; each pixel votes for the TCP"
                 + (", the votes steered by the top stream's heading features of frame t" if run.get("model", {}).get("vote_heading") else "")
                 + (", every vote trained towards the TCP as well as their weighted mean" if run.get("model", {}).get("dense_votes") else "")

@@ -160,17 +160,18 @@ class PointVotes(nn.Module):
     """The vote branch: where the tool centre point is (world m), from frame t's crop and its points.
 
     A strided convolution, ``dilations`` dilated ones (for a wider view at the same cost) and a 1 x 1
-    convolution, ``channels`` wide, over the crop's RGB-D and its surface points (:func:`kukapick.sanet.inputs.surface_points`) give, at half the crop's
-    size, a weight and an offset (at most :data:`VOTE_REACH_M`) per pixel; each pixel votes for its
-    point plus its offset, and the TCP is the softmax-weighted mean of the votes. A weighted mean of
-    surface points keeps the depth's precision, which pooled features lose; the offsets reach the TCP
-    between the fingers, which no pixel sees (``kukapick sanet eval`` prints the voted TCP's error).
-    ``cell_logits`` turns the TCP into X, Y, Z logits: minus the squared distance (in cells) to each
-    cell's centre, times a learned sharpness per axis, which starts at ``sharpness`` (SA-Net's
-    ``SANetConfig.vote_sharpness``, 4) and barely moves in a run's few thousand steps. The state heads
-    learn only a residual to these logits (alone they score 15-60 %). Started at 20, the residual
-    learns otherwise and the held-out X, Y, Z come out no better (``docs/RESULTS.md``), so training
-    chooses it per axis once the weights are fixed (:func:`kukapick.sanet.train.calibrate_vote_sharpness`).
+    convolution, ``channels`` wide, over the crop's RGB-D and its surface points
+    (:func:`kukapick.sanet.inputs.surface_points`) give, at half the crop's size, a weight and an offset
+    (at most :data:`VOTE_REACH_M`) per pixel; each pixel votes for its point plus its offset, and the
+    TCP is the softmax-weighted mean of the votes. A weighted mean of surface points keeps the depth's
+    precision, which pooled features lose; the offsets reach the TCP between the fingers, which no pixel
+    sees (``kukapick sanet eval`` prints the voted TCP's error). ``cell_logits`` turns the TCP into X,
+    Y, Z logits: minus the squared distance (in cells) to each cell's centre, times a learned sharpness
+    per axis, which starts at ``sharpness`` (SA-Net's ``SANetConfig.vote_sharpness``, 4) and barely
+    moves in a run's few thousand steps. The state heads learn only a residual to these logits (alone
+    they score 15-60 %). Started at 20, the residual learns otherwise and the held-out X, Y, Z come out
+    no better (``docs/RESULTS.md``), so training chooses it per axis once the weights are fixed
+    (:func:`kukapick.sanet.train.calibrate_vote_sharpness`).
 
     With ``context_size``, a context vector (SA-Net gives the top stream's heading features of frame t)
     scales and shifts each channel of the dilated convolutions' inputs (FiLM, Perez et al.
@@ -180,9 +181,10 @@ class PointVotes(nn.Module):
     votes as it would without it. For the same reason each vote sees about the whole crop: the third
     dilated convolution (dilation 8) widens a vote's view from 27 to 59 of the crop's pixels, and on
     fold 1 of the quick set it cut the voted TCP's held-out error from 6.0 / 6.0 / 8.0 mm to 5.2 / 5.4 /
-    5.9 (x, y, z) and the validation loss from 3.93 to 3.44, for 9 % more time per epoch ("its vote
-    branch dilated 2 and 4" in ``docs/RESULTS.md``). Twice the channels (64) gained less with dilations
-    2 and 4 (5.4 / 5.8 / 6.6 mm) and, with the third dilation as well, halved the training steps' speed.
+    5.9 (x, y, z; ``kukapick sanet eval --run`` prints them) and the validation loss (``result.json``)
+    from 3.93 to 3.44, for 9-22 % more time per fold ("its vote branch dilated 2 and 4" in
+    ``docs/RESULTS.md``). Twice the channels (64) gained less with dilations 2 and 4 (5.4 / 5.8 / 6.6
+    mm) and, with the third dilation as well, halved the training steps' speed.
 
     ``cast`` gives every vote beside the point that cast it and its weight, and ``tally`` their
     weighted mean, in float32 whatever autocast computes the convolutions in (bfloat16 keeps 8 bits of
