@@ -40,7 +40,7 @@ def _train(args: argparse.Namespace) -> int:
     report = train_sanet(Path(args.data), Path(args.out), folds=args.folds, preset=args.preset,
                          ablation=args.ablation, seed=args.seed, device=args.device, max_epochs=args.max_epochs,
                          only_folds=args.only_folds, precision=args.precision,
-                         occlusion_fraction=args.occlusion_fraction, lr=args.lr)
+                         occlusion_fraction=args.occlusion_fraction, lr=args.lr, compile_step=args.compile)
     print(fold_table(report))
     print(f"training time {report['train_seconds'] / 60:.1f} min over {report['folds_run']} fold(s)")
     return 0
@@ -201,6 +201,9 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--threads", type=int, help="torch CPU threads; 1 is much faster when another job holds a core")
     train.add_argument("--precision", choices=PRECISIONS, default="auto",
                        help="the training step's compute type; auto: bf16 where the CPU or GPU has it natively")
+    train.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
+                       help="compile the training step with torch.compile (about 1.6x faster on a CPU; "
+                            "the first run on a machine spends a minute or two compiling)")
     train.set_defaults(func=_train)
 
     calibrate = sanet.add_parser("calibrate", help="choose the vote sharpness of runs trained before training did it")

@@ -23,7 +23,8 @@ import json
 import pickle
 import re
 import time
-from collections.abc import Iterable, Iterator, Sequence
+import warnings
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, replace
 from functools import partial
 from pathlib import Path
@@ -85,6 +86,43 @@ def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: 
     return loss
 
 
+def forward_training_loss(model: SANet, inputs: Sequence[torch.Tensor], labels: torch.Tensor, targets: torch.Tensor,
+                          relative_mean: torch.Tensor, relative_std: torch.Tensor, settings: TrainPreset,
+                          compute_dtype: torch.dtype | None) -> torch.Tensor:
+    """One training batch's forward pass, under autocast to ``compute_dtype`` (None: float32), and its
+    :func:`sanet_loss`."""
+    with torch.autocast(labels.device.type, dtype=compute_dtype, enabled=compute_dtype is not None):
+        outputs = model(*inputs)
+    return sanet_loss(outputs, labels, targets, relative_mean, relative_std, settings.approach_axis_weight,
+                      settings.tcp_huber_beta_cm)
+
+
+def compiled_training_loss() -> Callable[..., torch.Tensor]:
+    """:func:`forward_training_loss` through ``torch.compile`` (inductor): fused element-wise kernels
+    (batch norm, ReLU, the ConvLSTM gates), about 1.6 times as many training steps a second on this
+    2-core CPU (78 against 122 ms a batch of the quick preset's). The first call compiles, a minute or
+    two the first time on a machine and seconds once inductor's cache in the temp folder holds it. Where
+    compiling fails (no C++ compiler, say), it warns and the step runs eagerly."""
+    compiled = torch.compile(forward_training_loss)
+    step = None
+
+    def loss(*args) -> torch.Tensor:
+        nonlocal step
+        if step is not None:
+            return step(*args)
+        try:
+            value = compiled(*args)
+        except Exception as error:  # noqa: BLE001 - any compiler failure; the eager step raises real errors itself
+            warnings.warn(f"torch.compile failed ({type(error).__name__}: {error}); training without it "
+                          "(--no-compile skips the attempt)", RuntimeWarning, stacklevel=2)
+            step = forward_training_loss
+            return step(*args)
+        step = compiled
+        return value
+
+    return loss
+
+
 def dense_vote_loss(votes_m: torch.Tensor, sources_m: torch.Tensor, tcp_m: torch.Tensor,
                     huber_beta_cm: float = TCP_HUBER_BETA_CM) -> torch.Tensor:
     """Huber loss (cm, linear beyond ``huber_beta_cm``), averaged over the axes and the votes, of every
@@ -92,7 +130,8 @@ def dense_vote_loss(votes_m: torch.Tensor, sources_m: torch.Tensor, tcp_m: torch
     true TCP ``(B, 3)`` (a vote from farther away cannot reach it: the table, the floor, the arm's upper
     links)."""
     target = tcp_m[:, :, None]
-    reachable = ((sources_m - target).norm(dim=1) < VOTE_REACH_M).to(votes_m.dtype)
+    # squared distances: torch's CPU norm over the axis dimension took 6 ms a batch here, 100 times this
+    reachable = (((sources_m - target) ** 2).sum(1) < VOTE_REACH_M ** 2).to(votes_m.dtype)
     error = nn.functional.smooth_l1_loss(votes_m * 100, (target * 100).expand_as(votes_m), reduction="none",
                                          beta=huber_beta_cm).mean(1)
     return (error * reachable).sum() / reachable.sum().clamp(min=1.0)
@@ -305,12 +344,13 @@ def calibrate_run(run: Path, device: str = "cpu") -> dict:
 def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ablation: str = "none",
                 seed: int = 0, device: str = "cpu", max_epochs: int | None = None,
                 only_folds: int | None = None, precision: str = "auto", occlusion_fraction: float | None = None,
-                lr: float | None = None) -> dict:
+                lr: float | None = None, compile_step: bool = True) -> dict:
     """Cross-validated training; writes ``out/fold_k/{checkpoint.pt,model.pt,result.json}`` and
     ``out/report.json`` and returns the report. ``only_folds`` trains the first folds only (the
     ablations, where time is short); the report says how many ran. ``precision``: see
     :func:`autocast_dtype` (validation and scoring run in float32). ``max_epochs``,
-    ``occlusion_fraction`` and ``lr`` (Adam's learning rate) override the preset's."""
+    ``occlusion_fraction`` and ``lr`` (Adam's learning rate) override the preset's. ``compile_step``:
+    the training step's forward pass and loss through :func:`compiled_training_loss`."""
     if ablation not in ABLATIONS:
         raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
     if preset not in PRESETS:
@@ -372,6 +412,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         # faster on this CPU, most of it in the bottom stream's first convolution and pool; the quick
         # preset's 5-fold epochs 6 % faster (31.1 against 33.1 minutes).
         model = SANet(config).to(device, memory_format=torch.channels_last)
+        training_loss = compiled_training_loss() if compile_step else forward_training_loss
         optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
         scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=settings.max_epochs)
         state = {"epoch": 0, "best_loss": float("inf"), "best_epoch": -1, "history": [], "seconds": 0.0}
@@ -390,11 +431,9 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             model.train()
             bar = tqdm(fit, total=len(fit), desc=f"fold {fold + 1}/{folds} epoch {state['epoch'] + 1}", unit="batch")
             for *inputs, labels, targets in bar:
-                with torch.autocast(device_type, dtype=compute_dtype, enabled=compute_dtype is not None):
-                    outputs = model(*(tensor.to(device) for tensor in inputs))
-                loss = sanet_loss(outputs, labels.to(device), targets.to(device),
-                                  relative_mean.to(device), relative_std.to(device), settings.approach_axis_weight,
-                                  settings.tcp_huber_beta_cm)
+                loss = training_loss(model, [tensor.to(device) for tensor in inputs], labels.to(device),
+                                     targets.to(device), relative_mean.to(device), relative_std.to(device),
+                                     settings, compute_dtype)
                 optimiser.zero_grad()
                 loss.backward()
                 optimiser.step()
@@ -433,6 +472,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     # (a resumed run counts only what it did itself).
     report["wall_seconds"] = time.perf_counter() - started_run
     report["torch_threads"] = torch.get_num_threads()
+    report["compiled_step"] = compile_step
     write_json_atomic(out / "report.json", report)
     return report
 

@@ -112,6 +112,57 @@ def test_the_dense_vote_loss_scores_each_vote_within_reach_of_the_tcp():
     assert dense_vote_loss(off, sources, tcp, huber_beta_cm=1.0).item() == pytest.approx(2.5 / 3 / 2, rel=1e-4)
 
 
+def _tiny_training_batch(batch: int = 4) -> tuple[SANet, list[torch.Tensor], torch.Tensor, torch.Tensor]:
+    """A tiny SA-Net and a random batch of its inputs, labels and targets."""
+    torch.manual_seed(0)
+    model = SANet(SANetConfig(**TINY))
+    (h, w), (ch, cw) = TINY["frame_hw"], TINY["crop_hw"]
+    inputs = [torch.rand(batch, 6, h, w), torch.rand(batch, 3, 4, ch, cw), torch.rand(batch, BOX_GEOMETRY_SIZE),
+              0.5 + 0.05 * torch.randn(batch, 3, ch, cw)]
+    labels = torch.stack([torch.randint(0, n, (batch,)) for n in (5, 9, 7, 6, 7)], 1)
+    axis = torch.nn.functional.normalize(torch.randn(batch, 3), dim=1)
+    targets = torch.cat([torch.randn(batch, 3), axis, 0.5 + 0.05 * torch.randn(batch, 3)], 1)
+    return model, inputs, labels, targets
+
+
+def test_a_training_step_whose_compilation_fails_warns_and_runs_eagerly(monkeypatch):
+    from kukapick.sanet.settings import PRESETS
+    from kukapick.sanet.train import compiled_training_loss, forward_training_loss
+
+    def no_compiler(function):
+        def fails(*args):
+            raise RuntimeError("no C++ compiler")
+        return fails
+
+    monkeypatch.setattr(torch, "compile", no_compiler)
+    model, inputs, labels, targets = _tiny_training_batch()
+    args = (model, inputs, labels, targets, torch.zeros(3), torch.ones(3), PRESETS["quick"], None)
+    step = compiled_training_loss()
+    with pytest.warns(RuntimeWarning, match="torch.compile failed .RuntimeError: no C.. compiler.; training without it"):
+        first = step(*args)
+    assert first.item() == pytest.approx(forward_training_loss(*args).item(), rel=1e-6)
+    assert step(*args).item() == pytest.approx(first.item(), rel=1e-6)  # it tries once, then stays eager
+
+
+@pytest.mark.slow
+def test_the_compiled_training_step_computes_the_eager_loss_and_gradients():
+    from kukapick.sanet.settings import PRESETS
+    from kukapick.sanet.train import compiled_training_loss, forward_training_loss
+
+    model, inputs, labels, targets = _tiny_training_batch()
+    args = (model, inputs, labels, targets, torch.zeros(3), torch.ones(3), PRESETS["quick"], None)
+    eager = forward_training_loss(*args)
+    eager.backward()
+    eager_gradient = torch.cat([parameter.grad.flatten() for parameter in model.parameters()])
+    model.zero_grad()
+    compiled = compiled_training_loss()(*args)
+    compiled.backward()
+    assert compiled.item() == pytest.approx(eager.item(), rel=1e-4)
+    # as one vector: the biases before batch norm have a true gradient of 0 and both give rounding noise
+    gradient = torch.cat([parameter.grad.flatten() for parameter in model.parameters()])
+    assert (gradient - eager_gradient).norm() < 1e-3 * eager_gradient.norm()
+
+
 def test_point_votes_average_surface_points_and_score_the_nearest_cell():
     votes = PointVotes(in_channels=4)
     with torch.no_grad():
@@ -507,10 +558,10 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     root, _ = tiny_dataset
     run = tmp_path / "run"
     assert main(["sanet", "train", "--data", str(root), "--out", str(run), "--folds", "2", "--max-epochs", "1",
-                 "--precision", "bf16", "--occlusion-fraction", "0.5", "--lr", "0.002"]) == 0
+                 "--precision", "bf16", "--occlusion-fraction", "0.5", "--lr", "0.002", "--no-compile"]) == 0
     report = json.loads((run / "report.json").read_text())
     assert report["settings"]["precision"] == "bf16" and report["settings"]["train"]["occlusion_fraction"] == 0.5
-    assert report["settings"]["train"]["lr"] == 0.002
+    assert report["settings"]["train"]["lr"] == 0.002 and report["compiled_step"] is False
     assert report["folds_run"] == 2 and set(report["mean_accuracy_percent"]) == {"x", "y", "z", "theta", "action"}
     # each fold's vote sharpness was chosen on its validation slice and saved with the weights
     calibration = json.loads((run / "fold_0" / "result.json").read_text())["vote_calibration"]
