@@ -817,7 +817,9 @@ def _sanet(results: Results) -> str:
                     if "wall_seconds" in run else " (the epochs only)")
                  + (f", with {threads} torch thread{'s' if threads != 1 else ''}" if threads else "")
                  + (", the training steps in bfloat16 (`--precision auto` picks it where the CPU has bfloat16 instructions, as this one does)"
-                    if settings.get("precision") == "bf16" else ""))
+                    if settings.get("precision") == "bf16" else "")
+                 + (", each training step's forward pass and loss compiled with `torch.compile` (`--no-compile` turns it off)"
+                    if run.get("compiled_step") else ""))
     lines = [f"""## SA-Net: the arm's state and action from RGB-D frames (`kukapick sanet ...`)
 
 Machine: {machine_text(results, main)}.

@@ -180,16 +180,13 @@ def occluded_frames(arrays: dict[str, np.ndarray], frames: Sequence[int], side: 
     return rgb, np.round(depth_m * 1000).astype(np.uint16)
 
 
-def brighten(frame: np.ndarray, crops: np.ndarray, factor: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The RGB channels of a sample's frame ``(C + 2, H, W)`` and crops ``(3, C, h, w)`` (or of a
-    batch of them, with one factor per sample) times ``factor``, clipped to 1: training's lighting
-    augmentation. Depth and the coordinate channels are unchanged."""
-    factor = np.asarray(factor, dtype=np.float32)
-    frame, crops = frame.copy(), crops.copy()
-    for array in (frame, crops):  # channels are the third axis from the end in every case
-        scale = factor.reshape(factor.shape + (1,) * (array.ndim - factor.ndim))
-        array[..., :3, :, :] = np.minimum(array[..., :3, :, :] * scale, 1.0)
-    return frame, crops
+def brighten(frames: torch.Tensor, crops: torch.Tensor, factors: torch.Tensor) -> None:
+    """Scales, in place, the RGB channels of a batch of frames ``(B, C + 2, H, W)`` and crops ``(B, 3,
+    C, h, w)`` by one factor per sample ``(B,)``, clipped to 1: training's lighting augmentation.
+    Depth and the coordinate channels are unchanged. In torch, not numpy: a batch of the quick preset's
+    took 0.7 ms against 15 ms on this CPU."""
+    frames[:, :3].mul_(factors[:, None, None, None]).clamp_(max=1.0)
+    crops[:, :, :3].mul_(factors[:, None, None, None, None]).clamp_(max=1.0)
 
 
 def samples_of_shard(arrays: dict[str, np.ndarray], shard: int, rng: np.random.Generator) -> list[Sample]:
@@ -370,11 +367,13 @@ class CachedStream(torch.utils.data.IterableDataset):
     ablation); with ``brightness_range`` each sample's RGB is scaled by a factor drawn uniformly from
     it (training's lighting augmentation, :func:`brighten`; a sample's three frames share it); with
     ``occluded`` (the same rows' :meth:`InputCache.build` with ``occluded=True``) each sample is taken
-    from it with probability ``occlusion_fraction`` (training's occlusion augmentation)."""
+    from it with probability ``occlusion_fraction`` (training's occlusion augmentation). With
+    ``drop_last`` a shorter last batch is left out when a full one exists (training's: a compiled step
+    then sees one batch shape, and the shuffle puts other samples last each epoch)."""
 
     def __init__(self, cache: InputCache, indices: Sequence[int], batch_size: int, use_depth: bool = True,
                  shuffle: bool = True, seed: int = 0, brightness_range: tuple[float, float] | None = None,
-                 occluded: InputCache | None = None, occlusion_fraction: float = 0.0) -> None:
+                 occluded: InputCache | None = None, occlusion_fraction: float = 0.0, drop_last: bool = False) -> None:
         self.cache = cache
         self.indices = np.asarray(indices, dtype=np.int64)
         self.batch_size = batch_size
@@ -384,26 +383,29 @@ class CachedStream(torch.utils.data.IterableDataset):
         self.brightness_range = brightness_range
         self.occluded = occluded
         self.occlusion_fraction = occlusion_fraction
+        self.drop_last = drop_last and len(self.indices) >= batch_size
         self.epoch = 0
 
     def __len__(self) -> int:
-        return -(-len(self.indices) // self.batch_size)
+        return len(self.indices) // self.batch_size if self.drop_last else -(-len(self.indices) // self.batch_size)
 
     def __iter__(self) -> Iterator[tuple[torch.Tensor, ...]]:
         rng = np.random.default_rng([self.seed, self.epoch])
         self.epoch += 1
         order = rng.permutation(self.indices) if self.shuffle else self.indices
-        frame_channels = list(range(FRAME_CHANNELS_RGBD)) if self.use_depth else FRAME_CHANNELS_RGB_ONLY
+        frame_channels = slice(None) if self.use_depth else FRAME_CHANNELS_RGB_ONLY
         crop_channels = 4 if self.use_depth else 3
-        for start in range(0, len(order), self.batch_size):
+        for start in range(0, len(self) * self.batch_size, self.batch_size):
             rows = np.sort(order[start:start + self.batch_size])  # sorted: the memory map reads forwards
             hidden = None if self.occluded is None else rng.random(len(rows)) < self.occlusion_fraction
             arrays = {name: self._read(name, rows, hidden) for name in InputCache.ARRAYS}
-            frames = arrays["frames"][:, frame_channels].astype(np.float32)
-            crops = arrays["crops"][:, :, :crop_channels].astype(np.float32)
+            # float16 to float32 in torch: numpy took 9 ms a batch of the quick preset's, torch 1.4 ms
+            frames = torch.from_numpy(arrays["frames"][:, frame_channels]).float()
+            crops = torch.from_numpy(arrays["crops"][:, :, :crop_channels]).float()
             if self.brightness_range is not None:
-                frames, crops = brighten(frames, crops, rng.uniform(*self.brightness_range, size=len(rows)))
-            yield (torch.from_numpy(frames), torch.from_numpy(crops), torch.from_numpy(arrays["geometry"]),
+                factors = rng.uniform(*self.brightness_range, size=len(rows))
+                brighten(frames, crops, torch.from_numpy(factors.astype(np.float32)))
+            yield (frames, crops, torch.from_numpy(arrays["geometry"]),
                    torch.from_numpy(arrays["points"]), torch.from_numpy(self.cache.labels[rows]),
                    torch.from_numpy(self.cache.targets[rows]))
 

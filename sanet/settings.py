@@ -64,7 +64,7 @@ class TrainPreset:
 #: / 91.4 / 91.1. At 1.5e-2 the action head lost 3 points on fold 1 (``docs/RESULTS.md``, the ablation
 #: tables).
 PRESETS = {
-    "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=8),
+    "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=12),
     "full": TrainPreset(frame_hw=(240, 320), crop_hw=(150, 100), batch_size=64, lr=5e-4, max_epochs=60),
 }
 

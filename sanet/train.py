@@ -404,7 +404,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         relative_std = torch.tensor(relative.std(0) + 1e-6, dtype=torch.float32)
         fit = CachedStream(cache, fit_index, settings.batch_size, config.use_depth, seed=seed * 1000 + fold,
                            brightness_range=settings.brightness_range, occluded=occluded,
-                           occlusion_fraction=settings.occlusion_fraction)
+                           occlusion_fraction=settings.occlusion_fraction, drop_last=True)
         validation = CachedStream(cache, validation_index, settings.batch_size, config.use_depth, shuffle=False)
 
         # 3. model, optimiser, and the epoch checkpoint to resume from

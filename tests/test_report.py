@@ -87,11 +87,16 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     assert "met for x; **not met** for y, z, theta, action" in page
     assert "Training time 11 min 0 s for the 2 folds, the whole `sanet train` command (10 min 0 s of it" in page
     assert "with 2 torch threads; goal under 45 minutes for the quick preset: **met**" in page
+    assert "torch.compile" not in page  # a run trained before the step was compiled (or with --no-compile)
     assert "for at most 10 epochs on this CPU, with Adam at a learning rate of 0.008." in page
     assert "kukapick sanet dataset --out sanet10 --episodes 10 --frames 12 --image-size 480x360 --seed 0" in page
     assert "100 samples (frame triples with gaps of 2-6 inside one action) from 10 episodes of 12 frames at 480 x 360;" in page
     assert "y 10.0% wrong, 97% of those the neighbouring cell" in page and "20%, 20%, 20% of the samples" in page
     assert "TCP is off by 18, 18, 18 mm on average (median 13, 13, 13)" in page and "88.2 / 88.2 / 88.2%" in page
+    run["compiled_step"] = True
+    (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
+    assert ("with 2 torch threads, each training step's forward pass and loss compiled with `torch.compile` "
+            "(`--no-compile` turns it off); goal under 45 minutes") in report.results_markdown(root)
 
 
 def test_readme_without_markers_is_an_error(root: Path):

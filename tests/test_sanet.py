@@ -263,10 +263,13 @@ def test_masking_and_crops_on_a_synthetic_frame():
     without, _, no_box, _ = make_inputs(rgb, depth, (0, 1, 2), np.array([30, 20, 40, 30]), (60, 80), (30, 20),
                                      SANET_CAMERA, detection=False)
     assert without[:3, 52, 2].max() > 0 and not no_box.any()
-    dimmed, dimmed_crops = brighten(frame, crops, 0.5)
-    assert np.allclose(dimmed[:3], frame[:3] * 0.5) and np.array_equal(dimmed[3:], frame[3:])  # RGB only
-    assert np.allclose(dimmed_crops[:, :3], crops[:, :3] * 0.5) and np.array_equal(dimmed_crops[:, 3], crops[:, 3])
-    assert brighten(frame, crops, 3.0)[0][:3].max() == 1.0                  # clipped
+    frames_batch, crops_batch = torch.from_numpy(np.stack([frame, frame])), torch.from_numpy(np.stack([crops, crops]))
+    dimmed, dimmed_crops = frames_batch.clone(), crops_batch.clone()
+    brighten(dimmed, dimmed_crops, torch.tensor([0.5, 3.0]))                # one factor per sample, in place
+    assert torch.allclose(dimmed[0, :3], frames_batch[0, :3] * 0.5) and torch.equal(dimmed[:, 3:], frames_batch[:, 3:])
+    assert torch.allclose(dimmed_crops[0, :, :3], crops_batch[0, :, :3] * 0.5)
+    assert torch.equal(dimmed_crops[:, :, 3], crops_batch[:, :, 3])        # RGB only
+    assert dimmed[1, :3].max() == dimmed_crops[1, :, :3].max() == 1.0      # clipped
 
 
 def test_triples_stay_inside_one_action():
@@ -503,6 +506,11 @@ def test_the_input_cache_matches_the_shard_stream_and_is_reused(tiny_dataset):
     dim = next(iter(CachedStream(cache, rows, 64, shuffle=True, brightness_range=(0.5, 0.5))))
     bright = next(iter(CachedStream(cache, rows, 64, shuffle=True)))
     assert torch.allclose(dim[0][:, :3], bright[0][:, :3] * 0.5) and torch.equal(dim[0][:, 3:], bright[0][:, 3:])
+    # training's stream leaves out a shorter last batch, unless it is the only one
+    sizes = [len(batch[4]) for batch in CachedStream(cache, rows[:7], 3, drop_last=True)]
+    assert sizes == [3, 3] and len(CachedStream(cache, rows[:7], 3, drop_last=True)) == 2
+    assert [len(batch[4]) for batch in CachedStream(cache, rows[:7], 3)] == [3, 3, 1]
+    assert [len(batch[4]) for batch in CachedStream(cache, rows[:2], 3, drop_last=True)] == [2]
     fewer = InputCache.build(root, shards, samples[:-1], **TINY, progress=False)
     assert len(fewer) == len(samples) - 1 and meta.stat().st_mtime_ns != built_ns    # samples changed: rebuilt
 
