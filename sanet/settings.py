@@ -51,18 +51,20 @@ class TrainPreset:
 #: ``quick`` halves the crop (75 x 50): the gripper's buffered box spans about 70 x 80 px (width x height)
 #: of the quick set's 320 x 240 observer frames and 95 x 105 at 480 x 360, so the thesis's 150 x 100 would
 #: only upsample it, at twice the cost. ``full`` is the thesis's crop on a 240 x 320 input frame.
-#: ``quick``'s 8 epochs kept its five folds on the quick set (3000 episodes of 12 frames) inside 45
-#: minutes on this 2-core CPU with bfloat16 steps while the vote branch was dilated 2 and 4 (30 minutes
-#: of epochs; in float32 the steps take about 1.5 times as long). With the third dilation they took 51
-#: minutes (49 of epochs), on a day when the older design's fold 1 took 479 s against 363 s per fold in
-#: its own run: the dilation costs 9-22 % per fold measured on the same day, the machine's speed varies
-#: more. Its learning rate is the one of 1e-3, 2e-3, 3e-3, 5e-3, 8e-3 and 1.5e-2 that scored best on
-#: fold 1's validation slice (``--lr``; the test fold played no part; X, Y, Z once calibrated): at 1e-3
-#: the net underfit in 8 epochs (fold 1's validation loss still fell from 4.55 to 4.33 in the last
-#: epoch). Over the 5 folds, 8e-3 against 1e-3 (vote branch dilated 2 and 4): the voted TCP's held-out
-#: error 6.6 / 6.4 / 7.8 mm (x, y, z) against 7.9 / 7.5 / 9.1, X / Y / Z 95.5 / 93.2 / 93.1 against 95.1
-#: / 91.4 / 91.1. At 1.5e-2 the action head lost 3 points on fold 1 (``docs/RESULTS.md``, the ablation
-#: tables).
+#: ``quick``'s 12 epochs: with each training step compiled
+#: (:func:`kukapick.sanet.train.compiled_training_loss`) and its batches converted and brightened in torch,
+#: an epoch's steps took 31 s on this 2-core CPU against 70 s before (eager, in numpy; 45 s compiled), so 12
+#: epochs of the five folds on the quick set (3000 episodes of 12 frames) took 35 minutes, the whole ``sanet
+#: train`` command, where 8 had taken 51. On fold 1 at 8, 10 and 12 epochs: X / Y / Z 97.5 / 93.9 / 95.0,
+#: 97.9 / 94.8 / 94.9 and 97.8 / 94.9 / 94.8, the voted TCP off by 5.2 / 5.4 / 5.9, 4.9 / 5.4 / 5.7 and 4.7
+#: / 5.1 / 5.7 mm (x, y, z); over the five folds, 12 against 8: X / Y / Z 96.6 / 94.8 / 94.4 against 96.3 /
+#: 93.5 / 94.5, the TCP off by 4.9 / 5.0 / 5.9 mm against 5.6 / 5.6 / 6.3 (``docs/RESULTS.md``). Its
+#: learning rate (chosen at 8 epochs) is the one of 1e-3, 2e-3, 3e-3, 5e-3, 8e-3 and 1.5e-2 that scored best
+#: on fold 1's validation slice (``--lr``; the test fold played no part; X, Y, Z once calibrated): at 1e-3
+#: the net underfit in 8 epochs (fold 1's validation loss still fell from 4.55 to 4.33 in the last epoch).
+#: Over the 5 folds, 8e-3 against 1e-3 (vote branch dilated 2 and 4): the voted TCP's held-out error 6.6 /
+#: 6.4 / 7.8 mm (x, y, z) against 7.9 / 7.5 / 9.1, X / Y / Z 95.5 / 93.2 / 93.1 against 95.1 / 91.4 / 91.1.
+#: At 1.5e-2 the action head lost 3 points on fold 1 (``docs/RESULTS.md``, the ablation tables).
 PRESETS = {
     "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=12),
     "full": TrainPreset(frame_hw=(240, 320), crop_hw=(150, 100), batch_size=64, lr=5e-4, max_epochs=60),
