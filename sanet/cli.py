@@ -202,8 +202,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--precision", choices=PRECISIONS, default="auto",
                        help="the training step's compute type; auto: bf16 where the CPU or GPU has it natively")
     train.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
-                       help="compile the training step with torch.compile (about 1.6x faster on a CPU; "
-                            "the first run on a machine spends a minute or two compiling)")
+                       help="compile the training step with torch.compile (its epochs 1.5x faster on this "
+                            "2-core CPU; the first run on a machine spends 40-90 s compiling)")
     train.set_defaults(func=_train)
 
     calibrate = sanet.add_parser("calibrate", help="choose the vote sharpness of runs trained before training did it")

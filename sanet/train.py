@@ -365,7 +365,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         raise ValueError(f"occlusion_fraction must lie in [0, 1], got {settings.occlusion_fraction}")
     if not settings.lr > 0:
         raise ValueError(f"lr must be positive, got {settings.lr}")
-    compute_dtype, device_type = autocast_dtype(precision, device), torch.device(device).type
+    compute_dtype = autocast_dtype(precision, device)
     out = Path(out)
     run_settings = json.loads(json.dumps({"data": str(Path(data).resolve()), "folds": folds, "preset": preset,
                                           "ablation": ablation, "seed": seed, "train": asdict(settings),
