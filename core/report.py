@@ -557,13 +557,20 @@ def _dataset(report: dict[str, Any]) -> str:
 
 
 def _ablation_reference(runs: dict[str, Any], main_run: dict[str, Any]) -> dict[str, Any] | None:
-    """The full model trained on the ablations' data, most folds first (its fold 1 is the ablations'
-    split): the main run's, or another full-model run in the ablations' report. None if there is none."""
+    """The full model trained on the ablations' data (its fold 1 is the ablations' split): the main run's,
+    or another full-model run in the ablations' report trained as long as the main run or else of its
+    design (:func:`_design_note`; a main run on more data trains fewer epochs), those as long as the main
+    run first, then most folds, then most epochs. None if there is none."""
     ablation_data = {_dataset(report) for report in runs.values() if report["settings"]["ablation"] != "none"}
+    epochs = main_run["settings"]["train"]["max_epochs"]
+
+    def as_long(report: dict[str, Any]) -> bool:
+        return report["settings"]["train"]["max_epochs"] == epochs
     candidates = [report for report in (main_run, *runs.values())
                   if report["settings"]["ablation"] == "none" and _dataset(report) in ablation_data
-                  and report["settings"]["train"]["max_epochs"] == main_run["settings"]["train"]["max_epochs"]]
-    return max(candidates, key=lambda report: report["folds_run"], default=None)
+                  and (as_long(report) or not _design_note(report, main_run))]
+    return max(candidates, key=lambda report: (as_long(report), report["folds_run"], report["settings"]["train"]["max_epochs"]),
+               default=None)
 
 
 def _ablation_groups(runs: dict[str, Any], main_run: dict[str, Any]) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:
@@ -747,7 +754,7 @@ def _other_run_robustness(ablations: dict[str, Any] | None, robustness: dict[str
                           ) -> list[str]:
     """The robustness sets' scores of an ablation-table run (``sanet eval --test-data`` into the ablations'
     JSON), each beside the main run's fold 1 model where that run trained on the same data (the same
-    split, the same sets): lines of the page, or none."""
+    split, the same sets), and saying whether its sets are the main table's: lines of the page, or none."""
     name = (ablations or {}).get("robustness_run")
     if name not in (ablations or {}).get("runs", {}):
         return []
@@ -760,8 +767,12 @@ def _other_run_robustness(ablations: dict[str, Any] | None, robustness: dict[str
             rows.append([f"SA-Net, fold 1, {test_set}", *(f"{robustness[test_set]['sanet'][head][0]:.1f}" for head in SANET_HEADS)])
         rows.append([f"{label}, {test_set}", *(f"{np.mean(result['sanet'][head]):.1f}" for head in SANET_HEADS)])
     sets = " ".join(sorted(ablations["robustness"], key=_condition_order))
-    where = (" beside the main run's fold 1 model (the same split)" if same_data else
-             f", on the robustness sets of its own data ({_sanet_data_text(run)}), not the main run's")
+    if same_data:
+        where = " beside the main run's fold 1 model (the same split)"
+    elif set(ablations["robustness"]) <= set(robustness):  # the main table's sets, another training set
+        where = f", trained on {_sanet_data_text(run)}, not the main run's data (so beside none of its folds)"
+    else:
+        where = f", on the robustness sets of its own data ({_sanet_data_text(run)}), not the main run's"
     return ["", f"Robustness sets scored by `{name}` of the ablation tables{where}: `kukapick sanet eval --run {name}"
                 f" --test-data {sets} --json docs/results/sanet_ablations.json --merge`.", "",
             table(["", *SANET_HEADS], rows)]

@@ -175,7 +175,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     dataset.add_argument("--out", required=True, metavar="DIR")
     dataset.add_argument("--episodes", type=int, required=True)
     dataset.add_argument("--seed", type=int, default=0)
-    dataset.add_argument("--frames", type=int, default=40, help="frames per episode (the quick set: 3000 episodes of 12)")
+    dataset.add_argument("--frames", type=int, default=40, help="frames per episode (the quick set: 6000 episodes of 12)")
     dataset.add_argument("--condition", choices=CONDITIONS, default="normal",
                          help="robustness sets: a look-alike distractor, ~50%% occlusion, light halved")
     dataset.add_argument("--dqn", default="models/dqn_default.zip", metavar="ZIP", help="DQN driving some episodes")

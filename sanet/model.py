@@ -176,12 +176,12 @@ class PointVotes(nn.Module):
     With ``context_size``, a context vector (SA-Net gives the top stream's heading features of frame t)
     scales and shifts each channel of the dilated convolutions' inputs (FiLM, Perez et al.
     2018): the offset from a pixel to the TCP depends on the gripper's whole pose, and with that
-    context X, Y and Z gain 2-4 points on the same fold of the quick set (``--ablation
+    context X, Y and Z gain 2-4 points on the same fold of 3000 episodes of 12 frames (``--ablation
     no_vote_heading`` in ``docs/RESULTS.md``). The modulation starts at zero, so an untrained branch
     votes as it would without it. For the same reason each vote sees about the whole crop: the third
     dilated convolution (dilation 8) widens a vote's view from 27 to 59 of the crop's pixels, and on
-    fold 1 of the quick set it cut the voted TCP's held-out error from 6.0 / 6.0 / 8.0 mm to 5.2 / 5.4 /
-    5.9 (x, y, z; ``kukapick sanet eval --run`` prints them) and the validation loss (``result.json``)
+    fold 1 of 3000 episodes of 12 frames it cut the voted TCP's held-out error from 6.0 / 6.0 / 8.0 mm to
+    5.2 / 5.4 / 5.9 (x, y, z; ``kukapick sanet eval --run`` prints them) and the validation loss (``result.json``)
     from 3.93 to 3.44, for 9-22 % more time per fold ("its vote branch dilated 2 and 4" in
     ``docs/RESULTS.md``). Twice the channels (64) gained less with dilations 2 and 4 (5.4 / 5.8 / 6.6
     mm) and, with the third dilation as well, halved the training steps' speed.

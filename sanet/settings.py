@@ -14,13 +14,13 @@ ABLATIONS = ("none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_det
 CONDITIONS = ("normal", "distractor", "occlusion", "dim")
 
 #: The approach axis's loss weight. The MSE of a unit vector is small (10 degrees off: 0.01): at weight 1
-#: the axis came out 10.6 degrees off on average (fold 1 of the quick set), at 100 5.6 degrees. The
+#: the axis came out 10.6 degrees off on average (fold 1 of 3000 episodes of 12 frames), at 100 5.6 degrees. The
 #: heading features it trains are shared by the theta, action and state heads and the vote branch; over
-#: the quick set's 5 folds, as trained, theta rose from 98.9 to 99.4 and action from 98.5 to 98.8, X, Y
+#: the 5 folds of 3000 episodes, as trained, theta rose from 98.9 to 99.4 and action from 98.5 to 98.8, X, Y
 #: and Z stayed within 0.3 points (``docs/RESULTS.md``).
 APPROACH_AXIS_WEIGHT = 100.0
 #: The TCP losses are linear beyond this error (cm). At 1 cm the gradient of a 5 mm error is half that of
-#: a 2 cm one; at 1 mm, over the quick set's 5 folds, the voted TCP's mean error fell from 8.1 / 7.6 / 9.3
+#: a 2 cm one; at 1 mm, over the 5 folds of 3000 episodes, the voted TCP's mean error fell from 8.1 / 7.6 / 9.3
 #: to 7.9 / 7.5 / 9.1 mm (x, y, z) and held-out X, Y, Z rose from 94.8 / 91.2 / 90.7 to 95.1 / 91.4 / 91.1.
 TCP_HUBER_BETA_CM = 0.1
 
@@ -51,22 +51,24 @@ class TrainPreset:
 #: ``quick`` halves the crop (75 x 50): the gripper's buffered box spans about 70 x 80 px (width x height)
 #: of the quick set's 320 x 240 observer frames and 95 x 105 at 480 x 360, so the thesis's 150 x 100 would
 #: only upsample it, at twice the cost. ``full`` is the thesis's crop on a 240 x 320 input frame.
-#: ``quick``'s 12 epochs: with each training step compiled
-#: (:func:`kukapick.sanet.train.compiled_training_loss`) and its batches converted and brightened in torch,
-#: an epoch's steps took 31 s on this 2-core CPU against 70 s before (eager, in numpy; 45 s compiled), so 12
-#: epochs of the five folds on the quick set (3000 episodes of 12 frames) took 35 minutes, the whole ``sanet
-#: train`` command, where 8 had taken 51. On fold 1 at 8, 10 and 12 epochs: X / Y / Z 97.5 / 93.9 / 95.0,
-#: 97.9 / 94.8 / 94.9 and 97.8 / 94.9 / 94.8, the voted TCP off by 5.2 / 5.4 / 5.9, 4.9 / 5.4 / 5.7 and 4.7
-#: / 5.1 / 5.7 mm (x, y, z); over the five folds, 12 against 8: X / Y / Z 96.6 / 94.8 / 94.4 against 96.3 /
-#: 93.5 / 94.5, the TCP off by 4.9 / 5.0 / 5.9 mm against 5.6 / 5.6 / 6.3 (``docs/RESULTS.md``). Its
-#: learning rate (chosen at 8 epochs) is the one of 1e-3, 2e-3, 3e-3, 5e-3, 8e-3 and 1.5e-2 that scored best
-#: on fold 1's validation slice (``--lr``; the test fold played no part; X, Y, Z once calibrated): at 1e-3
-#: the net underfit in 8 epochs (fold 1's validation loss still fell from 4.55 to 4.33 in the last epoch).
+#: ``quick``'s 6 epochs are sized for the quick set, 6000 episodes of 12 frames: with each training step
+#: compiled (:func:`kukapick.sanet.train.compiled_training_loss`) and its batches converted and brightened in
+#: torch, an epoch's steps over it took 66 s on this 2-core CPU, and the whole ``sanet train`` command of 5
+#: folds 38 minutes. At the same number of steps, twice the episodes beat twice the epochs: over the 5 folds,
+#: 6000 episodes at 6 epochs against 3000 at 12, X / Y / Z / action 97.1 / 94.7 / 95.1 / 99.4 against 96.6 /
+#: 94.8 / 94.4 / 98.9 (``docs/RESULTS.md``); on 500 new episodes (``kukapick sanet dataset --out
+#: test_normal500 --episodes 500 --frames 12 --seed 5``, then ``sanet eval --run RUN --test-data
+#: test_normal500``), fold 1's models 97.7 / 91.9 / 94.0 / 99.4 against 97.1 / 93.7 / 94.3 / 98.8. On 3000
+#: episodes, fold 1 at 8, 10 and 12 epochs had scored X / Y / Z 97.5 / 93.9 / 95.0, 97.9 / 94.8 / 94.9 and
+#: 97.8 / 94.9 / 94.8: more epochs gave less each time. Its learning rate (chosen at 8 epochs) is the one
+#: of 1e-3, 2e-3, 3e-3, 5e-3, 8e-3 and 1.5e-2 that scored best on fold 1's validation slice (``--lr``; the
+#: test fold played no part; X, Y, Z once calibrated): at 1e-3 the net underfit in 8 epochs (fold 1's
+#: validation loss still fell from 4.55 to 4.33 in the last epoch).
 #: Over the 5 folds, 8e-3 against 1e-3 (vote branch dilated 2 and 4): the voted TCP's held-out error 6.6 /
 #: 6.4 / 7.8 mm (x, y, z) against 7.9 / 7.5 / 9.1, X / Y / Z 95.5 / 93.2 / 93.1 against 95.1 / 91.4 / 91.1.
 #: At 1.5e-2 the action head lost 3 points on fold 1 (``docs/RESULTS.md``, the ablation tables).
 PRESETS = {
-    "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=12),
+    "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=6),
     "full": TrainPreset(frame_hw=(240, 320), crop_hw=(150, 100), batch_size=64, lr=5e-4, max_epochs=60),
 }
 

@@ -154,10 +154,16 @@ def test_an_ablation_runs_robustness_scores_sit_beside_the_main_runs_fold_1(root
     assert f"| SA-Net, fold 1, {occlusion_set} | {fold_1:.1f} |" in page and "fold 1 model (the same split)" in page
     assert ("| SA-Net, 25% of the training samples half-occluded (`--occlusion-fraction 0.25`) (1 fold), " + occlusion_set
             + " | 77.7 | 77.7 |") in page
-    # trained on other data: its own sets' scores, not beside the main run's fold 1 (another split, other sets)
+    # trained on other data: not beside the main run's fold 1 (another split), on the main table's sets or its own
     _edit(root, "sanet_ablations.json", lambda data: scored(data, "/elsewhere/other"))
     page = report.results_markdown(root)
-    assert f"| SA-Net, fold 1, {occlusion_set} |" not in page and "on the robustness sets of its own data" in page
+    assert f"| SA-Net, fold 1, {occlusion_set} |" not in page and "not the main run's data (so beside none" in page
+
+    def own_sets(data):
+        scored(data, "/elsewhere/other")
+        data["robustness"] = {"other_" + occlusion_set: data["robustness"][occlusion_set]}
+    _edit(root, "sanet_ablations.json", own_sets)
+    assert "on the robustness sets of its own data" in report.results_markdown(root)
 
 
 def test_sanet_rows_name_the_ablation_and_a_longer_run():
@@ -204,6 +210,24 @@ def test_sanet_ablations_are_tabled_per_dataset_against_the_full_model_on_it():
     moved = {**main_run, "settings": {**main_run["settings"], "data": "/elsewhere/short"}}
     (members, reference), *_ = report._ablation_groups(runs, moved)
     assert set(members) == {"d", "f"} and reference is moved
+
+
+def test_sanet_ablation_reference_on_other_epochs_is_of_the_main_runs_design_with_most_folds():
+    design = {"model": {"point_votes": True, "vote_heading": True, "dense_votes": True}}
+
+    def trained(epochs: int, folds: int = 1, ablation: str = "none", current: bool = True) -> dict:
+        run = _sanet_run("/d/old", ablation, folds=folds)
+        return run | (design if current else {}) | {"settings": {**run["settings"], "train": {"max_epochs": epochs}}}
+    main_run = {**_sanet_run("/d/new", folds=5, episodes=6000, frames=12), **design}
+    main_run["settings"] = {**main_run["settings"], "train": {"max_epochs": 6}}
+    ablation, longest, older, fewer = trained(12, ablation="rgb_only"), trained(12, 5), trained(12, 5, current=False), trained(12)
+    # none trained as long as the main run: of the main run's design, most folds
+    assert report._ablation_reference({"a": ablation, "o": older, "f": fewer, "l": longest}, main_run) is longest
+    assert report._ablation_reference({"a": ablation, "o": older, "f": fewer}, main_run) is fewer
+    assert report._ablation_reference({"a": ablation, "o": older}, main_run) is None
+    # one trained as long as the main run comes first, whatever its folds
+    short = trained(6)
+    assert report._ablation_reference({"a": ablation, "l": longest, "s": short}, main_run) is short
 
 
 def test_sanet_row_order_puts_the_reference_learning_rate_first_and_sweeps_slowest_first():
