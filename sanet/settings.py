@@ -54,9 +54,10 @@ class TrainPreset:
 #: ``quick``'s 6 epochs are sized for the quick set, 6000 episodes of 12 frames: with each training step
 #: compiled (:func:`kukapick.sanet.train.compiled_training_loss`) and its batches converted and brightened in
 #: torch, an epoch's steps over it took 66 s on this 2-core CPU, and the whole ``sanet train`` command of 5
-#: folds 38 minutes. At the same number of steps, twice the episodes beat twice the epochs: over the 5 folds,
-#: 6000 episodes at 6 epochs against 3000 at 12, X / Y / Z / action 97.1 / 94.7 / 95.1 / 99.4 against 96.6 /
-#: 94.8 / 94.4 / 98.9 (``docs/RESULTS.md``); on 500 new episodes (``kukapick sanet dataset --out
+#: folds 38 minutes (its input cache built beforehand, which takes about 6 minutes more). At the same
+#: number of steps, twice the episodes beat twice the epochs: over the 5 folds, 6000 episodes at 6 epochs
+#: against 3000 at 12, X / Y / Z / action 97.1 / 94.7 / 95.1 / 99.4 against 96.6 / 94.8 / 94.4 / 98.9
+#: (``docs/RESULTS.md``); on 500 new episodes (``kukapick sanet dataset --out
 #: test_normal500 --episodes 500 --frames 12 --seed 5``, then ``sanet eval --run RUN --test-data
 #: test_normal500``), fold 1's models 97.7 / 91.9 / 94.0 / 99.4 against 97.1 / 93.7 / 94.3 / 98.8. On 3000
 #: episodes, fold 1 at 8, 10 and 12 epochs had scored X / Y / Z 97.5 / 93.9 / 95.0, 97.9 / 94.8 / 94.9 and
