@@ -569,8 +569,8 @@ def _ablation_reference(runs: dict[str, Any], main_run: dict[str, Any]) -> dict[
     candidates = [report for report in (main_run, *runs.values())
                   if report["settings"]["ablation"] == "none" and _dataset(report) in ablation_data
                   and (as_long(report) or not _design_note(report, main_run))]
-    return max(candidates, key=lambda report: (as_long(report), report["folds_run"], report["settings"]["train"]["max_epochs"]),
-               default=None)
+    return max(candidates, default=None,
+               key=lambda report: (as_long(report), report["folds_run"], report["settings"]["train"]["max_epochs"]))
 
 
 def _ablation_groups(runs: dict[str, Any], main_run: dict[str, Any]) -> list[tuple[dict[str, Any], dict[str, Any] | None]]:

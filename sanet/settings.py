@@ -14,14 +14,14 @@ ABLATIONS = ("none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_det
 CONDITIONS = ("normal", "distractor", "occlusion", "dim")
 
 #: The approach axis's loss weight. The MSE of a unit vector is small (10 degrees off: 0.01): at weight 1
-#: the axis came out 10.6 degrees off on average (fold 1 of 3000 episodes of 12 frames), at 100 5.6 degrees. The
-#: heading features it trains are shared by the theta, action and state heads and the vote branch; over
-#: the 5 folds of 3000 episodes, as trained, theta rose from 98.9 to 99.4 and action from 98.5 to 98.8, X, Y
-#: and Z stayed within 0.3 points (``docs/RESULTS.md``).
+#: the axis came out 10.6 degrees off on average (fold 1 of 3000 episodes of 12 frames), at 100 5.6
+#: degrees. The heading features it trains are shared by the theta, action and state heads and the vote
+#: branch; over the 5 folds of 3000 episodes, as trained, theta rose from 98.9 to 99.4 and action from
+#: 98.5 to 98.8, X, Y and Z stayed within 0.3 points (``docs/RESULTS.md``).
 APPROACH_AXIS_WEIGHT = 100.0
 #: The TCP losses are linear beyond this error (cm). At 1 cm the gradient of a 5 mm error is half that of
-#: a 2 cm one; at 1 mm, over the 5 folds of 3000 episodes, the voted TCP's mean error fell from 8.1 / 7.6 / 9.3
-#: to 7.9 / 7.5 / 9.1 mm (x, y, z) and held-out X, Y, Z rose from 94.8 / 91.2 / 90.7 to 95.1 / 91.4 / 91.1.
+#: a 2 cm one; at 1 mm, over the 5 folds of 3000 episodes, the voted TCP's mean error fell from 8.1 / 7.6
+#: / 9.3 to 7.9 / 7.5 / 9.1 mm (x, y, z) and held-out X, Y, Z rose from 94.8 / 91.2 / 90.7 to 95.1 / 91.4 / 91.1.
 TCP_HUBER_BETA_CM = 0.1
 
 

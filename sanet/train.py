@@ -100,9 +100,9 @@ def forward_training_loss(model: SANet, inputs: Sequence[torch.Tensor], labels: 
 def compiled_training_loss() -> Callable[..., torch.Tensor]:
     """:func:`forward_training_loss` through ``torch.compile`` (inductor): fused element-wise kernels
     (batch norm, ReLU, the ConvLSTM gates). On this 2-core CPU a quick-preset epoch's steps over 3000
-    episodes took 45 s against 70 s eager (78 against 122 ms a step, the batches' loading aside). The first call compiles:
-    40 s to 90 s the first time on a machine, seconds once inductor's cache in the temp folder holds it
-    (training's stream keeps one batch shape, so it compiles once). Where compiling fails (no C++
+    episodes took 45 s against 70 s eager (78 against 122 ms a step, the batches' loading aside). The
+    first call compiles: 40 s to 90 s the first time on a machine, seconds once inductor's cache in the
+    temp folder holds it (training's stream keeps one batch shape, so it compiles once). Where compiling fails (no C++
     compiler, say), it warns and the step runs eagerly."""
     compiled = torch.compile(forward_training_loss)
     step = None
