@@ -22,7 +22,9 @@ masked frame carries two coordinate channels (pixel column and row, inside the b
 :func:`kukapick.sanet.inputs.make_inputs`), and the *box branch* (two dense layers of 32) reads
 phase I's box geometry (:func:`kukapick.sanet.inputs.box_geometry`: centre, size, two depth
 percentiles, and the extent of the gripper's surface back-projected into world metres) into the
-intercept branch and the state heads. The ``no_box_geometry`` ablation drops it.
+intercept branch and the state heads. The ``no_box_geometry`` ablation drops it; beside the vote
+branch it no longer adds anything measurable (fold 1 of 6000 episodes of 12 frames: X, Y, Z within 0.2
+points, ``docs/RESULTS.md``).
 
 A third addition, for the precision the grid cells need (the thesis's 95% on 9 cm cells means the
 TCP to about 4 mm): the *vote branch* (:class:`PointVotes`) looks at frame t's crop with the world
@@ -190,7 +192,11 @@ class PointVotes(nn.Module):
     weighted mean, in float32 whatever autocast computes the convolutions in (bfloat16 keeps 8 bits of
     mantissa: millimetres at a metre). Training pulls every single vote within reach of the TCP towards
     it as well as their mean (:func:`kukapick.sanet.train.dense_vote_loss`, as VoteNet and PVN3D
-    supervise their votes), so that each pixel learns its offset, not only the mix.
+    supervise their votes), so that each pixel learns its offset, not only the mix. On fold 1 of 6000
+    episodes of 12 frames, training without it (``--ablation no_dense_votes``) scored X, Y, Z 0.2, 0.1
+    and 0.4 points higher once calibrated (as trained Y 0.4 lower; ``docs/results/sanet_ablations.json``),
+    its voted TCP off by 4.2 / 4.6 / 5.2 mm against the main run's 4.5 / 4.7 / 5.4 over 5 folds: within
+    a fold's spread, and not yet tried over 5 folds.
     """
 
     def __init__(self, in_channels: int, context_size: int = 0, sharpness: float = 4.0, channels: int = 32,
