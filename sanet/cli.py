@@ -76,6 +76,8 @@ def _eval(args: argparse.Namespace) -> int:
                                                              "vote_sharpness_per_fold", "calibration_seconds")
                                      if key in report}
         payload["runs"][run]["model"] = run_model_config(Path(run))
+        # each run's own, so that merged ablation rows keep theirs; the top level is the first run's
+        payload["runs"][run]["state_errors"] = state_errors(Path(run))
         recorded = dataset_settings(Path(report["settings"]["data"]))
         payload["runs"][run]["recording"] = recorded["config"] | {"image_size": [recorded["camera"]["width"],
                                                                                  recorded["camera"]["height"]]}
@@ -87,7 +89,7 @@ def _eval(args: argparse.Namespace) -> int:
     if args.confusion_dir:
         for path in plot_confusions(Path(first), Path(args.confusion_dir)):
             print(f"wrote {path}")
-    payload["state_errors"] = state_errors(Path(first))
+    payload["state_errors"] = payload["runs"][first]["state_errors"]
     print()
     for name, errors in payload["state_errors"].items():
         print(f"{name}: {errors['error_percent']:.1f}% wrong, {errors['neighbour_percent_of_errors']:.0f}% of them the "

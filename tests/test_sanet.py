@@ -629,6 +629,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     robustness = payload["robustness"]["data"]
     assert len(robustness["sanet"]["x"]) == 2 and len(robustness["centroid"]["x"]) == 1
     errors = json.loads((tmp_path / "eval.json").read_text())["state_errors"]
+    assert payload["runs"][str(run)]["state_errors"] == errors  # each run's row holds its own
     predicted, truth = held_out_predictions(run)
     assert errors["y"]["error_percent"] == pytest.approx(100 * np.mean(predicted[:, 1] != truth[:, 1]))
     assert all(0 <= value <= 100 for axis in errors.values() for key, value in axis.items() if key.endswith("percent"))
