@@ -599,8 +599,8 @@ def _ablation_groups(runs: dict[str, Any], main_run: dict[str, Any]) -> list[tup
 
 def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
     """How a run's network differs from the ``reference``'s other than by its ablation (the vote branch,
-    its heading context and its dense loss came later; runs trained before them are kept): a label
-    suffix naming the first difference, or ""."""
+    its heading context and its dense loss came later, and the dense loss went again; runs trained before
+    them are kept): a label suffix naming the first difference, or ""."""
     def switch(run: dict[str, Any], name: str, before: Any = False) -> Any:
         return run.get("model", {}).get(name, before)
     ablation = report["settings"]["ablation"]
@@ -611,7 +611,8 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
         return ", trained before the vote branch existed" if reference_votes else ", with the vote branch"
     if not votes:
         return ""
-    # (switch, its value in the runs from before it, what came, what a run of the older design lacks)
+    # (switch, its value in the runs from before it, what came, what a run of the older design lacks);
+    # runs since the dense loss was dropped lack its switch, as those from before it did
     for name, old_value, before, added in (
             ("vote_heading", False, "the vote branch saw the heading", "the vote branch's heading context"),
             ("dense_votes", False, "the dense vote loss existed", "the dense vote loss"),

@@ -32,10 +32,9 @@ points its depth back-projects to, lets every pixel vote for the TCP (its point 
 offset) and adds the X, Y, Z logits of the voted TCP's cell to the state heads'. Where the TCP lies
 from a pixel depends on the whole gripper's pose, which a pixel's neighbourhood does not show, so the
 branch is conditioned on the top stream's heading features of frame t (``vote_heading``) and its
-dilated convolutions let every pixel see about the whole crop (``vote_dilations``), and training
-supervises every vote, not only their mean (``dense_votes``). The ``no_point_votes``
+dilated convolutions let every pixel see about the whole crop (``vote_dilations``). The ``no_point_votes``
 ablation drops the branch; so does ``rgb_only`` (the points are the depth); ``no_vote_heading`` keeps
-it without the heading features, ``no_dense_votes`` trains only the votes' mean.
+it without the heading features.
 
 Where the sizes differ from the thesis, and why: the thesis's frame is 640 x 480 and every layer
 strides by 3; our frame is 160 x 120 (a quarter in each direction; the observer renders at 320 x 240
@@ -76,8 +75,6 @@ class SANetConfig:
     point_votes: bool = True
     #: The vote branch sees the top stream's heading features of frame t (:class:`PointVotes`).
     vote_heading: bool = True
-    #: Training supervises every single vote, not only their weighted mean (:func:`~kukapick.sanet.train.dense_vote_loss`).
-    dense_votes: bool = True
     #: The vote branch's cell-logit sharpness at the start of training (learned; see :meth:`PointVotes.cell_logits`).
     vote_sharpness: float = 4.0
     #: Channels of the vote branch's convolutions (:class:`PointVotes`; 64 doubles a training step's time).
@@ -99,7 +96,7 @@ class SANetConfig:
                    relative_xy_branch=ablation != "no_relative_xy",
                    temporal_theta=ablation != "theta_frame_t_only", box_geometry=ablation != "no_box_geometry",
                    point_votes=ablation not in ("no_point_votes", "rgb_only"),
-                   vote_heading=ablation != "no_vote_heading", dense_votes=ablation != "no_dense_votes")
+                   vote_heading=ablation != "no_vote_heading")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -188,15 +185,13 @@ class PointVotes(nn.Module):
     ``docs/RESULTS.md``). Twice the channels (64) gained less with dilations 2 and 4 (5.4 / 5.8 / 6.6
     mm) and, with the third dilation as well, halved the training steps' speed.
 
-    ``cast`` gives every vote beside the point that cast it and its weight, and ``tally`` their
-    weighted mean, in float32 whatever autocast computes the convolutions in (bfloat16 keeps 8 bits of
-    mantissa: millimetres at a metre). Training pulls every single vote within reach of the TCP towards
-    it as well as their mean (:func:`kukapick.sanet.train.dense_vote_loss`, as VoteNet and PVN3D
-    supervise their votes), so that each pixel learns its offset, not only the mix. On fold 1 of 6000
-    episodes of 12 frames, training without it (``--ablation no_dense_votes``) scored X, Y, Z 0.2, 0.1
-    and 0.4 points higher once calibrated (as trained Y 0.4 lower; ``docs/results/sanet_ablations.json``),
-    its voted TCP off by 4.2 / 4.6 / 5.2 mm against the main run's 4.5 / 4.7 / 5.4 over 5 folds: within
-    a fold's spread, and not yet tried over 5 folds.
+    The votes and their weights are computed, and tallied, in float32 whatever autocast computes the
+    convolutions in (bfloat16 keeps 8 bits of mantissa: millimetres at a metre). Only their weighted
+    mean is trained. Pulling every single vote within reach towards the TCP as well (a dense vote loss,
+    as VoteNet and PVN3D supervise their votes) was part of the design until, over the 5 folds of 6000
+    episodes of 12 frames, training without it scored X / Y / Z 97.16 / 94.81 / 95.30 against 97.12 /
+    94.73 / 95.07 (action 99.27 against 99.36), its voted TCP off by 4.3 / 4.6 / 5.1 mm against 4.5 /
+    4.7 / 5.4, so it was dropped (``docs/RESULTS.md``).
     """
 
     def __init__(self, in_channels: int, context_size: int = 0, sharpness: float = 4.0, channels: int = 32,
@@ -218,19 +213,6 @@ class PointVotes(nn.Module):
     def forward(self, crop: torch.Tensor, points_m: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
         """``crop (B, C, h, w)``, ``points_m (B, 3, h, w)`` and, with ``context_size``, ``context
         (B, context_size)`` -> the TCP ``(B, 3)`` in world metres."""
-        votes, weights, _ = self.cast(crop, points_m, context)
-        return self.tally(votes, weights)
-
-    @staticmethod
-    def tally(votes: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        """The TCP ``(B, 3)``: the weighted mean of the votes ``(B, 3, n)`` with ``weights (B, n)``."""
-        with torch.autocast(votes.device.type, enabled=False):  # bfloat16 would round metres to millimetres
-            return torch.einsum("bn,bcn->bc", weights.float(), votes.float())
-
-    def cast(self, crop: torch.Tensor, points_m: torch.Tensor, context: torch.Tensor | None = None
-             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Every pixel's vote ``(B, 3, n)`` (world m), the votes' softmax weights ``(B, n)`` and the
-        points that cast them ``(B, 3, n)``, at half the crop's size (``n`` pixels)."""
         centred = (points_m - self.grid_centre_m[:, None, None]) / self.cell_size_m[:, None, None]
         hidden = self.features[0](torch.cat([crop, centred], dim=1))
         dilated = self.features[1:-1]
@@ -241,9 +223,10 @@ class PointVotes(nn.Module):
             hidden = conv(hidden)
         out = self.features[-1](hidden).float()  # the votes and their weights in float32 (see tally)
         points = nn.functional.interpolate(points_m, size=out.shape[2:], mode="nearest")
-        votes = points + VOTE_REACH_M * torch.tanh(out[:, 1:])
+        votes = (points + VOTE_REACH_M * torch.tanh(out[:, 1:])).flatten(2)
         weights = torch.softmax(out[:, 0].flatten(1), dim=1)
-        return votes.flatten(2), weights, points.flatten(2)
+        with torch.autocast(votes.device.type, enabled=False):  # bfloat16 would round metres to millimetres
+            return torch.einsum("bn,bcn->bc", weights, votes)
 
     def cell_logits(self, tcp_m: torch.Tensor) -> dict[str, torch.Tensor]:
         """X, Y, Z logits ``(B, cells)`` from the TCP ``(B, 3)``: the nearest cell centre scores highest."""
@@ -352,11 +335,7 @@ class SANet(nn.Module):
         for name, head in self.state_heads.items():
             out[name] = head(state)
         if self.config.point_votes:
-            votes, weights, sources = self.point_votes.cast(crops[:, -1], points,
-                                                            heading if self.config.vote_heading else None)
-            out["tcp_m"] = self.point_votes.tally(votes, weights)
-            if self.config.dense_votes:
-                out["votes_m"], out["vote_sources_m"] = votes, sources
+            out["tcp_m"] = self.point_votes(crops[:, -1], points, heading if self.config.vote_heading else None)
             for name, logits in self.point_votes.cell_logits(out["tcp_m"]).items():
                 out[name] = out[name] + logits
         return out

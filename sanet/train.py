@@ -38,7 +38,7 @@ from tqdm import tqdm
 from kukapick.io import write_bytes_atomic, write_json_atomic
 from kukapick.sanet.inputs import CachedStream, InputCache, Sample, index_samples, labels_by_head
 from kukapick.sanet.labels import HEAD_NAMES
-from kukapick.sanet.model import VOTE_REACH_M, SANet, SANetConfig
+from kukapick.sanet.model import SANet, SANetConfig
 from kukapick.envs.camera import Camera
 from kukapick.sanet.recording import SANET_CAMERA, camera_dict, camera_from_dict, dataset_camera, list_shards
 from kukapick.sanet.settings import ABLATIONS, APPROACH_AXIS_WEIGHT, PRECISIONS, PRESETS, TCP_HUBER_BETA_CM, TrainPreset
@@ -71,9 +71,8 @@ def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: 
                tcp_huber_beta_cm: float = TCP_HUBER_BETA_CM) -> torch.Tensor:
     """Sum of the five heads' cross-entropies, the approach axis's MSE times ``approach_axis_weight``,
     the intercept branch's MSE on standardised metres and the vote branch's Huber loss on the TCP in
-    centimetres (linear beyond ``tcp_huber_beta_cm``, so a few far-off votes do not swamp the rest),
-    plus, with ``dense_votes``, every single vote's (:func:`dense_vote_loss`); ``targets (B,
-    TARGET_SIZE)`` as :class:`~kukapick.sanet.inputs.ShardStream` yields them."""
+    centimetres (linear beyond ``tcp_huber_beta_cm``, so a few far-off votes do not swamp the rest);
+    ``targets (B, TARGET_SIZE)`` as :class:`~kukapick.sanet.inputs.ShardStream` yields them."""
     classes = labels_by_head(labels)
     loss = sum(nn.functional.cross_entropy(outputs[name], classes[name]) for name in HEAD_NAMES)
     loss = loss + approach_axis_weight * nn.functional.mse_loss(outputs["approach_axis"], targets[:, 3:6])
@@ -81,8 +80,6 @@ def sanet_loss(outputs: dict[str, torch.Tensor], labels: torch.Tensor, targets: 
         loss = loss + nn.functional.mse_loss(outputs["relative_xyz"], (targets[:, :3] - relative_mean) / relative_std)
     if "tcp_m" in outputs:
         loss = loss + nn.functional.smooth_l1_loss(outputs["tcp_m"] * 100, targets[:, 6:] * 100, beta=tcp_huber_beta_cm)
-    if "votes_m" in outputs:
-        loss = loss + dense_vote_loss(outputs["votes_m"], outputs["vote_sources_m"], targets[:, 6:], tcp_huber_beta_cm)
     return loss
 
 
@@ -122,20 +119,6 @@ def compiled_training_loss() -> Callable[..., torch.Tensor]:
         return value
 
     return loss
-
-
-def dense_vote_loss(votes_m: torch.Tensor, sources_m: torch.Tensor, tcp_m: torch.Tensor,
-                    huber_beta_cm: float = TCP_HUBER_BETA_CM) -> torch.Tensor:
-    """Huber loss (cm, linear beyond ``huber_beta_cm``), averaged over the axes and the votes, of every
-    single vote ``(B, 3, n)`` whose source point ``(B, 3, n)`` lies within :data:`VOTE_REACH_M` of the
-    true TCP ``(B, 3)`` (a vote from farther away cannot reach it: the table, the floor, the arm's upper
-    links)."""
-    target = tcp_m[:, :, None]
-    # squared distances: torch's CPU norm over the axis dimension took 6 ms a batch here, 100 times this
-    reachable = (((sources_m - target) ** 2).sum(1) < VOTE_REACH_M ** 2).to(votes_m.dtype)
-    error = nn.functional.smooth_l1_loss(votes_m * 100, (target * 100).expand_as(votes_m), reduction="none",
-                                         beta=huber_beta_cm).mean(1)
-    return (error * reachable).sum() / reachable.sum().clamp(min=1.0)
 
 
 def predict_arrays(model: SANet, stream: Iterable, device: str) -> dict[str, np.ndarray]:
@@ -179,11 +162,13 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
         raise FileNotFoundError(f"SA-Net checkpoint not found: {path}")
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
-        # Checkpoints saved before the vote branch (its heading context, its dense loss) existed lack the
-        # switch: they were without it; those saved before the starting sharpness and the vote branch's
-        # width and dilations were settings started at 4 and had 32 channels, dilated 2 and 4.
-        saved = {"point_votes": False, "vote_heading": False, "dense_votes": False, "vote_sharpness": 4.0,
+        # Checkpoints saved before the vote branch (its heading context) existed lack the switch: they
+        # were without it; those saved before the starting sharpness and the vote branch's width and
+        # dilations were settings started at 4 and had 32 channels, dilated 2 and 4. Those saved while
+        # the dense vote loss existed name it: a training-only switch, no weights of its own.
+        saved = {"point_votes": False, "vote_heading": False, "vote_sharpness": 4.0,
                  "vote_channels": 32, "vote_dilations": (2, 4), **checkpoint["config"]}
+        saved.pop("dense_votes", None)
         config = SANetConfig(**{key: tuple(value) if isinstance(value, list) else value for key, value in saved.items()})
         model = SANet(config).to(device)
         model.load_state_dict(checkpoint["state_dict"])

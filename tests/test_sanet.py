@@ -44,7 +44,7 @@ def test_conv_lstm_cell_matches_a_hand_computed_step():
 
 
 @pytest.mark.parametrize("ablation", ["none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_box_geometry",
-                                      "no_point_votes", "no_vote_heading", "no_dense_votes"])
+                                      "no_point_votes", "no_vote_heading"])
 def test_shapes_through_the_network(ablation):
     config = SANetConfig.for_ablation(ablation, **TINY)
     model = SANet(config)
@@ -58,11 +58,6 @@ def test_shapes_through_the_network(ablation):
     assert ("tcp_m" in out) == (ablation not in ("no_point_votes", "rgb_only"))
     votes = getattr(model, "point_votes", None)
     assert (votes is not None and votes.film is not None) == (ablation not in ("no_point_votes", "rgb_only", "no_vote_heading"))
-    # every single vote (for the dense loss) at half the crop's size, with the point that cast it
-    has_votes = ablation not in ("no_point_votes", "rgb_only", "no_dense_votes")
-    assert ("votes_m" in out) == ("vote_sources_m" in out) == has_votes
-    if has_votes:
-        assert out["votes_m"].shape == out["vote_sources_m"].shape == (2, 3, 15 * 10)
 
 
 @pytest.mark.parametrize(("override", "message"), [({"lr": 0.0}, "lr must be positive, got 0.0"),
@@ -89,27 +84,7 @@ def test_training_precision_and_the_votes_tally_in_float32_under_bfloat16():
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         out = model(*inputs)
     # bfloat16 holds 8 bits of mantissa, about 4 mm at 1 m: the voted TCP must not pass through it
-    assert out["tcp_m"].dtype == out["votes_m"].dtype == torch.float32
-
-
-def test_the_dense_vote_loss_scores_each_vote_within_reach_of_the_tcp():
-    from kukapick.sanet.train import dense_vote_loss
-
-    tcp = torch.tensor([[0.5, 0.0, 0.1]])
-    # sources: two on the gripper (5 cm and 10 cm from the TCP), one on the floor 1 m away
-    sources = tcp[:, :, None] + torch.tensor([[[0.05, 0.1, 1.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])
-    exact = tcp[:, :, None].expand(1, 3, 3).clone()
-    assert dense_vote_loss(exact, sources, tcp).item() == 0.0
-    # the floor's vote is out of reach: however wrong, it costs nothing
-    far_off = exact.clone()
-    far_off[0, :, 2] += 0.3
-    assert dense_vote_loss(far_off, sources, tcp).item() == 0.0
-    # 3 cm off in x for one of the two reachable votes: Huber 3 - 0.1 / 2 (cm, linear beyond 1 mm) over
-    # its 3 axes, over 2 votes; 3 - 1 / 2 where it turns linear at 1 cm
-    off = exact.clone()
-    off[0, 0, 0] += 0.03
-    assert dense_vote_loss(off, sources, tcp).item() == pytest.approx(2.95 / 3 / 2, rel=1e-4)
-    assert dense_vote_loss(off, sources, tcp, huber_beta_cm=1.0).item() == pytest.approx(2.5 / 3 / 2, rel=1e-4)
+    assert out["tcp_m"].dtype == torch.float32
 
 
 def _tiny_training_batch(batch: int = 4) -> tuple[SANet, list[torch.Tensor], torch.Tensor, torch.Tensor]:
@@ -418,13 +393,12 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
     torch.save(saved, tmp_path / "older.pt")
     loaded_config = load_model(tmp_path / "older.pt")[0].config
     assert loaded_config.point_votes and not loaded_config.vote_heading
-    # and one trained before the dense vote loss (no "dense_votes") says it was without it
+    # and one saved while the dense vote loss existed (its training-only switch in the config) loads
     save_checkpoint(tmp_path / "older.pt", SANet(SANetConfig(**TINY)), {})
     saved = torch.load(tmp_path / "older.pt", weights_only=True)
-    del saved["config"]["dense_votes"]
+    saved["config"]["dense_votes"] = True
     torch.save(saved, tmp_path / "older.pt")
-    loaded_config = load_model(tmp_path / "older.pt")[0].config
-    assert loaded_config.vote_heading and not loaded_config.dense_votes
+    assert load_model(tmp_path / "older.pt")[0].config == SANetConfig(**TINY)
     # and one from before the vote logits started at sharpness 20 says it started at 4
     saved = torch.load(tmp_path / "older.pt", weights_only=True)
     del saved["config"]["vote_sharpness"]
