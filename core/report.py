@@ -559,8 +559,9 @@ def _dataset(report: dict[str, Any]) -> str:
 def _ablation_reference(runs: dict[str, Any], main_run: dict[str, Any]) -> dict[str, Any] | None:
     """The full model trained on the ablations' data (its fold 1 is the ablations' split): the main run's,
     or another full-model run in the ablations' report trained as long as the main run or else of its
-    design (:func:`_design_note`; a main run on more data trains fewer epochs), those as long as the main
-    run first, then most folds, then most epochs. None if there is none."""
+    design (:func:`_design_note`; a main run on more data trains fewer epochs; the dense vote loss aside,
+    which the older datasets' ablations all trained with), those as long as the main run first, then
+    most folds, then most epochs. None if there is none."""
     ablation_data = {_dataset(report) for report in runs.values() if report["settings"]["ablation"] != "none"}
     epochs = main_run["settings"]["train"]["max_epochs"]
 
@@ -568,7 +569,7 @@ def _ablation_reference(runs: dict[str, Any], main_run: dict[str, Any]) -> dict[
         return report["settings"]["train"]["max_epochs"] == epochs
     candidates = [report for report in (main_run, *runs.values())
                   if report["settings"]["ablation"] == "none" and _dataset(report) in ablation_data
-                  and (as_long(report) or not _design_note(report, main_run))]
+                  and (as_long(report) or not _design_note(report, main_run, ignore=("dense_votes",)))]
     return max(candidates, default=None,
                key=lambda report: (as_long(report), report["folds_run"], report["settings"]["train"]["max_epochs"]))
 
@@ -597,10 +598,11 @@ def _ablation_groups(runs: dict[str, Any], main_run: dict[str, Any]) -> list[tup
     return groups or [(runs, None)]
 
 
-def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
+def _design_note(report: dict[str, Any], reference: dict[str, Any], ignore: tuple[str, ...] = ()) -> str:
     """How a run's network differs from the ``reference``'s other than by its ablation (the vote branch,
     its heading context and its dense loss came later, and the dense loss went again; runs trained before
-    them are kept): a label suffix naming the first difference, or ""."""
+    them are kept): a label suffix, or "": the first addition it was trained before (it lacks the later
+    ones too), or else each thing it has that the reference lacks, but the switches in ``ignore``."""
     def switch(run: dict[str, Any], name: str, before: Any = False) -> Any:
         return run.get("model", {}).get(name, before)
     ablation = report["settings"]["ablation"]
@@ -613,21 +615,25 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any]) -> str:
         return ""
     # (switch, its value in the runs from before it, what came, what a run of the older design lacks);
     # runs since the dense loss was dropped lack its switch, as those from before it did
+    notes = []
     for name, old_value, before, added in (
             ("vote_heading", False, "the vote branch saw the heading", "the vote branch's heading context"),
             ("dense_votes", False, "the dense vote loss existed", "the dense vote loss"),
             ("vote_sharpness", 4.0, "the vote logits started at sharpness 20 (they started at 4)",
              "the vote logits starting at sharpness 20, not 4")):
-        if ablation != f"no_{name}" and switch(report, name, old_value) != switch(reference, name, old_value):
-            return f", trained before {before}" if switch(reference, name, old_value) != old_value else f", with {added}"
+        if (ablation != f"no_{name}" and name not in ignore
+                and switch(report, name, old_value) != switch(reference, name, old_value)):
+            if switch(reference, name, old_value) != old_value:
+                return f", trained before {before}"
+            notes.append(f", with {added}")
     shape, reference_shape = _vote_shape(report), _vote_shape(reference)
     if shape[0] != reference_shape[0] and shape[1] != reference_shape[1]:
-        return f", its vote branch {_vote_shape_text(*shape)} (not {_vote_shape_text(*reference_shape)})"
-    if shape[0] != reference_shape[0]:
-        return f", its vote branch {shape[0]} channels wide (not {reference_shape[0]})"
-    if shape[1] != reference_shape[1]:
-        return f", its vote branch dilated {_series(shape[1])} (not {_series(reference_shape[1])})"
-    return ""
+        notes.append(f", its vote branch {_vote_shape_text(*shape)} (not {_vote_shape_text(*reference_shape)})")
+    elif shape[0] != reference_shape[0]:
+        notes.append(f", its vote branch {shape[0]} channels wide (not {reference_shape[0]})")
+    elif shape[1] != reference_shape[1]:
+        notes.append(f", its vote branch dilated {_series(shape[1])} (not {_series(reference_shape[1])})")
+    return "".join(notes)
 
 
 def _vote_shape(run: dict[str, Any]) -> tuple[int, list[int]]:

@@ -228,6 +228,9 @@ def test_sanet_ablation_reference_on_other_epochs_is_of_the_main_runs_design_wit
     # one trained as long as the main run comes first, whatever its folds
     short = trained(6)
     assert report._ablation_reference({"a": ablation, "l": longest, "s": short}, main_run) is short
+    # a main run trained after the dense vote loss was dropped still finds the older data's full model
+    mean_votes = {**main_run, "model": {"point_votes": True, "vote_heading": True}}
+    assert report._ablation_reference({"a": ablation, "o": older, "l": longest}, mean_votes) is longest
 
 
 def test_sanet_row_order_puts_the_reference_learning_rate_first_and_sweeps_slowest_first():
@@ -283,6 +286,15 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
     assert [row[0] for row in rows] == ["SA-Net (1 fold)", "SA-Net, with the vote logits starting at sharpness 20, not 4 (1 fold)"]
     rows = report._sanet_rows({"n": {**run("none", True), "model": dense}}, reference={**run("none", True), "model": sharper})
     assert [row[0] for row in rows] == ["SA-Net, trained before the vote logits started at sharpness 20 (they started at 4) (1 fold)"]
+    # since the dense vote loss was dropped: a run that had it says so, and names what else it has
+    mean_votes = {"point_votes": True, "vote_heading": True, "vote_channels": 32, "vote_dilations": [2, 4, 8]}
+    rows = report._sanet_rows({"p": {**run("none", True), "model": {**sharper, "vote_dilations": [2, 4]}},
+                               "q": {**run("no_vote_heading", True), "model": {**dense, "vote_dilations": [2, 4, 8]}}},
+                              reference={**run("none", True), "model": mean_votes})
+    assert [row[0] for row in rows] == [
+        "SA-Net, with the dense vote loss, with the vote logits starting at sharpness 20, not 4, its vote branch"
+        " dilated 2 and 4 (not 2, 4 and 8) (1 fold)",
+        "without the vote branch's heading context (frame t's heading features), with the dense vote loss (1 fold)"]
     # the vote branch's width and dilations (runs whose JSON lacks them had 32 channels, dilated 2 and 4)
     wide = {**dense, "vote_channels": 64, "vote_dilations": [2, 4, 8]}
     rows = report._sanet_rows({"n": {**run("none", True), "model": dense},
