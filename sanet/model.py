@@ -221,7 +221,7 @@ class PointVotes(nn.Module):
             if film is not None:
                 hidden = hidden * (1 + film[:, step, 0]) + film[:, step, 1]
             hidden = conv(hidden)
-        out = self.features[-1](hidden).float()  # the votes and their weights in float32 (see tally)
+        out = self.features[-1](hidden).float()  # the votes and their weights in float32 (tallied below)
         points = nn.functional.interpolate(points_m, size=out.shape[2:], mode="nearest")
         votes = (points + VOTE_REACH_M * torch.tanh(out[:, 1:])).flatten(2)
         weights = torch.softmax(out[:, 0].flatten(1), dim=1)
