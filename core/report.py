@@ -810,14 +810,7 @@ def _sanet(results: Results) -> str:
     if main is None:
         return ""
     thesis = main["thesis"]
-    run_name, run = next(iter(main["runs"].items()))
-    folds = run["per_fold_accuracy_percent"]
-    fold_rows = [[str(fold + 1), *(f"{folds[name][fold]:.2f}" for name in SANET_HEADS)] for fold in range(run["folds_run"])]
-    fold_rows.append(["mean ± SD", *(f"**{run['mean_accuracy_percent'][name]:.2f}** ± {run['sd_accuracy_percent'][name]:.2f}"
-                                     for name in SANET_HEADS)])
-    fold_rows.append(["thesis, PhantomX arm (Table 4.3)", *(f"{thesis['arm_percent'][name]:.1f}" for name in SANET_HEADS)])
-    reached = [name for name in SANET_HEADS if run["mean_accuracy_percent"][name] >= thesis["arm_percent"][name]]
-    missed = [name for name in SANET_HEADS if name not in reached]
+    (run_name, run), *longer_runs = main["runs"].items()
     settings = run["settings"]
     threads, brightness = run.get("torch_threads"), settings["train"].get("brightness_range")
     threads_flag = f" --threads {threads}" if threads == 1 else ""
@@ -851,11 +844,10 @@ Machine: {machine_text(results, main)}.
 {settings['folds']} folds stratified by action and grouped by episode, early stopping with patience
 {settings['train']['patience']}. Held-out accuracy (%), the shape of the thesis's Table 4.3:
 
-{table(["fold", *SANET_HEADS], fold_rows)}
+{table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
-- Goals, at least the thesis's arm figures: {'met for ' + ', '.join(reached) if reached else 'met for no head'}"""
-             + (f"; **not met** for {', '.join(missed)}." if missed else ".")
-             + f"\n- {time_text}; goal under 45 minutes for the quick preset: {met(time_goal <= 45 * 60)}."
+- Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
+- {time_text}; goal under 45 minutes for the quick preset: {met(time_goal <= 45 * 60)}."""
              + _sanet_state_errors(main.get("state_errors"), _sanet_data(run)[2]) + _sanet_calibration(run, run_name),
              "- Scope, and where it departs from the thesis: the simulated Kuka iiwa replaces the PhantomX arm;"
              " the 5 x 9 x 7 grid spans the arm's workspace above the table (cells of 13 x 9 x 9 cm, reaching back"
@@ -880,7 +872,8 @@ Machine: {machine_text(results, main)}.
              f" The thesis trained 26 hours per fold on a GPU; the quick preset trains each fold for at most"
              f" {settings['train']['max_epochs']} epochs on this CPU, with Adam at a learning rate of {settings['train']['lr']:g}.",
              "", "Confusion matrices over all held-out folds (row-normalised):", "",
-             " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS)]
+             " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS),
+             *(_sanet_longer_run(name, longer, run_name, run, thesis) for name, longer in longer_runs)]
     if ablations:
         groups = [(dict(sorted(runs.items(), key=lambda item: _sanet_row_order(item[1], reference or run))), reference)
                   for runs, reference in _ablation_groups(ablations["runs"], run)]
@@ -950,6 +943,63 @@ Machine: {machine_text(results, main)}.
     return "\n".join(lines)
 
 
+def _sanet_fold_rows(run: dict[str, Any], thesis: dict[str, Any]) -> list[list[str]]:
+    """Table 4.3's rows: a run's held-out accuracy (%) per fold, their mean ± SD, and the thesis's."""
+    folds = run["per_fold_accuracy_percent"]
+    rows = [[str(fold + 1), *(f"{folds[name][fold]:.2f}" for name in SANET_HEADS)] for fold in range(run["folds_run"])]
+    rows.append(["mean ± SD", *(f"**{run['mean_accuracy_percent'][name]:.2f}** ± {run['sd_accuracy_percent'][name]:.2f}"
+                                for name in SANET_HEADS)])
+    rows.append(["thesis, PhantomX arm (Table 4.3)", *(f"{thesis['arm_percent'][name]:.1f}" for name in SANET_HEADS)])
+    return rows
+
+
+def _sanet_heads_reached(run: dict[str, Any], thesis: dict[str, Any]) -> str:
+    """Which heads' mean held-out accuracy reaches the thesis's arm figure: "met for ...; **not met** for ..."."""
+    reached = [name for name in SANET_HEADS if run["mean_accuracy_percent"][name] >= thesis["arm_percent"][name]]
+    missed = [name for name in SANET_HEADS if name not in reached]
+    return (("met for " + ", ".join(reached) if reached else "met for no head")
+            + (f"; **not met** for {', '.join(missed)}." if missed else "."))
+
+
+#: ``sanet train``'s flags that override a preset's setting, by the setting's name.
+SANET_TRAIN_FLAGS = {"max_epochs": "--max-epochs", "lr": "--lr", "occlusion_fraction": "--occlusion-fraction"}
+
+
+def _sanet_overrides(name: str, run: dict[str, Any], main_run: dict[str, Any]) -> str:
+    """The ``sanet train`` flags by which a later run of ``sanet_quick.json`` differs from its first (the
+    main run), e.g. "--max-epochs 10"; a run that differs otherwise is an error."""
+    train, main_train = run["settings"]["train"], main_run["settings"]["train"]
+    changed = {key: value for key, value in train.items() if value != main_train.get(key)}
+    unknown = sorted(set(changed) - set(SANET_TRAIN_FLAGS))
+    if (unknown or _dataset(run) != _dataset(main_run) or run["settings"]["ablation"] != "none"
+            or run.get("model") != main_run.get("model")):
+        raise ValueError(f"sanet_quick.json: run {name!r} differs from the first run by more than"
+                         f" {', '.join(SANET_TRAIN_FLAGS.values())} ({', '.join(unknown) or 'data, ablation or network'});"
+                         " it belongs in sanet_ablations.json")
+    return " ".join(f"{SANET_TRAIN_FLAGS[key]} {value:g}" for key, value in changed.items())
+
+
+def _sanet_longer_run(name: str, run: dict[str, Any], main_name: str, main_run: dict[str, Any],
+                      thesis: dict[str, Any]) -> str:
+    """A run after the first in ``sanet_quick.json``: the main run's command again on its data and split
+    with preset settings overridden (e.g. trained for more epochs), its folds in Table 4.3's shape."""
+    flags, main_train = _sanet_overrides(name, run, main_run), main_run["settings"]["train"]
+    settings = main_run["settings"]
+    return f"""
+### The main run's command with `{flags}`
+
+    kukapick sanet train --data {Path(settings['data']).name} --out {name} --folds {settings['folds']} --preset {settings['preset']} {flags}
+    kukapick sanet eval --run {main_name} {name} --json docs/results/sanet_quick.json --merge
+
+The same data, folds and network as the main table; only `{flags}` differs. Held-out accuracy (%):
+
+{table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
+
+- Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
+- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds, against
+  {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's (up to {main_train['max_epochs']} epochs)."""
+
+
 def _sanet_observer_gaps(results: Results) -> list[str]:
     """The observer over a recorded test set at each frame gap (``sanet_observe_gap*.json``)."""
     reports = sorted((results.get(name) for name in results.names("sanet_observe_gap*.json")), key=lambda r: r["gap"])
@@ -1014,11 +1064,13 @@ def readme_table(root: Path = REPO_ROOT) -> str:
                      f"{minutes(sum(scratch['stage_seconds'].values()))}, {count(scratch)}", ""])
     sanet = results.get("sanet_quick.json")
     if sanet:
-        sanet_run = next(iter(sanet["runs"].values()))
-        rows.append(["SA-Net held-out accuracy x / y / z / theta / action (%)",
-                     " / ".join(f"{sanet_run['mean_accuracy_percent'][name]:.1f}" for name in SANET_HEADS)
-                     + f" ({sanet_run['folds_run']} folds, {_sanet_data_text(sanet_run)})",
-                     " / ".join(f"{sanet['thesis']['arm_percent'][name]:.1f}" for name in SANET_HEADS) + " (thesis)"])
+        (_, main_run), *longer_runs = sanet["runs"].items()
+        for name, sanet_run in [("", main_run), *longer_runs]:
+            rows.append(["SA-Net held-out accuracy x / y / z / theta / action (%)"
+                         + (f", `{_sanet_overrides(name, sanet_run, main_run)}`" if name else ""),
+                         " / ".join(f"{sanet_run['mean_accuracy_percent'][name]:.1f}" for name in SANET_HEADS)
+                         + f" ({sanet_run['folds_run']} folds, {_sanet_data_text(sanet_run)})",
+                         " / ".join(f"{sanet['thesis']['arm_percent'][name]:.1f}" for name in SANET_HEADS) + " (thesis)"])
     return "\n".join([README_BEGIN, table(["what", "kukapick", "original work / peer"], rows), README_END])
 
 

@@ -99,6 +99,32 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
             "(`--no-compile` turns it off); goal under 45 minutes") in report.results_markdown(root)
 
 
+def test_a_later_run_of_the_main_json_is_the_main_command_with_its_overrides(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    (main_name, main_run), = main_json["runs"].items()
+    longer = json.loads(json.dumps(main_run))
+    longer["settings"]["train"]["max_epochs"] = main_run["settings"]["train"]["max_epochs"] + 4
+    longer["mean_accuracy_percent"] = {name: 99.9 for name in longer["mean_accuracy_percent"]}
+    epochs = longer["settings"]["train"]["max_epochs"]
+
+    def add(data):
+        data["runs"]["runs/longer"] = longer
+    _edit(root, "sanet_quick.json", add)
+    page = report.results_markdown(root)
+    assert f"### The main run's command with `--max-epochs {epochs}`" in page
+    assert f"--out runs/longer --folds 5 --preset quick --max-epochs {epochs}\n" in page
+    assert f"kukapick sanet eval --run {main_name} runs/longer --json docs/results/sanet_quick.json --merge" in page
+    assert "**99.90**" in page and "met for x, y, z, theta, action." in page
+    assert f"| SA-Net held-out accuracy x / y / z / theta / action (%), `--max-epochs {epochs}` | 99.9 / 99.9" in report.readme_table(root)
+    assert page.index("![x](sanet_confusion_x.png)") < page.index("### The main run's command")  # the main run's
+
+    def other_data(data):
+        data["runs"]["runs/longer"]["settings"]["data"] = "/elsewhere/other"
+    _edit(root, "sanet_quick.json", other_data)
+    with pytest.raises(ValueError, match="run 'runs/longer' differs from the first run by more than"):
+        report.results_markdown(root)
+
+
 def test_readme_without_markers_is_an_error(root: Path):
     (root / "README.md").write_text("# no table here\n")
     with pytest.raises(ValueError, match="results block"):
