@@ -729,13 +729,18 @@ def _sanet_state_errors(errors: dict | None, image_size: tuple[int, int]) -> str
               " centimetre off names the neighbour. An estimate off by e along an axis names the wrong cell"
               " for about e / (cell size) of uniformly placed samples, so the thesis's 95% on cells 9 cm wide"
               f" needs the TCP to within about 4 mm on average, from a {width} x {height} view in which a pixel spans"
-              f" {pixel_mm:.1f} mm at the workspace's centre, 1.6 m away."
-            + (" The vote branch's TCP is off by " + ", ".join(f"{axis['tcp_error_mm_mean']:.0f}" for axis in errors.values())
-               + " mm on average (median " + ", ".join(f"{axis['tcp_error_mm_median']:.0f}" for axis in errors.values())
-               + "), x, y, z; the voted TCP's cell alone would score "
-               + " / ".join(f"{axis['voted_cell_accuracy_percent']:.1f}" for axis in errors.values())
-               + "% (the heads add the bottom stream's logits to it)." if "tcp_error_mm_mean" in next(iter(errors.values()))
-               else ""))
+              f" {pixel_mm:.1f} mm at the workspace's centre, 1.6 m away." + _sanet_tcp_errors(errors))
+
+
+def _sanet_tcp_errors(errors: dict | None) -> str:
+    """A sentence (with a leading space): how far off the vote branch's TCP is (``state_errors``), or ""."""
+    if not errors or "tcp_error_mm_mean" not in next(iter(errors.values())):
+        return ""
+    return (" The vote branch's TCP is off by " + ", ".join(f"{axis['tcp_error_mm_mean']:.1f}" for axis in errors.values())
+            + " mm on average (median " + ", ".join(f"{axis['tcp_error_mm_median']:.1f}" for axis in errors.values())
+            + "), x, y, z; the voted TCP's cell alone would score "
+            + " / ".join(f"{axis['voted_cell_accuracy_percent']:.1f}" for axis in errors.values())
+            + "% (the heads add the bottom stream's logits to it).")
 
 
 def _sanet_calibration(run: dict[str, Any], run_name: str) -> str:
@@ -810,7 +815,7 @@ def _sanet(results: Results) -> str:
     if main is None:
         return ""
     thesis = main["thesis"]
-    (run_name, run), *longer_runs = main["runs"].items()
+    (run_name, run), *longer_runs = _sanet_main_first(main)
     settings = run["settings"]
     threads, brightness = run.get("torch_threads"), settings["train"].get("brightness_range")
     threads_flag = f" --threads {threads}" if threads == 1 else ""
@@ -943,6 +948,13 @@ Machine: {machine_text(results, main)}.
     return "\n".join(lines)
 
 
+def _sanet_main_first(report: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """``sanet_quick.json``'s runs as (name, run), the main run first: the first ``--run`` of the ``sanet eval``
+    call that wrote it (``main_run``; reports from before it had one run)."""
+    name = report.get("main_run", next(iter(report["runs"])))
+    return [(name, report["runs"][name]), *((other, run) for other, run in report["runs"].items() if other != name)]
+
+
 def _sanet_fold_rows(run: dict[str, Any], thesis: dict[str, Any]) -> list[list[str]]:
     """Table 4.3's rows: a run's held-out accuracy (%) per fold, their mean ± SD, and the thesis's."""
     folds = run["per_fold_accuracy_percent"]
@@ -996,8 +1008,8 @@ The same data, folds and network as the main table; only `{flags}` differs. Held
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
-- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds, against
-  {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's (up to {main_train['max_epochs']} epochs)."""
+- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's (up to {main_train['max_epochs']} epochs).""" + ("\n-" + _sanet_tcp_errors(run.get("state_errors"))
+                                                                         if run.get("state_errors") else "")
 
 
 def _sanet_observer_gaps(results: Results) -> list[str]:
@@ -1064,7 +1076,7 @@ def readme_table(root: Path = REPO_ROOT) -> str:
                      f"{minutes(sum(scratch['stage_seconds'].values()))}, {count(scratch)}", ""])
     sanet = results.get("sanet_quick.json")
     if sanet:
-        (_, main_run), *longer_runs = sanet["runs"].items()
+        (_, main_run), *longer_runs = _sanet_main_first(sanet)
         for name, sanet_run in [("", main_run), *longer_runs]:
             rows.append(["SA-Net held-out accuracy x / y / z / theta / action (%)"
                          + (f", `{_sanet_overrides(name, sanet_run, main_run)}`" if name else ""),

@@ -67,7 +67,8 @@ def _eval(args: argparse.Namespace) -> int:
     reports = {run: read_report(Path(run)) for run in args.run}
     first = args.run[0]
     print(fold_table(reports[first]))
-    payload: dict = {"runs": {}, "thesis": THESIS}
+    # The JSON's keys are written sorted: "main_run" keeps which run came first (the report's main table).
+    payload: dict = {"runs": {}, "thesis": THESIS, "main_run": first}
     for run, report in reports.items():
         payload["runs"][run] = {key: report[key] for key in ("settings", "samples", "episodes", "folds_run",
                                                              "per_fold_accuracy_percent", "mean_accuracy_percent",

@@ -56,19 +56,21 @@ class TrainPreset:
 #: torch, an epoch's steps over it took 66 s on this 2-core CPU, and the whole ``sanet train`` command of 5
 #: folds 38 minutes (its input cache built beforehand, which takes about 6 minutes more); later the same
 #: machine ran about 1.5 times slower (the same code's epoch 94 s with ``--max-epochs 2``), and the command
-#: took 55 minutes. At the same number of steps, twice the episodes beat twice the epochs: over the 5
-#: folds, 6000 episodes at 6 epochs against 3000 at 12 (both with the dense vote loss of the time), X / Y /
-#: Z / action 97.1 / 94.7 / 95.1 / 99.4 against 96.6 / 94.8 / 94.4 / 98.9 (``docs/RESULTS.md``); on 500
-#: new episodes (``kukapick sanet dataset --out test_normal500 --episodes 500 --frames 12 --seed 5``, then
-#: ``sanet eval --run RUN --test-data test_normal500``), fold 1's models 97.7 / 91.9 / 94.0 / 99.4 against
-#: 97.1 / 93.7 / 94.3 / 98.8. On 3000 episodes, fold 1 at 8, 10 and 12 epochs had scored X / Y / Z 97.5 /
-#: 93.9 / 95.0, 97.9 / 94.8 / 94.9 and 97.8 / 94.9 / 94.8: more epochs gave less each time. Its learning
-#: rate (chosen at 8 epochs) is the one of 1e-3, 2e-3, 3e-3, 5e-3, 8e-3 and 1.5e-2 that scored best on
-#: fold 1's validation slice (``--lr``; the test fold played no part; X, Y, Z once calibrated): at 1e-3
-#: the net underfit in 8 epochs (fold 1's validation loss still fell from 4.55 to 4.33 in the last epoch).
-#: Over the 5 folds, 8e-3 against 1e-3 (vote branch dilated 2 and 4): the voted TCP's held-out error 6.6 /
-#: 6.4 / 7.8 mm (x, y, z) against 7.9 / 7.5 / 9.1, X / Y / Z 95.5 / 93.2 / 93.1 against 95.1 / 91.4 / 91.1.
-#: At 1.5e-2 the action head lost 3 points on fold 1 (``docs/RESULTS.md``, the ablation tables).
+#: took 55 minutes. Trained up to 10 epochs instead (``--max-epochs 10``, 85 minutes), the same 5 folds scored
+#: X / Y / Z 97.65 / 95.65 / 95.63 against 97.16 / 94.81 / 95.30, beyond the thesis's X and Y but not its Z
+#: (``docs/RESULTS.md``); the preset keeps 6 for its 45-minute goal. At the same number of steps, twice the
+#: episodes beat twice the epochs: over the 5 folds, 6000 episodes at 6 epochs against 3000 at 12 (both with
+#: the dense vote loss of the time), X / Y / Z / action 97.1 / 94.7 / 95.1 / 99.4 against 96.6 / 94.8 / 94.4 /
+#: 98.9 (``docs/RESULTS.md``); on 500 new episodes (``kukapick sanet dataset --out test_normal500 --episodes
+#: 500 --frames 12 --seed 5``, then ``sanet eval --run RUN --test-data test_normal500``), fold 1's models 97.7
+#: / 91.9 / 94.0 / 99.4 against 97.1 / 93.7 / 94.3 / 98.8. On 3000 episodes, fold 1 at 8, 10 and 12 epochs had
+#: scored X / Y / Z 97.5 / 93.9 / 95.0, 97.9 / 94.8 / 94.9 and 97.8 / 94.9 / 94.8: more epochs gave less each
+#: time. Its learning rate (chosen at 8 epochs) is the one of 1e-3, 2e-3, 3e-3, 5e-3, 8e-3 and 1.5e-2 that
+#: scored best on fold 1's validation slice (``--lr``; the test fold played no part; X, Y, Z once calibrated):
+#: at 1e-3 the net underfit in 8 epochs (fold 1's validation loss still fell from 4.55 to 4.33 in the last
+#: epoch). Over the 5 folds, 8e-3 against 1e-3 (vote branch dilated 2 and 4): the voted TCP's held-out error
+#: 6.6 / 6.4 / 7.8 mm (x, y, z) against 7.9 / 7.5 / 9.1, X / Y / Z 95.5 / 93.2 / 93.1 against 95.1 / 91.4 /
+#: 91.1. At 1.5e-2 the action head lost 3 points on fold 1 (``docs/RESULTS.md``, the ablation tables).
 PRESETS = {
     "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=6),
     "full": TrainPreset(frame_hw=(240, 320), crop_hw=(150, 100), batch_size=64, lr=5e-4, max_epochs=60),

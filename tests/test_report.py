@@ -92,7 +92,7 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     assert "kukapick sanet dataset --out sanet10 --episodes 10 --frames 12 --image-size 480x360 --seed 0" in page
     assert "100 samples (frame triples with gaps of 2-6 inside one action) from 10 episodes of 12 frames at 480 x 360;" in page
     assert "y 10.0% wrong, 97% of those the neighbouring cell" in page and "20%, 20%, 20% of the samples" in page
-    assert "TCP is off by 18, 18, 18 mm on average (median 13, 13, 13)" in page and "88.2 / 88.2 / 88.2%" in page
+    assert "TCP is off by 18.4, 18.4, 18.4 mm on average (median 13.0, 13.0, 13.0)" in page and "88.2 / 88.2 / 88.2%" in page
     run["compiled_step"] = True
     (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
     assert ("with 2 torch threads, each training step's forward pass and loss compiled with `torch.compile` "
@@ -101,20 +101,22 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
 
 def test_a_later_run_of_the_main_json_is_the_main_command_with_its_overrides(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
-    (main_name, main_run), = main_json["runs"].items()
+    main_name = main_json["main_run"]
+    main_run = main_json["runs"][main_name]
     longer = json.loads(json.dumps(main_run))
     longer["settings"]["train"]["max_epochs"] = main_run["settings"]["train"]["max_epochs"] + 4
     longer["mean_accuracy_percent"] = {name: 99.9 for name in longer["mean_accuracy_percent"]}
     epochs = longer["settings"]["train"]["max_epochs"]
 
-    def add(data):
-        data["runs"]["runs/longer"] = longer
+    def add(data):  # listed first, as a name sorted before the main run's would be
+        data["runs"] = {"runs/longer": longer, main_name: main_run}
     _edit(root, "sanet_quick.json", add)
     page = report.results_markdown(root)
     assert f"### The main run's command with `--max-epochs {epochs}`" in page
     assert f"--out runs/longer --folds 5 --preset quick --max-epochs {epochs}\n" in page
     assert f"kukapick sanet eval --run {main_name} runs/longer --json docs/results/sanet_quick.json --merge" in page
     assert "**99.90**" in page and "met for x, y, z, theta, action." in page
+    assert page.count("The vote branch's TCP is off by") == 2  # the main run's and the longer run's
     assert f"| SA-Net held-out accuracy x / y / z / theta / action (%), `--max-epochs {epochs}` | 99.9 / 99.9" in report.readme_table(root)
     assert page.index("![x](sanet_confusion_x.png)") < page.index("### The main run's command")  # the main run's
 
@@ -161,7 +163,7 @@ def test_from_scratch_time_comes_from_the_pipelines_own_stage_timer(root: Path):
 
 def test_an_ablation_runs_robustness_scores_sit_beside_the_main_runs_fold_1(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
-    main_name = next(iter(main_json["runs"]))
+    main_name = main_json["main_run"]
     occlusion_set = next(name for name in main_json["robustness"] if "occlusion" in name)
     heads = ("x", "y", "z", "theta", "action")
 

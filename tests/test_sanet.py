@@ -590,6 +590,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     payload = json.loads((tmp_path / "eval.json").read_text())
     assert payload["runs"][str(run)]["recording"]["frames_per_episode"] == 16  # how the run's data was recorded
     assert payload["robustness_run"] == str(run)                              # whose fold models scored the sets
+    assert payload["main_run"] == str(run)  # the first --run: the keys are written sorted, so order would not say
     # --merge keeps the rows of runs evaluated earlier (their folders may be gone) and replaces re-evaluated ones
     earlier = {"runs": {"gone/run": {"folds_run": 1}, str(run): {"folds_run": 0}}}
     (tmp_path / "ablations.json").write_text(json.dumps(earlier))
