@@ -995,8 +995,8 @@ def _sanet_longer_run(name: str, run: dict[str, Any], main_name: str, main_run: 
                       thesis: dict[str, Any]) -> str:
     """A run after the first in ``sanet_quick.json``: the main run's command again on its data and split
     with preset settings overridden (e.g. trained for more epochs), its folds in Table 4.3's shape."""
-    flags, main_train = _sanet_overrides(name, run, main_run), main_run["settings"]["train"]
-    settings = main_run["settings"]
+    flags, settings = _sanet_overrides(name, run, main_run), main_run["settings"]
+    tcp_errors = _sanet_tcp_errors(run.get("state_errors"))
     return f"""
 ### The main run's command with `{flags}`
 
@@ -1008,8 +1008,7 @@ The same data, folds and network as the main table; only `{flags}` differs. Held
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
-- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's (up to {main_train['max_epochs']} epochs).""" + ("\n-" + _sanet_tcp_errors(run.get("state_errors"))
-                                                                         if run.get("state_errors") else "")
+- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's (up to {settings['train']['max_epochs']} epochs).""" + (f"\n-{tcp_errors}" if tcp_errors else "")
 
 
 def _sanet_observer_gaps(results: Results) -> list[str]:
@@ -1076,10 +1075,11 @@ def readme_table(root: Path = REPO_ROOT) -> str:
                      f"{minutes(sum(scratch['stage_seconds'].values()))}, {count(scratch)}", ""])
     sanet = results.get("sanet_quick.json")
     if sanet:
-        (_, main_run), *longer_runs = _sanet_main_first(sanet)
-        for name, sanet_run in [("", main_run), *longer_runs]:
-            rows.append(["SA-Net held-out accuracy x / y / z / theta / action (%)"
-                         + (f", `{_sanet_overrides(name, sanet_run, main_run)}`" if name else ""),
+        runs = _sanet_main_first(sanet)
+        main_run = runs[0][1]
+        for run_name, sanet_run in runs:
+            suffix = "" if sanet_run is main_run else f", `{_sanet_overrides(run_name, sanet_run, main_run)}`"
+            rows.append(["SA-Net held-out accuracy x / y / z / theta / action (%)" + suffix,
                          " / ".join(f"{sanet_run['mean_accuracy_percent'][name]:.1f}" for name in SANET_HEADS)
                          + f" ({sanet_run['folds_run']} folds, {_sanet_data_text(sanet_run)})",
                          " / ".join(f"{sanet['thesis']['arm_percent'][name]:.1f}" for name in SANET_HEADS) + " (thesis)"])
