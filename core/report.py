@@ -820,9 +820,6 @@ def _sanet(results: Results) -> str:
     threads, brightness = run.get("torch_threads"), settings["train"].get("brightness_range")
     threads_flag = f" --threads {threads}" if threads == 1 else ""
     data_name = Path(settings["data"]).name
-    _, frames, (width, height) = _sanet_data(run)
-    size_flag = f" --image-size {width}x{height}" if (width, height) != SANET_DEFAULT_IMAGE_SIZE else ""
-    frames_flag = (f" --frames {frames}" if frames else "") + size_flag
     calibrate_line = f"\n    kukapick sanet calibrate --run {run_name}" if "calibration_seconds" in run else ""
     robustness = main.get("robustness")
     test_sets = sorted(robustness or ("test_normal", "test_distractor", "test_occlusion", "test_dim"), key=_condition_order)
@@ -840,7 +837,7 @@ def _sanet(results: Results) -> str:
 
 Machine: {machine_text(results, main)}.
 
-    kukapick sanet dataset --out {data_name} --episodes {run['episodes']}{frames_flag} --seed 0
+    {_sanet_dataset_command(run)}
     kukapick sanet train --data {data_name} --out {run_name} --folds {settings['folds']} --preset {settings['preset']}{threads_flag}{calibrate_line}
     kukapick sanet eval --run {run_name} --confusion-dir docs --json docs/results/sanet_quick.json \\
         --test-data {" ".join(test_sets)}
@@ -926,7 +923,7 @@ Machine: {machine_text(results, main)}.
                                for head in SANET_HEADS)])
         lines += ["", "### Robustness (Tables 4.5 and 4.6): the fold models on separately recorded test sets", "",
                   f"Each set is 40 new episodes (`kukapick sanet dataset --out {set_prefix}CONDITION --episodes 40 --seed S"
-                  f" --condition CONDITION{size_flag}`, seeds 1-4 for normal, distractor, occlusion, dim):"
+                  f" --condition CONDITION{_sanet_size_flag(run)}`, seeds 1-4 for normal, distractor, occlusion, dim):"
                   " a look-alike WSG-50 gripper on the table, a cardboard patch over about half the gripper, light"
                   " halved. SA-Net: mean ± SD over the fold models.", "", table(["", *SANET_HEADS], rows)]
         lines += _other_run_robustness(ablations, robustness, run)
@@ -973,42 +970,74 @@ def _sanet_heads_reached(run: dict[str, Any], thesis: dict[str, Any]) -> str:
             + (f"; **not met** for {', '.join(missed)}." if missed else "."))
 
 
+def _sanet_size_flag(run: dict[str, Any]) -> str:
+    """``sanet dataset``'s ``--image-size`` flag for a run's data, "" at the default size."""
+    width, height = _sanet_data(run)[2]
+    return f" --image-size {width}x{height}" if (width, height) != SANET_DEFAULT_IMAGE_SIZE else ""
+
+
+def _sanet_dataset_command(run: dict[str, Any]) -> str:
+    """The ``sanet dataset`` command that recorded a run's data (seed 0, as every training set here)."""
+    episodes, frames, _ = _sanet_data(run)
+    return (f"kukapick sanet dataset --out {Path(run['settings']['data']).name} --episodes {episodes}"
+            + (f" --frames {frames}" if frames else "") + _sanet_size_flag(run) + " --seed 0")
+
+
 #: ``sanet train``'s flags that override a preset's setting, by the setting's name.
 SANET_TRAIN_FLAGS = {"max_epochs": "--max-epochs", "lr": "--lr", "occlusion_fraction": "--occlusion-fraction"}
 
 
 def _sanet_overrides(name: str, run: dict[str, Any], main_run: dict[str, Any]) -> str:
     """The ``sanet train`` flags by which a later run of ``sanet_quick.json`` differs from its first (the
-    main run), e.g. "--max-epochs 10"; a run that differs otherwise is an error."""
+    main run), e.g. "--max-epochs 10"; a run that differs otherwise than by them and its data is an error."""
     train, main_train = run["settings"]["train"], main_run["settings"]["train"]
     changed = {key: value for key, value in train.items() if value != main_train.get(key)}
     unknown = sorted(set(changed) - set(SANET_TRAIN_FLAGS))
-    if (unknown or _dataset(run) != _dataset(main_run) or run["settings"]["ablation"] != "none"
-            or run.get("model") != main_run.get("model")):
-        raise ValueError(f"sanet_quick.json: run {name!r} differs from the first run by more than"
-                         f" {', '.join(SANET_TRAIN_FLAGS.values())} ({', '.join(unknown) or 'data, ablation or network'});"
+    if unknown or run["settings"]["ablation"] != "none" or run.get("model") != main_run.get("model"):
+        raise ValueError(f"sanet_quick.json: run {name!r} differs from the first run by more than its data and"
+                         f" {', '.join(SANET_TRAIN_FLAGS.values())} ({', '.join(unknown) or 'ablation or network'});"
                          " it belongs in sanet_ablations.json")
     return " ".join(f"{SANET_TRAIN_FLAGS[key]} {value:g}" for key, value in changed.items())
 
 
+def _sanet_later_run_label(name: str, run: dict[str, Any], main_run: dict[str, Any]) -> str:
+    """How a later run of ``sanet_quick.json`` differs from the main run, e.g. "on 12000 episodes of 12
+    frames with `--max-epochs 10`" (:func:`_sanet_overrides`)."""
+    flags = _sanet_overrides(name, run, main_run)
+    other_data = _sanet_data(run) != _sanet_data(main_run)
+    parts = ([f"on {_sanet_data_text(run, main_run)}"] if other_data else []) + ([f"with `{flags}`"] if flags else [])
+    return " ".join(parts) or "again"
+
+
 def _sanet_longer_run(name: str, run: dict[str, Any], main_name: str, main_run: dict[str, Any],
                       thesis: dict[str, Any]) -> str:
-    """A run after the first in ``sanet_quick.json``: the main run's command again on its data and split
-    with preset settings overridden (e.g. trained for more epochs), its folds in Table 4.3's shape."""
+    """A run after the first in ``sanet_quick.json``: the main run's command again, on its data or on a set
+    of another size, with preset settings overridden or not (e.g. trained for more epochs), its folds in
+    Table 4.3's shape."""
     flags, settings = _sanet_overrides(name, run, main_run), main_run["settings"]
     tcp_errors = _sanet_tcp_errors(run.get("state_errors"))
+    other_data = _sanet_data(run) != _sanet_data(main_run)
+    main_data = f"{_sanet_data_text(main_run, main_run)}, " if other_data else ""
+    if other_data:
+        dataset_line = f"    {_sanet_dataset_command(run)}\n"
+        same = (f"The main table's network and command on {_sanet_data_text(run, main_run)} (`{_dataset(run)}`)"
+                + (f", with `{flags}`" if flags else "") + ": its folds split other data.")
+    else:
+        dataset_line = ""
+        same = f"The same data, folds and network as the main table; only `{flags}` differs." if flags else \
+            "The same data, folds, network and command as the main table."
     return f"""
-### The main run's command with `{flags}`
+### The main run's command {_sanet_later_run_label(name, run, main_run)}
 
-    kukapick sanet train --data {Path(settings['data']).name} --out {name} --folds {settings['folds']} --preset {settings['preset']} {flags}
+{dataset_line}    kukapick sanet train --data {_dataset(run)} --out {name} --folds {settings['folds']} --preset {settings['preset']}{' ' + flags if flags else ''}
     kukapick sanet eval --run {main_name} {name} --json docs/results/sanet_quick.json --merge
 
-The same data, folds and network as the main table; only `{flags}` differs. Held-out accuracy (%):
+{same} Held-out accuracy (%):
 
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
-- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's (up to {settings['train']['max_epochs']} epochs).""" + (f"\n-{tcp_errors}" if tcp_errors else "")
+- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs).""" + (f"\n-{tcp_errors}" if tcp_errors else "")
 
 
 def _sanet_observer_gaps(results: Results) -> list[str]:
@@ -1078,7 +1107,8 @@ def readme_table(root: Path = REPO_ROOT) -> str:
         runs = _sanet_main_first(sanet)
         main_run = runs[0][1]
         for run_name, sanet_run in runs:
-            suffix = "" if sanet_run is main_run else f", `{_sanet_overrides(run_name, sanet_run, main_run)}`"
+            flags = "" if sanet_run is main_run else _sanet_overrides(run_name, sanet_run, main_run)
+            suffix = f", `{flags}`" if flags else ""
             rows.append(["SA-Net held-out accuracy x / y / z / theta / action (%)" + suffix,
                          " / ".join(f"{sanet_run['mean_accuracy_percent'][name]:.1f}" for name in SANET_HEADS)
                          + f" ({sanet_run['folds_run']} folds, {_sanet_data_text(sanet_run)})",

@@ -120,11 +120,33 @@ def test_a_later_run_of_the_main_json_is_the_main_command_with_its_overrides(roo
     assert f"| SA-Net held-out accuracy x / y / z / theta / action (%), `--max-epochs {epochs}` | 99.9 / 99.9" in report.readme_table(root)
     assert page.index("![x](sanet_confusion_x.png)") < page.index("### The main run's command")  # the main run's
 
-    def other_data(data):
-        data["runs"]["runs/longer"]["settings"]["data"] = "/elsewhere/other"
-    _edit(root, "sanet_quick.json", other_data)
-    with pytest.raises(ValueError, match="run 'runs/longer' differs from the first run by more than"):
+    def ablated(data):
+        data["runs"]["runs/longer"]["settings"]["ablation"] = "rgb_only"
+    _edit(root, "sanet_quick.json", ablated)
+    with pytest.raises(ValueError, match="run 'runs/longer' differs from the first run by more than its data"):
         report.results_markdown(root)
+
+
+def test_a_later_run_on_more_episodes_shows_how_its_data_was_recorded(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    main_name = main_json["main_run"]
+    main_run = main_json["runs"][main_name]
+    bigger = json.loads(json.dumps(main_run))
+    episodes = 2 * main_run["episodes"]
+    bigger["episodes"], bigger["settings"]["data"] = episodes, "/data/big"
+
+    def add(data):
+        data["runs"]["runs/big"] = bigger
+    _edit(root, "sanet_quick.json", add)
+    page = report.results_markdown(root)
+    frames = main_run["recording"]["frames_per_episode"]
+    assert f"### The main run's command on {episodes} episodes of {frames} frames\n" in page
+    assert f"    kukapick sanet dataset --out big --episodes {episodes} --frames {frames} --seed 0\n" in page
+    assert "    kukapick sanet train --data big --out runs/big --folds 5 --preset quick\n" in page
+    assert f"(`big`): its folds split other data." in page
+    assert f"for the main table's ({main_run['episodes']} episodes of {frames} frames, up to 6 epochs)" in page
+    row = [line for line in report.readme_table(root).splitlines() if f"{episodes} episodes" in line]
+    assert len(row) == 1 and row[0].startswith("| SA-Net held-out accuracy x / y / z / theta / action (%) |")
 
 
 def test_readme_without_markers_is_an_error(root: Path):
