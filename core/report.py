@@ -815,7 +815,7 @@ def _sanet(results: Results) -> str:
     if main is None:
         return ""
     thesis = main["thesis"]
-    (run_name, run), *longer_runs = _sanet_main_first(main)
+    (run_name, run), *later_runs = _sanet_main_first(main)
     settings = run["settings"]
     threads, brightness = run.get("torch_threads"), settings["train"].get("brightness_range")
     threads_flag = f" --threads {threads}" if threads == 1 else ""
@@ -875,7 +875,7 @@ Machine: {machine_text(results, main)}.
              f" {settings['train']['max_epochs']} epochs on this CPU, with Adam at a learning rate of {settings['train']['lr']:g}.",
              "", "Confusion matrices over all held-out folds (row-normalised):", "",
              " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS),
-             *(_sanet_longer_run(name, longer, run_name, run, thesis) for name, longer in longer_runs)]
+             *(_sanet_later_run(name, later, run_name, run, thesis) for name, later in later_runs)]
     if ablations:
         groups = [(dict(sorted(runs.items(), key=lambda item: _sanet_row_order(item[1], reference or run))), reference)
                   for runs, reference in _ablation_groups(ablations["runs"], run)]
@@ -1009,7 +1009,7 @@ def _sanet_later_run_label(name: str, run: dict[str, Any], main_run: dict[str, A
     return " ".join(parts) or "again"
 
 
-def _sanet_longer_run(name: str, run: dict[str, Any], main_name: str, main_run: dict[str, Any],
+def _sanet_later_run(name: str, run: dict[str, Any], main_name: str, main_run: dict[str, Any],
                       thesis: dict[str, Any]) -> str:
     """A run after the first in ``sanet_quick.json``: the main run's command again, on its data or on a set
     of another size, with preset settings overridden or not (e.g. trained for more epochs), its folds in
@@ -1021,7 +1021,7 @@ def _sanet_longer_run(name: str, run: dict[str, Any], main_name: str, main_run: 
     if other_data:
         dataset_line = f"    {_sanet_dataset_command(run)}\n"
         same = (f"The main table's network and command on {_sanet_data_text(run, main_run)} (`{_dataset(run)}`)"
-                + (f", with `{flags}`" if flags else "") + ": its folds split other data.")
+                + (f", with `{flags}`" if flags else "") + ": its folds are another split.")
     else:
         dataset_line = ""
         same = f"The same data, folds and network as the main table; only `{flags}` differs." if flags else \

@@ -143,7 +143,7 @@ def test_a_later_run_on_more_episodes_shows_how_its_data_was_recorded(root: Path
     assert f"### The main run's command on {episodes} episodes of {frames} frames\n" in page
     assert f"    kukapick sanet dataset --out big --episodes {episodes} --frames {frames} --seed 0\n" in page
     assert "    kukapick sanet train --data big --out runs/big --folds 5 --preset quick\n" in page
-    assert f"(`big`): its folds split other data." in page
+    assert f"(`big`): its folds are another split." in page
     assert f"for the main table's ({main_run['episodes']} episodes of {frames} frames, up to 6 epochs)" in page
     row = [line for line in report.readme_table(root).splitlines() if f"{episodes} episodes" in line]
     assert len(row) == 1 and row[0].startswith("| SA-Net held-out accuracy x / y / z / theta / action (%) |")
