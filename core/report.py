@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from kukapick.machine import cpu_model
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RESULTS_MD = Path("docs/RESULTS.md")
 README_MD = Path("README.md")
@@ -98,7 +100,8 @@ def machine_text(results: Results, report: dict[str, Any] | None = None) -> str:
     if not info:
         return "the development machine"
     gpu = ", ".join(info["gpus"]) if info.get("gpus") else "no GPU"
-    return (f"{info['machine']}, {info['cpu_count']} CPU cores, {gpu}; Python {info['python']}, "
+    cpu = f" ({info['cpu']})" if info.get("cpu") else ""
+    return (f"{info['machine']}{cpu}, {info['cpu_count']} CPU cores, {gpu}; Python {info['python']}, "
             f"PyBullet {info['pybullet']}, torch {info['torch']}")
 
 
@@ -743,6 +746,26 @@ def _sanet_tcp_errors(errors: dict | None) -> str:
             + "% (the heads add the bottom stream's logits to it).")
 
 
+def _sanet_step_benchmark(bench: dict[str, Any] | None) -> str:
+    """The training step timed on the CPU that ran ``benchmarks/sanet_train_step.py``, and the main run's
+    steps projected onto it: the training time depends on the CPU more than on anything else here."""
+    if bench is None:
+        return ""
+    ms, main_run, auto = bench["ms_per_step"], bench["main_run"], bench["auto"]
+    variants = ", ".join(f"{name} {value:.0f} ms" + (" (what `--precision auto` runs there)" if name == auto else "")
+                         for name, value in ms.items())
+    trained_on = (f"on {main_run['cpu']}" if main_run.get("cpu") else
+                  "on a CPU with bfloat16 instructions (`--precision auto` chose bfloat16)"
+                  if main_run["precision"] == "bf16" else "on the CPU that trained it")
+    return (f"\n- The training time depends on the CPU: `python benchmarks/sanet_train_step.py` (`docs/results/"
+            f"sanet_train_step.json`) timed the quick preset's training step (the batch's read included, the "
+            f"variants in turns) on {bench['cpu']}, {'with' if bench['bf16_instructions'] else 'without'} bfloat16 "
+            f"instructions, {bench['threads']} torch threads: {variants}. At that, the main run's about "
+            f"{main_run['steps']} training steps would take {minutes(bench['projected_train_seconds'])} there, "
+            f"validation aside, against its epochs' {minutes(main_run['train_seconds'])} "
+            f"({1000 * main_run['train_seconds'] / main_run['steps']:.0f} ms a step, validation included) {trained_on}.")
+
+
 def _sanet_calibration(run: dict[str, Any], run_name: str) -> str:
     """One bullet: what choosing the vote sharpness on each fold's validation slice changed, or ""."""
     before = run.get("per_fold_accuracy_as_trained_percent")
@@ -828,6 +851,7 @@ def _sanet(results: Results) -> str:
     time_text = (f"Training time {minutes(time_goal)} for the {run['folds_run']} folds"
                  + (f", the whole `sanet train` command ({minutes(run['train_seconds'])} of it in the epochs)"
                     if "wall_seconds" in run else " (the epochs only)")
+                 + (f" on {run['cpu']}" if run.get("cpu") else "")
                  + (f", with {threads} torch thread{'s' if threads != 1 else ''}" if threads else "")
                  + (", the training steps in bfloat16 (`--precision auto` picks it where the CPU has bfloat16 instructions, as this one does)"
                     if settings.get("precision") == "bf16" else "")
@@ -850,6 +874,7 @@ Machine: {machine_text(results, main)}.
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
 - {time_text}; goal under 45 minutes for the quick preset: {met(time_goal <= 45 * 60)}."""
+             + _sanet_step_benchmark(results.get("sanet_train_step.json"))
              + _sanet_state_errors(main.get("state_errors"), _sanet_data(run)[2]) + _sanet_calibration(run, run_name),
              "- Scope, and where it departs from the thesis: the simulated Kuka iiwa replaces the PhantomX arm;"
              " the 5 x 9 x 7 grid spans the arm's workspace above the table (cells of 13 x 9 x 9 cm, reaching back"
@@ -1207,6 +1232,6 @@ def machine_info() -> dict[str, Any]:
     import torch
 
     gpus = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())] if torch.cuda.is_available() else []
-    return {"machine": platform.machine(), "system": platform.system(), "cpu_count": os.cpu_count(),
+    return {"machine": platform.machine(), "system": platform.system(), "cpu": cpu_model(), "cpu_count": os.cpu_count(),
             "gpus": gpus, "python": platform.python_version(), "pybullet": version("pybullet"),
             "torch": version("torch")}

@@ -56,7 +56,9 @@ class TrainPreset:
 #: torch, an epoch's steps over it took 66 s on this 2-core CPU, and the whole ``sanet train`` command of 5
 #: folds 38 minutes (its input cache built beforehand, which takes about 6 minutes more); later the same
 #: machine ran about 1.5 times slower (the same code's epoch 94 s with ``--max-epochs 2``), and the command
-#: took 55 minutes. Trained up to 10 epochs instead (``--max-epochs 10``, 85 minutes), the same 5 folds scored
+#: took 55 minutes. Both were CPUs with bfloat16 instructions; on one without them (an AVX-512 Xeon at 2.0 GHz,
+#: float32) a step took about twice as long, and the same steps would take about 100-120 minutes
+#: (``benchmarks/sanet_train_step.py``). Trained up to 10 epochs instead (``--max-epochs 10``, 85 minutes), the same 5 folds scored
 #: X / Y / Z 97.65 / 95.65 / 95.63 against 97.16 / 94.81 / 95.30, beyond the thesis's X and Y but not its Z
 #: (``docs/RESULTS.md``); the preset keeps 6 for its 45-minute goal. At the same number of steps, twice the
 #: episodes beat twice the epochs: over the 5 folds, 6000 episodes at 6 epochs against 3000 at 12 (both with

@@ -21,7 +21,6 @@ from __future__ import annotations
 import io
 import json
 import pickle
-import re
 import time
 import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -36,6 +35,7 @@ from torch import nn
 from tqdm import tqdm
 
 from kukapick.io import write_bytes_atomic, write_json_atomic
+from kukapick.machine import cpu_has_bf16, cpu_model
 from kukapick.sanet.inputs import CachedStream, InputCache, Sample, index_samples, labels_by_head
 from kukapick.sanet.labels import HEAD_NAMES
 from kukapick.sanet.model import SANet, SANetConfig
@@ -48,7 +48,8 @@ def autocast_dtype(precision: str, device: str) -> torch.dtype | None:
     """What the training step's forward pass computes in under autocast: ``torch.bfloat16``, or None
     for float32 throughout. ``auto`` picks bfloat16 where the device has it natively: a CUDA GPU that
     supports it, or an x86 CPU with AMX or AVX512-BF16 (as ``/proc/cpuinfo`` lists them); elsewhere
-    bfloat16 is emulated and slower than float32. The vote branch tallies in float32 either way."""
+    bfloat16 is emulated and slower than float32 (on an AVX-512 Xeon without it, 554 against 299 ms a
+    compiled quick-preset step: ``benchmarks/sanet_train_step.py``). The vote branch tallies in float32 either way."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if precision != "auto":
@@ -57,11 +58,7 @@ def autocast_dtype(precision: str, device: str) -> torch.dtype | None:
     if kind == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
     if kind == "cpu":
-        try:
-            flags = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            return None
-        return torch.bfloat16 if re.search(r"\b(amx_bf16|avx512_bf16)\b", flags) else None
+        return torch.bfloat16 if cpu_has_bf16() else None
     return None
 
 
@@ -96,8 +93,10 @@ def forward_training_loss(model: SANet, inputs: Sequence[torch.Tensor], labels: 
 
 def compiled_training_loss() -> Callable[..., torch.Tensor]:
     """:func:`forward_training_loss` through ``torch.compile`` (inductor): fused element-wise kernels
-    (batch norm, ReLU, the ConvLSTM gates). On this 2-core CPU a quick-preset epoch's steps over 3000
-    episodes took 45 s against 70 s eager (78 against 122 ms a step, the batches' loading aside). The
+    (batch norm, ReLU, the ConvLSTM gates). On a 2-core CPU with bfloat16 instructions, in bfloat16, a
+    quick-preset epoch's steps over 3000 episodes took 45 s against 70 s eager (78 against 122 ms a step,
+    the batches' loading aside); on one without them, in float32, 250-300 against 344 ms a step, the
+    batch's read included (``benchmarks/sanet_train_step.py``, the variants timed in turns). The
     first call compiles: 40 s to 90 s the first time on a machine, seconds once inductor's cache in the
     temp folder holds it (training's stream keeps one batch shape, so it compiles once). Where compiling fails (no C++
     compiler, say), it warns and the step runs eagerly."""
@@ -458,6 +457,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     # (a resumed run counts only what it did itself).
     report["wall_seconds"] = time.perf_counter() - started_run
     report["torch_threads"] = torch.get_num_threads()
+    report["cpu"] = cpu_model()  # the times above are this CPU's (kukapick.machine)
     report["compiled_step"] = compile_step
     write_json_atomic(out / "report.json", report)
     return report

@@ -97,6 +97,9 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
     assert ("with 2 torch threads, each training step's forward pass and loss compiled with `torch.compile` "
             "(`--no-compile` turns it off); goal under 45 minutes") in report.results_markdown(root)
+    run["cpu"] = "Intel(R) Xeon(R) Processor @ 2.00GHz"  # runs trained since sanet train recorded its CPU
+    (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
+    assert "(10 min 0 s of it in the epochs) on Intel(R) Xeon(R) Processor @ 2.00GHz, with 2 torch threads" in report.results_markdown(root)
 
 
 def test_a_later_run_of_the_main_json_is_the_main_command_with_its_overrides(root: Path):
@@ -409,3 +412,19 @@ def test_sanet_observer_gap_table_reads_each_gaps_report(root: Path):
     assert "for g in 2 4; do kukapick sanet observe --model runs/r/fold_0/model.pt --shard test_normal/episode_*.npz" in page
     assert page.index("| 2 (t-4, t-2, t) | 95.0 | 90.0 | 92.0 | 100.0 | 90.0 | 99.0 (1000 of 1440 steps) |") \
         < page.index("| 4 (t-8, t-4, t) | 95.0 | 90.0 | 92.0 | 100.0 | 70.0 | 99.0 (1000 of 1280 steps) |")
+
+
+def test_the_training_step_benchmark_projects_the_main_runs_steps_onto_its_cpu(root: Path):
+    bench = {"cpu": "Intel(R) Xeon(R) Processor @ 2.00GHz", "bf16_instructions": False, "threads": 2, "peer": "float32 eager",
+             "ms_per_step": {"bfloat16 compiled": 550.0, "float32 compiled": 250.0, "float32 eager": 340.0},
+             "auto": "float32 compiled", "projected_train_seconds": 6000.0,
+             "main_run": {"run": "runs/s", "steps": 24000, "train_seconds": 3240.0, "precision": "bf16", "cpu": None}}
+    (root / "docs" / "results" / "sanet_train_step.json").write_text(json.dumps(bench))
+    page = report.results_markdown(root)
+    assert ("on Intel(R) Xeon(R) Processor @ 2.00GHz, without bfloat16 instructions, 2 torch threads: bfloat16 compiled "
+            "550 ms, float32 compiled 250 ms (what `--precision auto` runs there), float32 eager 340 ms.") in page
+    assert ("about 24000 training steps would take 100 min 0 s there, validation aside, against its epochs' 54 min 0 s "
+            "(135 ms a step, validation included) on a CPU with bfloat16 instructions") in page
+    bench["main_run"]["cpu"] = "Intel(R) Xeon(R) Platinum 8481C CPU @ 2.70GHz"  # a run that recorded its CPU
+    (root / "docs" / "results" / "sanet_train_step.json").write_text(json.dumps(bench))
+    assert "validation included) on Intel(R) Xeon(R) Platinum 8481C CPU @ 2.70GHz." in report.results_markdown(root)

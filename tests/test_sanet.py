@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from kukapick.machine import cpu_has_bf16, cpu_model
 from kukapick.sanet.inputs import (BOX_GEOMETRY_SIZE, CachedStream, InputCache, ShardStream, brighten, buffered_box,
                                    index_samples, make_inputs, occluded_frames, samples_of_shard)
 from kukapick.sanet.labels import GRID, HEADING_NAMES, heading_label
@@ -74,7 +75,7 @@ def test_training_precision_and_the_votes_tally_in_float32_under_bfloat16():
     from kukapick.sanet.train import autocast_dtype
 
     assert autocast_dtype("bf16", "cpu") is torch.bfloat16 and autocast_dtype("fp32", "cpu") is None
-    assert autocast_dtype("auto", "cpu") in (torch.bfloat16, None)
+    assert autocast_dtype("auto", "cpu") is (torch.bfloat16 if cpu_has_bf16() else None)
     with pytest.raises(ValueError, match="precision must be one of"):
         autocast_dtype("fp16", "cpu")
     torch.manual_seed(0)
@@ -544,6 +545,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     report = json.loads((run / "report.json").read_text())
     assert report["settings"]["precision"] == "bf16" and report["settings"]["train"]["occlusion_fraction"] == 0.5
     assert report["settings"]["train"]["lr"] == 0.002 and report["compiled_step"] is False
+    assert report["cpu"] == cpu_model()  # the times are this CPU's
     assert report["folds_run"] == 2 and set(report["mean_accuracy_percent"]) == {"x", "y", "z", "theta", "action"}
     # each fold's vote sharpness was chosen on its validation slice and saved with the weights
     calibration = json.loads((run / "fold_0" / "result.json").read_text())["vote_calibration"]

@@ -1,0 +1,133 @@
+"""SA-Net's quick-preset training step on this CPU, in each precision and with and without
+``torch.compile``, in one run, and what the main run's steps would take here.
+
+    python benchmarks/sanet_train_step.py [--episodes 40] [--rounds 6] [--steps-per-round 5] [--json docs/results/sanet_train_step.json]
+
+The peer is the eager float32 step (``sanet train --no-compile --precision fp32``); each variant's ratio is
+against it. A step is what ``sanet train``'s loop does per batch: read the batch from the input cache,
+brighten it, forward, loss, backward, Adam. The batches are real: a few episodes are recorded into a
+temporary folder first (random driver, no DQN), since the vote branch's work depends on the gripper's
+pixels. The projection multiplies the step ``--precision auto`` would pick here by the number of
+training steps the main run of ``docs/results/sanet_quick.json`` took (its folds' epochs over its fit
+slices, validation passes aside), beside what that run's epochs took on the CPU that trained it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kukapick.io import write_json_atomic
+from kukapick.machine import cpu_has_bf16, cpu_model
+from kukapick.sanet.inputs import CachedStream, InputCache, index_samples
+from kukapick.sanet.model import SANet, SANetConfig
+from kukapick.sanet.recording import RecordingConfig, list_shards, record_dataset
+from kukapick.sanet.settings import PRESETS, TrainPreset
+from kukapick.sanet.train import autocast_dtype, compiled_training_loss, forward_training_loss
+
+#: (name, compiled, precision) in the order they are timed; the first is the peer.
+VARIANTS = (("float32 eager", False, "fp32"), ("float32 compiled", True, "fp32"), ("bfloat16 compiled", True, "bf16"))
+
+
+class TrainingStep:
+    """One variant's model, optimiser and step, as ``sanet train`` builds them."""
+
+    def __init__(self, stream: CachedStream, config: SANetConfig, settings: TrainPreset, compiled: bool,
+                 precision: str) -> None:
+        torch.manual_seed(0)
+        self.model = SANet(config).to(memory_format=torch.channels_last)
+        self.training_loss = compiled_training_loss() if compiled else forward_training_loss
+        self.optimiser = torch.optim.Adam(self.model.parameters(), lr=settings.lr)
+        self.settings, self.dtype, self.stream = settings, autocast_dtype(precision, "cpu"), stream
+        self.batches: Iterator = iter(())
+
+    def __call__(self) -> float:
+        """One step, the batch's read included; its ms."""
+        started = time.perf_counter()
+        batch = next(self.batches, None)
+        if batch is None:  # a new epoch of the small set
+            self.batches = iter(self.stream)
+            batch = next(self.batches)
+        *inputs, labels, targets = batch
+        loss = self.training_loss(self.model, inputs, labels, targets, torch.zeros(3), torch.ones(3),
+                                  self.settings, self.dtype)
+        self.optimiser.zero_grad()
+        loss.backward()
+        self.optimiser.step()
+        return 1000 * (time.perf_counter() - started)
+
+
+def time_variants(steps: dict[str, TrainingStep], rounds: int, steps_per_round: int, warmup: int = 3) -> dict[str, float]:
+    """Median ms a step of each variant, timed in turns (``steps_per_round`` steps each, ``rounds`` times)
+    so that the machine's drift during the run (a shared VM's speed wanders by a fifth) falls on all alike."""
+    for step in steps.values():
+        for _ in range(warmup):  # compilation, and the first steps' allocations
+            step()
+    times_ms: dict[str, list[float]] = {name: [] for name in steps}
+    for _ in range(rounds):
+        for name, step in steps.items():
+            times_ms[name] += [step() for _ in range(steps_per_round)]
+    return {name: statistics.median(times) for name, times in times_ms.items()}
+
+
+def main_run_steps(results_json: Path) -> dict:
+    """The main run of ``sanet_quick.json``: its training steps (about: folds split the samples evenly) and
+    its epochs' seconds."""
+    results = json.loads(results_json.read_text())
+    run = results["runs"][results["main_run"]]
+    train = run["settings"]["train"]
+    folds = run["settings"]["folds"]
+    fit_samples = run["samples"] * (1 - 1 / folds) * (1 - train["validation_fraction"])
+    steps = run["folds_run"] * train["max_epochs"] * int(fit_samples // train["batch_size"])
+    return {"run": results["main_run"], "steps": steps, "train_seconds": run["train_seconds"],
+            "precision": run["settings"]["precision"], "cpu": run.get("cpu")}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=40, help="episodes of 12 frames recorded for the batches")
+    parser.add_argument("--rounds", type=int, default=6, help="turns of timing, each variant in each")
+    parser.add_argument("--steps-per-round", type=int, default=5, help="timed steps per variant and turn")
+    parser.add_argument("--main-run", default="docs/results/sanet_quick.json", help="the projection's run")
+    parser.add_argument("--json", default="docs/results/sanet_train_step.json")
+    args = parser.parse_args()
+    settings = PRESETS["quick"]
+    config = SANetConfig.for_ablation("none", frame_hw=settings.frame_hw, crop_hw=settings.crop_hw)
+    with tempfile.TemporaryDirectory() as folder:
+        data = Path(folder)
+        record_dataset(data, args.episodes, seed=0, config=RecordingConfig(frames_per_episode=12, dqn_fraction=0.0))
+        shards = list_shards(data)
+        samples = index_samples(shards)
+        cache = InputCache.build(data, shards, samples, settings.frame_hw, settings.crop_hw)
+        stream = CachedStream(cache, np.arange(len(samples)), settings.batch_size, seed=0,
+                              brightness_range=settings.brightness_range, drop_last=True)
+        steps = {name: TrainingStep(stream, config, settings, compiled, precision) for name, compiled, precision in VARIANTS}
+        step_ms = time_variants(steps, args.rounds, args.steps_per_round)
+    peer = VARIANTS[0][0]
+    for name, ms in step_ms.items():
+        print(f"{name:20s} {ms:6.0f} ms a step ({step_ms[peer] / ms:.2f}x the eager float32 step's speed)")
+    auto = "bfloat16 compiled" if cpu_has_bf16() else "float32 compiled"
+    main_run = main_run_steps(Path(args.main_run))
+    projected_s = main_run["steps"] * step_ms[auto] / 1000
+    print(f"CPU: {cpu_model()}, bfloat16 instructions: {'yes' if cpu_has_bf16() else 'no'} "
+          f"(--precision auto takes {auto.split()[0]}), {torch.get_num_threads()} torch threads")
+    print(f"{main_run['run']}: about {main_run['steps']} training steps, {projected_s / 60:.0f} min here at "
+          f"{step_ms[auto]:.0f} ms; its epochs took {main_run['train_seconds'] / 60:.0f} min "
+          f"({1000 * main_run['train_seconds'] / main_run['steps']:.0f} ms a step, validation included) in {main_run['precision']}")
+    write_json_atomic(Path(args.json), {
+        "cpu": cpu_model(), "bf16_instructions": cpu_has_bf16(), "threads": torch.get_num_threads(),
+        "episodes": args.episodes, "samples": len(samples), "steps_timed": args.rounds * args.steps_per_round, "ms_per_step": step_ms, "peer": peer,
+        "auto": auto, "main_run": main_run, "projected_train_seconds": projected_s})
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
