@@ -82,6 +82,8 @@ def main_run_steps(results_json: Path) -> dict:
     """The main run of ``sanet_quick.json``: its training steps (about: folds split the samples evenly) and
     its epochs' seconds."""
     results = json.loads(results_json.read_text())
+    if results.get("main_run") not in results.get("runs", {}):
+        raise SystemExit(f"{results_json}: no main run (a 'main_run' naming one of its 'runs', as sanet eval writes)")
     run = results["runs"][results["main_run"]]
     train = run["settings"]["train"]
     folds = run["settings"]["folds"]
@@ -100,6 +102,7 @@ def main() -> None:
     parser.add_argument("--json", default="docs/results/sanet_train_step.json")
     args = parser.parse_args()
     settings = PRESETS["quick"]
+    main_run = main_run_steps(Path(args.main_run))  # read first: a bad file fails before minutes of timing
     config = SANetConfig.for_ablation("none", frame_hw=settings.frame_hw, crop_hw=settings.crop_hw)
     with tempfile.TemporaryDirectory() as folder:
         data = Path(folder)
@@ -115,7 +118,6 @@ def main() -> None:
     for name, ms in step_ms.items():
         print(f"{name:20s} {ms:6.0f} ms a step ({step_ms[peer] / ms:.2f}x the eager float32 step's speed)")
     auto = "bfloat16 compiled" if cpu_has_bf16() else "float32 compiled"
-    main_run = main_run_steps(Path(args.main_run))
     projected_s = main_run["steps"] * step_ms[auto] / 1000
     print(f"CPU: {cpu_model()}, bfloat16 instructions: {'yes' if cpu_has_bf16() else 'no'} "
           f"(--precision auto takes {auto.split()[0]}), {torch.get_num_threads()} torch threads")

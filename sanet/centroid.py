@@ -1,9 +1,10 @@
 """The centroid-tracking baseline the thesis compares SA-Net with (its Tables 4.5 and 4.6).
 
 No learning beyond two calibrations read off the training shards: the gripper's mean colour (and a
-colour-distance threshold that keeps 90% of its pixels), and the mean offset from the tracked 3-D
-centroid to the tool centre point. Per frame: pixels within the threshold of the gripper colour ->
-their centroid and median depth -> a 3-D point through the camera -> the grid cell (X, Y, Z). The
+colour-distance threshold that keeps 90% of its pixels), and the median offset from the tracked 3-D
+point to the tool centre point. Per frame: pixels within the threshold of the gripper colour -> their
+points back-projected through the camera -> the per-axis median of those 3-D points -> the grid cell
+(X, Y, Z). The
 action is the axis of the centroid's largest displacement between frames t-g and t (``stop`` below
 half a step per frame); theta is the principal axis of the matched pixels' 3-D points, signed away
 from the robot's base horizontally and downwards vertically. Anything of the same colour (the
@@ -71,11 +72,7 @@ class CentroidTracker:
         if len(u) > 400:  # a subsample is plenty for a centroid and an axis
             keep = np.linspace(0, len(u) - 1, 400).astype(int)
             u, v = u[keep], v[keep]
-        depth = depth_mm[v, u].astype(float) / 1000.0
-        view = np.array(self.camera.view_matrix).reshape(4, 4, order="F")
-        forward = -view[2, :3]  # the optical axis in the world
-        rays = np.array([self.camera.pixel_ray(x + 0.5, y + 0.5) for x, y in zip(u, v)])
-        return self.camera.eye_m + rays * (depth / (rays @ forward))[:, None]
+        return self.camera.back_project(u + 0.5, v + 0.5, depth_mm[v, u].astype(float) / 1000.0)
 
     def centroid_m(self, rgb: np.ndarray, depth_mm: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
         """The matched pixels' 3-D centroid (None when nothing matches) and the points themselves."""

@@ -12,10 +12,7 @@ from kukapick.io import write_json_atomic
 
 def _dataset(args: argparse.Namespace) -> int:
     from kukapick.sanet.recording import SANET_CAMERA, RecordingConfig, record_dataset
-    from kukapick.sanet.settings import CONDITIONS
 
-    if args.condition not in CONDITIONS:
-        raise ValueError(f"--condition must be one of {CONDITIONS}")
     match = re.fullmatch(r"(\d+)x(\d+)", args.image_size)
     if not match or min(int(match[1]), int(match[2])) < 16:
         raise ValueError(f"--image-size must be WIDTHxHEIGHT in pixels, each at least 16, e.g. 480x360; got {args.image_size!r}")
@@ -112,6 +109,8 @@ def _eval(args: argparse.Namespace) -> int:
             # Runs evaluated earlier whose folders are gone keep their rows (and the robustness sets their
             # scores, unless scored again); these runs' rows replace theirs.
             earlier = json.loads(Path(args.json).read_text())
+            if not isinstance(earlier.get("runs"), dict):
+                raise ValueError(f"{args.json} holds no 'runs' of an earlier sanet eval: --merge adds to such a file")
             payload["runs"] |= {run: result for run, result in earlier["runs"].items() if run not in payload["runs"]}
             if "robustness" not in payload:
                 payload |= {key: earlier[key] for key in ("robustness", "robustness_run") if key in earlier}

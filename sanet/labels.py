@@ -45,7 +45,9 @@ class WorkspaceGrid:
         return int(x), int(y), int(z)
 
     def distance_to_face_m(self, points_m: np.ndarray) -> np.ndarray:
-        """Per point and axis ``(N, 3)``: how far (m) it lies from the nearest face between two cells."""
+        """Per point and axis ``(N, 3)``: how far (m) it lies from the nearest cell face, the grid's outer
+        faces included (and, for a point outside the grid, from the face of the cell it would fall in if
+        the grid went on)."""
         offset = (np.asarray(points_m, dtype=float) - self.low_m) % self.cell_size_m
         return np.minimum(offset, self.cell_size_m - offset)
 

@@ -158,6 +158,21 @@ def gripper_box_xyxy(env: KukaPickEnv, camera: Camera) -> np.ndarray:
     return np.array([x1, y1, x2, y2], dtype=np.float32)
 
 
+def load_dqn_driver(config: RecordingConfig, dqn_model_path: Path | None):
+    """The DQN policy that drives ``config.dqn_fraction`` of the episodes (None when it is 0); a clear
+    error for a missing model or one that does not act on the env's ``state`` observation."""
+    if config.dqn_fraction == 0:
+        return None
+    if dqn_model_path is None:
+        raise ValueError("dqn_fraction > 0 needs a DQN model (--dqn PATH), or set --dqn-fraction 0")
+    from kukapick.agents.evaluate import load_policy
+
+    policy, obs_mode = load_policy(Path(dqn_model_path))
+    if obs_mode != "state":
+        raise ValueError(f"{dqn_model_path}: SA-Net's DQN driver needs a 'state' policy, not {obs_mode!r}")
+    return policy
+
+
 class EpisodeRecorder:
     """Records SA-Net episodes in one :class:`KukaPickEnv` (its own PyBullet client)."""
 
@@ -167,15 +182,7 @@ class EpisodeRecorder:
         self.camera = camera
         self.env = KukaPickEnv(obs_mode="state")
         self.lighting = DIM_LIGHT if config.condition == "dim" else NORMAL_LIGHT
-        self._policy = None
-        if config.dqn_fraction > 0:
-            if dqn_model_path is None:
-                raise ValueError("dqn_fraction > 0 needs a DQN model (--dqn PATH), or set --dqn-fraction 0")
-            from kukapick.agents.evaluate import load_policy
-
-            self._policy, obs_mode = load_policy(Path(dqn_model_path))
-            if obs_mode != "state":
-                raise ValueError(f"{dqn_model_path}: SA-Net's DQN driver needs a 'state' policy, not {obs_mode!r}")
+        self._policy = load_dqn_driver(config, dqn_model_path)
         self._distractor_id: int | None = None
 
     def close(self) -> None:
@@ -281,7 +288,7 @@ def occlude_gripper(rgb: np.ndarray, depth_m: np.ndarray, gripper_mask: np.ndarr
     """Paint a patch over half the gripper's box (``side`` 0-3: left, right, top or bottom half), 5 cm
     in front of the gripper, in place: the ``occlusion`` condition, and training's occlusion augmentation."""
     x1, y1, x2, y2 = np.round(box).astype(int)
-    if x2 <= x1 or y2 <= y1:
+    if x2 - x1 < 2 or y2 - y1 < 2:  # under 2 px (a gripper leaving the frame) has no half to cover
         return
     xm, ym = (x1 + x2) // 2, (y1 + y2) // 2
     x1, x2, y1, y2 = [(x1, xm, y1, y2), (xm, x2, y1, y2), (x1, x2, y1, ym), (x1, x2, ym, y2)][side]
@@ -347,6 +354,9 @@ def record_dataset(out: Path, episodes: int, seed: int, config: RecordingConfig,
     for any number of workers."""
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
+    # Here, before anything is written: a worker whose recorder fails to start is respawned by the pool
+    # without end, and the folder would keep a manifest of settings it never recorded.
+    load_dqn_driver(config, dqn_model_path)
     out = Path(out)
     manifest_path = out / "dataset.json"
     # Through JSON and back, so that it compares equal to what an earlier run wrote.

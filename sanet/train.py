@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import pickle
 import time
 import warnings
@@ -320,7 +321,7 @@ def calibrate_run(run: Path, device: str = "cpu") -> dict:
     if cache is None:  # no fold needed it
         return previous
     report = summarise_folds(fold_results, run_settings, previous["samples"], previous["episodes"])
-    report |= {key: previous[key] for key in ("wall_seconds", "torch_threads") if key in previous}
+    report |= {key: previous[key] for key in ("wall_seconds", "torch_threads", "cpu", "compiled_step") if key in previous}
     report["calibration_seconds"] = previous.get("calibration_seconds", 0.0) + time.perf_counter() - started
     write_json_atomic(report_path, report)
     return report
@@ -330,9 +331,10 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
                 seed: int = 0, device: str = "cpu", max_epochs: int | None = None,
                 only_folds: int | None = None, precision: str = "auto", occlusion_fraction: float | None = None,
                 lr: float | None = None, compile_step: bool = True) -> dict:
-    """Cross-validated training; writes ``out/fold_k/{checkpoint.pt,model.pt,result.json}`` and
-    ``out/report.json`` and returns the report. ``only_folds`` trains the first folds only (the
-    ablations, where time is short); the report says how many ran. ``precision``: see
+    """Cross-validated training; writes ``out/settings.json``, ``out/fold_k/{model.pt,result.json,
+    test_predictions.npz}`` (and ``checkpoint.pt`` while a fold trains) and ``out/report.json``, and
+    returns the report. ``only_folds`` trains the first folds only (the ablations, where time is short);
+    the report says how many ran. ``precision``: see
     :func:`autocast_dtype` (validation and scoring run in float32). ``max_epochs``,
     ``occlusion_fraction`` and ``lr`` (Adam's learning rate) override the preset's. ``compile_step``:
     the training step's forward pass and loss through :func:`compiled_training_loss`."""
@@ -349,8 +351,22 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         raise ValueError(f"occlusion_fraction must lie in [0, 1], got {settings.occlusion_fraction}")
     if not settings.lr > 0:
         raise ValueError(f"lr must be positive, got {settings.lr}")
+    if settings.max_epochs < 1:
+        raise ValueError(f"max_epochs must be at least 1, got {settings.max_epochs}")
+    if only_folds is not None and not 1 <= only_folds <= folds:
+        raise ValueError(f"only_folds must lie in [1, folds={folds}], got {only_folds}")
+    if seed < 0:
+        raise ValueError(f"seed must not be negative, got {seed}")
     compute_dtype = autocast_dtype(precision, device)
     out = Path(out)
+    started_run = time.perf_counter()
+
+    # 1. samples and folds, read before anything is written (a wrong --data leaves --out as it was)
+    shards = list_shards(data)
+    data_camera = camera_dict(dataset_camera(data))  # saved with the weights: the observer renders as the data did
+    samples = index_samples(shards, seed)
+    if len(samples) < folds * 2:
+        raise ValueError(f"{data}: only {len(samples)} usable samples, too few for {folds} folds")
     run_settings = json.loads(json.dumps({"data": str(Path(data).resolve()), "folds": folds, "preset": preset,
                                           "ablation": ablation, "seed": seed, "train": asdict(settings),
                                           "precision": "fp32" if compute_dtype is None else "bf16"}))
@@ -358,15 +374,6 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     if settings_path.exists() and json.loads(settings_path.read_text()) != run_settings:
         raise FileExistsError(f"{out} holds a run with other settings ({settings_path}); choose another --out")
     write_json_atomic(settings_path, run_settings)
-    torch.manual_seed(seed)
-    started_run = time.perf_counter()
-
-    # 1. samples and folds
-    shards = list_shards(data)
-    data_camera = camera_dict(dataset_camera(data))  # saved with the weights: the observer renders as the data did
-    samples = index_samples(shards, seed)
-    if len(samples) < folds * 2:
-        raise ValueError(f"{data}: only {len(samples)} usable samples, too few for {folds} folds")
     config = SANetConfig.for_ablation(ablation, frame_hw=settings.frame_hw, crop_hw=settings.crop_hw)
     build_cache = partial(InputCache.build, data, shards, samples, settings.frame_hw, settings.crop_hw,
                           detection=ablation != "no_detection")
@@ -379,8 +386,10 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             break
         fold_dir = out / f"fold_{fold}"
         result_path = fold_dir / "result.json"
+        split = {"train_samples": len(fit_index), "validation_samples": len(validation_index),
+                 "test_samples": len(test_index)}
         if result_path.exists():
-            fold_results.append(json.loads(result_path.read_text()))
+            fold_results.append(_same_split(result_path, json.loads(result_path.read_text()), split, data))
             continue
 
         # 2. the fit and validation (early stopping, calibration) slices of the training episodes
@@ -392,18 +401,21 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
                            occlusion_fraction=settings.occlusion_fraction, drop_last=True)
         validation = CachedStream(cache, validation_index, settings.batch_size, config.use_depth, shuffle=False)
 
-        # 3. model, optimiser, and the epoch checkpoint to resume from
+        # 3. model, optimiser, and the epoch checkpoint to resume from. The initial weights come from the
+        # fold's own seed, so that a resumed run's folds start where an uninterrupted run's did.
         # Channels-last convolutions (the input tensors follow the weights): a training step about 15 %
         # faster on this CPU, most of it in the bottom stream's first convolution and pool; the quick
         # preset's 5-fold epochs 6 % faster (31.1 against 33.1 minutes).
+        torch.manual_seed(seed * 1000 + fold)
         model = SANet(config).to(device, memory_format=torch.channels_last)
         training_loss = compiled_training_loss() if compile_step else forward_training_loss
         optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
         scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=settings.max_epochs)
-        state = {"epoch": 0, "best_loss": float("inf"), "best_epoch": -1, "history": [], "seconds": 0.0}
+        state = {"epoch": 0, "best_loss": float("inf"), "best_epoch": -1, "history": [], "seconds": 0.0, "split": split}
         checkpoint_path = fold_dir / "checkpoint.pt"
         if checkpoint_path.exists():
             checkpoint = torch.load(checkpoint_path, map_location=device, weights_only=True)
+            _same_split(checkpoint_path, checkpoint["state"], split, data)
             model.load_state_dict(checkpoint["state_dict"])
             optimiser.load_state_dict(checkpoint["optimiser"])
             scheduler.load_state_dict(checkpoint["scheduler"])
@@ -411,7 +423,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             fit.epoch = state["epoch"]
 
         # 4. epochs with early stopping on the validation loss
-        while state["epoch"] < settings.max_epochs and state["epoch"] - state["best_epoch"] <= settings.patience:
+        while state["epoch"] < settings.max_epochs and state["epoch"] - state["best_epoch"] < settings.patience:
             started = time.perf_counter()
             model.train()
             bar = tqdm(fit, total=len(fit), desc=f"fold {fold + 1}/{folds} epoch {state['epoch'] + 1}", unit="batch")
@@ -426,6 +438,10 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             scheduler.step()
             validation_loss, predicted, truth = _validate(model, validation, device, relative_mean, relative_std,
                                                           settings.approach_axis_weight, settings.tcp_huber_beta_cm)
+            if not math.isfinite(validation_loss):
+                kept = f"; {checkpoint_path} holds the epoch before" if checkpoint_path.exists() else ""
+                raise ValueError(f"fold {fold + 1} epoch {state['epoch'] + 1}: the validation loss is "
+                                 f"{validation_loss} (training diverged; a lower --lr may help){kept}")
             accuracy = _accuracy(predicted, truth)
             state["epoch"] += 1
             state["seconds"] += time.perf_counter() - started
@@ -443,8 +459,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         # 5. the best epoch's weights, their vote sharpness chosen on the validation slice, score the held-out fold
         test = CachedStream(cache, test_index, settings.batch_size, config.use_depth, shuffle=False)
         result = {
-            "fold": fold, "train_samples": len(fit_index), "validation_samples": len(validation_index),
-            "test_samples": len(test_index), "test_episodes": len({samples[row].shard for row in test_index}),
+            "fold": fold, **split, "test_episodes": len({samples[row].shard for row in test_index}),
             "best_epoch": state["best_epoch"], "epochs": state["epoch"], "train_seconds": state["seconds"],
             "history": state["history"], **score_fold(fold_dir, validation, test, device),
         }
@@ -461,6 +476,19 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     report["compiled_step"] = compile_step
     write_json_atomic(out / "report.json", report)
     return report
+
+
+def _same_split(path: Path, recorded: dict, split: dict[str, int], data: Path) -> dict:
+    """``recorded`` (a finished fold's result, or a checkpoint's state) if its fit, validation and
+    held-out sizes are ``split``'s; a dataset that grew or shrank since would otherwise mix two splits
+    (one fold's test episodes in another's training) in one report. Checkpoints from before the check
+    carry no sizes and pass."""
+    recorded_split = ({key: recorded[key] for key in split if key in recorded} if "train_samples" in recorded
+                      else recorded.get("split", {}))
+    if recorded_split != {key: split[key] for key in recorded_split}:
+        raise FileExistsError(f"{path} was trained on another split of {data} ({recorded_split}, now {split}): "
+                              "the dataset changed since; choose another --out")
+    return recorded
 
 
 def summarise_folds(fold_results: list[dict], run_settings: dict, samples: int, episodes: int) -> dict:

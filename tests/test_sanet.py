@@ -19,7 +19,7 @@ from kukapick.sanet.labels import GRID, HEADING_NAMES, heading_label
 from kukapick.sanet.model import ConvLSTMCell, PointVotes, SANet, SANetConfig
 from kukapick.sanet.recording import (
     LABEL_FIELDS, SANET_CAMERA, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera, dqn_action, list_shards,
-    load_shard, orientation_for, record_dataset, visible_action,
+    load_shard, occlude_gripper, orientation_for, record_dataset, visible_action,
 )
 
 TINY = {"frame_hw": (48, 64), "crop_hw": (30, 20)}
@@ -62,7 +62,11 @@ def test_shapes_through_the_network(ablation):
 
 
 @pytest.mark.parametrize(("override", "message"), [({"lr": 0.0}, "lr must be positive, got 0.0"),
-                                                    ({"occlusion_fraction": 1.5}, r"occlusion_fraction must lie in \[0, 1\], got 1.5")])
+                                                    ({"occlusion_fraction": 1.5}, r"occlusion_fraction must lie in \[0, 1\], got 1.5"),
+                                                    ({"max_epochs": 0}, "max_epochs must be at least 1, got 0"),
+                                                    ({"only_folds": 0}, r"only_folds must lie in \[1, folds=5\], got 0"),
+                                                    ({"seed": -1}, "seed must not be negative, got -1"),
+                                                    ({}, "data: no episode_\\*.npz shards")])  # a wrong --data
 def test_training_rejects_a_bad_override_before_writing_anything(tmp_path, override, message):
     from kukapick.sanet.train import train_sanet
 
@@ -490,6 +494,20 @@ def test_the_input_cache_matches_the_shard_stream_and_is_reused(tiny_dataset):
     assert len(fewer) == len(samples) - 1 and meta.stat().st_mtime_ns != built_ns    # samples changed: rebuilt
 
 
+def test_a_bad_dqn_fails_before_any_worker_starts_or_anything_is_written(tmp_path):
+    config = RecordingConfig(frames_per_episode=4, dqn_fraction=0.5)
+    with pytest.raises(FileNotFoundError, match="model not found: .*missing.zip"):  # a pool would respawn its workers forever
+        record_dataset(tmp_path / "data", 2, seed=0, config=config, dqn_model_path=tmp_path / "missing.zip", workers=2)
+    assert not (tmp_path / "data").exists()
+
+
+def test_the_occluder_leaves_a_box_under_two_pixels_alone():
+    rgb, depth_m = np.zeros((20, 20, 3), np.uint8), np.ones((20, 20), np.float32)
+    mask = np.zeros((20, 20), bool)
+    occlude_gripper(rgb, depth_m, mask, np.array([18.6, 5.0, 20.0, 15.0]), side=0)  # leaving the frame: 1 px wide
+    assert not rgb.any() and (depth_m == 1).all()
+
+
 def test_occlusion_augmentation_reproduces_the_occlusion_test_sets_frames(tiny_dataset, tmp_path):
     config = RecordingConfig(frames_per_episode=8, dqn_fraction=0.0, segment_steps=(12, 16))
     seed = 11
@@ -546,6 +564,20 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     assert report["settings"]["precision"] == "bf16" and report["settings"]["train"]["occlusion_fraction"] == 0.5
     assert report["settings"]["train"]["lr"] == 0.002 and report["compiled_step"] is False
     assert report["cpu"] == cpu_model()  # the times are this CPU's
+    # a resumed run's fold starts from the draw an uninterrupted run gave it, and trains to the same weights
+    resumed = tmp_path / "resumed"
+    shutil.copytree(run, resumed, ignore=shutil.ignore_patterns("fold_1", "report.json"))
+    train_args = ["--folds", "2", "--max-epochs", "1", "--precision", "bf16", "--occlusion-fraction", "0.5", "--lr", "0.002",
+                  "--no-compile"]
+    assert main(["sanet", "train", "--data", str(root), "--out", str(resumed), *train_args]) == 0
+    weights = [torch.load(folder / "fold_1" / "model.pt", weights_only=True)["state_dict"] for folder in (run, resumed)]
+    assert all(torch.equal(weights[0][name], weights[1][name]) for name in weights[0])
+    # a finished fold of another split (the dataset grew since) is not mixed into the report
+    result_path = resumed / "fold_0" / "result.json"
+    result_path.write_text(json.dumps(json.loads(result_path.read_text()) | {"train_samples": 1}))
+    (resumed / "report.json").unlink()
+    assert main(["sanet", "train", "--data", str(root), "--out", str(resumed), *train_args]) == 2
+    assert "fold_0/result.json was trained on another split" in capsys.readouterr().err
     assert report["folds_run"] == 2 and set(report["mean_accuracy_percent"]) == {"x", "y", "z", "theta", "action"}
     # each fold's vote sharpness was chosen on its validation slice and saved with the weights
     calibration = json.loads((run / "fold_0" / "result.json").read_text())["vote_calibration"]
@@ -594,6 +626,9 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     assert payload["robustness_run"] == str(run)                              # whose fold models scored the sets
     assert payload["main_run"] == str(run)  # the first --run: the keys are written sorted, so order would not say
     # --merge keeps the rows of runs evaluated earlier (their folders may be gone) and replaces re-evaluated ones
+    (tmp_path / "observe.json").write_text(json.dumps({"agreement": {}}))  # not an eval's JSON: nothing to merge into
+    assert main(["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "observe.json"), "--merge"]) == 2
+    assert "observe.json holds no 'runs' of an earlier sanet eval" in capsys.readouterr().err
     earlier = {"runs": {"gone/run": {"folds_run": 1}, str(run): {"folds_run": 0}}}
     (tmp_path / "ablations.json").write_text(json.dumps(earlier))
     assert main(["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "ablations.json"), "--merge"]) == 0
