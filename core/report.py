@@ -875,6 +875,10 @@ Machine: {machine_text(results, main)}.
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
 - {time_text}; goal under 45 minutes for the quick preset: {met(time_goal <= 45 * 60)}."""
              + _sanet_step_benchmark(results.get("sanet_train_step.json"))
+             + ("" if "fold_seeds" in run else "\n- This run was trained before each fold's initial weights had a seed"
+                " of their own (`seed * 1000 + fold`; they were one generator's successive draws then): a rerun of its"
+                f" command starts {'folds 2-5' if settings['seed'] == 0 else 'its folds'} from other weights, so their"
+                " figures differ within the folds' spread.")
              + _sanet_state_errors(main.get("state_errors"), _sanet_data(run)[2]) + _sanet_calibration(run, run_name),
              "- Scope, and where it departs from the thesis: the simulated Kuka iiwa replaces the PhantomX arm;"
              " the 5 x 9 x 7 grid spans the arm's workspace above the table (cells of 13 x 9 x 9 cm, reaching back"

@@ -321,7 +321,7 @@ def calibrate_run(run: Path, device: str = "cpu") -> dict:
     if cache is None:  # no fold needed it
         return previous
     report = summarise_folds(fold_results, run_settings, previous["samples"], previous["episodes"])
-    report |= {key: previous[key] for key in ("wall_seconds", "torch_threads", "cpu", "compiled_step") if key in previous}
+    report |= {key: previous[key] for key in ("wall_seconds", "torch_threads", "cpu", "compiled_step", "fold_seeds") if key in previous}
     report["calibration_seconds"] = previous.get("calibration_seconds", 0.0) + time.perf_counter() - started
     write_json_atomic(report_path, report)
     return report
@@ -473,6 +473,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     report["wall_seconds"] = time.perf_counter() - started_run
     report["torch_threads"] = torch.get_num_threads()
     report["cpu"] = cpu_model()  # the times above are this CPU's (kukapick.machine)
+    report["fold_seeds"] = [seed * 1000 + fold for fold in range(len(fold_results))]  # each fold's initial weights
     report["compiled_step"] = compile_step
     write_json_atomic(out / "report.json", report)
     return report

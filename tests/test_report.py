@@ -70,7 +70,7 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
         path.unlink()
     assert "## SA-Net" not in report.results_markdown(root)
     heads = ("x", "y", "z", "theta", "action")
-    run = {"settings": {"data": "/data/sanet10", "folds": 2, "preset": "quick", "ablation": "none",
+    run = {"settings": {"data": "/data/sanet10", "folds": 2, "preset": "quick", "ablation": "none", "seed": 0,
                         "train": {"patience": 5, "max_epochs": 10, "lr": 0.008}},
            "samples": 100, "episodes": 10, "folds_run": 2, "train_seconds": 600.0, "wall_seconds": 660.0, "torch_threads": 2,
            "per_fold_accuracy_percent": {name: [87.5, 92.5] for name in heads},
@@ -100,6 +100,10 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     run["cpu"] = "Intel(R) Xeon(R) Processor @ 2.00GHz"  # runs trained since sanet train recorded its CPU
     (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
     assert "(10 min 0 s of it in the epochs) on Intel(R) Xeon(R) Processor @ 2.00GHz, with 2 torch threads" in report.results_markdown(root)
+    assert "before each fold's initial weights had a seed of their own" in report.results_markdown(root)
+    run["fold_seeds"] = [0, 1]
+    (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
+    assert "initial weights had a seed" not in report.results_markdown(root)
 
 
 def test_a_later_run_of_the_main_json_is_the_main_command_with_its_overrides(root: Path):

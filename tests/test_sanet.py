@@ -563,7 +563,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     report = json.loads((run / "report.json").read_text())
     assert report["settings"]["precision"] == "bf16" and report["settings"]["train"]["occlusion_fraction"] == 0.5
     assert report["settings"]["train"]["lr"] == 0.002 and report["compiled_step"] is False
-    assert report["cpu"] == cpu_model()  # the times are this CPU's
+    assert report["cpu"] == cpu_model() and report["fold_seeds"] == [0, 1]  # the CPU of the times; the folds' seeds
     # a resumed run's fold starts from the draw an uninterrupted run gave it, and trains to the same weights
     resumed = tmp_path / "resumed"
     shutil.copytree(run, resumed, ignore=shutil.ignore_patterns("fold_1", "report.json"))
