@@ -288,11 +288,13 @@ def occlude_gripper(rgb: np.ndarray, depth_m: np.ndarray, gripper_mask: np.ndarr
     """Paint a patch over half the gripper's box (``side`` 0-3: left, right, top or bottom half), 5 cm
     in front of the gripper, in place: the ``occlusion`` condition, and training's occlusion augmentation."""
     x1, y1, x2, y2 = np.round(box).astype(int)
-    if x2 - x1 < 2 or y2 - y1 < 2:  # under 2 px (a gripper leaving the frame) has no half to cover
+    if x2 <= x1 or y2 <= y1:
         return
     xm, ym = (x1 + x2) // 2, (y1 + y2) // 2
     x1, x2, y1, y2 = [(x1, xm, y1, y2), (xm, x2, y1, y2), (x1, x2, y1, ym), (x1, x2, ym, y2)][side]
-    region = (slice(y1, y2), slice(x1, x2))
+    region = (slice(max(y1, 0), max(y2, 0)), slice(max(x1, 0), max(x2, 0)))
+    if depth_m[region].size == 0:  # a box 1 px wide, or the half outside the frame: nothing to cover
+        return
     if gripper_mask[region].any():
         front_m = float(depth_m[region][gripper_mask[region]].min()) - 0.05
     else:

@@ -501,10 +501,12 @@ def test_a_bad_dqn_fails_before_any_worker_starts_or_anything_is_written(tmp_pat
     assert not (tmp_path / "data").exists()
 
 
-def test_the_occluder_leaves_a_box_under_two_pixels_alone():
+@pytest.mark.parametrize(("box", "side"), [([18.6, 5.0, 20.0, 15.0], 0),   # 1 px wide: its left half is empty
+                                          ([17.6, 5.0, 24.0, 15.0], 1),   # its right half lies outside the frame
+                                          ([-6.0, 5.0, 1.6, 15.0], 0)])   # its left half lies outside the frame
+def test_the_occluder_leaves_a_half_with_no_pixels_in_the_frame_alone(box, side):
     rgb, depth_m = np.zeros((20, 20, 3), np.uint8), np.ones((20, 20), np.float32)
-    mask = np.zeros((20, 20), bool)
-    occlude_gripper(rgb, depth_m, mask, np.array([18.6, 5.0, 20.0, 15.0]), side=0)  # leaving the frame: 1 px wide
+    occlude_gripper(rgb, depth_m, np.zeros((20, 20), bool), np.array(box), side=side)
     assert not rgb.any() and (depth_m == 1).all()
 
 
