@@ -1029,15 +1029,6 @@ def _sanet_overrides(name: str, run: dict[str, Any], main_run: dict[str, Any]) -
     return " ".join(f"{SANET_TRAIN_FLAGS[key]} {value:g}" for key, value in changed.items())
 
 
-def _sanet_later_run_label(name: str, run: dict[str, Any], main_run: dict[str, Any]) -> str:
-    """How a later run of ``sanet_quick.json`` differs from the main run, e.g. "on 12000 episodes of 12
-    frames with `--max-epochs 10`" (:func:`_sanet_overrides`)."""
-    flags = _sanet_overrides(name, run, main_run)
-    other_data = _sanet_data(run) != _sanet_data(main_run)
-    parts = ([f"on {_sanet_data_text(run, main_run)}"] if other_data else []) + ([f"with `{flags}`"] if flags else [])
-    return " ".join(parts) or "again"
-
-
 def _sanet_later_run(name: str, run: dict[str, Any], main_name: str, main_run: dict[str, Any],
                       thesis: dict[str, Any]) -> str:
     """A run after the first in ``sanet_quick.json``: the main run's command again, on its data or on a set
@@ -1047,6 +1038,9 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_name: str, main_run: d
     tcp_errors = _sanet_tcp_errors(run.get("state_errors"))
     other_data = _sanet_data(run) != _sanet_data(main_run)
     main_data = f"{_sanet_data_text(main_run, main_run)}, " if other_data else ""
+    # How it differs from the main run, e.g. "on 12000 episodes of 12 frames with `--max-epochs 10`"
+    label = " ".join(([f"on {_sanet_data_text(run, main_run)}"] if other_data else [])
+                     + ([f"with `{flags}`"] if flags else [])) or "again"
     if other_data:
         dataset_line = f"    {_sanet_dataset_command(run)}\n"
         same = (f"The main table's network and command on {_sanet_data_text(run, main_run)} (`{_dataset(run)}`)"
@@ -1056,7 +1050,7 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_name: str, main_run: d
         same = f"The same data, folds and network as the main table; only `{flags}` differs." if flags else \
             "The same data, folds, network and command as the main table."
     return f"""
-### The main run's command {_sanet_later_run_label(name, run, main_run)}
+### The main run's command {label}
 
 {dataset_line}    kukapick sanet train --data {_dataset(run)} --out {name} --folds {settings['folds']} --preset {settings['preset']}{' ' + flags if flags else ''}
     kukapick sanet eval --run {main_name} {name} --json docs/results/sanet_quick.json --merge
