@@ -31,14 +31,14 @@ from kukapick.sanet.inputs import CachedStream, InputCache, index_samples
 from kukapick.sanet.model import SANet, SANetConfig
 from kukapick.sanet.recording import RecordingConfig, list_shards, record_dataset
 from kukapick.sanet.settings import PRESETS, TrainPreset
-from kukapick.sanet.train import autocast_dtype, compiled_training_loss, forward_training_loss
+from kukapick.sanet.train import autocast_dtype, compiled_training_loss, forward_training_loss, training_step
 
 #: (name, compiled, precision) in the order they are timed; the first is the peer.
 VARIANTS = (("float32 eager", False, "fp32"), ("float32 compiled", True, "fp32"), ("bfloat16 compiled", True, "bf16"))
 
 
 class TrainingStep:
-    """One variant's model, optimiser and step, as ``sanet train`` builds them."""
+    """One variant's model, optimiser and step, as ``sanet train`` builds them (its :func:`training_step`)."""
 
     def __init__(self, stream: CachedStream, config: SANetConfig, settings: TrainPreset, compiled: bool,
                  precision: str) -> None:
@@ -56,12 +56,8 @@ class TrainingStep:
         if batch is None:  # a new epoch of the small set
             self.batches = iter(self.stream)
             batch = next(self.batches)
-        *inputs, labels, targets = batch
-        loss = self.training_loss(self.model, inputs, labels, targets, torch.zeros(3), torch.ones(3),
-                                  self.settings, self.dtype)
-        self.optimiser.zero_grad()
-        loss.backward()
-        self.optimiser.step()
+        training_step(self.training_loss, self.model, self.optimiser, batch, torch.zeros(3), torch.ones(3),
+                      self.settings, self.dtype)
         return 1000 * (time.perf_counter() - started)
 
 

@@ -92,6 +92,19 @@ def forward_training_loss(model: SANet, inputs: Sequence[torch.Tensor], labels: 
                       settings.tcp_huber_beta_cm)
 
 
+def training_step(training_loss: Callable[..., torch.Tensor], model: SANet, optimiser: torch.optim.Optimizer,
+                  batch: Sequence[torch.Tensor], relative_mean: torch.Tensor, relative_std: torch.Tensor,
+                  settings: TrainPreset, compute_dtype: torch.dtype | None) -> torch.Tensor:
+    """One optimiser step on a stream's ``batch`` (on the model's device) with ``training_loss``
+    (:func:`forward_training_loss` or :func:`compiled_training_loss`'s); returns the loss."""
+    *inputs, labels, targets = batch
+    loss = training_loss(model, inputs, labels, targets, relative_mean, relative_std, settings, compute_dtype)
+    optimiser.zero_grad()
+    loss.backward()
+    optimiser.step()
+    return loss
+
+
 def compiled_training_loss() -> Callable[..., torch.Tensor]:
     """:func:`forward_training_loss` through ``torch.compile`` (inductor): fused element-wise kernels
     (batch norm, ReLU, the ConvLSTM gates). On a 2-core CPU with bfloat16 instructions, in bfloat16, a
@@ -182,6 +195,11 @@ def checkpoint_camera(checkpoint: dict) -> Camera:
     """The camera that rendered a checkpoint's training data (its pose and image size); checkpoints
     saved before it was recorded in them were all trained on :data:`SANET_CAMERA`'s frames."""
     return camera_from_dict(checkpoint["camera"]) if "camera" in checkpoint else SANET_CAMERA
+
+
+def fold_seed(seed: int, fold: int) -> int:
+    """The seed of a fold's initial weights and of its training samples' order and augmentation."""
+    return seed * 1000 + fold
 
 
 def fold_splits(samples: Sequence[Sample], folds: int, seed: int, validation_fraction: float
@@ -389,14 +407,16 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         split = {"train_samples": len(fit_index), "validation_samples": len(validation_index),
                  "test_samples": len(test_index)}
         if result_path.exists():
-            fold_results.append(_same_split(result_path, json.loads(result_path.read_text()), split, data))
+            result = json.loads(result_path.read_text())
+            _check_split(result_path, {key: result[key] for key in split if key in result}, split, data)
+            fold_results.append(result)
             continue
 
         # 2. the fit and validation (early stopping, calibration) slices of the training episodes
         relative = cache.targets[fit_index, :3]
         relative_mean = torch.tensor(relative.mean(0), dtype=torch.float32)
         relative_std = torch.tensor(relative.std(0) + 1e-6, dtype=torch.float32)
-        fit = CachedStream(cache, fit_index, settings.batch_size, config.use_depth, seed=seed * 1000 + fold,
+        fit = CachedStream(cache, fit_index, settings.batch_size, config.use_depth, seed=fold_seed(seed, fold),
                            brightness_range=settings.brightness_range, occluded=occluded,
                            occlusion_fraction=settings.occlusion_fraction, drop_last=True)
         validation = CachedStream(cache, validation_index, settings.batch_size, config.use_depth, shuffle=False)
@@ -406,7 +426,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         # Channels-last convolutions (the input tensors follow the weights): a training step about 15 %
         # faster on this CPU, most of it in the bottom stream's first convolution and pool; the quick
         # preset's 5-fold epochs 6 % faster (31.1 against 33.1 minutes).
-        torch.manual_seed(seed * 1000 + fold)
+        torch.manual_seed(fold_seed(seed, fold))
         model = SANet(config).to(device, memory_format=torch.channels_last)
         training_loss = compiled_training_loss() if compile_step else forward_training_loss
         optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
@@ -415,7 +435,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         checkpoint_path = fold_dir / "checkpoint.pt"
         if checkpoint_path.exists():
             checkpoint = torch.load(checkpoint_path, map_location=device, weights_only=True)
-            _same_split(checkpoint_path, checkpoint["state"], split, data)
+            _check_split(checkpoint_path, checkpoint["state"].get("split", {}), split, data)
             model.load_state_dict(checkpoint["state_dict"])
             optimiser.load_state_dict(checkpoint["optimiser"])
             scheduler.load_state_dict(checkpoint["scheduler"])
@@ -427,13 +447,9 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             started = time.perf_counter()
             model.train()
             bar = tqdm(fit, total=len(fit), desc=f"fold {fold + 1}/{folds} epoch {state['epoch'] + 1}", unit="batch")
-            for *inputs, labels, targets in bar:
-                loss = training_loss(model, [tensor.to(device) for tensor in inputs], labels.to(device),
-                                     targets.to(device), relative_mean.to(device), relative_std.to(device),
-                                     settings, compute_dtype)
-                optimiser.zero_grad()
-                loss.backward()
-                optimiser.step()
+            for batch in bar:
+                loss = training_step(training_loss, model, optimiser, [tensor.to(device) for tensor in batch],
+                                     relative_mean.to(device), relative_std.to(device), settings, compute_dtype)
                 bar.set_postfix(loss=f"{loss.item():.3f}")
             scheduler.step()
             validation_loss, predicted, truth = _validate(model, validation, device, relative_mean, relative_std,
@@ -473,23 +489,19 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     report["wall_seconds"] = time.perf_counter() - started_run
     report["torch_threads"] = torch.get_num_threads()
     report["cpu"] = cpu_model()  # the times above are this CPU's (kukapick.machine)
-    report["fold_seeds"] = [seed * 1000 + fold for fold in range(len(fold_results))]  # each fold's initial weights
+    report["fold_seeds"] = [fold_seed(seed, fold) for fold in range(len(fold_results))]  # each fold's initial weights
     report["compiled_step"] = compile_step
     write_json_atomic(out / "report.json", report)
     return report
 
 
-def _same_split(path: Path, recorded: dict, split: dict[str, int], data: Path) -> dict:
-    """``recorded`` (a finished fold's result, or a checkpoint's state) if its fit, validation and
-    held-out sizes are ``split``'s; a dataset that grew or shrank since would otherwise mix two splits
-    (one fold's test episodes in another's training) in one report. Checkpoints from before the check
-    carry no sizes and pass."""
-    recorded_split = ({key: recorded[key] for key in split if key in recorded} if "train_samples" in recorded
-                      else recorded.get("split", {}))
-    if recorded_split != {key: split[key] for key in recorded_split}:
-        raise FileExistsError(f"{path} was trained on another split of {data} ({recorded_split}, now {split}): "
+def _check_split(path: Path, recorded: dict[str, int], split: dict[str, int], data: Path) -> None:
+    """Refuse a finished fold or a checkpoint whose fit, validation and held-out sizes (``recorded``;
+    those it holds: older ones hold fewer, or none) are not ``split``'s: a dataset that grew or shrank
+    since would mix two splits (one fold's test episodes in another's training) in one report."""
+    if recorded != {key: split[key] for key in recorded}:
+        raise FileExistsError(f"{path} was trained on another split of {data} ({recorded}, now {split}): "
                               "the dataset changed since; choose another --out")
-    return recorded
 
 
 def summarise_folds(fold_results: list[dict], run_settings: dict, samples: int, episodes: int) -> dict:
