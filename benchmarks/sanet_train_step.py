@@ -1,5 +1,6 @@
 """SA-Net's quick-preset training step on this CPU, in each precision and with and without
-``torch.compile``, in one run, and what the main run's steps would take here.
+``torch.compile``, and the fast preset's (``sanet train --preset fast``), in one run, and what the main
+run's steps would take here.
 
     python benchmarks/sanet_train_step.py [--episodes 40] [--rounds 6] [--steps-per-round 5] [--json docs/results/sanet_train_step.json]
 
@@ -9,7 +10,8 @@ brighten it, forward, loss, backward, Adam. The batches are real: a few episodes
 temporary folder first (random driver, no DQN), since the vote branch's work depends on the gripper's
 pixels. The projection multiplies the step ``--precision auto`` would pick here by the number of
 training steps the main run of ``docs/results/sanet_quick.json`` took (its folds' epochs over its fit
-slices, validation passes aside), beside what that run's epochs took on the CPU that trained it.
+slices, validation passes aside), beside what that run's epochs took on the CPU that trained it, and
+so does the fast preset's step (the same batch size and epochs, so the same number of steps).
 """
 
 from __future__ import annotations
@@ -33,8 +35,9 @@ from kukapick.sanet.recording import RecordingConfig, list_shards, record_datase
 from kukapick.sanet.settings import PRESETS, TrainPreset
 from kukapick.sanet.train import autocast_dtype, compiled_training_loss, forward_training_loss, training_step
 
-#: (name, compiled, precision) in the order they are timed; the first is the peer.
-VARIANTS = (("float32 eager", False, "fp32"), ("float32 compiled", True, "fp32"), ("bfloat16 compiled", True, "bf16"))
+#: (name, preset, compiled, precision) in the order they are timed; the first is the peer.
+VARIANTS = (("float32 eager", "quick", False, "fp32"), ("float32 compiled", "quick", True, "fp32"),
+            ("bfloat16 compiled", "quick", True, "bf16"), ("fast preset compiled", "fast", True, "auto"))
 
 
 class TrainingStep:
@@ -97,33 +100,38 @@ def main() -> None:
     parser.add_argument("--main-run", default="docs/results/sanet_quick.json", help="the projection's run")
     parser.add_argument("--json", default="docs/results/sanet_train_step.json")
     args = parser.parse_args()
-    settings = PRESETS["quick"]
     main_run = main_run_steps(Path(args.main_run))  # read first: a bad file fails before minutes of timing
-    config = SANetConfig.for_ablation("none", frame_hw=settings.frame_hw, crop_hw=settings.crop_hw)
     with tempfile.TemporaryDirectory() as folder:
         data = Path(folder)
         record_dataset(data, args.episodes, seed=0, config=RecordingConfig(frames_per_episode=12, dqn_fraction=0.0))
         shards = list_shards(data)
         samples = index_samples(shards)
-        cache = InputCache.build(data, shards, samples, settings.frame_hw, settings.crop_hw)
-        stream = CachedStream(cache, np.arange(len(samples)), settings.batch_size, seed=0,
-                              brightness_range=settings.brightness_range, drop_last=True)
-        steps = {name: TrainingStep(stream, config, settings, compiled, precision) for name, compiled, precision in VARIANTS}
+        steps = {}
+        for name, preset, compiled, precision in VARIANTS:
+            settings = PRESETS[preset]
+            cache = InputCache.build(data, shards, samples, settings.frame_hw, settings.crop_hw)
+            stream = CachedStream(cache, np.arange(len(samples)), settings.batch_size, seed=0,
+                                  brightness_range=settings.brightness_range, drop_last=True)
+            config = SANetConfig.for_ablation("none", **settings.model_sizes())
+            steps[name] = TrainingStep(stream, config, settings, compiled, precision)
         step_ms = time_variants(steps, args.rounds, args.steps_per_round)
     peer = VARIANTS[0][0]
     for name, ms in step_ms.items():
         print(f"{name:20s} {ms:6.0f} ms a step ({step_ms[peer] / ms:.2f}x the eager float32 step's speed)")
     auto = "bfloat16 compiled" if cpu_has_bf16() else "float32 compiled"
     projected_s = main_run["steps"] * step_ms[auto] / 1000
+    projected_fast_s = main_run["steps"] * step_ms["fast preset compiled"] / 1000  # the same epochs, batch size
     print(f"CPU: {cpu_model()}, bfloat16 instructions: {'yes' if cpu_has_bf16() else 'no'} "
           f"(--precision auto takes {auto.split()[0]}), {torch.get_num_threads()} torch threads")
     print(f"{main_run['run']}: about {main_run['steps']} training steps, {projected_s / 60:.0f} min here at "
           f"{step_ms[auto]:.0f} ms; its epochs took {main_run['train_seconds'] / 60:.0f} min "
           f"({1000 * main_run['train_seconds'] / main_run['steps']:.0f} ms a step, validation included) in {main_run['precision']}")
+    print(f"with --preset fast: {projected_fast_s / 60:.0f} min here")
     write_json_atomic(Path(args.json), {
         "cpu": cpu_model(), "bf16_instructions": cpu_has_bf16(), "threads": torch.get_num_threads(),
         "episodes": args.episodes, "samples": len(samples), "steps_timed": args.rounds * args.steps_per_round, "ms_per_step": step_ms, "peer": peer,
-        "auto": auto, "main_run": main_run, "projected_train_seconds": projected_s})
+        "auto": auto, "main_run": main_run, "projected_train_seconds": projected_s,
+        "projected_fast_train_seconds": projected_fast_s})
     print(f"wrote {args.json}")
 
 

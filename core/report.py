@@ -666,6 +666,12 @@ def _train_setting(report: dict[str, Any], name: str) -> float:
     return report["settings"]["train"].get(name, SANET_LATER_TRAIN_SETTINGS[name])
 
 
+def _frame_hw(report: dict[str, Any]) -> list[int]:
+    """The (height, width) of a run's masked frame, the bottom stream's input (px; the quick preset's unless
+    the run says otherwise)."""
+    return list(report["settings"]["train"].get("frame_hw", (120, 160)))
+
+
 def _precision(report: dict[str, Any]) -> str:
     """What a run's training steps computed in (runs from before ``--precision`` existed: float32)."""
     return {"bf16": "bfloat16", "fp32": "float32"}[report["settings"].get("precision", "fp32")]
@@ -698,6 +704,12 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
         if _sanet_data(report) != _sanet_data(reference):
             label += f", {_sanet_data_text(report, reference)}"
         label += _design_note(report, reference)
+        preset, reference_preset = report["settings"].get("preset", "quick"), reference["settings"].get("preset", "quick")
+        if preset != reference_preset:
+            label += f", `--preset {preset}`"
+        frame_hw, reference_frame_hw = _frame_hw(report), _frame_hw(reference)
+        if frame_hw != reference_frame_hw:
+            label += f", its masked frame {frame_hw[1]} x {frame_hw[0]} (not {reference_frame_hw[1]} x {reference_frame_hw[0]})"
         if _precision(report) != _precision(reference):
             label += f", trained in {_precision(report)}"
         for name, text in (("approach_axis_weight", "approach-axis loss weight {:g}"),
@@ -763,7 +775,9 @@ def _sanet_step_benchmark(bench: dict[str, Any] | None) -> str:
             f"instructions, {bench['threads']} torch threads: {variants}. At that, the main run's about "
             f"{main_run['steps']} training steps would take {minutes(bench['projected_train_seconds'])} there, "
             f"validation aside, against its epochs' {minutes(main_run['train_seconds'])} "
-            f"({1000 * main_run['train_seconds'] / main_run['steps']:.0f} ms a step, validation included) {trained_on}.")
+            f"({1000 * main_run['train_seconds'] / main_run['steps']:.0f} ms a step, validation included) {trained_on}."
+            + (f" With `--preset fast` the same steps would take {minutes(bench['projected_fast_train_seconds'])} there."
+               if "projected_fast_train_seconds" in bench else ""))
 
 
 def _sanet_calibration(run: dict[str, Any], run_name: str) -> str:

@@ -46,6 +46,12 @@ class TrainPreset:
     #: Where the TCP losses (the voted TCP's and every vote's) turn from quadratic to linear, in cm
     #: (:func:`kukapick.sanet.train.sanet_loss`).
     tcp_huber_beta_cm: float = TCP_HUBER_BETA_CM
+    #: Channels of the vote branch's convolutions (:class:`kukapick.sanet.model.PointVotes`).
+    vote_channels: int = 32
+
+    def model_sizes(self) -> dict:
+        """The :class:`kukapick.sanet.model.SANetConfig` fields this preset sets."""
+        return {"frame_hw": self.frame_hw, "crop_hw": self.crop_hw, "vote_channels": self.vote_channels}
 
 
 #: ``quick`` halves the crop (75 x 50): the gripper's buffered box spans about 70 x 80 px (width x height)
@@ -75,6 +81,7 @@ class TrainPreset:
 #: 91.1. At 1.5e-2 the action head lost 3 points on fold 1 (``docs/RESULTS.md``, the ablation tables).
 PRESETS = {
     "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=6),
+    "fast": TrainPreset(frame_hw=(60, 80), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=6, vote_channels=16),
     "full": TrainPreset(frame_hw=(240, 320), crop_hw=(150, 100), batch_size=64, lr=5e-4, max_epochs=60),
 }
 

@@ -392,7 +392,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     if settings_path.exists() and json.loads(settings_path.read_text()) != run_settings:
         raise FileExistsError(f"{out} holds a run with other settings ({settings_path}); choose another --out")
     write_json_atomic(settings_path, run_settings)
-    config = SANetConfig.for_ablation(ablation, frame_hw=settings.frame_hw, crop_hw=settings.crop_hw)
+    config = SANetConfig.for_ablation(ablation, **settings.model_sizes())
     build_cache = partial(InputCache.build, data, shards, samples, settings.frame_hw, settings.crop_hw,
                           detection=ablation != "no_detection")
     cache = build_cache()

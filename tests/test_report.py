@@ -381,6 +381,12 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
     faster["settings"] = {**faster["settings"], "train": {"max_epochs": 10, "lr": 0.003}}
     rows = report._sanet_rows({"s": slower, "f": faster}, reference=faster)
     assert [row[0] for row in rows] == ["SA-Net, learning rate 0.001 (`--lr`; not 0.003) (1 fold)", "SA-Net (1 fold)"]
+    # and one of another preset: its name, and the input size and vote width it changes
+    lean = {**run("none", True), "model": {**dense, "vote_channels": 16}}
+    lean["settings"] = {**lean["settings"], "preset": "fast", "train": {"max_epochs": 10, "frame_hw": [60, 80]}}
+    rows = report._sanet_rows({"l": lean}, reference={**run("none", True), "model": dense})
+    assert [row[0] for row in rows] == ["SA-Net, its vote branch 16 channels wide (not 32), `--preset fast`, its masked"
+                                        " frame 80 x 60 (not 160 x 120) (1 fold)"]
 
 
 def test_sanet_rows_compare_runs_as_trained_and_name_later_training_settings():
@@ -432,3 +438,6 @@ def test_the_training_step_benchmark_projects_the_main_runs_steps_onto_its_cpu(r
     bench["main_run"]["cpu"] = "Intel(R) Xeon(R) Platinum 8481C CPU @ 2.70GHz"  # a run that recorded its CPU
     (root / "docs" / "results" / "sanet_train_step.json").write_text(json.dumps(bench))
     assert "validation included) on Intel(R) Xeon(R) Platinum 8481C CPU @ 2.70GHz." in report.results_markdown(root)
+    bench["projected_fast_train_seconds"] = 3000.0  # a benchmark that timed the fast preset too
+    (root / "docs" / "results" / "sanet_train_step.json").write_text(json.dumps(bench))
+    assert "2.70GHz. With `--preset fast` the same steps would take 50 min 0 s there." in report.results_markdown(root)

@@ -21,6 +21,7 @@ from kukapick.sanet.recording import (
     LABEL_FIELDS, SANET_CAMERA, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera, dqn_action, list_shards,
     load_shard, occlude_gripper, orientation_for, record_dataset, visible_action,
 )
+from kukapick.sanet.settings import PRESETS
 
 TINY = {"frame_hw": (48, 64), "crop_hw": (30, 20)}
 
@@ -59,6 +60,17 @@ def test_shapes_through_the_network(ablation):
     assert ("tcp_m" in out) == (ablation not in ("no_point_votes", "rgb_only"))
     votes = getattr(model, "point_votes", None)
     assert (votes is not None and votes.film is not None) == (ablation not in ("no_point_votes", "rgb_only", "no_vote_heading"))
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_each_preset_builds_a_net_for_its_input_sizes(preset):
+    sizes = PRESETS[preset].model_sizes()
+    model = SANet(SANetConfig.for_ablation("none", **sizes))
+    (height, width), (crop_height, crop_width) = sizes["frame_hw"], sizes["crop_hw"]
+    out = model(torch.zeros(1, 6, height, width), torch.zeros(1, 3, 4, crop_height, crop_width),
+                torch.zeros(1, BOX_GEOMETRY_SIZE), torch.zeros(1, 3, crop_height, crop_width))
+    assert tuple(out["x"].shape) == (1, 5) and tuple(out["tcp_m"].shape) == (1, 3)
+    assert model.point_votes.features[0][0].out_channels == sizes["vote_channels"]
 
 
 @pytest.mark.parametrize(("override", "message"), [({"lr": 0.0}, "lr must be positive, got 0.0"),
@@ -106,7 +118,6 @@ def _tiny_training_batch(batch: int = 4) -> tuple[SANet, list[torch.Tensor], tor
 
 
 def test_a_training_step_whose_compilation_fails_warns_and_runs_eagerly(monkeypatch):
-    from kukapick.sanet.settings import PRESETS
     from kukapick.sanet.train import compiled_training_loss, forward_training_loss
 
     def no_compiler(function):
@@ -126,7 +137,6 @@ def test_a_training_step_whose_compilation_fails_warns_and_runs_eagerly(monkeypa
 
 @pytest.mark.slow
 def test_the_compiled_training_step_computes_the_eager_loss_and_gradients():
-    from kukapick.sanet.settings import PRESETS
     from kukapick.sanet.train import compiled_training_loss, forward_training_loss
 
     model, inputs, labels, targets = _tiny_training_batch()
