@@ -666,6 +666,34 @@ def _train_setting(report: dict[str, Any], name: str) -> float:
     return report["settings"]["train"].get(name, SANET_LATER_TRAIN_SETTINGS[name])
 
 
+def _sanet_preset_comparisons(runs: dict[str, Any]) -> list[str]:
+    """A paragraph per full-model run of another preset than ``quick`` beside a ``quick`` run on the same data,
+    folds, epochs and CPU: both's held-out accuracy (their vote sharpness chosen on validation, as in the main
+    table) and both's epochs' time."""
+    def preset(run: dict[str, Any]) -> str:
+        return run["settings"].get("preset", "quick")
+
+    def accuracy(run: dict[str, Any]) -> str:
+        return " / ".join(f"{run['mean_accuracy_percent'][name]:.2f}" for name in SANET_HEADS)
+    lines = []
+    for name, run in runs.items():
+        if preset(run) == "quick" or run["settings"]["ablation"] != "none":
+            continue
+        peers = [(peer_name, peer) for peer_name, peer in runs.items()
+                 if preset(peer) == "quick" and peer["settings"]["ablation"] == "none" and peer.get("cpu") == run.get("cpu")
+                 and peer["settings"]["data"] == run["settings"]["data"] and peer["folds_run"] == run["folds_run"]
+                 and peer["settings"]["train"]["max_epochs"] == run["settings"]["train"]["max_epochs"]]
+        if not peers:
+            continue
+        peer_name, peer = peers[0]
+        lines += ["", f"`--preset {preset(run)}` against `--preset quick`, the same {run['folds_run']} fold(s) of "
+                      f"{_sanet_data_text(run)} (`{name}`, `{peer_name}`): X / Y / Z / theta / action {accuracy(run)} "
+                      f"against {accuracy(peer)} (mean over the folds, each fold's vote sharpness chosen on validation); "
+                      f"its epochs took {minutes(run['train_seconds'])} against {minutes(peer['train_seconds'])} "
+                      f"({peer['train_seconds'] / run['train_seconds']:.2f}x as fast) on {run.get('cpu') or 'the same CPU'}."]
+    return lines
+
+
 def _frame_hw(report: dict[str, Any]) -> list[int]:
     """The (height, width) of a run's masked frame, the bottom stream's input (px; the quick preset's unless
     the run says otherwise)."""
@@ -955,6 +983,7 @@ Machine: {machine_text(results, main)}.
             lines += ["", "One fold is one draw: the full model's folds spread by "
                       + ", ".join(f"{min(sd):.1f}-{max(sd):.1f} points (SD) on {data}" for data, sd in spreads)
                       + ", so only differences well beyond that say something."]
+        lines += _sanet_preset_comparisons(ablations["runs"])
     if robustness:
         set_prefix = test_sets[0].removesuffix("normal")
         rows = []

@@ -79,6 +79,12 @@ class TrainPreset:
 #: epoch). Over the 5 folds, 8e-3 against 1e-3 (vote branch dilated 2 and 4): the voted TCP's held-out error
 #: 6.6 / 6.4 / 7.8 mm (x, y, z) against 7.9 / 7.5 / 9.1, X / Y / Z 95.5 / 93.2 / 93.1 against 95.1 / 91.4 /
 #: 91.1. At 1.5e-2 the action head lost 3 points on fold 1 (``docs/RESULTS.md``, the ablation tables).
+#: ``fast`` is ``quick`` at about half the compute a step: the masked frame at 80 x 60 (the bottom stream's
+#: first convolution and pool, over a 160 x 120 frame that is mostly masked to zeros, are the net's largest
+#: layers) and the vote branch 16 channels wide (``benchmarks/sanet_train_step.py`` times both presets' steps). On the first 3000 episodes of the quick set
+#: (folds 1 and 2, ``--only-folds 2``, on an AVX-512 Xeon without bfloat16 instructions) its epochs took 18.7
+#: against 37.8 minutes, and it scored X / Y / Z / theta / action 95.37 / 93.05 / 91.62 / 99.67 / 98.65 against
+#: 96.20 / 93.39 / 92.50 / 99.67 / 99.02 (``docs/RESULTS.md``): twice the speed for about a point of X and Z.
 PRESETS = {
     "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=6),
     "fast": TrainPreset(frame_hw=(60, 80), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=6, vote_channels=16),

@@ -389,6 +389,22 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
                                         " frame 80 x 60 (not 160 x 120) (1 fold)"]
 
 
+def test_a_run_of_another_preset_is_compared_with_the_quick_run_on_its_data_folds_and_cpu():
+    def trained(preset: str, seconds: float, x: float, cpu: str = "CPU A", data: str = "/d/q3000") -> dict:
+        run = _sanet_run(data, folds=2, episodes=3000, frames=12)
+        return run | {"settings": {**run["settings"], "preset": preset}, "train_seconds": seconds, "cpu": cpu,
+                      "mean_accuracy_percent": {**run["mean_accuracy_percent"], "x": x}}
+    fast, quick = trained("fast", 1000.0, 95.0), trained("quick", 2000.0, 96.0)
+    lines = report._sanet_preset_comparisons({"runs/f": fast, "runs/q": quick})
+    assert lines == ["", "`--preset fast` against `--preset quick`, the same 2 fold(s) of 3000 episodes of 12 frames at 320 x 240"
+                         " (`runs/f`, `runs/q`): X / Y / Z / theta / action 95.00 / 50.00 / 50.00 / 50.00 / 50.00 against"
+                         " 96.00 / 50.00 / 50.00 / 50.00 / 50.00 (mean over the folds, each fold's vote sharpness chosen on"
+                         " validation); its epochs took 16 min 40 s against 33 min 20 s (2.00x as fast) on CPU A."]
+    # no quick run on the same CPU, or on the same data: nothing to compare against
+    assert report._sanet_preset_comparisons({"runs/f": fast, "runs/q": trained("quick", 2000.0, 96.0, cpu="CPU B")}) == []
+    assert report._sanet_preset_comparisons({"runs/f": fast, "runs/q": trained("quick", 2000.0, 96.0, data="/d/o")}) == []
+
+
 def test_sanet_rows_compare_runs_as_trained_and_name_later_training_settings():
     heads = ("x", "y", "z", "theta", "action")
 
