@@ -85,6 +85,8 @@ class TrainPreset:
 #: (folds 1 and 2, ``--only-folds 2``, on an AVX-512 Xeon without bfloat16 instructions) its epochs took 18.7
 #: against 37.8 minutes, and it scored X / Y / Z / theta / action 95.37 / 93.05 / 91.62 / 99.67 / 98.65 against
 #: 96.20 / 93.39 / 92.50 / 99.67 / 99.02 (``docs/RESULTS.md``): twice the speed for about a point of X and Z.
+#: Trained to 10 epochs instead (``--max-epochs 10``), its fold 1 scored X / Y / Z 96.60 / 93.84 / 93.99 against
+#: quick's 97.06 / 93.01 / 93.73 at 6, in 826 against 1159 s of epochs.
 PRESETS = {
     "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=6),
     "fast": TrainPreset(frame_hw=(60, 80), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=6, vote_channels=16),
