@@ -106,14 +106,15 @@ def main() -> None:
         record_dataset(data, args.episodes, seed=0, config=RecordingConfig(frames_per_episode=12, dqn_fraction=0.0))
         shards = list_shards(data)
         samples = index_samples(shards)
-        steps = {}
-        for name, preset, compiled, precision in VARIANTS:
+        streams = {}  # one input cache and stream per preset, shared by its variants
+        for preset in dict.fromkeys(preset for _, preset, _, _ in VARIANTS):
             settings = PRESETS[preset]
             cache = InputCache.build(data, shards, samples, settings.frame_hw, settings.crop_hw)
-            stream = CachedStream(cache, np.arange(len(samples)), settings.batch_size, seed=0,
-                                  brightness_range=settings.brightness_range, drop_last=True)
-            config = SANetConfig.for_ablation("none", **settings.model_sizes())
-            steps[name] = TrainingStep(stream, config, settings, compiled, precision)
+            streams[preset] = CachedStream(cache, np.arange(len(samples)), settings.batch_size, seed=0,
+                                           brightness_range=settings.brightness_range, drop_last=True)
+        steps = {name: TrainingStep(streams[preset], SANetConfig.for_ablation("none", **PRESETS[preset].model_sizes()),
+                                    PRESETS[preset], compiled, precision)
+                 for name, preset, compiled, precision in VARIANTS}
         step_ms = time_variants(steps, args.rounds, args.steps_per_round)
     peer = VARIANTS[0][0]
     for name, ms in step_ms.items():

@@ -670,28 +670,30 @@ def _sanet_preset_comparisons(runs: dict[str, Any]) -> list[str]:
     """A paragraph per full-model run of another preset than ``quick`` beside a ``quick`` run on the same data,
     folds, epochs and CPU: both's held-out accuracy (their vote sharpness chosen on validation, as in the main
     table) and both's epochs' time."""
-    def preset(run: dict[str, Any]) -> str:
-        return run["settings"].get("preset", "quick")
-
     def accuracy(run: dict[str, Any]) -> str:
         return " / ".join(f"{run['mean_accuracy_percent'][name]:.2f}" for name in SANET_HEADS)
     lines = []
     for name, run in runs.items():
-        if preset(run) == "quick" or run["settings"]["ablation"] != "none":
+        if _preset(run) == "quick" or run["settings"]["ablation"] != "none":
             continue
         peers = [(peer_name, peer) for peer_name, peer in runs.items()
-                 if preset(peer) == "quick" and peer["settings"]["ablation"] == "none" and peer.get("cpu") == run.get("cpu")
+                 if _preset(peer) == "quick" and peer["settings"]["ablation"] == "none" and peer.get("cpu") == run.get("cpu")
                  and peer["settings"]["data"] == run["settings"]["data"] and peer["folds_run"] == run["folds_run"]
                  and peer["settings"]["train"]["max_epochs"] == run["settings"]["train"]["max_epochs"]]
         if not peers:
             continue
         peer_name, peer = peers[0]
-        lines += ["", f"`--preset {preset(run)}` against `--preset quick`, the same {run['folds_run']} fold(s) of "
+        lines += ["", f"`--preset {_preset(run)}` against `--preset quick`, the same {run['folds_run']} fold(s) of "
                       f"{_sanet_data_text(run)} (`{name}`, `{peer_name}`): X / Y / Z / theta / action {accuracy(run)} "
                       f"against {accuracy(peer)} (mean over the folds, each fold's vote sharpness chosen on validation); "
                       f"its epochs took {minutes(run['train_seconds'])} against {minutes(peer['train_seconds'])} "
                       f"({peer['train_seconds'] / run['train_seconds']:.2f}x as fast) on {run.get('cpu') or 'the same CPU'}."]
     return lines
+
+
+def _preset(report: dict[str, Any]) -> str:
+    """The ``sanet train --preset`` a run trained with (runs from before the fast preset existed: quick)."""
+    return report["settings"].get("preset", "quick")
 
 
 def _frame_hw(report: dict[str, Any]) -> list[int]:
@@ -732,9 +734,8 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
         if _sanet_data(report) != _sanet_data(reference):
             label += f", {_sanet_data_text(report, reference)}"
         label += _design_note(report, reference)
-        preset, reference_preset = report["settings"].get("preset", "quick"), reference["settings"].get("preset", "quick")
-        if preset != reference_preset:
-            label += f", `--preset {preset}`"
+        if _preset(report) != _preset(reference):
+            label += f", `--preset {_preset(report)}`"
         frame_hw, reference_frame_hw = _frame_hw(report), _frame_hw(reference)
         if frame_hw != reference_frame_hw:
             label += f", its masked frame {frame_hw[1]} x {frame_hw[0]} (not {reference_frame_hw[1]} x {reference_frame_hw[0]})"
