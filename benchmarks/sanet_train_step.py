@@ -2,16 +2,18 @@
 ``torch.compile``, and the fast preset's (``sanet train --preset fast``), in one run, and what the main
 run's steps would take here.
 
-    python benchmarks/sanet_train_step.py [--episodes 40] [--rounds 6] [--steps-per-round 5] [--json docs/results/sanet_train_step.json]
+    python benchmarks/sanet_train_step.py [--episodes 40] [--rounds 6] [--steps-per-round 5] [--malloc-defaults] [--json docs/results/sanet_train_step.json]
 
 The peer is the eager float32 step (``sanet train --no-compile --precision fp32``); each variant's ratio is
 against it. A step is what ``sanet train``'s loop does per batch: read the batch from the input cache,
-brighten it, forward, loss, backward, Adam. The batches are real: a few episodes are recorded into a
-temporary folder first (random driver, no DQN), since the vote branch's work depends on the gripper's
-pixels. The projection multiplies the step ``--precision auto`` would pick here by the number of
-training steps the main run of ``docs/results/sanet_quick.json`` took (its folds' epochs over its fit
-slices, validation passes aside), beside what that run's epochs took on the CPU that trained it, and
-so does the fast preset's step (the same batch size and epochs, so the same number of steps).
+brighten it, forward, loss, backward, Adam, with freed memory kept as ``sanet train`` keeps it
+(:func:`kukapick.machine.keep_freed_memory`; ``--malloc-defaults`` times the steps without). The batches are
+real: a few episodes are recorded into a temporary folder first (random driver, no DQN), since the vote
+branch's work depends on the gripper's pixels. The projection multiplies the step ``--precision auto`` would
+pick here by the number of training steps the main run of ``docs/results/sanet_quick.json`` took (its folds'
+epochs over its fit slices, validation passes aside), beside what that run's epochs took on the CPU that
+trained it, and so does the fast preset's step (the same batch size and epochs, so the same number of
+steps).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import numpy as np
 import torch
 
 from kukapick.io import write_json_atomic
-from kukapick.machine import cpu_has_bf16, cpu_model
+from kukapick.machine import cpu_has_bf16, cpu_model, keep_freed_memory
 from kukapick.sanet.inputs import CachedStream, InputCache, index_samples
 from kukapick.sanet.model import SANet, SANetConfig
 from kukapick.sanet.recording import RecordingConfig, list_shards, record_dataset
@@ -99,7 +101,10 @@ def main() -> None:
     parser.add_argument("--steps-per-round", type=int, default=5, help="timed steps per variant and turn")
     parser.add_argument("--main-run", default="docs/results/sanet_quick.json", help="the projection's run")
     parser.add_argument("--json", default="docs/results/sanet_train_step.json")
+    parser.add_argument("--malloc-defaults", action="store_true",
+                        help="leave glibc's malloc as it is (sanet train keeps freed memory: kukapick.machine.keep_freed_memory)")
     args = parser.parse_args()
+    kept_freed_memory = not args.malloc_defaults and keep_freed_memory()
     main_run = main_run_steps(Path(args.main_run))  # read first: a bad file fails before minutes of timing
     with tempfile.TemporaryDirectory() as folder:
         data = Path(folder)
@@ -121,15 +126,18 @@ def main() -> None:
         print(f"{name:20s} {ms:6.0f} ms a step ({step_ms[peer] / ms:.2f}x the eager float32 step's speed)")
     auto = "bfloat16 compiled" if cpu_has_bf16() else "float32 compiled"
     projected_s = main_run["steps"] * step_ms[auto] / 1000
-    projected_fast_s = main_run["steps"] * step_ms["fast preset compiled"] / 1000  # the same epochs, batch size
+    fast = next(name for name, preset, _, _ in VARIANTS if preset == "fast")
+    projected_fast_s = main_run["steps"] * step_ms[fast] / 1000  # the same epochs, batch size
     print(f"CPU: {cpu_model()}, bfloat16 instructions: {'yes' if cpu_has_bf16() else 'no'} "
-          f"(--precision auto takes {auto.split()[0]}), {torch.get_num_threads()} torch threads")
+          f"(--precision auto takes {auto.split()[0]}), {torch.get_num_threads()} torch threads, "
+          f"freed memory {'kept' if kept_freed_memory else 'returned (malloc defaults)'}")
     print(f"{main_run['run']}: about {main_run['steps']} training steps, {projected_s / 60:.0f} min here at "
           f"{step_ms[auto]:.0f} ms; its epochs took {main_run['train_seconds'] / 60:.0f} min "
           f"({1000 * main_run['train_seconds'] / main_run['steps']:.0f} ms a step, validation included) in {main_run['precision']}")
     print(f"with --preset fast: {projected_fast_s / 60:.0f} min here")
     write_json_atomic(Path(args.json), {
         "cpu": cpu_model(), "bf16_instructions": cpu_has_bf16(), "threads": torch.get_num_threads(),
+        "kept_freed_memory": kept_freed_memory,
         "episodes": args.episodes, "samples": len(samples), "steps_timed": args.rounds * args.steps_per_round, "ms_per_step": step_ms, "peer": peer,
         "auto": auto, "main_run": main_run, "projected_train_seconds": projected_s,
         "projected_fast_train_seconds": projected_fast_s})

@@ -801,12 +801,46 @@ def _sanet_step_benchmark(bench: dict[str, Any] | None) -> str:
     return (f"\n- The training time depends on the CPU: `python benchmarks/sanet_train_step.py` (`docs/results/"
             f"sanet_train_step.json`) timed the quick preset's training step (the batch's read included, the "
             f"variants in turns) on {bench['cpu']}, {'with' if bench['bf16_instructions'] else 'without'} bfloat16 "
-            f"instructions, {bench['threads']} torch threads: {variants}. At that, the main run's about "
+            f"instructions, {bench['threads']} torch threads{_freed_memory_text(bench)}: {variants}. At that, the main run's about "
             f"{main_run['steps']} training steps would take {minutes(bench['projected_train_seconds'])} there, "
             f"validation aside, against its epochs' {minutes(main_run['train_seconds'])} "
             f"({1000 * main_run['train_seconds'] / main_run['steps']:.0f} ms a step, validation included) {trained_on}."
             + (f" With `--preset fast` the same steps would take {minutes(bench['projected_fast_train_seconds'])} there."
                if "projected_fast_train_seconds" in bench else ""))
+
+
+def _sanet_allocator_comparison(evaluated: dict[str, Any] | None) -> str:
+    """One bullet from ``sanet_allocator.json`` (``sanet eval`` of a run with freed memory kept and one with
+    malloc's defaults, otherwise alike): both's epochs' time and held-out accuracy, or "" without such a pair."""
+    if evaluated is None:
+        return ""
+    by_mode = {run.get("kept_freed_memory"): (name, run) for name, run in evaluated["runs"].items()}
+    if True not in by_mode or False not in by_mode:
+        return ""
+    (kept_name, kept), (default_name, default) = by_mode[True], by_mode[False]
+    if kept["settings"] != default["settings"] or kept.get("cpu") != default.get("cpu") or kept["folds_run"] != default["folds_run"]:
+        raise ValueError("sanet_allocator.json: its two runs differ by more than how malloc treated freed memory")
+
+    def accuracy(run: dict[str, Any]) -> str:
+        return " / ".join(f"{run['mean_accuracy_percent'][name]:.2f}" for name in SANET_HEADS)
+    same = accuracy(kept) == accuracy(default)
+    return (f"\n- `sanet train` has glibc's malloc keep freed memory for reuse (`kukapick.machine.keep_freed_memory`):"
+            f" each step frees and allocates the same activations, which malloc's defaults map afresh, a page fault"
+            f" per 4 KiB touched. {kept['folds_run']} fold(s) of {_sanet_data_text(kept)} with `--preset {_preset(kept)}`"
+            f" (`{kept_name}`, `{default_name}`; `kukapick sanet eval --run {kept_name} {default_name} --json"
+            f" docs/results/sanet_allocator.json`): its epochs took {minutes(kept['train_seconds'])} against"
+            f" {minutes(default['train_seconds'])} with malloc's defaults (`train_sanet(..., keep_freed_memory=False)`),"
+            f" {default['train_seconds'] / kept['train_seconds']:.2f}x as fast, on {kept.get('cpu') or 'the same CPU'}; held-out"
+            f" X / Y / Z / theta / action " + (f"{accuracy(kept)} in both" if same else f"{accuracy(kept)} against {accuracy(default)}")
+            + ". The two ran one after the other, so the machine's drift falls on the ratio.")
+
+
+def _freed_memory_text(bench: dict[str, Any]) -> str:
+    """How the benchmark's process treated freed memory, where it says (its runs from before did not choose)."""
+    if "kept_freed_memory" not in bench:
+        return ""
+    return (", freed memory kept for reuse as `sanet train` keeps it" if bench["kept_freed_memory"]
+            else ", malloc's defaults (`--malloc-defaults`; `sanet train` keeps freed memory)")
 
 
 def _sanet_calibration(run: dict[str, Any], run_name: str) -> str:
@@ -918,6 +952,7 @@ Machine: {machine_text(results, main)}.
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
 - {time_text}; goal under 45 minutes for the quick preset: {met(time_goal <= 45 * 60)}."""
              + _sanet_step_benchmark(results.get("sanet_train_step.json"))
+             + _sanet_allocator_comparison(results.get("sanet_allocator.json"))
              + ("" if "fold_seeds" in run else "\n- This run was trained before each fold's initial weights had a seed"
                 " of their own (`seed * 1000 + fold`; they were one generator's successive draws then): a rerun of its"
                 f" command starts {'folds 2-5' if settings['seed'] == 0 else 'its folds'} from other weights, so their"

@@ -70,7 +70,8 @@ def _eval(args: argparse.Namespace) -> int:
         payload["runs"][run] = {key: report[key] for key in ("settings", "samples", "episodes", "folds_run",
                                                              "per_fold_accuracy_percent", "mean_accuracy_percent",
                                                              "sd_accuracy_percent", "train_seconds", "wall_seconds",
-                                                             "torch_threads", "cpu", "fold_seeds", "compiled_step", "per_fold_accuracy_as_trained_percent",
+                                                             "torch_threads", "cpu", "fold_seeds", "compiled_step", "kept_freed_memory",
+                                                             "per_fold_accuracy_as_trained_percent",
                                                              "vote_sharpness_per_fold", "calibration_seconds")
                                      if key in report}
         payload["runs"][run]["model"] = run_model_config(Path(run))

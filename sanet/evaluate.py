@@ -18,7 +18,7 @@ import numpy as np
 from kukapick.io import save_figure_atomic
 from kukapick.sanet.centroid import CentroidTracker, centroid_predictions
 from kukapick.sanet.inputs import ShardStream, index_samples
-from kukapick.sanet.labels import GRID, HEAD_NAMES, HEADING_NAMES, NUM_CLASSES
+from kukapick.sanet.labels import GRID, HEAD_NAMES, HEADING_NAMES, NUM_CLASSES, accuracy_by_head
 from kukapick.envs.kuka_pick_env import ACTION_NAMES
 from kukapick.sanet.recording import dataset_camera, list_shards
 from kukapick.sanet.train import load_model, predict_stream
@@ -38,7 +38,7 @@ def read_report(run: Path) -> dict:
 
 
 def accuracy_percent(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:
-    return {name: float(100 * np.mean(predicted[:, i] == truth[:, i])) for i, name in enumerate(HEAD_NAMES)}
+    return {name: 100 * share for name, share in accuracy_by_head(predicted, truth).items()}
 
 
 def format_table(rows: dict[str, dict[str, list[float]]], title: str) -> str:
@@ -66,29 +66,18 @@ def fold_table(report: dict) -> str:
     return "\n".join(lines)
 
 
-def held_out_predictions(run: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted and true labels ``(N, 5)`` over every fold's held-out samples."""
-    predicted, truth = [], []
+def held_out_arrays(run: Path) -> dict[str, np.ndarray]:
+    """Every fold's held-out arrays (``fold_*/test_predictions.npz``), concatenated in fold order:
+    ``predicted`` and ``truth`` labels ``(N, 5)`` and, where every fold has the vote branch, its
+    ``tcp_m`` and the ``true_tcp_m`` ``(N, 3)`` (world m)."""
+    folds = []
     for path in sorted(Path(run).glob("fold_*/test_predictions.npz")):
         with np.load(path) as archive:
-            predicted.append(archive["predicted"])
-            truth.append(archive["truth"])
-    if not predicted:
+            folds.append({name: archive[name] for name in archive.files})
+    if not folds:
         raise FileNotFoundError(f"{run}: no fold_*/test_predictions.npz; is the run trained?")
-    return np.concatenate(predicted), np.concatenate(truth)
-
-
-def held_out_tcp(run: Path) -> tuple[np.ndarray, np.ndarray] | None:
-    """The vote branch's and the true TCP ``(N, 3)`` (world m) over every fold's held-out samples, in
-    :func:`held_out_predictions`' order; None for a run without the vote branch."""
-    predicted, truth = [], []
-    for path in sorted(Path(run).glob("fold_*/test_predictions.npz")):
-        with np.load(path) as archive:
-            if "tcp_m" not in archive:
-                return None
-            predicted.append(archive["tcp_m"])
-            truth.append(archive["true_tcp_m"])
-    return (np.concatenate(predicted), np.concatenate(truth)) if predicted else None
+    shared = set.intersection(*(set(fold) for fold in folds))
+    return {name: np.concatenate([fold[name] for fold in folds]) for name in sorted(shared)}
 
 
 def run_model_config(run: Path) -> dict:
@@ -104,8 +93,9 @@ def state_errors(run: Path, near_m: float = 0.01) -> dict[str, dict[str, float]]
     that name a neighbouring cell, and the share of the run's samples whose TCP lies within ``near_m``
     of a cell face along that axis (where a centimetre of error changes the cell). With the vote branch,
     also the voted TCP's mean and median absolute error (mm) and the accuracy of its cell alone."""
-    predicted, truth = held_out_predictions(run)
-    voted = held_out_tcp(run)
+    arrays = held_out_arrays(run)
+    predicted, truth = arrays["predicted"], arrays["truth"]
+    voted = (arrays["tcp_m"], arrays["true_tcp_m"]) if "tcp_m" in arrays else None
     settings = read_report(run)["settings"]
     data = Path(settings["data"])
     samples = index_samples(list_shards(data), settings["seed"])
@@ -133,7 +123,8 @@ def plot_confusions(run: Path, out_dir: Path) -> list[Path]:
     import matplotlib.pyplot as plt
     from sklearn.metrics import ConfusionMatrixDisplay, confusion_matrix
 
-    predicted, truth = held_out_predictions(run)
+    arrays = held_out_arrays(run)
+    predicted, truth = arrays["predicted"], arrays["truth"]
     written = []
     for i, name in enumerate(HEAD_NAMES):
         labels = list(range(NUM_CLASSES[name]))

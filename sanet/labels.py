@@ -71,3 +71,9 @@ def heading_label(approach_axis: np.ndarray) -> int:
     if not np.isfinite(norm) or norm == 0:
         raise ValueError(f"approach axis must be a non-zero finite vector, got {approach_axis!r}")
     return int(np.argmax(HEADING_DIRECTIONS @ (axis / norm)))
+
+
+def accuracy_by_head(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Per head of :data:`HEAD_NAMES`, the share (0-1) of the rows of ``predicted`` and ``truth`` labels
+    ``(N, 5)`` that agree."""
+    return {name: float(np.mean(predicted[:, i] == truth[:, i])) for i, name in enumerate(HEAD_NAMES)}

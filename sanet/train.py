@@ -36,9 +36,9 @@ from torch import nn
 from tqdm import tqdm
 
 from kukapick.io import write_bytes_atomic, write_json_atomic
-from kukapick.machine import cpu_has_bf16, cpu_model
+from kukapick import machine
 from kukapick.sanet.inputs import CachedStream, InputCache, Sample, index_samples, labels_by_head
-from kukapick.sanet.labels import HEAD_NAMES
+from kukapick.sanet.labels import HEAD_NAMES, accuracy_by_head
 from kukapick.sanet.model import SANet, SANetConfig
 from kukapick.envs.camera import Camera
 from kukapick.sanet.recording import SANET_CAMERA, camera_dict, camera_from_dict, dataset_camera, list_shards
@@ -59,7 +59,7 @@ def autocast_dtype(precision: str, device: str) -> torch.dtype | None:
     if kind == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
     if kind == "cpu":
-        return torch.bfloat16 if cpu_has_bf16() else None
+        return torch.bfloat16 if machine.cpu_has_bf16() else None
     return None
 
 
@@ -274,7 +274,7 @@ def score_fold(fold_dir: Path, validation: Iterable, test: Iterable, device: str
             with torch.no_grad():
                 model.point_votes.sharpness[:] = torch.tensor(checkpoint["vote_calibration"]["trained_sharpness"],
                                                               device=device)
-        scores["accuracy_as_trained"] = _accuracy(*predict_stream(model, test, device))
+        scores["accuracy_as_trained"] = accuracy_by_head(*predict_stream(model, test, device))
         scores["vote_calibration"] = calibrate_vote_sharpness(model, validation, device)
         extra = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "config")}
         save_checkpoint(fold_dir / "model.pt", model, extra | {"vote_calibration": scores["vote_calibration"]})
@@ -282,11 +282,7 @@ def score_fold(fold_dir: Path, validation: Iterable, test: Iterable, device: str
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **arrays)
     write_bytes_atomic(fold_dir / "test_predictions.npz", buffer.getvalue())
-    return scores | {"accuracy": _accuracy(arrays["predicted"], arrays["truth"])}
-
-
-def _accuracy(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:
-    return {name: float((predicted[:, i] == truth[:, i]).mean()) for i, name in enumerate(HEAD_NAMES)}
+    return scores | {"accuracy": accuracy_by_head(arrays["predicted"], arrays["truth"])}
 
 
 def calibrate_run(run: Path, device: str = "cpu") -> dict:
@@ -339,7 +335,7 @@ def calibrate_run(run: Path, device: str = "cpu") -> dict:
     if cache is None:  # no fold needed it
         return previous
     report = summarise_folds(fold_results, run_settings, previous["samples"], previous["episodes"])
-    report |= {key: previous[key] for key in ("wall_seconds", "torch_threads", "cpu", "compiled_step", "fold_seeds") if key in previous}
+    report |= {key: previous[key] for key in ("wall_seconds", "torch_threads", "cpu", "compiled_step", "kept_freed_memory", "fold_seeds") if key in previous}
     report["calibration_seconds"] = previous.get("calibration_seconds", 0.0) + time.perf_counter() - started
     write_json_atomic(report_path, report)
     return report
@@ -348,14 +344,16 @@ def calibrate_run(run: Path, device: str = "cpu") -> dict:
 def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ablation: str = "none",
                 seed: int = 0, device: str = "cpu", max_epochs: int | None = None,
                 only_folds: int | None = None, precision: str = "auto", occlusion_fraction: float | None = None,
-                lr: float | None = None, compile_step: bool = True) -> dict:
+                lr: float | None = None, compile_step: bool = True, keep_freed_memory: bool = True) -> dict:
     """Cross-validated training; writes ``out/settings.json``, ``out/fold_k/{model.pt,result.json,
     test_predictions.npz}`` (and ``checkpoint.pt`` while a fold trains) and ``out/report.json``, and
     returns the report. ``only_folds`` trains the first folds only (the ablations, where time is short);
     the report says how many ran. ``precision``: see
     :func:`autocast_dtype` (validation and scoring run in float32). ``max_epochs``,
     ``occlusion_fraction`` and ``lr`` (Adam's learning rate) override the preset's. ``compile_step``:
-    the training step's forward pass and loss through :func:`compiled_training_loss`."""
+    the training step's forward pass and loss through :func:`compiled_training_loss`. ``keep_freed_memory``:
+    this process's malloc keeps the steps' freed activations for reuse from here on
+    (:func:`kukapick.machine.keep_freed_memory`); the report says whether it took effect."""
     if ablation not in ABLATIONS:
         raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
     if preset not in PRESETS:
@@ -378,6 +376,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     compute_dtype = autocast_dtype(precision, device)
     out = Path(out)
     started_run = time.perf_counter()
+    kept_freed_memory = keep_freed_memory and machine.keep_freed_memory()
 
     # 1. samples and folds, read before anything is written (a wrong --data leaves --out as it was)
     shards = list_shards(data)
@@ -458,7 +457,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
                 kept = f"; {checkpoint_path} holds the epoch before" if checkpoint_path.exists() else ""
                 raise ValueError(f"fold {fold + 1} epoch {state['epoch'] + 1}: the validation loss is "
                                  f"{validation_loss} (training diverged; a lower --lr may help){kept}")
-            accuracy = _accuracy(predicted, truth)
+            accuracy = accuracy_by_head(predicted, truth)
             state["epoch"] += 1
             state["seconds"] += time.perf_counter() - started
             state["history"].append({"epoch": state["epoch"], "validation_loss": validation_loss,
@@ -488,9 +487,10 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     # (a resumed run counts only what it did itself).
     report["wall_seconds"] = time.perf_counter() - started_run
     report["torch_threads"] = torch.get_num_threads()
-    report["cpu"] = cpu_model()  # the times above are this CPU's (kukapick.machine)
+    report["cpu"] = machine.cpu_model()  # the times above are this CPU's (kukapick.machine)
     report["fold_seeds"] = [fold_seed(seed, fold) for fold in range(len(fold_results))]  # each fold's initial weights
     report["compiled_step"] = compile_step
+    report["kept_freed_memory"] = kept_freed_memory
     write_json_atomic(out / "report.json", report)
     return report
 

@@ -1,5 +1,7 @@
 """The CPU facts that timings are recorded beside."""
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -33,3 +35,38 @@ def test_the_model_name_and_bfloat16_come_from_cpuinfo(cpuinfo: Path):
 def test_without_cpuinfo_the_model_is_platforms_and_bfloat16_is_not_assumed(cpuinfo: Path):
     assert not cpuinfo.exists()
     assert machine.cpu_model() and not machine.cpu_has_bf16()
+
+
+# 10 rounds of four 12 MiB arrays, allocated, touched and freed, as a training step's activations are;
+# prints the minor page faults they cost.
+ALLOCATIONS = """
+import resource, sys
+import numpy as np
+from kukapick.machine import keep_freed_memory
+if sys.argv[1] == "keep":
+    assert keep_freed_memory()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(10):
+    arrays = [np.ones(3 << 20, np.float32) for _ in range(4)]
+    del arrays
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
+def test_keeping_freed_memory_spares_the_page_faults_of_reallocating_it():
+    def faults(mode: str) -> int:
+        return int(subprocess.run([sys.executable, "-c", ALLOCATIONS, mode], capture_output=True, text=True,
+                                  check=True).stdout)
+
+    default, kept = faults("default"), faults("keep")
+    # each fresh 12 MiB mapping faults once per 4 KiB page touched (3072); kept, only the first round's do
+    assert kept * 4 < default, (kept, default)
+
+
+def test_keeping_freed_memory_reports_false_without_glibc(monkeypatch: pytest.MonkeyPatch):
+    def no_libc(name: str):
+        raise OSError(f"{name}: cannot open shared object file")
+
+    monkeypatch.setattr(machine.ctypes, "CDLL", no_libc)
+    assert machine.keep_freed_memory() is False

@@ -405,6 +405,25 @@ def test_a_run_of_another_preset_is_compared_with_the_quick_run_on_its_data_fold
     assert report._sanet_preset_comparisons({"runs/f": fast, "runs/q": trained("quick", 2000.0, 96.0, data="/d/o")}) == []
 
 
+def test_the_allocator_pair_compares_epochs_time_and_accuracy_and_refuses_other_differences():
+    def trained(kept: bool, seconds: float, x: float = 96.0) -> dict:
+        run = _sanet_run("/d/q3000", episodes=3000, frames=12)
+        return run | {"settings": {**run["settings"], "preset": "fast"}, "train_seconds": seconds, "cpu": "CPU A",
+                      "kept_freed_memory": kept, "mean_accuracy_percent": {**run["mean_accuracy_percent"], "x": x}}
+    line = report._sanet_allocator_comparison({"runs": {"runs/k": trained(True, 400.0), "runs/d": trained(False, 540.0)}})
+    assert ("1 fold(s) of 3000 episodes of 12 frames at 320 x 240 with `--preset fast` (`runs/k`, `runs/d`; `kukapick sanet"
+            " eval --run runs/k runs/d --json docs/results/sanet_allocator.json`): its epochs took 6 min 40 s against 9 min 0 s"
+            " with malloc's defaults (`train_sanet(..., keep_freed_memory=False)`), 1.35x as fast, on CPU A; held-out"
+            " X / Y / Z / theta / action 96.00 / 50.00 / 50.00 / 50.00 / 50.00 in both.") in line
+    line = report._sanet_allocator_comparison({"runs": {"runs/k": trained(True, 400.0), "runs/d": trained(False, 540.0, 95.0)}})
+    assert "96.00 / 50.00 / 50.00 / 50.00 / 50.00 against 95.00 / 50.00 / 50.00 / 50.00 / 50.00." in line
+    assert report._sanet_allocator_comparison({"runs": {"runs/k": trained(True, 400.0)}}) == ""  # no pair
+    other = trained(False, 540.0)
+    other["settings"] = {**other["settings"], "preset": "quick"}
+    with pytest.raises(ValueError, match="differ by more than how malloc treated freed memory"):
+        report._sanet_allocator_comparison({"runs": {"runs/k": trained(True, 400.0), "runs/d": other}})
+
+
 def test_sanet_rows_compare_runs_as_trained_and_name_later_training_settings():
     heads = ("x", "y", "z", "theta", "action")
 
@@ -457,3 +476,7 @@ def test_the_training_step_benchmark_projects_the_main_runs_steps_onto_its_cpu(r
     bench["projected_fast_train_seconds"] = 3000.0  # a benchmark that timed the fast preset too
     (root / "docs" / "results" / "sanet_train_step.json").write_text(json.dumps(bench))
     assert "2.70GHz. With `--preset fast` the same steps would take 50 min 0 s there." in report.results_markdown(root)
+    for kept, text in ((True, "2 torch threads, freed memory kept for reuse as `sanet train` keeps it: bfloat16"),
+                       (False, "2 torch threads, malloc's defaults (`--malloc-defaults`; `sanet train` keeps freed memory): bfloat16")):
+        (root / "docs" / "results" / "sanet_train_step.json").write_text(json.dumps(bench | {"kept_freed_memory": kept}))
+        assert text in report.results_markdown(root)

@@ -6,6 +6,7 @@ import json
 import math
 import re
 import shutil
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -565,7 +566,7 @@ def test_a_failed_cache_build_leaves_no_partial_folder(tiny_dataset, tmp_path):
 
 def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     from kukapick.cli import main
-    from kukapick.sanet.evaluate import held_out_predictions, held_out_tcp
+    from kukapick.sanet.evaluate import held_out_arrays
     from kukapick.sanet.observer import SANetObserver
 
     root, _ = tiny_dataset
@@ -575,6 +576,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     report = json.loads((run / "report.json").read_text())
     assert report["settings"]["precision"] == "bf16" and report["settings"]["train"]["occlusion_fraction"] == 0.5
     assert report["settings"]["train"]["lr"] == 0.002 and report["compiled_step"] is False
+    assert report["kept_freed_memory"] is sys.platform.startswith("linux")  # glibc keeps the steps' freed memory
     assert report["cpu"] == cpu_model() and report["fold_seeds"] == [0, 1]  # the CPU of the times; the folds' seeds
     # a resumed run's fold starts from the draw an uninterrupted run gave it, and trains to the same weights
     resumed = tmp_path / "resumed"
@@ -654,10 +656,11 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     assert len(robustness["sanet"]["x"]) == 2 and len(robustness["centroid"]["x"]) == 1
     errors = json.loads((tmp_path / "eval.json").read_text())["state_errors"]
     assert payload["runs"][str(run)]["state_errors"] == errors  # each run's row holds its own
-    predicted, truth = held_out_predictions(run)
+    arrays = held_out_arrays(run)
+    predicted, truth = arrays["predicted"], arrays["truth"]
     assert errors["y"]["error_percent"] == pytest.approx(100 * np.mean(predicted[:, 1] != truth[:, 1]))
     assert all(0 <= value <= 100 for axis in errors.values() for key, value in axis.items() if key.endswith("percent"))
-    voted, true_tcp = held_out_tcp(run)                   # the vote branch's TCP beside the truth
+    voted, true_tcp = arrays["tcp_m"], arrays["true_tcp_m"]  # the vote branch's TCP beside the truth
     assert voted.shape == true_tcp.shape == (len(truth), 3)
     assert errors["z"]["tcp_error_mm_mean"] == pytest.approx(1000 * np.abs(voted[:, 2] - true_tcp[:, 2]).mean())
     assert errors["x"]["voted_cell_accuracy_percent"] == pytest.approx(
