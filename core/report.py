@@ -667,28 +667,37 @@ def _train_setting(report: dict[str, Any], name: str) -> float:
 
 
 def _sanet_preset_comparisons(runs: dict[str, Any]) -> list[str]:
-    """A paragraph per full-model run of another preset than ``quick`` beside a ``quick`` run on the same data,
+    """A paragraph per full-model run of another preset than ``quick``, or of ``quick`` at another masked-frame
+    size (``--frame-size``), beside a plain ``quick`` run on the same data,
     folds, epochs and CPU: both's held-out accuracy (their vote sharpness chosen on validation, as in the main
     table) and both's epochs' time."""
     def accuracy(run: dict[str, Any]) -> str:
         return " / ".join(f"{run['mean_accuracy_percent'][name]:.2f}" for name in SANET_HEADS)
+    def plain_quick(run: dict[str, Any]) -> bool:
+        return _preset(run) == "quick" and _frame_hw(run) == list(QUICK_FRAME_HW)
     lines = []
     for name, run in runs.items():
-        if _preset(run) == "quick" or run["settings"]["ablation"] != "none":
+        if plain_quick(run) or run["settings"]["ablation"] != "none":
             continue
+        height, width = _frame_hw(run)
+        flags = f"--preset {_preset(run)}" + (f" --frame-size {width}x{height}" if _preset(run) == "quick" else "")
         peers = [(peer_name, peer) for peer_name, peer in runs.items()
-                 if _preset(peer) == "quick" and peer["settings"]["ablation"] == "none" and peer.get("cpu") == run.get("cpu")
+                 if plain_quick(peer) and peer["settings"]["ablation"] == "none" and peer.get("cpu") == run.get("cpu")
                  and peer["settings"]["data"] == run["settings"]["data"] and peer["folds_run"] == run["folds_run"]
                  and peer["settings"]["train"]["max_epochs"] == run["settings"]["train"]["max_epochs"]]
         if not peers:
             continue
         peer_name, peer = peers[0]
-        lines += ["", f"`--preset {_preset(run)}` against `--preset quick`, the same {run['folds_run']} fold(s) of "
+        lines += ["", f"`{flags}` against `--preset quick`, the same {run['folds_run']} fold(s) of "
                       f"{_sanet_data_text(run)} (`{name}`, `{peer_name}`): X / Y / Z / theta / action {accuracy(run)} "
                       f"against {accuracy(peer)} (mean over the folds, each fold's vote sharpness chosen on validation); "
                       f"its epochs took {minutes(run['train_seconds'])} against {minutes(peer['train_seconds'])} "
                       f"({peer['train_seconds'] / run['train_seconds']:.2f}x as fast) on {run.get('cpu') or 'the same CPU'}."]
     return lines
+
+
+#: The quick preset's masked frame (height, width; px), as its runs record it.
+QUICK_FRAME_HW = (120, 160)
 
 
 def _preset(report: dict[str, Any]) -> str:
@@ -699,7 +708,7 @@ def _preset(report: dict[str, Any]) -> str:
 def _frame_hw(report: dict[str, Any]) -> list[int]:
     """The (height, width) of a run's masked frame, the bottom stream's input (px; the quick preset's unless
     the run says otherwise)."""
-    return list(report["settings"]["train"].get("frame_hw", (120, 160)))
+    return list(report["settings"]["train"].get("frame_hw", QUICK_FRAME_HW))
 
 
 def _precision(report: dict[str, Any]) -> str:

@@ -10,13 +10,18 @@ from pathlib import Path
 from kukapick.io import write_json_atomic
 
 
+def _width_height(text: str, flag: str, example: str) -> tuple[int, int]:
+    """``WIDTHxHEIGHT`` (pixels, each at least 16) as ``(width, height)``."""
+    match = re.fullmatch(r"(\d+)x(\d+)", text)
+    if not match or min(int(match[1]), int(match[2])) < 16:
+        raise ValueError(f"{flag} must be WIDTHxHEIGHT in pixels, each at least 16, e.g. {example}; got {text!r}")
+    return int(match[1]), int(match[2])
+
+
 def _dataset(args: argparse.Namespace) -> int:
     from kukapick.sanet.recording import SANET_CAMERA, RecordingConfig, record_dataset
 
-    match = re.fullmatch(r"(\d+)x(\d+)", args.image_size)
-    if not match or min(int(match[1]), int(match[2])) < 16:
-        raise ValueError(f"--image-size must be WIDTHxHEIGHT in pixels, each at least 16, e.g. 480x360; got {args.image_size!r}")
-    camera = SANET_CAMERA.resized(int(match[1]), int(match[2]))
+    camera = SANET_CAMERA.resized(*_width_height(args.image_size, "--image-size", "480x360"))
     config = RecordingConfig(frames_per_episode=args.frames, dqn_fraction=args.dqn_fraction, condition=args.condition)
     dqn = None if args.dqn_fraction == 0 else Path(args.dqn)
     manifest = record_dataset(Path(args.out), args.episodes, args.seed, config, dqn, camera, args.workers)
@@ -37,7 +42,8 @@ def _train(args: argparse.Namespace) -> int:
     report = train_sanet(Path(args.data), Path(args.out), folds=args.folds, preset=args.preset,
                          ablation=args.ablation, seed=args.seed, device=args.device, max_epochs=args.max_epochs,
                          only_folds=args.only_folds, precision=args.precision,
-                         occlusion_fraction=args.occlusion_fraction, lr=args.lr, compile_step=args.compile)
+                         occlusion_fraction=args.occlusion_fraction, lr=args.lr, compile_step=args.compile,
+                         frame_hw=None if args.frame_size is None else _width_height(args.frame_size, "--frame-size", "80x60")[::-1])
     print(fold_table(report))
     print(f"training time {report['train_seconds'] / 60:.1f} min over {report['folds_run']} fold(s)")
     return 0
@@ -199,6 +205,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--occlusion-fraction", type=float, metavar="F",
                        help="train on this share of samples with the gripper half-occluded (override the preset's)")
     train.add_argument("--lr", type=float, help="override the preset's learning rate (Adam)")
+    train.add_argument("--frame-size", metavar="WxH", help="override the preset's masked frame size (the bottom stream's input)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
     train.add_argument("--threads", type=int, help="torch CPU threads; 1 is much faster when another job holds a core")

@@ -344,13 +344,15 @@ def calibrate_run(run: Path, device: str = "cpu") -> dict:
 def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ablation: str = "none",
                 seed: int = 0, device: str = "cpu", max_epochs: int | None = None,
                 only_folds: int | None = None, precision: str = "auto", occlusion_fraction: float | None = None,
-                lr: float | None = None, compile_step: bool = True, keep_freed_memory: bool = True) -> dict:
+                lr: float | None = None, compile_step: bool = True, keep_freed_memory: bool = True,
+                frame_hw: tuple[int, int] | None = None) -> dict:
     """Cross-validated training; writes ``out/settings.json``, ``out/fold_k/{model.pt,result.json,
     test_predictions.npz}`` (and ``checkpoint.pt`` while a fold trains) and ``out/report.json``, and
     returns the report. ``only_folds`` trains the first folds only (the ablations, where time is short);
     the report says how many ran. ``precision``: see
     :func:`autocast_dtype` (validation and scoring run in float32). ``max_epochs``,
-    ``occlusion_fraction`` and ``lr`` (Adam's learning rate) override the preset's. ``compile_step``:
+    ``occlusion_fraction``, ``lr`` (Adam's learning rate) and ``frame_hw`` (the masked frame's height and
+    width, px) override the preset's. ``compile_step``:
     the training step's forward pass and loss through :func:`compiled_training_loss`. ``keep_freed_memory``:
     this process's malloc keeps the steps' freed activations for reuse from here on
     (:func:`kukapick.machine.keep_freed_memory`); the report says whether it took effect."""
@@ -361,7 +363,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     if folds < 2:
         raise ValueError(f"folds must be at least 2, got {folds}")
     overrides = {name: value for name, value in (("max_epochs", max_epochs), ("occlusion_fraction", occlusion_fraction),
-                                                 ("lr", lr)) if value is not None}
+                                                 ("lr", lr), ("frame_hw", frame_hw)) if value is not None}
     settings = replace(PRESETS[preset], **overrides)
     if not 0.0 <= settings.occlusion_fraction <= 1.0:
         raise ValueError(f"occlusion_fraction must lie in [0, 1], got {settings.occlusion_fraction}")
@@ -373,6 +375,12 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         raise ValueError(f"only_folds must lie in [1, folds={folds}], got {only_folds}")
     if seed < 0:
         raise ValueError(f"seed must not be negative, got {seed}")
+    config = SANetConfig.for_ablation(ablation, **settings.model_sizes())
+    try:
+        SANet(config)  # milliseconds, where a frame too small for the bottom stream would fail after the input cache
+    except (RuntimeError, ValueError) as error:
+        raise ValueError(f"frame_hw {tuple(settings.frame_hw)} (height, width) is too small for the bottom stream's"
+                         f" convolutions and pools ({error})") from None
     compute_dtype = autocast_dtype(precision, device)
     out = Path(out)
     started_run = time.perf_counter()
@@ -391,7 +399,6 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     if settings_path.exists() and json.loads(settings_path.read_text()) != run_settings:
         raise FileExistsError(f"{out} holds a run with other settings ({settings_path}); choose another --out")
     write_json_atomic(settings_path, run_settings)
-    config = SANetConfig.for_ablation(ablation, **settings.model_sizes())
     build_cache = partial(InputCache.build, data, shards, samples, settings.frame_hw, settings.crop_hw,
                           detection=ablation != "no_detection")
     cache = build_cache()

@@ -400,6 +400,12 @@ def test_a_run_of_another_preset_is_compared_with_the_quick_run_on_its_data_fold
                          " (`runs/f`, `runs/q`): X / Y / Z / theta / action 95.00 / 50.00 / 50.00 / 50.00 / 50.00 against"
                          " 96.00 / 50.00 / 50.00 / 50.00 / 50.00 (mean over the folds, each fold's vote sharpness chosen on"
                          " validation); its epochs took 16 min 40 s against 33 min 20 s (2.00x as fast) on CPU A."]
+    # the quick preset at another masked-frame size is compared with it too, its flag named
+    smaller = trained("quick", 1400.0, 95.5)
+    smaller["settings"] = {**smaller["settings"], "train": {**smaller["settings"]["train"], "frame_hw": [60, 80]}}
+    lines = report._sanet_preset_comparisons({"runs/s": smaller, "runs/q": quick})
+    assert lines[1].startswith("`--preset quick --frame-size 80x60` against `--preset quick`, the same 2 fold(s)")
+    assert "its epochs took 23 min 20 s against 33 min 20 s (1.43x as fast)" in lines[1]
     # no quick run on the same CPU, or on the same data: nothing to compare against
     assert report._sanet_preset_comparisons({"runs/f": fast, "runs/q": trained("quick", 2000.0, 96.0, cpu="CPU B")}) == []
     assert report._sanet_preset_comparisons({"runs/f": fast, "runs/q": trained("quick", 2000.0, 96.0, data="/d/o")}) == []

@@ -79,6 +79,7 @@ def test_each_preset_builds_a_net_for_its_input_sizes(preset):
                                                     ({"max_epochs": 0}, "max_epochs must be at least 1, got 0"),
                                                     ({"only_folds": 0}, r"only_folds must lie in \[1, folds=5\], got 0"),
                                                     ({"seed": -1}, "seed must not be negative, got -1"),
+                                                    ({"frame_hw": (30, 40)}, r"frame_hw \(30, 40\) \(height, width\) is too small"),
                                                     ({}, "data: no episode_\\*.npz shards")])  # a wrong --data
 def test_training_rejects_a_bad_override_before_writing_anything(tmp_path, override, message):
     from kukapick.sanet.train import train_sanet
@@ -571,18 +572,19 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
 
     root, _ = tiny_dataset
     run = tmp_path / "run"
-    assert main(["sanet", "train", "--data", str(root), "--out", str(run), "--folds", "2", "--max-epochs", "1",
-                 "--precision", "bf16", "--occlusion-fraction", "0.5", "--lr", "0.002", "--no-compile"]) == 0
+    train_args = ["--folds", "2", "--max-epochs", "1", "--precision", "bf16", "--occlusion-fraction", "0.5", "--lr", "0.002",
+                  "--no-compile", "--frame-size", "80x60"]
+    assert main(["sanet", "train", "--data", str(root), "--out", str(run), *train_args]) == 0
     report = json.loads((run / "report.json").read_text())
     assert report["settings"]["precision"] == "bf16" and report["settings"]["train"]["occlusion_fraction"] == 0.5
+    assert report["settings"]["train"]["frame_hw"] == [60, 80]  # --frame-size is width x height
+    assert tuple(torch.load(run / "fold_0" / "model.pt", weights_only=True)["config"]["frame_hw"]) == (60, 80)
     assert report["settings"]["train"]["lr"] == 0.002 and report["compiled_step"] is False
     assert report["kept_freed_memory"] is sys.platform.startswith("linux")  # glibc keeps the steps' freed memory
     assert report["cpu"] == cpu_model() and report["fold_seeds"] == [0, 1]  # the CPU of the times; the folds' seeds
     # a resumed run's fold starts from the draw an uninterrupted run gave it, and trains to the same weights
     resumed = tmp_path / "resumed"
     shutil.copytree(run, resumed, ignore=shutil.ignore_patterns("fold_1", "report.json"))
-    train_args = ["--folds", "2", "--max-epochs", "1", "--precision", "bf16", "--occlusion-fraction", "0.5", "--lr", "0.002",
-                  "--no-compile"]
     assert main(["sanet", "train", "--data", str(root), "--out", str(resumed), *train_args]) == 0
     weights = [torch.load(folder / "fold_1" / "model.pt", weights_only=True)["state_dict"] for folder in (run, resumed)]
     assert all(torch.equal(weights[0][name], weights[1][name]) for name in weights[0])
@@ -707,3 +709,5 @@ def test_dataset_command_records_at_the_image_size_asked(tmp_path, capsys):
     assert load_shard(list_shards(out)[0])["rgb"].shape == (3, 60, 80, 3)
     assert main(["sanet", "dataset", "--out", str(tmp_path / "bad"), "--episodes", "1", "--image-size", "480"]) == 2
     assert "--image-size must be WIDTHxHEIGHT in pixels, each at least 16, e.g. 480x360; got '480'" in capsys.readouterr().err
+    assert main(["sanet", "train", "--data", str(tmp_path / "bad"), "--out", str(tmp_path / "run"), "--frame-size", "80"]) == 2
+    assert "--frame-size must be WIDTHxHEIGHT in pixels, each at least 16, e.g. 80x60; got '80'" in capsys.readouterr().err
