@@ -692,12 +692,23 @@ def _sanet_preset_comparisons(runs: dict[str, Any]) -> list[str]:
                       f"{_sanet_data_text(run)} (`{name}`, `{peer_name}`): X / Y / Z / theta / action {accuracy(run)} "
                       f"against {accuracy(peer)} (mean over the folds, each fold's vote sharpness chosen on validation); "
                       f"its epochs took {minutes(run['train_seconds'])} against {minutes(peer['train_seconds'])} "
-                      f"({peer['train_seconds'] / run['train_seconds']:.2f}x as fast) on {run.get('cpu') or 'the same CPU'}."]
+                      f"({peer['train_seconds'] / run['train_seconds']:.2f}x as fast) on {run.get('cpu') or 'the same CPU'}"
+                      + _freed_memory_caveat(run, peer) + "."]
     return lines
 
 
 #: The quick preset's masked frame (height, width; px), as its runs record it.
 QUICK_FRAME_HW = (120, 160)
+
+
+def _freed_memory_caveat(run: dict[str, Any], peer: dict[str, Any]) -> str:
+    """Where one of two timed runs kept freed memory for reuse and the other did not (runs from before
+    ``sanet train`` kept it did not), a clause that says so; else ""."""
+    kept, peer_kept = bool(run.get("kept_freed_memory")), bool(peer.get("kept_freed_memory"))
+    if kept == peer_kept:
+        return ""
+    return (f", the {'first' if kept else 'second'} with freed memory kept for reuse and the other with malloc's defaults"
+            " (`kukapick.machine.keep_freed_memory`), which accounts for part of the ratio")
 
 
 def _preset(report: dict[str, Any]) -> str:

@@ -405,7 +405,11 @@ def test_a_run_of_another_preset_is_compared_with_the_quick_run_on_its_data_fold
     smaller["settings"] = {**smaller["settings"], "train": {**smaller["settings"]["train"], "frame_hw": [60, 80]}}
     lines = report._sanet_preset_comparisons({"runs/s": smaller, "runs/q": quick})
     assert lines[1].startswith("`--preset quick --frame-size 80x60` against `--preset quick`, the same 2 fold(s)")
-    assert "its epochs took 23 min 20 s against 33 min 20 s (1.43x as fast)" in lines[1]
+    assert "its epochs took 23 min 20 s against 33 min 20 s (1.43x as fast) on CPU A." in lines[1]
+    # a run with freed memory kept against one from before sanet train kept it: the ratio says it mixes both
+    lines = report._sanet_preset_comparisons({"runs/s": smaller | {"kept_freed_memory": True}, "runs/q": quick})
+    assert lines[1].endswith("(1.43x as fast) on CPU A, the first with freed memory kept for reuse and the other with"
+                             " malloc's defaults (`kukapick.machine.keep_freed_memory`), which accounts for part of the ratio.")
     # no quick run on the same CPU, or on the same data: nothing to compare against
     assert report._sanet_preset_comparisons({"runs/f": fast, "runs/q": trained("quick", 2000.0, 96.0, cpu="CPU B")}) == []
     assert report._sanet_preset_comparisons({"runs/f": fast, "runs/q": trained("quick", 2000.0, 96.0, data="/d/o")}) == []
