@@ -86,7 +86,10 @@ class TrainPreset:
 #: against 37.8 minutes, and it scored X / Y / Z / theta / action 95.37 / 93.05 / 91.62 / 99.67 / 98.65 against
 #: 96.20 / 93.39 / 92.50 / 99.67 / 99.02 (``docs/RESULTS.md``): twice the speed for about a point of X and Z.
 #: Trained to 10 epochs instead (``--max-epochs 10``), its fold 1 scored X / Y / Z 96.60 / 93.84 / 93.99 against
-#: quick's 97.06 / 93.01 / 93.73 at 6, in 826 against 1159 s of epochs.
+#: quick's 97.06 / 93.01 / 93.73 at 6, in 826 against 1159 s of epochs. Its loss is the narrower vote branch's: the
+#: quick preset with the masked frame alone at 80 x 60 (``--frame-size 80x60``) scored 96.03 / 93.48 / 93.14 / 99.50 /
+#: 98.52 on the same folds, within their spread of quick's. On one day, with freed memory kept, a fold's epochs took
+#: about 530 s so (its second; its first, 630 s, included compiling its step) against quick's 735 and fast's 402.
 PRESETS = {
     "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=6),
     "fast": TrainPreset(frame_hw=(60, 80), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=6, vote_channels=16),
