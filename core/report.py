@@ -666,13 +666,16 @@ def _train_setting(report: dict[str, Any], name: str) -> float:
     return report["settings"]["train"].get(name, SANET_LATER_TRAIN_SETTINGS[name])
 
 
+def _mean_accuracy_text(run: dict[str, Any]) -> str:
+    """A run's mean held-out X / Y / Z / theta / action (%), two decimals each."""
+    return " / ".join(f"{run['mean_accuracy_percent'][name]:.2f}" for name in SANET_HEADS)
+
+
 def _sanet_preset_comparisons(runs: dict[str, Any]) -> list[str]:
     """A paragraph per full-model run of another preset than ``quick``, or of ``quick`` at another masked-frame
     size (``--frame-size``), beside a plain ``quick`` run on the same data,
     folds, epochs and CPU: both's held-out accuracy (their vote sharpness chosen on validation, as in the main
     table) and both's epochs' time."""
-    def accuracy(run: dict[str, Any]) -> str:
-        return " / ".join(f"{run['mean_accuracy_percent'][name]:.2f}" for name in SANET_HEADS)
     def plain_quick(run: dict[str, Any]) -> bool:
         return _preset(run) == "quick" and _frame_hw(run) == list(QUICK_FRAME_HW)
     lines = []
@@ -689,8 +692,8 @@ def _sanet_preset_comparisons(runs: dict[str, Any]) -> list[str]:
             continue
         peer_name, peer = peers[0]
         lines += ["", f"`{flags}` against `--preset quick`, the same {run['folds_run']} fold(s) of "
-                      f"{_sanet_data_text(run)} (`{name}`, `{peer_name}`): X / Y / Z / theta / action {accuracy(run)} "
-                      f"against {accuracy(peer)} (mean over the folds, each fold's vote sharpness chosen on validation); "
+                      f"{_sanet_data_text(run)} (`{name}`, `{peer_name}`): X / Y / Z / theta / action {_mean_accuracy_text(run)} "
+                      f"against {_mean_accuracy_text(peer)} (mean over the folds, each fold's vote sharpness chosen on validation); "
                       f"its epochs took {minutes(run['train_seconds'])} against {minutes(peer['train_seconds'])} "
                       f"({peer['train_seconds'] / run['train_seconds']:.2f}x as fast) on {run.get('cpu') or 'the same CPU'}"
                       + _freed_memory_caveat(run, peer) + "."]
@@ -841,9 +844,7 @@ def _sanet_allocator_comparison(evaluated: dict[str, Any] | None) -> str:
     if kept["settings"] != default["settings"] or kept.get("cpu") != default.get("cpu") or kept["folds_run"] != default["folds_run"]:
         raise ValueError("sanet_allocator.json: its two runs differ by more than how malloc treated freed memory")
 
-    def accuracy(run: dict[str, Any]) -> str:
-        return " / ".join(f"{run['mean_accuracy_percent'][name]:.2f}" for name in SANET_HEADS)
-    same = accuracy(kept) == accuracy(default)
+    same = _mean_accuracy_text(kept) == _mean_accuracy_text(default)
     return (f"\n- `sanet train` has glibc's malloc keep freed memory for reuse (`kukapick.machine.keep_freed_memory`):"
             f" each step frees and allocates the same activations, which malloc's defaults map afresh, a page fault"
             f" per 4 KiB touched. {kept['folds_run']} fold(s) of {_sanet_data_text(kept)} with `--preset {_preset(kept)}`"
@@ -851,7 +852,7 @@ def _sanet_allocator_comparison(evaluated: dict[str, Any] | None) -> str:
             f" docs/results/sanet_allocator.json`): its epochs took {minutes(kept['train_seconds'])} against"
             f" {minutes(default['train_seconds'])} with malloc's defaults (`train_sanet(..., keep_freed_memory=False)`),"
             f" {default['train_seconds'] / kept['train_seconds']:.2f}x as fast, on {kept.get('cpu') or 'the same CPU'}; held-out"
-            f" X / Y / Z / theta / action " + (f"{accuracy(kept)} in both" if same else f"{accuracy(kept)} against {accuracy(default)}")
+            f" X / Y / Z / theta / action " + (f"{_mean_accuracy_text(kept)} in both" if same else f"{_mean_accuracy_text(kept)} against {_mean_accuracy_text(default)}")
             + ". The two ran one after the other, so the machine's drift falls on the ratio.")
 
 
