@@ -1113,20 +1113,36 @@ def _sanet_dataset_command(run: dict[str, Any]) -> str:
 
 
 #: ``sanet train``'s flags that override a preset's setting, by the setting's name.
-SANET_TRAIN_FLAGS = {"max_epochs": "--max-epochs", "lr": "--lr", "occlusion_fraction": "--occlusion-fraction"}
+SANET_TRAIN_FLAGS = {"max_epochs": "--max-epochs", "lr": "--lr", "occlusion_fraction": "--occlusion-fraction",
+                     "frame_hw": "--frame-size"}
+
+
+def _sanet_flag_value(key: str, value: Any) -> str:
+    """A setting as its ``sanet train`` flag takes it: the masked frame's (height, width) as WxH."""
+    return f"{value[1]}x{value[0]}" if key == "frame_hw" else f"{value:g}"
 
 
 def _sanet_overrides(name: str, run: dict[str, Any], main_run: dict[str, Any]) -> str:
     """The ``sanet train`` flags by which a later run of ``sanet_quick.json`` differs from its first (the
     main run), e.g. "--max-epochs 10"; a run that differs otherwise than by them and its data is an error."""
-    train, main_train = run["settings"]["train"], main_run["settings"]["train"]
+    train, main_train = _with_frame_hw(run)["settings"]["train"], _with_frame_hw(main_run)["settings"]["train"]
     changed = {key: value for key, value in train.items() if value != main_train.get(key)}
     unknown = sorted(set(changed) - set(SANET_TRAIN_FLAGS))
-    if unknown or run["settings"]["ablation"] != "none" or run.get("model") != main_run.get("model"):
+    # --frame-size sets the network's frame_hw as well as the training's: the rest of the network must agree
+    network, main_network = ({key: value for key, value in report.get("model", {}).items() if key != "frame_hw"}
+                             for report in (run, main_run))
+    if unknown or run["settings"]["ablation"] != "none" or network != main_network:
         raise ValueError(f"sanet_quick.json: run {name!r} differs from the first run by more than its data and"
                          f" {', '.join(SANET_TRAIN_FLAGS.values())} ({', '.join(unknown) or 'ablation or network'});"
                          " it belongs in sanet_ablations.json")
-    return " ".join(f"{SANET_TRAIN_FLAGS[key]} {value:g}" for key, value in changed.items())
+    return " ".join(f"{SANET_TRAIN_FLAGS[key]} {_sanet_flag_value(key, value)}" for key, value in changed.items())
+
+
+def _with_frame_hw(report: dict[str, Any]) -> dict[str, Any]:
+    """A run's report with its masked frame's size among its training settings (runs from before they
+    recorded it trained at the quick preset's)."""
+    train = report["settings"]["train"]
+    return report | {"settings": report["settings"] | {"train": train | {"frame_hw": _frame_hw(report)}}}
 
 
 def _sanet_later_run(name: str, run: dict[str, Any], main_name: str, main_run: dict[str, Any],
@@ -1138,6 +1154,9 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_name: str, main_run: d
     tcp_errors = _sanet_tcp_errors(run.get("state_errors"))
     other_data = _sanet_data(run) != _sanet_data(main_run)
     main_data = f"{_sanet_data_text(main_run, main_run)}, " if other_data else ""
+    # Times from two CPUs say more about the CPUs than about the runs: each says where it ran.
+    same_machine = (run.get("cpu"), _precision(run)) == (main_run.get("cpu"), _precision(main_run))
+    machine, main_machine = ("", "") if same_machine else (_sanet_trained_on(run), _sanet_trained_on(main_run))
     # How it differs from the main run, e.g. "on 12000 episodes of 12 frames with `--max-epochs 10`"
     label = " ".join(([f"on {_sanet_data_text(run, main_run)}"] if other_data else [])
                      + ([f"with `{flags}`"] if flags else [])) or "again"
@@ -1160,7 +1179,16 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_name: str, main_run: d
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
-- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs).""" + (f"\n-{tcp_errors}" if tcp_errors else "")
+- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.""" + (f"\n-{tcp_errors}" if tcp_errors else "")
+
+
+def _sanet_trained_on(run: dict[str, Any]) -> str:
+    """Where a run's steps ran and in what, e.g. " on Intel(R) Xeon(R) ..., in float32" (runs from before
+    ``sanet train`` recorded its CPU: whether that CPU had bfloat16 instructions, which ``--precision auto``
+    used)."""
+    where = (f" on {run['cpu']}" if run.get("cpu") else
+             " on a CPU with bfloat16 instructions" if run["settings"].get("precision") == "bf16" else " on another CPU")
+    return f"{where}, in {_precision(run)}"
 
 
 def _sanet_observer_gaps(results: Results) -> list[str]:

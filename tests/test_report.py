@@ -134,6 +134,32 @@ def test_a_later_run_of_the_main_json_is_the_main_command_with_its_overrides(roo
         report.results_markdown(root)
 
 
+def test_a_later_run_at_another_frame_size_and_cpu_shows_its_flag_and_where_each_ran(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    main_name = main_json["main_run"]
+    main_run = main_json["runs"][main_name]
+    assert main_run["settings"]["precision"] == "bf16" and "cpu" not in main_run  # what the expected text assumes
+    smaller = json.loads(json.dumps(main_run))
+    smaller["settings"]["train"]["frame_hw"] = smaller["model"]["frame_hw"] = [60, 80]
+    smaller["settings"]["precision"], smaller["cpu"] = "fp32", "Intel(R) Xeon(R) Processor @ 2.00GHz"
+
+    def add(data):
+        data["runs"]["runs/smaller"] = smaller
+    _edit(root, "sanet_quick.json", add)
+    page = report.results_markdown(root)
+    assert "### The main run's command with `--frame-size 80x60`\n" in page
+    assert "--out runs/smaller --folds 5 --preset quick --frame-size 80x60\n" in page
+    assert ("for the 5 folds on Intel(R) Xeon(R) Processor @ 2.00GHz, in float32, against "
+            in page)
+    assert "(up to 6 epochs) on a CPU with bfloat16 instructions, in bfloat16." in page
+
+    def narrower_votes(data):
+        data["runs"]["runs/smaller"]["model"]["vote_channels"] = 16
+    _edit(root, "sanet_quick.json", narrower_votes)
+    with pytest.raises(ValueError, match="run 'runs/smaller' differs from the first run by more than its data"):
+        report.results_markdown(root)
+
+
 def test_a_later_run_on_more_episodes_shows_how_its_data_was_recorded(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
     main_name = main_json["main_run"]
