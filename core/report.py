@@ -719,6 +719,11 @@ def _preset(report: dict[str, Any]) -> str:
     return report["settings"].get("preset", "quick")
 
 
+def _size_text(height_width: list[int]) -> str:
+    """A (height, width) in px as "W x H"."""
+    return f"{height_width[1]} x {height_width[0]}"
+
+
 def _frame_hw(report: dict[str, Any]) -> list[int]:
     """The (height, width) of a run's masked frame, the bottom stream's input (px; the quick preset's unless
     the run says otherwise)."""
@@ -761,7 +766,7 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
             label += f", `--preset {_preset(report)}`"
         frame_hw, reference_frame_hw = _frame_hw(report), _frame_hw(reference)
         if frame_hw != reference_frame_hw:
-            label += f", its masked frame {frame_hw[1]} x {frame_hw[0]} (not {reference_frame_hw[1]} x {reference_frame_hw[0]})"
+            label += f", its masked frame {_size_text(frame_hw)} (not {_size_text(reference_frame_hw)})"
         if _precision(report) != _precision(reference):
             label += f", trained in {_precision(report)}"
         for name, text in (("approach_axis_weight", "approach-axis loss weight {:g}"),
@@ -983,7 +988,8 @@ Machine: {machine_text(results, main)}.
              " the 5 x 9 x 7 grid spans the arm's workspace above the table (cells of 13 x 9 x 9 cm, reaching back"
              " to where the gripper can point South and up to where it can point Up); phase I is the documented"
              " fallback, the projection of the known gripper links (no detector with a `gripper` class was"
-             " trained); inputs are 160 x 120 (frame) and 50 x 75 (crops) in the quick preset, half the thesis's"
+             f" trained); inputs are {_size_text(_frame_hw(run))} (frame) and {_size_text(run['settings']['train']['crop_hw'])}"
+             f" (crops) in the {settings['preset']} preset, half the thesis's"
              " crop, because the gripper's buffered box spans about 70 x 80 px of a 320 x 240 frame (95 x 105 at"
              " 480 x 360). Added to the thesis's"
              " network (see `sanet/model.py`): two coordinate channels in the masked frame, the *box branch*"
