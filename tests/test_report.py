@@ -71,7 +71,7 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     assert "## SA-Net" not in report.results_markdown(root)
     heads = ("x", "y", "z", "theta", "action")
     run = {"settings": {"data": "/data/sanet10", "folds": 2, "preset": "quick", "ablation": "none", "seed": 0,
-                        "train": {"patience": 5, "max_epochs": 10, "lr": 0.008}},
+                        "train": {"patience": 5, "max_epochs": 10, "lr": 0.008, "frame_hw": [60, 80], "crop_hw": [75, 50]}},
            "samples": 100, "episodes": 10, "folds_run": 2, "train_seconds": 600.0, "wall_seconds": 660.0, "torch_threads": 2,
            "per_fold_accuracy_percent": {name: [87.5, 92.5] for name in heads},
            "mean_accuracy_percent": {name: 90.0 for name in heads}, "sd_accuracy_percent": {name: 3.54 for name in heads},
@@ -89,6 +89,7 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     assert "with 2 torch threads; goal under 45 minutes for the quick preset: **met**" in page
     assert "torch.compile" not in page  # a run trained before the step was compiled (or with --no-compile)
     assert "for at most 10 epochs on this CPU, with Adam at a learning rate of 0.008." in page
+    assert "inputs are 80 x 60 (frame) and 50 x 75 (crops) in the quick preset" in page
     assert "kukapick sanet dataset --out sanet10 --episodes 10 --frames 12 --image-size 480x360 --seed 0" in page
     assert "100 samples (frame triples with gaps of 2-6 inside one action) from 10 episodes of 12 frames at 480 x 360;" in page
     assert "y 10.0% wrong, 97% of those the neighbouring cell" in page and "20%, 20%, 20% of the samples" in page
