@@ -1009,7 +1009,7 @@ Machine: {machine_text(results, main)}.
              f" {settings['train']['max_epochs']} epochs on this CPU, with Adam at a learning rate of {settings['train']['lr']:g}.",
              "", "Confusion matrices over all held-out folds (row-normalised):", "",
              " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS),
-             *(_sanet_later_run(name, later, run_name, run, thesis) for name, later in later_runs)]
+             *(_sanet_later_run(name, later, run, thesis) for name, later in later_runs)]
     if ablations:
         groups = [(dict(sorted(runs.items(), key=lambda item: _sanet_row_order(item[1], reference or run))), reference)
                   for runs, reference in _ablation_groups(ablations["runs"], run)]
@@ -1151,7 +1151,7 @@ def _with_frame_hw(report: dict[str, Any]) -> dict[str, Any]:
     return report | {"settings": report["settings"] | {"train": train | {"frame_hw": _frame_hw(report)}}}
 
 
-def _sanet_later_run(name: str, run: dict[str, Any], main_name: str, main_run: dict[str, Any],
+def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
                       thesis: dict[str, Any]) -> str:
     """A run after the first in ``sanet_quick.json``: the main run's command again, on its data or on a set
     of another size, with preset settings overridden or not (e.g. trained for more epochs), its folds in
@@ -1178,7 +1178,7 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_name: str, main_run: d
 ### The main run's command {label}
 
 {dataset_line}    kukapick sanet train --data {_dataset(run)} --out {name} --folds {settings['folds']} --preset {settings['preset']}{' ' + flags if flags else ''}
-    kukapick sanet eval --run {main_name} {name} --json docs/results/sanet_quick.json --merge
+    kukapick sanet eval --run {name} --json docs/results/sanet_quick.json --merge --keep-main
 
 {same} Held-out accuracy (%):
 

@@ -67,6 +67,7 @@ def _eval(args: argparse.Namespace) -> int:
                                          run_model_config, state_errors)
     from kukapick.sanet.recording import dataset_settings
 
+    kept_main = _kept_main_run(args) if args.keep_main else None  # before minutes of scoring
     reports = {run: read_report(Path(run)) for run in args.run}
     first = args.run[0]
     print(fold_table(reports[first]))
@@ -121,8 +122,25 @@ def _eval(args: argparse.Namespace) -> int:
             payload["runs"] |= {run: result for run, result in earlier["runs"].items() if run not in payload["runs"]}
             if "robustness" not in payload:
                 payload |= {key: earlier[key] for key in ("robustness", "robustness_run") if key in earlier}
+            if kept_main is not None:
+                payload |= {key: earlier[key] for key in ("main_run", "state_errors") if key in earlier}
         write_json_atomic(Path(args.json), payload)
     return 0
+
+
+def _kept_main_run(args: argparse.Namespace) -> str:
+    """``sanet eval --keep-main``: the main run of the ``--json`` it merges into, checked to be there; the
+    flags that would write the main run's figures from this call's first run are refused."""
+    if not args.merge or not args.json:
+        raise ValueError("--keep-main keeps the main run of the --json file it merges into: give --json PATH --merge")
+    if args.confusion_dir or args.test_data:
+        raise ValueError("--keep-main adds later runs: the main run's confusion matrices (--confusion-dir) and "
+                         "robustness scores (--test-data) stay as they are")
+    path = Path(args.json)
+    earlier = json.loads(path.read_text()) if path.is_file() else {}
+    if earlier.get("main_run") not in earlier.get("runs", {}):
+        raise ValueError(f"{path} names no main run among its runs ('main_run'): nothing to keep")
+    return earlier["main_run"]
 
 
 def _record_episode(frames: int, seed: int, camera) -> dict:
@@ -229,6 +247,9 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--json", metavar="PATH")
     evaluate.add_argument("--merge", action="store_true",
                           help="keep the runs (and robustness scores) already in --json that this call does not replace")
+    evaluate.add_argument("--keep-main", action="store_true",
+                          help="with --merge: --json's main run stays its main run (its table, state errors, confusion "
+                               "matrices and robustness scores); these runs join it as later runs")
     evaluate.add_argument("--device", default="cpu")
     evaluate.set_defaults(func=_eval)
 

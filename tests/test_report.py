@@ -122,7 +122,7 @@ def test_a_later_run_of_the_main_json_is_the_main_command_with_its_overrides(roo
     page = report.results_markdown(root)
     assert f"### The main run's command with `--max-epochs {epochs}`" in page
     assert f"--out runs/longer --folds 5 --preset quick --max-epochs {epochs}\n" in page
-    assert f"kukapick sanet eval --run {main_name} runs/longer --json docs/results/sanet_quick.json --merge" in page
+    assert "kukapick sanet eval --run runs/longer --json docs/results/sanet_quick.json --merge --keep-main" in page
     assert "**99.90**" in page and "met for x, y, z, theta, action." in page
     assert page.count("The vote branch's TCP is off by") == 2  # the main run's and the longer run's
     assert f"| SA-Net held-out accuracy x / y / z / theta / action (%), `--max-epochs {epochs}` | 99.9 / 99.9" in report.readme_table(root)
