@@ -658,7 +658,7 @@ def _vote_shape_text(channels: int, dilations: list[int]) -> str:
 
 
 #: ``sanet train``'s settings that came after its first runs, and the value those runs trained with.
-SANET_LATER_TRAIN_SETTINGS = {"approach_axis_weight": 1.0, "tcp_huber_beta_cm": 1.0}
+SANET_LATER_TRAIN_SETTINGS = {"approach_axis_weight": 1.0, "tcp_huber_beta_cm": 1.0, "vote_channels": 32}
 
 
 def _train_setting(report: dict[str, Any], name: str) -> float:
@@ -1131,7 +1131,7 @@ def _sanet_flag_value(key: str, value: Any) -> str:
 def _sanet_overrides(name: str, run: dict[str, Any], main_run: dict[str, Any]) -> str:
     """The ``sanet train`` flags by which a later run of ``sanet_quick.json`` differs from its first (the
     main run), e.g. "--max-epochs 10"; a run that differs otherwise than by them and its data is an error."""
-    train, main_train = _with_frame_hw(run)["settings"]["train"], _with_frame_hw(main_run)["settings"]["train"]
+    train, main_train = _filled_train_settings(run), _filled_train_settings(main_run)
     changed = {key: value for key, value in train.items() if value != main_train.get(key)}
     unknown = sorted(set(changed) - set(SANET_TRAIN_FLAGS))
     # --frame-size sets the network's frame_hw as well as the training's: the rest of the network must agree
@@ -1144,11 +1144,10 @@ def _sanet_overrides(name: str, run: dict[str, Any], main_run: dict[str, Any]) -
     return " ".join(f"{SANET_TRAIN_FLAGS[key]} {_sanet_flag_value(key, value)}" for key, value in changed.items())
 
 
-def _with_frame_hw(report: dict[str, Any]) -> dict[str, Any]:
-    """A run's report with its masked frame's size among its training settings (runs from before they
-    recorded it trained at the quick preset's)."""
-    train = report["settings"]["train"]
-    return report | {"settings": report["settings"] | {"train": train | {"frame_hw": _frame_hw(report)}}}
+def _filled_train_settings(report: dict[str, Any]) -> dict[str, Any]:
+    """A run's training settings, those it predates filled in with the values it trained with
+    (:data:`SANET_LATER_TRAIN_SETTINGS`, and the masked frame's size)."""
+    return SANET_LATER_TRAIN_SETTINGS | report["settings"]["train"] | {"frame_hw": _frame_hw(report)}
 
 
 def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],

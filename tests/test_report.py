@@ -143,6 +143,8 @@ def test_a_later_run_at_another_frame_size_and_cpu_shows_its_flag_and_where_each
     smaller = json.loads(json.dumps(main_run))
     smaller["settings"]["train"]["frame_hw"] = smaller["model"]["frame_hw"] = [60, 80]
     smaller["settings"]["precision"], smaller["cpu"] = "fp32", "Intel(R) Xeon(R) Processor @ 2.00GHz"
+    assert "vote_channels" not in main_run["settings"]["train"]  # the main run predates the setting: it trained with 32
+    smaller["settings"]["train"]["vote_channels"] = 32
 
     def add(data):
         data["runs"]["runs/smaller"] = smaller
