@@ -663,7 +663,7 @@ SANET_LATER_TRAIN_SETTINGS = {"approach_axis_weight": 1.0, "tcp_huber_beta_cm": 
 
 def _train_setting(report: dict[str, Any], name: str) -> float:
     """One of :data:`SANET_LATER_TRAIN_SETTINGS` as a run trained with it."""
-    return report["settings"]["train"].get(name, SANET_LATER_TRAIN_SETTINGS[name])
+    return _filled_train_settings(report)[name]
 
 
 def _mean_accuracy_text(run: dict[str, Any]) -> str:
@@ -682,8 +682,8 @@ def _sanet_preset_comparisons(runs: dict[str, Any]) -> list[str]:
     for name, run in runs.items():
         if plain_quick(run) or run["settings"]["ablation"] != "none":
             continue
-        height, width = _frame_hw(run)
-        flags = f"--preset {_preset(run)}" + (f" --frame-size {width}x{height}" if _preset(run) == "quick" else "")
+        flags = f"--preset {_preset(run)}" + (f" --frame-size {_sanet_flag_value('frame_hw', _frame_hw(run))}"
+                                              if _preset(run) == "quick" else "")
         peers = [(peer_name, peer) for peer_name, peer in runs.items()
                  if plain_quick(peer) and peer["settings"]["ablation"] == "none" and peer.get("cpu") == run.get("cpu")
                  and peer["settings"]["data"] == run["settings"]["data"] and peer["folds_run"] == run["folds_run"]

@@ -67,7 +67,8 @@ def _eval(args: argparse.Namespace) -> int:
                                          run_model_config, state_errors)
     from kukapick.sanet.recording import dataset_settings
 
-    kept_main = _kept_main_run(args) if args.keep_main else None  # before minutes of scoring
+    if args.keep_main:
+        _check_keep_main(args)  # before minutes of scoring
     reports = {run: read_report(Path(run)) for run in args.run}
     first = args.run[0]
     print(fold_table(reports[first]))
@@ -122,14 +123,14 @@ def _eval(args: argparse.Namespace) -> int:
             payload["runs"] |= {run: result for run, result in earlier["runs"].items() if run not in payload["runs"]}
             if "robustness" not in payload:
                 payload |= {key: earlier[key] for key in ("robustness", "robustness_run") if key in earlier}
-            if kept_main is not None:
+            if args.keep_main:
                 payload |= {key: earlier[key] for key in ("main_run", "state_errors") if key in earlier}
         write_json_atomic(Path(args.json), payload)
     return 0
 
 
-def _kept_main_run(args: argparse.Namespace) -> str:
-    """``sanet eval --keep-main``: the main run of the ``--json`` it merges into, checked to be there; the
+def _check_keep_main(args: argparse.Namespace) -> None:
+    """``sanet eval --keep-main``: the ``--json`` it merges into must name a main run among its runs; the
     flags that would write the main run's figures from this call's first run are refused."""
     if not args.merge or not args.json:
         raise ValueError("--keep-main keeps the main run of the --json file it merges into: give --json PATH --merge")
@@ -140,7 +141,6 @@ def _kept_main_run(args: argparse.Namespace) -> str:
     earlier = json.loads(path.read_text()) if path.is_file() else {}
     if earlier.get("main_run") not in earlier.get("runs", {}):
         raise ValueError(f"{path} names no main run among its runs ('main_run'): nothing to keep")
-    return earlier["main_run"]
 
 
 def _record_episode(frames: int, seed: int, camera) -> dict:
