@@ -14,6 +14,12 @@ pick here by the number of training steps the main run of ``docs/results/sanet_q
 epochs over its fit slices, validation passes aside), beside what that run's epochs took on the CPU that
 trained it, and so does the fast preset's step (the same batch size and epochs, so the same number of
 steps).
+
+Whether a faster step is in software's reach: each preset's step is counted in floating-point operations
+(its convolutions and matrix products forward and backward, torch's ``FlopCounterMode``), and this CPU's
+rate for a 2048 x 2048 matrix product in the precision ``--precision auto`` picks, on the same threads, is
+the roofline peer: the share of it each variant reaches, and the least time the main run's steps could take
+here even at that rate.
 """
 
 from __future__ import annotations
@@ -23,11 +29,12 @@ import json
 import statistics
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from kukapick.io import write_json_atomic
 from kukapick.machine import cpu_has_bf16, cpu_model, keep_freed_memory
@@ -66,7 +73,7 @@ class TrainingStep:
         return 1000 * (time.perf_counter() - started)
 
 
-def time_variants(steps: dict[str, TrainingStep], rounds: int, steps_per_round: int, warmup: int = 3) -> dict[str, float]:
+def time_variants(steps: dict[str, Callable[[], float]], rounds: int, steps_per_round: int, warmup: int = 3) -> dict[str, float]:
     """Median ms a step of each variant, timed in turns (``steps_per_round`` steps each, ``rounds`` times)
     so that the machine's drift during the run (a shared VM's speed wanders by a fifth) falls on all alike."""
     for step in steps.values():
@@ -77,6 +84,32 @@ def time_variants(steps: dict[str, TrainingStep], rounds: int, steps_per_round: 
         for name, step in steps.items():
             times_ms[name] += [step() for _ in range(steps_per_round)]
     return {name: statistics.median(times) for name, times in times_ms.items()}
+
+
+def step_gflop(stream: CachedStream, config: SANetConfig, settings: TrainPreset) -> float:
+    """GFLOP of one training step on a batch of ``stream``: the forward pass, loss and backward pass of its
+    convolutions and matrix products (what ``FlopCounterMode`` counts; batch norm, pools, the gates'
+    element-wise work and Adam's update are not counted)."""
+    *inputs, labels, targets = next(iter(stream))
+    model = SANet(config)
+    with FlopCounterMode(display=False) as counter:
+        forward_training_loss(model, inputs, labels, targets, torch.zeros(3), torch.ones(3), settings, None).backward()
+    return counter.get_total_flops() / 1e9
+
+
+class MatrixProduct:
+    """A ``size`` x ``size`` matrix product in ``dtype`` on torch's threads, timed in the variants' turns: this
+    CPU's rate for it is about the most its convolutions can reach."""
+
+    def __init__(self, dtype: torch.dtype, size: int = 2048) -> None:
+        self.a, self.b = torch.randn(size, size, dtype=dtype), torch.randn(size, size, dtype=dtype)
+        self.gflop = 2 * size ** 3 / 1e9
+
+    def __call__(self) -> float:
+        """One product; its ms."""
+        started = time.perf_counter()
+        self.a @ self.b
+        return 1000 * (time.perf_counter() - started)
 
 
 def main_run_steps(results_json: Path) -> dict:
@@ -120,11 +153,20 @@ def main() -> None:
         steps = {name: TrainingStep(streams[preset], SANetConfig.for_ablation("none", **PRESETS[preset].model_sizes()),
                                     PRESETS[preset], compiled, precision)
                  for name, preset, compiled, precision in VARIANTS}
-        step_ms = time_variants(steps, args.rounds, args.steps_per_round)
-    peer = VARIANTS[0][0]
-    for name, ms in step_ms.items():
-        print(f"{name:20s} {ms:6.0f} ms a step ({step_ms[peer] / ms:.2f}x the eager float32 step's speed)")
+        matrix_product = MatrixProduct(torch.bfloat16 if cpu_has_bf16() else torch.float32)
+        step_ms = time_variants(steps | {"matrix product": matrix_product}, args.rounds, args.steps_per_round)
+        gflop = {preset: step_gflop(streams[preset], SANetConfig.for_ablation("none", **PRESETS[preset].model_sizes()),
+                                    PRESETS[preset]) for preset in streams}
     auto = "bfloat16 compiled" if cpu_has_bf16() else "float32 compiled"
+    matmul_dtype = matrix_product.a.dtype
+    peak_gflops = matrix_product.gflop / step_ms.pop("matrix product") * 1000
+    peer = VARIANTS[0][0]
+    variant_gflop = {name: gflop[preset] for name, preset, _, _ in VARIANTS}
+    for name, ms in step_ms.items():
+        rate = variant_gflop[name] / ms * 1000
+        print(f"{name:20s} {ms:6.0f} ms a step ({step_ms[peer] / ms:.2f}x the eager float32 step's speed), "
+              f"{variant_gflop[name]:.1f} GFLOP: {rate:.0f} GFLOP/s, {100 * rate / peak_gflops:.0f}% of the matrix product's")
+    print(f"{str(matmul_dtype).removeprefix('torch.')} matrix product 2048 x 2048: {peak_gflops:.0f} GFLOP/s")
     projected_s = main_run["steps"] * step_ms[auto] / 1000
     fast = next(name for name, preset, _, _ in VARIANTS if preset == "fast")
     projected_fast_s = main_run["steps"] * step_ms[fast] / 1000  # the same epochs, batch size
@@ -135,12 +177,16 @@ def main() -> None:
           f"{step_ms[auto]:.0f} ms; its epochs took {main_run['train_seconds'] / 60:.0f} min "
           f"({1000 * main_run['train_seconds'] / main_run['steps']:.0f} ms a step, validation included) in {main_run['precision']}")
     print(f"with --preset fast: {projected_fast_s / 60:.0f} min here")
+    floor_s = main_run["steps"] * gflop["quick"] / peak_gflops
+    print(f"at the matrix product's rate the quick preset's steps would take at least {floor_s / 60:.0f} min here")
     write_json_atomic(Path(args.json), {
         "cpu": cpu_model(), "bf16_instructions": cpu_has_bf16(), "threads": torch.get_num_threads(),
         "kept_freed_memory": kept_freed_memory,
         "episodes": args.episodes, "samples": len(samples), "steps_timed": args.rounds * args.steps_per_round, "ms_per_step": step_ms, "peer": peer,
         "auto": auto, "main_run": main_run, "projected_train_seconds": projected_s,
-        "projected_fast_train_seconds": projected_fast_s})
+        "projected_fast_train_seconds": projected_fast_s, "gflop_per_step": gflop,
+        "matmul_dtype": str(matmul_dtype).removeprefix("torch."), "matmul_gflops": peak_gflops,
+        "floor_train_seconds": floor_s})
     print(f"wrote {args.json}")
 
 

@@ -834,7 +834,21 @@ def _sanet_step_benchmark(bench: dict[str, Any] | None) -> str:
             f"validation aside, against its epochs' {minutes(main_run['train_seconds'])} "
             f"({1000 * main_run['train_seconds'] / main_run['steps']:.0f} ms a step, validation included) {trained_on}."
             + (f" With `--preset fast` the same steps would take {minutes(bench['projected_fast_train_seconds'])} there."
-               if "projected_fast_train_seconds" in bench else ""))
+               if "projected_fast_train_seconds" in bench else "") + _sanet_step_roofline(bench))
+
+
+def _sanet_step_roofline(bench: dict[str, Any]) -> str:
+    """How close the timed steps come to the CPU's matrix-product rate, and the least time the main run's
+    steps could take at that rate; "" for a benchmark that did not count the steps' FLOPs."""
+    if "gflop_per_step" not in bench:
+        return ""
+    gflop, peak, auto = bench["gflop_per_step"], bench["matmul_gflops"], bench["auto"]
+    rate = gflop["quick"] / bench["ms_per_step"][auto] * 1000
+    return (f" A quick-preset step is {gflop['quick']:.1f} GFLOP (its convolutions and matrix products forward and"
+            f" backward, as torch's `FlopCounterMode` counts them), a fast-preset one {gflop['fast']:.1f}; {auto}"
+            f" runs at {rate:.0f} GFLOP/s, {100 * rate / peak:.0f}% of the {peak:.0f} GFLOP/s of a 2048 x 2048"
+            f" {bench['matmul_dtype']} matrix product timed in the same turns, and even at that rate the main run's"
+            f" steps would take {minutes(bench['floor_train_seconds'])} there.")
 
 
 def _sanet_allocator_comparison(evaluated: dict[str, Any] | None) -> str:

@@ -515,6 +515,14 @@ def test_the_training_step_benchmark_projects_the_main_runs_steps_onto_its_cpu(r
     bench["projected_fast_train_seconds"] = 3000.0  # a benchmark that timed the fast preset too
     (root / "docs" / "results" / "sanet_train_step.json").write_text(json.dumps(bench))
     assert "2.70GHz. With `--preset fast` the same steps would take 50 min 0 s there." in report.results_markdown(root)
+    assert "FlopCounterMode" not in report.results_markdown(root)  # a benchmark that did not count FLOPs
+    bench |= {"gflop_per_step": {"quick": 15.0, "fast": 6.0}, "matmul_gflops": 180.0, "matmul_dtype": "float32",
+              "floor_train_seconds": 24000 * 15.0 / 180.0}
+    (root / "docs" / "results" / "sanet_train_step.json").write_text(json.dumps(bench))
+    assert ("A quick-preset step is 15.0 GFLOP (its convolutions and matrix products forward and backward, as torch's"
+            " `FlopCounterMode` counts them), a fast-preset one 6.0; float32 compiled runs at 60 GFLOP/s, 33% of the"
+            " 180 GFLOP/s of a 2048 x 2048 float32 matrix product timed in the same turns, and even at that rate the"
+            " main run's steps would take 33 min 20 s there.") in report.results_markdown(root)
     for kept, text in ((True, "2 torch threads, freed memory kept for reuse as `sanet train` keeps it: bfloat16"),
                        (False, "2 torch threads, malloc's defaults (`--malloc-defaults`; `sanet train` keeps freed memory): bfloat16")):
         (root / "docs" / "results" / "sanet_train_step.json").write_text(json.dumps(bench | {"kept_freed_memory": kept}))
