@@ -997,7 +997,8 @@ Machine: {machine_text(results, main)}.
                 " of their own (`seed * 1000 + fold`; they were one generator's successive draws then): a rerun of its"
                 f" command starts {'folds 2-5' if settings['seed'] == 0 else 'its folds'} from other weights, so their"
                 " figures differ within the folds' spread.")
-             + _sanet_state_errors(main.get("state_errors"), _sanet_data(run)[2]) + _sanet_calibration(run, run_name),
+             + _sanet_state_errors(main.get("state_errors"), _sanet_data(run)[2]) + _sanet_pose_errors(run)
+             + _sanet_calibration(run, run_name),
              "- Scope, and where it departs from the thesis: the simulated Kuka iiwa replaces the PhantomX arm;"
              " the 5 x 9 x 7 grid spans the arm's workspace above the table (cells of 13 x 9 x 9 cm, reaching back"
              " to where the gripper can point South and up to where it can point Up); phase I is the documented"
@@ -1198,7 +1199,34 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
-- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.""" + (f"\n-{tcp_errors}" if tcp_errors else "")
+- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.""" + (f"\n-{tcp_errors}" if tcp_errors else "") + _sanet_pose_errors(run)
+
+
+def _sanet_pose_errors(run: dict[str, Any]) -> str:
+    """A bullet (with a leading newline): the held-out X, Y, Z by the gripper's true heading and where the
+    gripper is hidden (``sanet eval``'s ``errors_by_heading`` and ``hidden_gripper``), or "" for a run
+    evaluated before ``sanet eval`` wrote them."""
+    by_heading, hidden = run.get("errors_by_heading"), run.get("hidden_gripper")
+    if not by_heading:
+        return ""
+    def scores(row: dict[str, float]) -> str:
+        return f"{row['x']:.1f} / {row['y']:.1f} / {row['z']:.1f}"
+    text = ("\n- By the gripper's true heading (held-out X / Y / Z, and the heading's share of the samples): "
+            + ", ".join(f"{row['heading']} {scores(row)} ({row['percent_of_samples']:.1f}%)" for row in by_heading) + ".")
+    z_mm = {row["heading"]: row["tcp_error_mm_mean"][2] for row in by_heading if "tcp_error_mm_mean" in row}
+    if z_mm:
+        worst = max(z_mm, key=z_mm.get)
+        others = [value for name, value in z_mm.items() if name != worst]
+        text += (f" The voted TCP's z is off by {z_mm[worst]:.1f} mm on average pointing {worst}, against"
+                 f" {min(others):.1f}-{max(others):.1f} mm otherwise.")
+    if hidden:
+        share = hidden["hidden_headings_percent"]
+        most = max(share, key=share.get)
+        text += (f" In {hidden['hidden']['percent_of_samples']:.1f}% of the samples the gripper shows fewer than"
+                 f" {hidden['max_visible_px']} px in frame t ({share[most]:.0f}% of them pointing {most}): the arm's"
+                 " own links hide it from the observer, and phase I's fallback projects its links all the same. There"
+                 f" X / Y / Z score {scores(hidden['hidden'])}%, against {scores(hidden['visible'])}% where it shows.")
+    return text
 
 
 def _sanet_trained_on(run: dict[str, Any]) -> str:

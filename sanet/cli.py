@@ -63,8 +63,8 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from kukapick.sanet.evaluate import (THESIS, fold_table, format_table, plot_confusions, read_report, robustness,
-                                         run_model_config, state_errors)
+    from kukapick.sanet.evaluate import (THESIS, errors_by_heading, fold_table, format_table, hidden_gripper_errors,
+                                         plot_confusions, read_report, robustness, run_model_config, state_errors)
     from kukapick.sanet.recording import dataset_settings
 
     if args.keep_main:
@@ -85,6 +85,7 @@ def _eval(args: argparse.Namespace) -> int:
         payload["runs"][run]["model"] = run_model_config(Path(run))
         # each run's own, so that merged ablation rows keep theirs; the top level is the first run's
         payload["runs"][run]["state_errors"] = state_errors(Path(run))
+        payload["runs"][run]["errors_by_heading"] = errors_by_heading(Path(run))
         recorded = dataset_settings(Path(report["settings"]["data"]))
         payload["runs"][run]["recording"] = recorded["config"] | {"image_size": [recorded["camera"]["width"],
                                                                                  recorded["camera"]["height"]]}
@@ -104,6 +105,14 @@ def _eval(args: argparse.Namespace) -> int:
         if "tcp_error_mm_mean" in errors:
             print(f"   voted TCP off by {errors['tcp_error_mm_mean']:.1f} mm on average (median "
                   f"{errors['tcp_error_mm_median']:.1f}); its cell alone is right for {errors['voted_cell_accuracy_percent']:.1f}%")
+    print()
+    for scores in payload["runs"][first]["errors_by_heading"]:
+        print(f"pointing {scores['heading']} ({scores['percent_of_samples']:.1f}% of the samples): X / Y / Z "
+              f"{scores['x']:.1f} / {scores['y']:.1f} / {scores['z']:.1f}%")
+    hidden = payload["runs"][first]["hidden_gripper"] = hidden_gripper_errors(Path(first))  # reads every mask
+    print(f"gripper hidden (under {hidden['max_visible_px']} px in frame t) in {hidden['hidden']['percent_of_samples']:.1f}%"
+          f" of the samples: X / Y / Z {hidden['hidden']['x']:.1f} / {hidden['hidden']['y']:.1f} / {hidden['hidden']['z']:.1f}%,"
+          f" against {hidden['visible']['x']:.1f} / {hidden['visible']['y']:.1f} / {hidden['visible']['z']:.1f}% where it shows")
     if args.test_data:
         results = robustness(Path(first), [Path(path) for path in args.test_data], device=args.device)
         payload["robustness"], payload["robustness_run"] = results, first

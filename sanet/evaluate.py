@@ -17,11 +17,11 @@ import numpy as np
 
 from kukapick.io import save_figure_atomic
 from kukapick.sanet.centroid import CentroidTracker, centroid_predictions
-from kukapick.sanet.inputs import ShardStream, index_samples
+from kukapick.sanet.inputs import Sample, ShardStream, index_samples
 from kukapick.sanet.labels import GRID, HEAD_NAMES, HEADING_NAMES, NUM_CLASSES, accuracy_by_head
 from kukapick.envs.kuka_pick_env import ACTION_NAMES
-from kukapick.sanet.recording import dataset_camera, list_shards
-from kukapick.sanet.train import load_model, predict_stream
+from kukapick.sanet.recording import dataset_camera, list_shards, load_shard
+from kukapick.sanet.train import fold_splits, load_model, predict_stream
 
 CLASS_NAMES = {"theta": HEADING_NAMES, "action": ACTION_NAMES}
 #: Table 4.3 of the thesis (PhantomX arm, held-out folds), mean accuracy in percent.
@@ -66,12 +66,17 @@ def fold_table(report: dict) -> str:
     return "\n".join(lines)
 
 
+def _prediction_paths(run: Path) -> list[Path]:
+    """The run's ``fold_*/test_predictions.npz``, in fold order."""
+    return sorted(Path(run).glob("fold_*/test_predictions.npz"), key=lambda path: int(path.parent.name.split("_")[1]))
+
+
 def held_out_arrays(run: Path) -> dict[str, np.ndarray]:
     """Every fold's held-out arrays (``fold_*/test_predictions.npz``), concatenated in fold order:
     ``predicted`` and ``truth`` labels ``(N, 5)`` and, where every fold has the vote branch, its
     ``tcp_m`` and the ``true_tcp_m`` ``(N, 3)`` (world m)."""
     folds = []
-    for path in sorted(Path(run).glob("fold_*/test_predictions.npz")):
+    for path in _prediction_paths(run):
         with np.load(path) as archive:
             folds.append({name: archive[name] for name in archive.files})
     if not folds:
@@ -113,6 +118,71 @@ def state_errors(run: Path, near_m: float = 0.01) -> dict[str, dict[str, float]]
             result[name] |= {"tcp_error_mm_mean": float(error_mm.mean()), "tcp_error_mm_median": float(np.median(error_mm)),
                              "voted_cell_accuracy_percent": float(100 * np.mean(voted_cells[:, axis] == truth[:, axis]))}
     return result
+
+
+def held_out_samples(run: Path) -> tuple[list[Sample], list[Path]]:
+    """The samples behind :func:`held_out_arrays`' rows, in its order (each scored fold's test rows as
+    :func:`~kukapick.sanet.train.fold_splits` cuts them from the run's data), and the data's shards."""
+    settings = read_report(run)["settings"]
+    shards = list_shards(Path(settings["data"]))
+    samples = index_samples(shards, settings["seed"])
+    tests = [test for _, _, test in fold_splits(samples, settings["folds"], settings["seed"],
+                                                  settings["train"]["validation_fraction"])]
+    rows = np.concatenate([tests[int(path.parent.name.split("_")[1])] for path in _prediction_paths(run)])
+    return [samples[row] for row in rows], shards
+
+
+def _state_accuracy(predicted: np.ndarray, truth: np.ndarray, where: np.ndarray) -> dict[str, float]:
+    """X, Y, Z accuracy (%) on the rows ``where`` is true, and their share of all rows (%)."""
+    return {"percent_of_samples": float(100 * where.mean())} | {
+        name: float(100 * np.mean(predicted[where, axis] == truth[where, axis])) if where.any() else float("nan")
+        for axis, name in enumerate(("x", "y", "z"))}
+
+
+def errors_by_heading(run: Path) -> list[dict]:
+    """One row per true heading, in :data:`~kukapick.sanet.labels.HEADING_NAMES`' order: its ``heading``,
+    its share of the held-out samples and the X, Y, Z accuracy on them (%), and with the vote branch the
+    voted TCP's mean error per axis (``tcp_error_mm_mean``, x, y, z). Which way the gripper points decides
+    how much of it the observer sees."""
+    arrays = held_out_arrays(run)
+    predicted, truth = arrays["predicted"], arrays["truth"]
+    rows = []
+    for heading, name in enumerate(HEADING_NAMES):
+        where = truth[:, 3] == heading
+        rows.append({"heading": name} | _state_accuracy(predicted, truth, where))
+        if "tcp_m" in arrays and where.any():
+            error_mm = 1000 * np.abs(arrays["tcp_m"][where] - arrays["true_tcp_m"][where]).mean(0)
+            rows[-1]["tcp_error_mm_mean"] = [float(value) for value in error_mm]
+    return rows
+
+
+#: A gripper that shows fewer pixels than this in frame t (its mask at the recording's size) counts as
+#: hidden: the arm's own links stand between it and the observer.
+HIDDEN_GRIPPER_PX = 20
+
+
+def hidden_gripper_errors(run: Path, max_visible_px: int = HIDDEN_GRIPPER_PX) -> dict:
+    """The held-out X, Y, Z accuracy (%) where the gripper shows fewer than ``max_visible_px`` pixels in
+    frame t (``hidden``; phase I's fallback projects its links all the same) and where it shows more
+    (``visible``), with their shares of the samples, and the headings of the hidden ones (% of them).
+    Reads every shard's gripper masks."""
+    arrays = held_out_arrays(run)
+    samples, shards = held_out_samples(run)
+    visible_px = np.zeros(len(samples), dtype=int)
+    masks, loaded = None, None
+    for row, sample in enumerate(samples):
+        if sample.shard != loaded:
+            masks, loaded = load_shard(shards[sample.shard], ["gripper_mask"])["gripper_mask"], sample.shard
+        visible_px[row] = int(masks[sample.frames[-1]].sum())
+    hidden = visible_px < max_visible_px
+    predicted, truth = arrays["predicted"], arrays["truth"]
+    if not np.array_equal(np.array([sample.labels for sample in samples]).reshape(truth.shape), truth):
+        raise ValueError(f"{run}: its held-out predictions do not match the folds cut from its data now"
+                         " (was the data recorded again, or the run trained on other folds?)")
+    headings = np.bincount(truth[hidden, 3], minlength=len(HEADING_NAMES)) / max(int(hidden.sum()), 1)
+    return {"max_visible_px": max_visible_px, "hidden": _state_accuracy(predicted, truth, hidden),
+            "visible": _state_accuracy(predicted, truth, ~hidden),
+            "hidden_headings_percent": {name: float(100 * share) for name, share in zip(HEADING_NAMES, headings)}}
 
 
 def plot_confusions(run: Path, out_dir: Path) -> list[Path]:

@@ -135,6 +135,24 @@ def test_a_later_run_of_the_main_json_is_the_main_command_with_its_overrides(roo
         report.results_markdown(root)
 
 
+def test_the_state_heads_by_heading_and_where_the_gripper_is_hidden():
+    def row(heading, z, z_mm):
+        return {"heading": heading, "percent_of_samples": 50.0, "x": 97.0, "y": 95.0, "z": z,
+                "tcp_error_mm_mean": [4.0, 4.0, z_mm]}
+    run = {"errors_by_heading": [row("north", 96.0, 4.5), row("south", 90.0, 9.9)]}
+    text = report._sanet_pose_errors(run)
+    assert text.startswith("\n- By the gripper's true heading (held-out X / Y / Z, and the heading's share of the"
+                           " samples): north 97.0 / 95.0 / 96.0 (50.0%), south 97.0 / 95.0 / 90.0 (50.0%).")
+    assert "z is off by 9.9 mm on average pointing south, against 4.5-4.5 mm otherwise." in text and "hide" not in text
+    run["hidden_gripper"] = {"max_visible_px": 20, "hidden_headings_percent": {"north": 3.0, "south": 97.0},
+                             "hidden": {"percent_of_samples": 2.7, "x": 96.6, "y": 89.0, "z": 80.5},
+                             "visible": {"percent_of_samples": 97.3, "x": 97.2, "y": 95.1, "z": 95.2}}
+    assert ("In 2.7% of the samples the gripper shows fewer than 20 px in frame t (97% of them pointing south): the arm's"
+            " own links hide it from the observer, and phase I's fallback projects its links all the same. There X / Y / Z"
+            " score 96.6 / 89.0 / 80.5%, against 97.2 / 95.1 / 95.2% where it shows.") in report._sanet_pose_errors(run)
+    assert report._sanet_pose_errors({}) == ""  # a run evaluated before sanet eval wrote them
+
+
 def test_a_later_run_at_another_frame_size_and_cpu_shows_its_flag_and_where_each_ran(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
     main_name = main_json["main_run"]

@@ -567,7 +567,7 @@ def test_a_failed_cache_build_leaves_no_partial_folder(tiny_dataset, tmp_path):
 
 def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     from kukapick.cli import main
-    from kukapick.sanet.evaluate import held_out_arrays
+    from kukapick.sanet.evaluate import held_out_arrays, hidden_gripper_errors
     from kukapick.sanet.observer import SANetObserver
 
     root, _ = tiny_dataset
@@ -680,6 +680,24 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     assert errors["z"]["tcp_error_mm_mean"] == pytest.approx(1000 * np.abs(voted[:, 2] - true_tcp[:, 2]).mean())
     assert errors["x"]["voted_cell_accuracy_percent"] == pytest.approx(
         100 * np.mean([GRID.cell(point)[0] == cell for point, cell in zip(voted, truth[:, 0])]))
+    # by heading and where the gripper is hidden: the shares add up, and the parts make up the whole
+    by_heading = payload["runs"][str(run)]["errors_by_heading"]
+    assert [row["heading"] for row in by_heading] == list(HEADING_NAMES)
+    assert sum(row["percent_of_samples"] for row in by_heading) == pytest.approx(100)
+    south = truth[:, 3] == HEADING_NAMES.index("south")
+    if south.any():
+        assert by_heading[1]["z"] == pytest.approx(100 * np.mean(predicted[south, 2] == truth[south, 2]))
+    hidden = payload["runs"][str(run)]["hidden_gripper"]
+    parts = [hidden[part]["percent_of_samples"] / 100 * hidden[part]["x"] for part in ("hidden", "visible")
+             if hidden[part]["percent_of_samples"] > 0]
+    assert sum(parts) == pytest.approx(100 * np.mean(predicted[:, 0] == truth[:, 0]))
+    shuffled = tmp_path / "shuffled"  # predictions that are not the folds' test rows are refused, not misread
+    shutil.copytree(run, shuffled)
+    with np.load(shuffled / "fold_0" / "test_predictions.npz") as archive:
+        fold_arrays = {name: archive[name] for name in archive.files}
+    np.savez(shuffled / "fold_0" / "test_predictions.npz", **(fold_arrays | {"truth": fold_arrays["truth"][::-1]}))
+    with pytest.raises(ValueError, match="do not match the folds cut from its data now"):
+        hidden_gripper_errors(shuffled)
     observer = SANetObserver(run / "fold_0" / "model.pt", gap=3)
     assert observer.camera == SANET_CAMERA                     # the training data's, saved with the weights
     with pytest.raises(ValueError, match="trained on 320 x 240 frames; the camera renders 480 x 360"):
