@@ -1212,14 +1212,15 @@ def _sanet_pose_errors(run: dict[str, Any]) -> str:
     def scores(row: dict[str, float]) -> str:
         return f"{row['x']:.1f} / {row['y']:.1f} / {row['z']:.1f}"
     text = ("\n- By the gripper's true heading (held-out X / Y / Z, and the heading's share of the samples): "
-            + ", ".join(f"{row['heading']} {scores(row)} ({row['percent_of_samples']:.1f}%)" for row in by_heading) + ".")
+            + ", ".join(f"{row['heading']} {scores(row)} ({row['percent_of_samples']:.1f}%)" for row in by_heading
+                        if row["percent_of_samples"] > 0) + ".")
     z_mm = {row["heading"]: row["tcp_error_mm_mean"][2] for row in by_heading if "tcp_error_mm_mean" in row}
     if z_mm:
         worst = max(z_mm, key=z_mm.get)
         others = [value for name, value in z_mm.items() if name != worst]
         text += (f" The voted TCP's z is off by {z_mm[worst]:.1f} mm on average pointing {worst}, against"
                  f" {min(others):.1f}-{max(others):.1f} mm otherwise.")
-    if hidden:
+    if hidden and hidden["hidden"]["percent_of_samples"] > 0:
         share = hidden["hidden_headings_percent"]
         most = max(share, key=share.get)
         text += (f" In {hidden['hidden']['percent_of_samples']:.1f}% of the samples the gripper shows fewer than"

@@ -107,12 +107,10 @@ def _eval(args: argparse.Namespace) -> int:
                   f"{errors['tcp_error_mm_median']:.1f}); its cell alone is right for {errors['voted_cell_accuracy_percent']:.1f}%")
     print()
     for scores in payload["runs"][first]["errors_by_heading"]:
-        print(f"pointing {scores['heading']} ({scores['percent_of_samples']:.1f}% of the samples): X / Y / Z "
-              f"{scores['x']:.1f} / {scores['y']:.1f} / {scores['z']:.1f}%")
+        print(f"pointing {scores['heading']} ({scores['percent_of_samples']:.1f}% of the samples): {_xyz_text(scores)}")
     hidden = payload["runs"][first]["hidden_gripper"] = hidden_gripper_errors(Path(first))  # reads every mask
     print(f"gripper hidden (under {hidden['max_visible_px']} px in frame t) in {hidden['hidden']['percent_of_samples']:.1f}%"
-          f" of the samples: X / Y / Z {hidden['hidden']['x']:.1f} / {hidden['hidden']['y']:.1f} / {hidden['hidden']['z']:.1f}%,"
-          f" against {hidden['visible']['x']:.1f} / {hidden['visible']['y']:.1f} / {hidden['visible']['z']:.1f}% where it shows")
+          f" of the samples: {_xyz_text(hidden['hidden'])}; where it shows: {_xyz_text(hidden['visible'])}")
     if args.test_data:
         results = robustness(Path(first), [Path(path) for path in args.test_data], device=args.device)
         payload["robustness"], payload["robustness_run"] = results, first
@@ -136,6 +134,13 @@ def _eval(args: argparse.Namespace) -> int:
                 payload |= {key: earlier[key] for key in ("main_run", "state_errors") if key in earlier}
         write_json_atomic(Path(args.json), payload)
     return 0
+
+
+def _xyz_text(scores: dict) -> str:
+    """"X / Y / Z 97.1 / 95.0 / 96.2%" from an accuracy row of ``sanet eval``, or "no samples"."""
+    if scores["x"] is None:
+        return "no samples"
+    return f"X / Y / Z {scores['x']:.1f} / {scores['y']:.1f} / {scores['z']:.1f}%"
 
 
 def _check_keep_main(args: argparse.Namespace) -> None:

@@ -66,9 +66,10 @@ def fold_table(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _prediction_paths(run: Path) -> list[Path]:
-    """The run's ``fold_*/test_predictions.npz``, in fold order."""
-    return sorted(Path(run).glob("fold_*/test_predictions.npz"), key=lambda path: int(path.parent.name.split("_")[1]))
+def _scored_folds(run: Path) -> list[tuple[int, Path]]:
+    """The run's folds with held-out predictions: (fold index, its ``test_predictions.npz``), in fold order."""
+    paths = Path(run).glob("fold_*/test_predictions.npz")
+    return sorted((int(path.parent.name.removeprefix("fold_")), path) for path in paths)
 
 
 def held_out_arrays(run: Path) -> dict[str, np.ndarray]:
@@ -76,7 +77,7 @@ def held_out_arrays(run: Path) -> dict[str, np.ndarray]:
     ``predicted`` and ``truth`` labels ``(N, 5)`` and, where every fold has the vote branch, its
     ``tcp_m`` and the ``true_tcp_m`` ``(N, 3)`` (world m)."""
     folds = []
-    for path in _prediction_paths(run):
+    for _, path in _scored_folds(run):
         with np.load(path) as archive:
             folds.append({name: archive[name] for name in archive.files})
     if not folds:
@@ -128,14 +129,15 @@ def held_out_samples(run: Path) -> tuple[list[Sample], list[Path]]:
     samples = index_samples(shards, settings["seed"])
     tests = [test for _, _, test in fold_splits(samples, settings["folds"], settings["seed"],
                                                   settings["train"]["validation_fraction"])]
-    rows = np.concatenate([tests[int(path.parent.name.split("_")[1])] for path in _prediction_paths(run)])
+    rows = np.concatenate([tests[fold] for fold, _ in _scored_folds(run)])
     return [samples[row] for row in rows], shards
 
 
 def _state_accuracy(predicted: np.ndarray, truth: np.ndarray, where: np.ndarray) -> dict[str, float]:
-    """X, Y, Z accuracy (%) on the rows ``where`` is true, and their share of all rows (%)."""
+    """X, Y, Z accuracy (%) on the rows ``where`` is true (None where there are none), and their share of
+    all rows (%)."""
     return {"percent_of_samples": float(100 * where.mean())} | {
-        name: float(100 * np.mean(predicted[where, axis] == truth[where, axis])) if where.any() else float("nan")
+        name: float(100 * np.mean(predicted[where, axis] == truth[where, axis])) if where.any() else None
         for axis, name in enumerate(("x", "y", "z"))}
 
 
@@ -167,7 +169,11 @@ def hidden_gripper_errors(run: Path, max_visible_px: int = HIDDEN_GRIPPER_PX) ->
     (``visible``), with their shares of the samples, and the headings of the hidden ones (% of them).
     Reads every shard's gripper masks."""
     arrays = held_out_arrays(run)
+    predicted, truth = arrays["predicted"], arrays["truth"]
     samples, shards = held_out_samples(run)
+    if not np.array_equal(np.array([sample.labels for sample in samples]).reshape(truth.shape), truth):
+        raise ValueError(f"{run}: its held-out predictions do not match the folds cut from its data now"
+                         " (was the data recorded again, or the run trained on other folds?)")
     visible_px = np.zeros(len(samples), dtype=int)
     masks, loaded = None, None
     for row, sample in enumerate(samples):
@@ -175,10 +181,6 @@ def hidden_gripper_errors(run: Path, max_visible_px: int = HIDDEN_GRIPPER_PX) ->
             masks, loaded = load_shard(shards[sample.shard], ["gripper_mask"])["gripper_mask"], sample.shard
         visible_px[row] = int(masks[sample.frames[-1]].sum())
     hidden = visible_px < max_visible_px
-    predicted, truth = arrays["predicted"], arrays["truth"]
-    if not np.array_equal(np.array([sample.labels for sample in samples]).reshape(truth.shape), truth):
-        raise ValueError(f"{run}: its held-out predictions do not match the folds cut from its data now"
-                         " (was the data recorded again, or the run trained on other folds?)")
     headings = np.bincount(truth[hidden, 3], minlength=len(HEADING_NAMES)) / max(int(hidden.sum()), 1)
     return {"max_visible_px": max_visible_px, "hidden": _state_accuracy(predicted, truth, hidden),
             "visible": _state_accuracy(predicted, truth, ~hidden),
