@@ -174,6 +174,15 @@ def test_a_later_run_at_another_frame_size_and_cpu_shows_its_flag_and_where_each
             in page)
     assert "(up to 6 epochs) on a CPU with bfloat16 instructions, in bfloat16." in page
 
+    def rerun(data):  # the main command again on another CPU: its README row says so
+        again = json.loads(json.dumps(smaller))
+        again["settings"]["train"]["frame_hw"] = again["model"]["frame_hw"] = main_run["model"]["frame_hw"]
+        data["runs"]["runs/again"] = again
+    _edit(root, "sanet_quick.json", rerun)
+    assert "### The main run's command again\n" in report.results_markdown(root)
+    assert ("| SA-Net held-out accuracy x / y / z / theta / action (%), the same command again on Intel(R) Xeon(R)"
+            " Processor @ 2.00GHz, in float32 |") in report.readme_table(root)
+
     def narrower_votes(data):
         data["runs"]["runs/smaller"]["model"]["vote_channels"] = 16
     _edit(root, "sanet_quick.json", narrower_votes)
