@@ -1307,8 +1307,11 @@ def readme_table(root: Path = REPO_ROOT) -> str:
         main_run = runs[0][1]
         for run_name, sanet_run in runs:
             flags = "" if sanet_run is main_run else _sanet_overrides(run_name, sanet_run, main_run)
-            suffix = (f", `{flags}`" if flags else "" if sanet_run is main_run
-                      else f", the same command again{_sanet_trained_on(sanet_run)}")
+            again = (sanet_run is not main_run and not flags
+                     and _sanet_data(sanet_run) == _sanet_data(main_run))  # its data cell would not tell the rows apart
+            other_machine = (sanet_run.get("cpu"), _precision(sanet_run)) != (main_run.get("cpu"), _precision(main_run))
+            suffix = (f", `{flags}`" if flags else
+                      f", the same command again{_sanet_trained_on(sanet_run) if other_machine else ''}" if again else "")
             rows.append(["SA-Net held-out accuracy x / y / z / theta / action (%)" + suffix,
                          " / ".join(f"{sanet_run['mean_accuracy_percent'][name]:.1f}" for name in SANET_HEADS)
                          + f" ({sanet_run['folds_run']} folds, {_sanet_data_text(sanet_run)})",
