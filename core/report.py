@@ -1175,8 +1175,8 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
     other_data = _sanet_data(run) != _sanet_data(main_run)
     main_data = f"{_sanet_data_text(main_run, main_run)}, " if other_data else ""
     # Times from two CPUs say more about the CPUs than about the runs: each says where it ran.
-    same_machine = (run.get("cpu"), _precision(run)) == (main_run.get("cpu"), _precision(main_run))
-    machine, main_machine = ("", "") if same_machine else (_sanet_trained_on(run), _sanet_trained_on(main_run))
+    machine, main_machine = (("", "") if _sanet_same_machine(run, main_run)
+                             else (_sanet_trained_on(run), _sanet_trained_on(main_run)))
     # How it differs from the main run, e.g. "on 12000 episodes of 12 frames with `--max-epochs 10`"
     label = " ".join(([f"on {_sanet_data_text(run, main_run)}"] if other_data else [])
                      + ([f"with `{flags}`"] if flags else [])) or "again"
@@ -1228,6 +1228,11 @@ def _sanet_pose_errors(run: dict[str, Any]) -> str:
                  " own links hide it from the observer, and phase I's fallback projects its links all the same. There"
                  f" X / Y / Z score {scores(hidden['hidden'])}%, against {scores(hidden['visible'])}% where it shows.")
     return text
+
+
+def _sanet_same_machine(run: dict[str, Any], other: dict[str, Any]) -> bool:
+    """Whether two runs' steps ran on the same CPU in the same precision (their times compare)."""
+    return (run.get("cpu"), _precision(run)) == (other.get("cpu"), _precision(other))
 
 
 def _sanet_trained_on(run: dict[str, Any]) -> str:
@@ -1309,9 +1314,8 @@ def readme_table(root: Path = REPO_ROOT) -> str:
             flags = "" if sanet_run is main_run else _sanet_overrides(run_name, sanet_run, main_run)
             again = (sanet_run is not main_run and not flags
                      and _sanet_data(sanet_run) == _sanet_data(main_run))  # its data cell would not tell the rows apart
-            other_machine = (sanet_run.get("cpu"), _precision(sanet_run)) != (main_run.get("cpu"), _precision(main_run))
-            suffix = (f", `{flags}`" if flags else
-                      f", the same command again{_sanet_trained_on(sanet_run) if other_machine else ''}" if again else "")
+            machine = "" if _sanet_same_machine(sanet_run, main_run) else _sanet_trained_on(sanet_run)
+            suffix = f", `{flags}`" if flags else f", the same command again{machine}" if again else ""
             rows.append(["SA-Net held-out accuracy x / y / z / theta / action (%)" + suffix,
                          " / ".join(f"{sanet_run['mean_accuracy_percent'][name]:.1f}" for name in SANET_HEADS)
                          + f" ({sanet_run['folds_run']} folds, {_sanet_data_text(sanet_run)})",
