@@ -150,13 +150,12 @@ def main() -> None:
             cache = InputCache.build(data, shards, samples, settings.frame_hw, settings.crop_hw)
             streams[preset] = CachedStream(cache, np.arange(len(samples)), settings.batch_size, seed=0,
                                            brightness_range=settings.brightness_range, drop_last=True)
-        steps = {name: TrainingStep(streams[preset], SANetConfig.for_ablation("none", **PRESETS[preset].model_sizes()),
-                                    PRESETS[preset], compiled, precision)
+        configs = {preset: SANetConfig.for_ablation("none", **PRESETS[preset].model_sizes()) for preset in streams}
+        steps = {name: TrainingStep(streams[preset], configs[preset], PRESETS[preset], compiled, precision)
                  for name, preset, compiled, precision in VARIANTS}
         matrix_product = MatrixProduct(torch.bfloat16 if cpu_has_bf16() else torch.float32)
         step_ms = time_variants(steps | {"matrix product": matrix_product}, args.rounds, args.steps_per_round)
-        gflop = {preset: step_gflop(streams[preset], SANetConfig.for_ablation("none", **PRESETS[preset].model_sizes()),
-                                    PRESETS[preset]) for preset in streams}
+        gflop = {preset: step_gflop(streams[preset], configs[preset], PRESETS[preset]) for preset in streams}
     auto = "bfloat16 compiled" if cpu_has_bf16() else "float32 compiled"
     matmul_dtype = matrix_product.a.dtype
     peak_gflops = matrix_product.gflop / step_ms.pop("matrix product") * 1000

@@ -94,6 +94,13 @@ def run_model_config(run: Path) -> dict:
     return load_model(paths[0])[0].config.to_dict()
 
 
+def _run_samples(run: Path) -> tuple[list[Path], list[Sample]]:
+    """The shards of a run's data and every sample the run indexed from them (its seed's)."""
+    settings = read_report(run)["settings"]
+    shards = list_shards(Path(settings["data"]))
+    return shards, index_samples(shards, settings["seed"])
+
+
 def state_errors(run: Path, near_m: float = 0.01) -> dict[str, dict[str, float]]:
     """Where the grid-cell heads go wrong, per axis: the held-out error rate, the share of the errors
     that name a neighbouring cell, and the share of the run's samples whose TCP lies within ``near_m``
@@ -102,9 +109,7 @@ def state_errors(run: Path, near_m: float = 0.01) -> dict[str, dict[str, float]]
     arrays = held_out_arrays(run)
     predicted, truth = arrays["predicted"], arrays["truth"]
     voted = (arrays["tcp_m"], arrays["true_tcp_m"]) if "tcp_m" in arrays else None
-    settings = read_report(run)["settings"]
-    data = Path(settings["data"])
-    samples = index_samples(list_shards(data), settings["seed"])
+    samples = _run_samples(run)[1]
     near_face = GRID.distance_to_face_m(np.array([sample.tcp_m for sample in samples])) < near_m
     voted_cells = None if voted is None else np.array([GRID.cell(point) for point in voted[0]])
     result = {}
@@ -125,8 +130,7 @@ def held_out_samples(run: Path) -> tuple[list[Sample], list[Path]]:
     """The samples behind :func:`held_out_arrays`' rows, in its order (each scored fold's test rows as
     :func:`~kukapick.sanet.train.fold_splits` cuts them from the run's data), and the data's shards."""
     settings = read_report(run)["settings"]
-    shards = list_shards(Path(settings["data"]))
-    samples = index_samples(shards, settings["seed"])
+    shards, samples = _run_samples(run)
     tests = [test for _, _, test in fold_splits(samples, settings["folds"], settings["seed"],
                                                   settings["train"]["validation_fraction"])]
     rows = np.concatenate([tests[fold] for fold, _ in _scored_folds(run)])
@@ -136,9 +140,9 @@ def held_out_samples(run: Path) -> tuple[list[Sample], list[Path]]:
 def _state_accuracy(predicted: np.ndarray, truth: np.ndarray, where: np.ndarray) -> dict[str, float]:
     """X, Y, Z accuracy (%) on the rows ``where`` is true (None where there are none), and their share of
     all rows (%)."""
+    accuracy = accuracy_by_head(predicted[where], truth[where]) if where.any() else None
     return {"percent_of_samples": float(100 * where.mean())} | {
-        name: float(100 * np.mean(predicted[where, axis] == truth[where, axis])) if where.any() else None
-        for axis, name in enumerate(("x", "y", "z"))}
+        name: None if accuracy is None else 100 * accuracy[name] for name in ("x", "y", "z")}
 
 
 def errors_by_heading(run: Path) -> list[dict]:
