@@ -930,6 +930,42 @@ def _other_run_robustness(ablations: dict[str, Any] | None, robustness: dict[str
             table(["", *SANET_HEADS], rows)]
 
 
+def _robustness_row(label: str, test_set: str, result: dict[str, Any], method: str) -> list[str]:
+    """A robustness table's row: ``method``'s ("sanet" or "centroid") accuracy on one set, mean ± SD over
+    the fold models where there are several."""
+    values = result[method]
+    return [f"{label}, {test_set} ({result['samples']} samples)",
+            *(f"{np.mean(values[head]):.1f}" + (f" ± {np.std(values[head], ddof=1):.1f}" if len(values[head]) > 1 else "")
+              for head in SANET_HEADS)]
+
+
+def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_robustness: dict[str, Any] | None) -> str:
+    """A later run's scores on the robustness sets (``sanet eval --keep-main --test-data``), each set's rows
+    beside the main run's on the set of the same name: a paragraph and table with a leading blank line, or
+    "" for a run without them."""
+    scores = run.get("robustness")
+    if not scores:
+        return ""
+    main_robustness = main_robustness or {}
+    rows = []
+    for name, result in sorted(scores.items(), key=lambda item: _condition_order(item[0])):
+        rows.append(_robustness_row("SA-Net, this run", name, result, "sanet"))
+        if name in main_robustness:
+            rows.append(_robustness_row("SA-Net, the main run", name, main_robustness[name], "sanet"))
+        rows.append(_robustness_row("centroid tracking", name, result, "centroid"))
+    # The baseline is calibrated on the training data's first episodes, so with the same training data
+    # its scores tell whether a set of the same name (recorded again, say) holds the frames the main run's
+    # scores came from.
+    same_sets = _dataset(run) == _dataset(main_run) and all(
+        name in main_robustness and (result["samples"], result["centroid"])
+        == (main_robustness[name]["samples"], main_robustness[name]["centroid"]) for name, result in scores.items())
+    return ("\n\nIts fold models on the robustness sets (`--test-data`; the sets of the Robustness section below,"
+            " mean ± SD over the folds), beside the main run's on the set of the same name"
+            + (" (each set's sample count and the centroid baseline's scores are those of the main run's scoring,"
+               " to the digit: the same frames, as far as the baseline tells)" if same_sets else "") + ":\n\n"
+            + table(["", *SANET_HEADS], rows))
+
+
 def _condition_order(test_set: str) -> int:
     """Robustness rows in the thesis's order: normal, distractor, occlusion, dim (by the folder's name)."""
     return next((rank for rank, condition in enumerate(("normal", "distractor", "occlusion", "dim"))
@@ -1024,7 +1060,7 @@ Machine: {machine_text(results, main)}.
              f" {settings['train']['max_epochs']} epochs on this CPU, with Adam at a learning rate of {settings['train']['lr']:g}.",
              "", "Confusion matrices over all held-out folds (row-normalised):", "",
              " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS),
-             *(_sanet_later_run(name, later, run, thesis) for name, later in later_runs)]
+             *(_sanet_later_run(name, later, run, thesis, robustness) for name, later in later_runs)]
     if ablations:
         groups = [(dict(sorted(runs.items(), key=lambda item: _sanet_row_order(item[1], reference or run))), reference)
                   for runs, reference in _ablation_groups(ablations["runs"], run)]
@@ -1064,13 +1100,9 @@ Machine: {machine_text(results, main)}.
         lines += _sanet_preset_comparisons(ablations["runs"])
     if robustness:
         set_prefix = test_sets[0].removesuffix("normal")
-        rows = []
-        for name, result in sorted(robustness.items(), key=lambda item: _condition_order(item[0])):
-            for method in ("sanet", "centroid"):
-                values = result[method]
-                rows.append([f"{'SA-Net' if method == 'sanet' else 'centroid tracking'}, {name} ({result['samples']} samples)",
-                             *(f"{np.mean(values[head]):.1f}" + (f" ± {np.std(values[head], ddof=1):.1f}" if len(values[head]) > 1 else "")
-                               for head in SANET_HEADS)])
+        rows = [row for name, result in sorted(robustness.items(), key=lambda item: _condition_order(item[0]))
+                for row in (_robustness_row("SA-Net", name, result, "sanet"),
+                            _robustness_row("centroid tracking", name, result, "centroid"))]
         lines += ["", "### Robustness (Tables 4.5 and 4.6): the fold models on separately recorded test sets", "",
                   f"Each set is 40 new episodes (`kukapick sanet dataset --out {set_prefix}CONDITION --episodes 40 --seed S"
                   f" --condition CONDITION{_sanet_size_flag(run)}`, seeds 1-4 for normal, distractor, occlusion, dim):"
@@ -1166,10 +1198,10 @@ def _filled_train_settings(report: dict[str, Any]) -> dict[str, Any]:
 
 
 def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
-                      thesis: dict[str, Any]) -> str:
+                     thesis: dict[str, Any], main_robustness: dict[str, Any] | None = None) -> str:
     """A run after the first in ``sanet_quick.json``: the main run's command again, on its data or on a set
     of another size, with preset settings overridden or not (e.g. trained for more epochs), its folds in
-    Table 4.3's shape."""
+    Table 4.3's shape, and its robustness scores where it has them."""
     flags, settings = _sanet_overrides(name, run, main_run), main_run["settings"]
     tcp_errors = _sanet_tcp_errors(run.get("state_errors"))
     other_data = _sanet_data(run) != _sanet_data(main_run)
@@ -1180,6 +1212,8 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
     # How it differs from the main run, e.g. "on 12000 episodes of 12 frames with `--max-epochs 10`"
     label = " ".join(([f"on {_sanet_data_text(run, main_run)}"] if other_data else [])
                      + ([f"with `{flags}`"] if flags else [])) or "again"
+    test_sets = sorted(run.get("robustness", ()), key=_condition_order)
+    test_data = " \\\n        --test-data " + " ".join(test_sets) if test_sets else ""
     if other_data:
         dataset_line = f"    {_sanet_dataset_command(run)}\n"
         same = (f"The main table's network and command on {_sanet_data_text(run, main_run)} (`{_dataset(run)}`)"
@@ -1192,14 +1226,15 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
 ### The main run's command {label}
 
 {dataset_line}    kukapick sanet train --data {_dataset(run)} --out {name} --folds {settings['folds']} --preset {settings['preset']}{' ' + flags if flags else ''}
-    kukapick sanet eval --run {name} --json docs/results/sanet_quick.json --merge --keep-main
+    kukapick sanet eval --run {name} --json docs/results/sanet_quick.json --merge --keep-main{test_data}
 
 {same} Held-out accuracy (%):
 
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
-- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.""" + (f"\n-{tcp_errors}" if tcp_errors else "") + _sanet_pose_errors(run)
+- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.""" + (f"\n-{tcp_errors}" if tcp_errors else "") + _sanet_pose_errors(run) \
+        + _later_run_robustness(run, main_run, main_robustness)
 
 
 def _sanet_pose_errors(run: dict[str, Any]) -> str:

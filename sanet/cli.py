@@ -113,7 +113,10 @@ def _eval(args: argparse.Namespace) -> int:
           f" of the samples: {_xyz_text(hidden['hidden'])}; where it shows: {_xyz_text(hidden['visible'])}")
     if args.test_data:
         results = robustness(Path(first), [Path(path) for path in args.test_data], device=args.device)
-        payload["robustness"], payload["robustness_run"] = results, first
+        if args.keep_main:  # the main run's scores stay; a later run keeps its own beside them
+            payload["runs"][first]["robustness"] = results
+        else:
+            payload["robustness"], payload["robustness_run"] = results, first
         rows = {}
         for name, result in results.items():
             rows[f"SA-Net, {name} ({result['samples']} samples)"] = result["sanet"]
@@ -145,12 +148,12 @@ def _xyz_text(scores: dict) -> str:
 
 def _check_keep_main(args: argparse.Namespace) -> None:
     """``sanet eval --keep-main``: the ``--json`` it merges into must name a main run among its runs; the
-    flags that would write the main run's figures from this call's first run are refused."""
+    main run's confusion matrices are not written from this call's first run (its robustness scores,
+    with ``--test-data``, are that run's own)."""
     if not args.merge or not args.json:
         raise ValueError("--keep-main keeps the main run of the --json file it merges into: give --json PATH --merge")
-    if args.confusion_dir or args.test_data:
-        raise ValueError("--keep-main adds later runs: the main run's confusion matrices (--confusion-dir) and "
-                         "robustness scores (--test-data) stay as they are")
+    if args.confusion_dir:
+        raise ValueError("--keep-main adds later runs: the main run's confusion matrices (--confusion-dir) stay as they are")
     path = Path(args.json)
     earlier = json.loads(path.read_text()) if path.is_file() else {}
     if earlier.get("main_run") not in earlier.get("runs", {}):
@@ -263,7 +266,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
                           help="keep the runs (and robustness scores) already in --json that this call does not replace")
     evaluate.add_argument("--keep-main", action="store_true",
                           help="with --merge: --json's main run stays its main run (its table, state errors, confusion "
-                               "matrices and robustness scores); these runs join it as later runs")
+                               "matrices and robustness scores); these runs join it as later runs (with --test-data, "
+                               "the first one's robustness scores are its own)")
     evaluate.add_argument("--device", default="cpu")
     evaluate.set_defaults(func=_eval)
 

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from kukapick.io import save_figure_atomic
 from kukapick.sanet.centroid import CentroidTracker, centroid_predictions
@@ -236,7 +237,7 @@ def robustness(run: Path, test_sets: Sequence[Path], device: str = "cpu",
             raise ValueError(f"{test_set} was recorded at {camera.width} x {camera.height}, {run}'s training data "
                              f"at {trained_on.width} x {trained_on.height}: record it with the same --image-size")
         per_fold = []
-        for model in models:
+        for model in tqdm(models, desc=f"scoring {Path(test_set).name}", unit="fold model"):
             config = model.config
             stream = ShardStream(shards, samples, 64, config.frame_hw, config.crop_hw, camera, config.use_depth,
                                  detection=settings["ablation"] != "no_detection", shuffle=False)

@@ -246,6 +246,35 @@ def test_from_scratch_time_comes_from_the_pipelines_own_stage_timer(root: Path):
     assert "Goal under 30 minutes: **met**" in page
 
 
+def test_a_later_runs_robustness_scores_sit_beside_the_main_runs_on_each_set(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    main_name, test_set = main_json["main_run"], next(name for name in main_json["robustness"] if "occlusion" in name)
+    heads = main_json["robustness"][test_set]["sanet"]
+
+    def add(data):
+        again = json.loads(json.dumps(data["runs"][main_name]))
+        again["robustness"] = {test_set: {"samples": 12, "sanet": {head: [70.0, 80.0] for head in heads},
+                                          "centroid": {head: [11.1] for head in heads}}}
+        data["runs"]["runs/again"] = again
+    _edit(root, "sanet_quick.json", add)
+    page = report.results_markdown(root)
+    section = page[page.index("--out runs/again"):]
+    section = section[:section.index("###")]  # the run's own section
+    assert f"--merge --keep-main \\\n        --test-data {test_set}\n" in section
+    main_scores = main_json["robustness"][test_set]
+    assert f"| SA-Net, this run, {test_set} (12 samples) | 75.0 ± 7.1 |" in section
+    assert f"| SA-Net, the main run, {test_set} ({main_scores['samples']} samples) | {np.mean(main_scores['sanet']['x']):.1f} ±" in section
+    assert f"| centroid tracking, {test_set} (12 samples) | 11.1 |" in section
+    assert "as far as the baseline tells" not in section  # another sample count, another baseline score
+
+    def same_set(data):
+        data["runs"]["runs/again"]["robustness"] = {test_set: main_json["robustness"][test_set]}
+    _edit(root, "sanet_quick.json", same_set)
+    page = report.results_markdown(root)
+    section = page[page.index("--out runs/again"):]
+    assert "the same frames, as far as the baseline tells" in section[:section.index("###")]
+
+
 def test_an_ablation_runs_robustness_scores_sit_beside_the_main_runs_fold_1(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
     main_name = main_json["main_run"]

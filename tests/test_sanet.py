@@ -654,16 +654,20 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     (tmp_path / "ablations.json").write_text(json.dumps(earlier))
     assert main(["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "ablations.json"), "--merge"]) == 0
     assert json.loads((tmp_path / "ablations.json").read_text())["robustness_run"] == "gone/run"
-    # --keep-main: the file's main run (and its state errors) stay; the runs given join it as later runs
-    earlier = {"runs": {"gone/main": {"folds_run": 5}}, "main_run": "gone/main", "state_errors": {"x": "kept"}}
+    # --keep-main: the file's main run (its state errors and robustness scores) stay; the runs given join
+    # it as later runs, the first with robustness scores of its own
+    earlier = {"runs": {"gone/main": {"folds_run": 5}}, "main_run": "gone/main", "state_errors": {"x": "kept"},
+               "robustness": {"kept": {}}, "robustness_run": "gone/main"}
     (tmp_path / "main.json").write_text(json.dumps(earlier))
     keep_main = ["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "main.json"), "--keep-main"]
     assert main(keep_main) == 2 and "give --json PATH --merge" in capsys.readouterr().err
-    assert main([*keep_main, "--merge", "--test-data", str(root)]) == 2
-    assert "robustness scores (--test-data) stay as they are" in capsys.readouterr().err
-    assert main([*keep_main, "--merge"]) == 0
+    assert main([*keep_main, "--merge", "--confusion-dir", str(tmp_path / "png")]) == 2
+    assert "confusion matrices (--confusion-dir) stay as they are" in capsys.readouterr().err
+    assert main([*keep_main, "--merge", "--test-data", str(root)]) == 0
     kept = json.loads((tmp_path / "main.json").read_text())
     assert kept["main_run"] == "gone/main" and kept["state_errors"] == {"x": "kept"} and set(kept["runs"]) == {"gone/main", str(run)}
+    assert (kept["robustness"], kept["robustness_run"]) == ({"kept": {}}, "gone/main")
+    assert kept["runs"][str(run)]["robustness"] == payload["robustness"]  # the same fold models on the same set
     (tmp_path / "no_main.json").write_text(json.dumps({"runs": {"gone/run": {"folds_run": 1}}}))
     assert main(["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "no_main.json"), "--merge", "--keep-main"]) == 2
     assert "no_main.json names no main run among its runs" in capsys.readouterr().err
