@@ -700,6 +700,42 @@ def _sanet_preset_comparisons(runs: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _sanet_more_data(runs: dict[str, Any], main_runs: dict[str, Any]) -> list[str]:
+    """A paragraph per full-model ablation-table run on more episodes than a run of ``sanet_quick.json``
+    trained with the same settings, network, CPU and precision (episodes of the same length and frame
+    size): both's fold 1 (its vote sharpness chosen on validation, as in the main table; fold 1 of each
+    data's own split), and over the folds each scored Z, the voted TCP's z error and Z pointing South,
+    where Z goes wrong most."""
+    def same_but_episodes(run: dict[str, Any], peer: dict[str, Any]) -> bool:
+        return (run["settings"]["ablation"] == peer["settings"]["ablation"] == "none"
+                and run["settings"]["train"] == peer["settings"]["train"] and run.get("model") == peer.get("model")
+                and _sanet_same_machine(run, peer) and _sanet_data(run)[1:] == _sanet_data(peer)[1:]
+                and _sanet_data(run)[0] > _sanet_data(peer)[0]
+                and all("vote_sharpness_per_fold" in report and "errors_by_heading" in report for report in (run, peer)))
+
+    def fold_1(run: dict[str, Any]) -> str:
+        return " / ".join(f"{run['per_fold_accuracy_percent'][name][0]:.2f}" for name in SANET_HEADS)
+
+    def held_out(run: dict[str, Any]) -> tuple[float, float, float]:
+        """Over all of a run's held-out folds: Z, the voted TCP's z error (mm), Z pointing South."""
+        south = next(row for row in run["errors_by_heading"] if row["heading"] == "south")
+        return run["mean_accuracy_percent"]["z"], run["state_errors"]["z"]["tcp_error_mm_mean"], south["z"]
+    lines = []
+    for name, run in runs.items():
+        for peer_name, peer in main_runs.items():
+            if same_but_episodes(run, peer):
+                (z, z_mm, south), (peer_z, peer_z_mm, peer_south) = held_out(run), held_out(peer)
+                lines += ["", f"More episodes: `{name}` on {_sanet_data_text(run)} against `{peer_name}` on"
+                              f" {_sanet_data_text(peer)}, the same command, network, CPU and precision, each on"
+                              f" its data's own split, its vote sharpness chosen on validation. Fold 1: X / Y / Z /"
+                              f" theta / action {fold_1(run)} against {fold_1(peer)}. Over the {run['folds_run']}"
+                              f" and {peer['folds_run']} folds each scored: Z {z:.2f} against {peer_z:.2f}, the voted"
+                              f" TCP's z off by {z_mm:.1f} against {peer_z_mm:.1f} mm on average, Z pointing south"
+                              f" {south:.1f} against {peer_south:.1f}."]
+                break
+    return lines
+
+
 #: The quick preset's masked frame (height, width; px), as its runs record it.
 QUICK_FRAME_HW = (120, 160)
 
@@ -1097,7 +1133,7 @@ Machine: {machine_text(results, main)}.
             lines += ["", "One fold is one draw: the full model's folds spread by "
                       + ", ".join(f"{min(sd):.1f}-{max(sd):.1f} points (SD) on {data}" for data, sd in spreads)
                       + ", so only differences well beyond that say something."]
-        lines += _sanet_preset_comparisons(ablations["runs"])
+        lines += _sanet_preset_comparisons(ablations["runs"]) + _sanet_more_data(ablations["runs"], main["runs"])
     if robustness:
         set_prefix = test_sets[0].removesuffix("normal")
         rows = [row for name, result in sorted(robustness.items(), key=lambda item: _condition_order(item[0]))

@@ -275,6 +275,32 @@ def test_a_later_runs_robustness_scores_sit_beside_the_main_runs_on_each_set(roo
     assert "the same frames, as far as the baseline tells" in section[:section.index("###")]
 
 
+def test_a_run_on_more_episodes_sits_beside_the_main_jsons_run_of_its_settings(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    peer_name, peer = next((name, run) for name, run in main_json["runs"].items()
+                           if "errors_by_heading" in run and "vote_sharpness_per_fold" in run)
+    more = json.loads(json.dumps(peer))
+    more |= {"episodes": 2 * peer["episodes"], "folds_run": 1,
+             "per_fold_accuracy_percent": {head: [91.25] for head in peer["per_fold_accuracy_percent"]},
+             "mean_accuracy_percent": {head: 91.25 for head in peer["mean_accuracy_percent"]}}
+    more["errors_by_heading"] = [row | {"z": 12.5} if row["heading"] == "south" else row for row in more["errors_by_heading"]]
+    more["settings"]["data"] = "elsewhere/larger"
+
+    def add(data):
+        data["runs"] = {"runs/more": more}
+    _edit(root, "sanet_ablations.json", add)
+    page = report.results_markdown(root)
+    assert (f"More episodes: `runs/more` on {2 * peer['episodes']} episodes of 12 frames at 320 x 240 against `{peer_name}`"
+            in page)
+    assert f"Fold 1: X / Y / Z / theta / action 91.25 / 91.25 / 91.25 / 91.25 / 91.25 against" in page
+    assert f"Z 91.25 against {peer['mean_accuracy_percent']['z']:.2f}" in page and "Z pointing south 12.5 against" in page
+
+    def other_lr(data):
+        data["runs"]["runs/more"]["settings"]["train"]["lr"] /= 2  # another command: no comparison
+    _edit(root, "sanet_ablations.json", other_lr)
+    assert "More episodes:" not in report.results_markdown(root)
+
+
 def test_an_ablation_runs_robustness_scores_sit_beside_the_main_runs_fold_1(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
     main_name = main_json["main_run"]
