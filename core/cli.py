@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from kukapick.io import write_json_atomic
@@ -369,13 +372,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def sigterm_interrupts() -> Iterator[None]:
+    """Within, SIGTERM (``kill``, a job scheduler's stop) interrupts this process as Ctrl-C does: a long
+    job then removes its temporary files (an SA-Net input cache's partial folder holds up to tens of GB)
+    and the DQN trainer saves its checkpoint, where the default action would end the process on the
+    spot. Forked worker processes inherit the handler; they end at once, as by default."""
+    main_pid = os.getpid()
+
+    def interrupt(signum: int, frame: object) -> None:
+        if os.getpid() != main_pid:
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        with sigterm_interrupts():
+            return args.func(args)
     except (ValueError, FileNotFoundError, FileExistsError) as error:
         print(f"kukapick: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("kukapick: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

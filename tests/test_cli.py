@@ -33,3 +33,46 @@ def test_bad_episode_count_is_rejected(capsys):
         main(["env", "demo", "--episodes", "0"])
     assert exit_info.value.code == 2
     assert "positive" in capsys.readouterr().err
+
+
+def _sleep_long(started) -> None:
+    import time
+
+    started.set()
+    time.sleep(30)
+
+
+def test_sigterm_interrupts_a_command_as_ctrl_c_does(monkeypatch, capsys):
+    import os
+    import signal
+
+    from kukapick import cli
+
+    def terminated(args):
+        os.kill(os.getpid(), signal.SIGTERM)
+        raise AssertionError("SIGTERM did not interrupt the command")
+
+    before = signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(cli, "_env_demo", terminated)
+    assert main(["env", "demo"]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGTERM) is before  # main leaves the caller's handler as it was
+
+
+def test_a_forked_worker_still_ends_on_sigterm():
+    import multiprocessing
+    import signal
+
+    from kukapick.cli import sigterm_interrupts
+
+    fork = multiprocessing.get_context("fork")
+    started = fork.Event()
+    with sigterm_interrupts():
+        worker = fork.Process(target=_sleep_long, args=(started,))
+        worker.start()
+        # a signal in the microseconds between fork and Python's reset of the child's signal state is lost
+        # (CPython clears pending signals there); pool workers are stopped long after
+        assert started.wait(10)
+        worker.terminate()
+        worker.join(10)
+    assert worker.exitcode == -signal.SIGTERM  # ended by the signal, not by a KeyboardInterrupt traceback
