@@ -704,8 +704,8 @@ def _sanet_more_data(runs: dict[str, Any], main_runs: dict[str, Any]) -> list[st
     """A paragraph per full-model ablation-table run on more episodes than a run of ``sanet_quick.json``
     trained with the same settings, network, CPU and precision (episodes of the same length and frame
     size): both's fold 1 (its vote sharpness chosen on validation, as in the main table; fold 1 of each
-    data's own split), and over the folds each scored Z, the voted TCP's z error and Z pointing South,
-    where Z goes wrong most."""
+    data's own split), and over the folds each scored the mean accuracy, Z, the voted TCP's z error and
+    Z pointing South, where Z goes wrong most."""
     def same_but_episodes(run: dict[str, Any], peer: dict[str, Any]) -> bool:
         return (run["settings"]["ablation"] == peer["settings"]["ablation"] == "none"
                 and run["settings"]["train"] == peer["settings"]["train"] and run.get("model") == peer.get("model")
@@ -729,7 +729,8 @@ def _sanet_more_data(runs: dict[str, Any], main_runs: dict[str, Any]) -> list[st
                               f" {_sanet_data_text(peer)}, the same command, network, CPU and precision, each on"
                               f" its data's own split, its vote sharpness chosen on validation. Fold 1: X / Y / Z /"
                               f" theta / action {fold_1(run)} against {fold_1(peer)}. Over the {run['folds_run']}"
-                              f" and {peer['folds_run']} folds each scored: Z {z:.2f} against {peer_z:.2f}, the voted"
+                              f" and {peer['folds_run']} folds each scored: X / Y / Z / theta / action {_mean_accuracy_text(run)}"
+                              f" against {_mean_accuracy_text(peer)}; Z {z:.2f} against {peer_z:.2f}, the voted"
                               f" TCP's z off by {z_mm:.1f} against {peer_z_mm:.1f} mm on average, Z pointing south"
                               f" {south:.1f} against {peer_south:.1f}."]
                 break

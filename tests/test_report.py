@@ -294,6 +294,7 @@ def test_a_run_on_more_episodes_sits_beside_the_main_jsons_run_of_its_settings(r
             in page)
     assert f"Fold 1: X / Y / Z / theta / action 91.25 / 91.25 / 91.25 / 91.25 / 91.25 against" in page
     assert f"Z 91.25 against {peer['mean_accuracy_percent']['z']:.2f}" in page and "Z pointing south 12.5 against" in page
+    assert "folds each scored: X / Y / Z / theta / action 91.25 / 91.25 / 91.25 / 91.25 / 91.25 against" in page
 
     def other_lr(data):
         data["runs"]["runs/more"]["settings"]["train"]["lr"] /= 2  # another command: no comparison
