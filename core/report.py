@@ -1038,9 +1038,10 @@ def _sanet(results: Results) -> str:
     test_sets = sorted(robustness or ("test_normal", "test_distractor", "test_occlusion", "test_dim"), key=_condition_order)
     # wall_seconds: the whole command (indexing, the input cache, the epochs, the held-out scoring)
     time_goal = run.get("wall_seconds", run["train_seconds"])
+    commands = _sanet_commands_text(run)
     time_text = (f"Training time {minutes(time_goal)} for the {run['folds_run']} folds"
-                 + (f", the whole `sanet train` command ({minutes(run['train_seconds'])} of it in the epochs)"
-                    if "wall_seconds" in run else " (the epochs only)")
+                 + ((f"{commands}, each whole" if commands else ", the whole `sanet train` command")
+                    + f" ({minutes(run['train_seconds'])} of it in the epochs)" if "wall_seconds" in run else " (the epochs only)")
                  + (f" on {run['cpu']}" if run.get("cpu") else "")
                  + (f", with {threads} torch thread{'s' if threads != 1 else ''}" if threads else "")
                  + (", the training steps in bfloat16 (`--precision auto` picks it where the CPU has bfloat16 instructions, as this one does)"
@@ -1270,8 +1271,26 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
-- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.""" + (f"\n-{tcp_errors}" if tcp_errors else "") + _sanet_pose_errors(run) \
+- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds{_sanet_commands_text(run)}{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.""" + (f"\n-{tcp_errors}" if tcp_errors else "") + _sanet_pose_errors(run) \
         + _later_run_robustness(run, main_run, main_robustness)
+
+
+def _sanet_commands_text(run: dict[str, Any]) -> str:
+    """For a run trained in more than one ``sanet train`` command (resumed, e.g. after ``--only-folds``):
+    " in 2 commands (folds 1-2 in ..., folds 3-5 in ...)", each command's wall clock with its own indexing
+    and input cache; "" for a run trained in one."""
+    untimed = run.get("untimed_folds", 0)
+    parts = [f"folds 1-{untimed} by a command that left no time" if untimed > 1 else "fold 1 by a command that left no time"] \
+        if untimed else []
+    first = untimed + 1
+    for command in run.get("commands", ()):
+        last = first + command["folds_trained"] - 1
+        folds = f"fold {first}" if last == first else f"folds {first}-{last}" if last > first else "no fold"
+        parts.append(f"{folds} in {minutes(command['wall_seconds'])}")
+        first = last + 1
+    if len(parts) < 2:
+        return ""
+    return f" in {len(parts)} `sanet train` commands ({', '.join(parts)})"
 
 
 def _sanet_pose_errors(run: dict[str, Any]) -> str:

@@ -335,7 +335,8 @@ def calibrate_run(run: Path, device: str = "cpu") -> dict:
     if cache is None:  # no fold needed it
         return previous
     report = summarise_folds(fold_results, run_settings, previous["samples"], previous["episodes"])
-    report |= {key: previous[key] for key in ("wall_seconds", "torch_threads", "cpu", "compiled_step", "kept_freed_memory", "fold_seeds") if key in previous}
+    report |= {key: previous[key] for key in ("wall_seconds", "commands", "untimed_folds", "torch_threads", "cpu",
+                                              "compiled_step", "kept_freed_memory", "fold_seeds") if key in previous}
     report["calibration_seconds"] = previous.get("calibration_seconds", 0.0) + time.perf_counter() - started
     write_json_atomic(report_path, report)
     return report
@@ -399,11 +400,12 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     if settings_path.exists() and json.loads(settings_path.read_text()) != run_settings:
         raise FileExistsError(f"{out} holds a run with other settings ({settings_path}); choose another --out")
     write_json_atomic(settings_path, run_settings)
+    earlier_report = _read_report(out / "report.json")  # a resumed run's earlier commands, before this one rewrites it
     build_cache = partial(InputCache.build, data, shards, samples, settings.frame_hw, settings.crop_hw,
                           detection=ablation != "no_detection")
     cache = build_cache()
     occluded = build_cache(occluded=True) if settings.occlusion_fraction > 0 else None
-    fold_results = []
+    fold_results, resumed_folds = [], 0
     for fold, (fit_index, validation_index, test_index) in enumerate(
             fold_splits(samples, folds, seed, settings.validation_fraction)):
         if only_folds is not None and fold >= only_folds:
@@ -416,6 +418,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             result = json.loads(result_path.read_text())
             _check_split(result_path, {key: result[key] for key in split if key in result}, split, data)
             fold_results.append(result)
+            resumed_folds += 1
             continue
 
         # 2. the fit and validation (early stopping, calibration) slices of the training episodes
@@ -490,9 +493,10 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         fold_results.append(result)
 
     report = summarise_folds(fold_results, run_settings, len(samples), len(shards))
-    # This invocation's wall clock: indexing, the input cache, every epoch and the held-out scoring
-    # (a resumed run counts only what it did itself).
-    report["wall_seconds"] = time.perf_counter() - started_run
+    # Wall clock: indexing, the input cache, every epoch and the held-out scoring, over the commands that
+    # trained the folds (a resumed run's earlier ones from the report they left).
+    report |= _commands_timed(earlier_report, resumed_folds, len(fold_results) - resumed_folds,
+                              time.perf_counter() - started_run)
     report["torch_threads"] = torch.get_num_threads()
     report["cpu"] = machine.cpu_model()  # the times above are this CPU's (kukapick.machine)
     report["fold_seeds"] = [fold_seed(seed, fold) for fold in range(len(fold_results))]  # each fold's initial weights
@@ -500,6 +504,34 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     report["kept_freed_memory"] = kept_freed_memory
     write_json_atomic(out / "report.json", report)
     return report
+
+
+def _read_report(path: Path) -> dict | None:
+    """A run's ``report.json``, or None where there is none."""
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _commands_timed(earlier_report: dict | None, resumed_folds: int, trained_folds: int,
+                    wall_seconds: float) -> dict:
+    """A report's ``wall_seconds`` (s) and ``commands`` (each ``sanet train`` command that trained folds of
+    the run: ``folds_trained``, ``wall_seconds``), this one's last. A resumed run adds the commands its
+    earlier report lists (one from before reports listed them counts as one command); where they do not
+    account for exactly the folds found finished (an earlier command was killed after a fold, or a fold was
+    trained again), their times are left out and ``untimed_folds`` says how many folds that leaves."""
+    earlier: list[dict] = []
+    if resumed_folds and earlier_report is not None:
+        earlier = earlier_report.get("commands") or ([{"folds_trained": earlier_report["folds_run"],
+                                                       "wall_seconds": earlier_report["wall_seconds"]}]
+                                                     if "wall_seconds" in earlier_report else [])
+    if sum(command["folds_trained"] for command in earlier) != resumed_folds:
+        earlier = []
+    if trained_folds == 0 and earlier:  # nothing trained: opening the cache again adds no training time
+        commands = earlier
+    else:
+        commands = [*earlier, {"folds_trained": trained_folds, "wall_seconds": wall_seconds}]
+    timed = {"wall_seconds": float(sum(command["wall_seconds"] for command in commands)), "commands": commands}
+    untimed = resumed_folds - sum(command["folds_trained"] for command in earlier)
+    return timed | ({"untimed_folds": untimed} if untimed else {})
 
 
 def _check_split(path: Path, recorded: dict[str, int], split: dict[str, int], data: Path) -> None:

@@ -105,6 +105,13 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     run["fold_seeds"] = [0, 1]
     (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
     assert "initial weights had a seed" not in report.results_markdown(root)
+    run["commands"] = [{"folds_trained": 1, "wall_seconds": 400.0}, {"folds_trained": 1, "wall_seconds": 260.0}]  # resumed
+    (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
+    assert ("Training time 11 min 0 s for the 2 folds in 2 `sanet train` commands (fold 1 in 6 min 40 s, fold 2 in 4 min 20 s),"
+            " each whole (10 min 0 s of it in the epochs)") in report.results_markdown(root)
+    run |= {"commands": run["commands"][1:], "untimed_folds": 1, "wall_seconds": 260.0}  # fold 1's command was killed
+    (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
+    assert "(fold 1 by a command that left no time, fold 2 in 4 min 20 s)" in report.results_markdown(root)
 
 
 def test_a_later_run_of_the_main_json_is_the_main_command_with_its_overrides(root: Path):

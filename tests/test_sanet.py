@@ -565,6 +565,19 @@ def test_a_failed_cache_build_leaves_no_partial_folder(tiny_dataset, tmp_path):
     assert not list((root / ".sanet_cache").glob("*.partial.*"))
 
 
+def test_a_resumed_run_adds_the_earlier_commands_time():
+    from kukapick.sanet.train import _commands_timed
+
+    assert _commands_timed(None, 0, 5, 60.0) == {"wall_seconds": 60.0, "commands": [{"folds_trained": 5, "wall_seconds": 60.0}]}
+    two_folds = {"folds_run": 2, "wall_seconds": 100.0}  # a report from before reports listed their commands
+    resumed = _commands_timed(two_folds, 2, 3, 150.0)
+    assert resumed == {"wall_seconds": 250.0, "commands": [{"folds_trained": 2, "wall_seconds": 100.0},
+                                                           {"folds_trained": 3, "wall_seconds": 150.0}]}
+    assert _commands_timed(resumed, 5, 0, 9.0) == resumed  # run again when finished: the same time
+    killed = _commands_timed(two_folds, 3, 2, 80.0)       # a third fold finished by a command killed before its report
+    assert killed == {"wall_seconds": 80.0, "commands": [{"folds_trained": 2, "wall_seconds": 80.0}], "untimed_folds": 3}
+
+
 def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     from kukapick.cli import main
     from kukapick.sanet.evaluate import held_out_arrays, hidden_gripper_errors
@@ -586,6 +599,8 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     resumed = tmp_path / "resumed"
     shutil.copytree(run, resumed, ignore=shutil.ignore_patterns("fold_1", "report.json"))
     assert main(["sanet", "train", "--data", str(root), "--out", str(resumed), *train_args]) == 0
+    resumed_report = json.loads((resumed / "report.json").read_text())  # fold 1 came with no report: untimed
+    assert resumed_report["untimed_folds"] == 1 and [command["folds_trained"] for command in resumed_report["commands"]] == [1]
     weights = [torch.load(folder / "fold_1" / "model.pt", weights_only=True)["state_dict"] for folder in (run, resumed)]
     assert all(torch.equal(weights[0][name], weights[1][name]) for name in weights[0])
     # a finished fold of another split (the dataset grew since) is not mixed into the report
