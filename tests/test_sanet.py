@@ -654,6 +654,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     assert re.search("larger was recorded at 480 x 240, .* at 320 x 240", capsys.readouterr().err)
     payload = json.loads((tmp_path / "eval.json").read_text())
     assert payload["runs"][str(run)]["recording"]["frames_per_episode"] == 16  # how the run's data was recorded
+    assert payload["runs"][str(run)]["commands"] == report["commands"]        # the training's time per command
     assert payload["robustness_run"] == str(run)                              # whose fold models scored the sets
     assert payload["main_run"] == str(run)  # the first --run: the keys are written sorted, so order would not say
     # --merge keeps the rows of runs evaluated earlier (their folders may be gone) and replaces re-evaluated ones
