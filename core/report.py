@@ -1038,10 +1038,14 @@ def _sanet(results: Results) -> str:
     test_sets = sorted(robustness or ("test_normal", "test_distractor", "test_occlusion", "test_dim"), key=_condition_order)
     # wall_seconds: the whole command (indexing, the input cache, the epochs, the held-out scoring)
     time_goal = run.get("wall_seconds", run["train_seconds"])
+    # folds whose command left no time make the sum a lower bound: it can show the goal missed, not met
+    time_goal_text = ("not known (some folds' time is not recorded)"
+                      if run.get("untimed_folds") and time_goal <= 45 * 60 else met(time_goal <= 45 * 60))
     commands = _sanet_commands_text(run)
+    whole = f"{commands}, each whole" if commands else ", the whole `sanet train` command"
     time_text = (f"Training time {minutes(time_goal)} for the {run['folds_run']} folds"
-                 + ((f"{commands}, each whole" if commands else ", the whole `sanet train` command")
-                    + f" ({minutes(run['train_seconds'])} of it in the epochs)" if "wall_seconds" in run else " (the epochs only)")
+                 + (f"{whole} ({minutes(run['train_seconds'])} of it in the epochs)" if "wall_seconds" in run
+                    else " (the epochs only)")
                  + (f" on {run['cpu']}" if run.get("cpu") else "")
                  + (f", with {threads} torch thread{'s' if threads != 1 else ''}" if threads else "")
                  + (", the training steps in bfloat16 (`--precision auto` picks it where the CPU has bfloat16 instructions, as this one does)"
@@ -1064,7 +1068,7 @@ Machine: {machine_text(results, main)}.
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
-- {time_text}; goal under 45 minutes for the quick preset: {met(time_goal <= 45 * 60)}."""
+- {time_text}; goal under 45 minutes for the quick preset: {time_goal_text}."""
              + _sanet_step_benchmark(results.get("sanet_train_step.json"))
              + _sanet_allocator_comparison(results.get("sanet_allocator.json"))
              + ("" if "fold_seeds" in run else "\n- This run was trained before each fold's initial weights had a seed"
@@ -1277,17 +1281,17 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
 
 def _sanet_commands_text(run: dict[str, Any]) -> str:
     """For a run trained in more than one ``sanet train`` command (resumed, e.g. after ``--only-folds``):
-    " in 2 commands (folds 1-2 in ..., folds 3-5 in ...)", each command's wall clock with its own indexing
-    and input cache; "" for a run trained in one."""
+    " in 2 `sanet train` commands (folds 1-2 in ..., folds 3-5 in ...)", each command's wall clock with its
+    own indexing and input cache; "" for a run trained in one."""
+    def folds(first: int, count: int) -> str:
+        return {0: "no fold", 1: f"fold {first}"}.get(count, f"folds {first}-{first + count - 1}")
+
     untimed = run.get("untimed_folds", 0)
-    parts = [f"folds 1-{untimed} by a command that left no time" if untimed > 1 else "fold 1 by a command that left no time"] \
-        if untimed else []
+    parts = [f"{folds(1, untimed)} by a command that left no time"] if untimed else []
     first = untimed + 1
     for command in run.get("commands", ()):
-        last = first + command["folds_trained"] - 1
-        folds = f"fold {first}" if last == first else f"folds {first}-{last}" if last > first else "no fold"
-        parts.append(f"{folds} in {minutes(command['wall_seconds'])}")
-        first = last + 1
+        parts.append(f"{folds(first, command['folds_trained'])} in {minutes(command['wall_seconds'])}")
+        first += command["folds_trained"]
     if len(parts) < 2:
         return ""
     return f" in {len(parts)} `sanet train` commands ({', '.join(parts)})"

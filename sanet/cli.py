@@ -77,7 +77,8 @@ def _eval(args: argparse.Namespace) -> int:
     for run, report in reports.items():
         payload["runs"][run] = {key: report[key] for key in ("settings", "samples", "episodes", "folds_run",
                                                              "per_fold_accuracy_percent", "mean_accuracy_percent",
-                                                             "sd_accuracy_percent", "train_seconds", "wall_seconds", "commands", "untimed_folds",
+                                                             "sd_accuracy_percent", "train_seconds", "wall_seconds",
+                                                             "commands", "untimed_folds",
                                                              "torch_threads", "cpu", "fold_seeds", "compiled_step", "kept_freed_memory",
                                                              "per_fold_accuracy_as_trained_percent",
                                                              "vote_sharpness_per_fold", "calibration_seconds")

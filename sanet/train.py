@@ -400,7 +400,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     if settings_path.exists() and json.loads(settings_path.read_text()) != run_settings:
         raise FileExistsError(f"{out} holds a run with other settings ({settings_path}); choose another --out")
     write_json_atomic(settings_path, run_settings)
-    earlier_report = _read_report(out / "report.json")  # a resumed run's earlier commands, before this one rewrites it
+    report_path = out / "report.json"  # a resumed run's earlier commands, read before this one rewrites it
+    earlier_report = json.loads(report_path.read_text()) if report_path.is_file() else None
     build_cache = partial(InputCache.build, data, shards, samples, settings.frame_hw, settings.crop_hw,
                           detection=ablation != "no_detection")
     cache = build_cache()
@@ -502,13 +503,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     report["fold_seeds"] = [fold_seed(seed, fold) for fold in range(len(fold_results))]  # each fold's initial weights
     report["compiled_step"] = compile_step
     report["kept_freed_memory"] = kept_freed_memory
-    write_json_atomic(out / "report.json", report)
+    write_json_atomic(report_path, report)
     return report
-
-
-def _read_report(path: Path) -> dict | None:
-    """A run's ``report.json``, or None where there is none."""
-    return json.loads(path.read_text()) if path.is_file() else None
 
 
 def _commands_timed(earlier_report: dict | None, resumed_folds: int, trained_folds: int,

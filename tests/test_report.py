@@ -111,7 +111,9 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
             " each whole (10 min 0 s of it in the epochs)") in report.results_markdown(root)
     run |= {"commands": run["commands"][1:], "untimed_folds": 1, "wall_seconds": 260.0}  # fold 1's command was killed
     (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
-    assert "(fold 1 by a command that left no time, fold 2 in 4 min 20 s)" in report.results_markdown(root)
+    page = report.results_markdown(root)
+    assert "(fold 1 by a command that left no time, fold 2 in 4 min 20 s)" in page
+    assert "goal under 45 minutes for the quick preset: not known (some folds' time is not recorded)" in page
 
 
 def test_a_later_run_of_the_main_json_is_the_main_command_with_its_overrides(root: Path):
