@@ -701,9 +701,9 @@ def _sanet_preset_comparisons(runs: dict[str, Any]) -> list[str]:
 
 
 def _sanet_more_data(runs: dict[str, Any], main_runs: dict[str, Any]) -> list[str]:
-    """A paragraph per full-model ablation-table run on more episodes than a run of ``sanet_quick.json``
-    trained with the same settings, network, CPU and precision (episodes of the same length and frame
-    size): both's fold 1 (its vote sharpness chosen on validation, as in the main table; fold 1 of each
+    """A paragraph per full-model run (of the ablation table or ``sanet_quick.json``) on more episodes than
+    a run of ``sanet_quick.json`` trained with the same settings, network, CPU and precision (episodes of
+    the same length and frame size): both's fold 1 (its vote sharpness chosen on validation, as in the main table; fold 1 of each
     data's own split), and over the folds each scored the mean accuracy, Z, the voted TCP's z error and
     Z pointing South, where Z goes wrong most."""
     def same_but_episodes(run: dict[str, Any], peer: dict[str, Any]) -> bool:
@@ -1139,7 +1139,7 @@ Machine: {machine_text(results, main)}.
             lines += ["", "One fold is one draw: the full model's folds spread by "
                       + ", ".join(f"{min(sd):.1f}-{max(sd):.1f} points (SD) on {data}" for data, sd in spreads)
                       + ", so only differences well beyond that say something."]
-        lines += _sanet_preset_comparisons(ablations["runs"]) + _sanet_more_data(ablations["runs"], main["runs"])
+        lines += _sanet_preset_comparisons(ablations["runs"]) + _sanet_more_data(ablations["runs"] | main["runs"], main["runs"])
     if robustness:
         set_prefix = test_sets[0].removesuffix("normal")
         rows = [row for name, result in sorted(robustness.items(), key=lambda item: _condition_order(item[0]))

@@ -204,7 +204,7 @@ def test_a_later_run_on_more_episodes_shows_how_its_data_was_recorded(root: Path
     main_name = main_json["main_run"]
     main_run = main_json["runs"][main_name]
     bigger = json.loads(json.dumps(main_run))
-    episodes = 2 * main_run["episodes"]
+    episodes = 2 * max(run["episodes"] for run in main_json["runs"].values())  # more than any run's: one README row
     bigger["episodes"], bigger["settings"]["data"] = episodes, "/data/big"
 
     def add(data):
@@ -308,7 +308,12 @@ def test_a_run_on_more_episodes_sits_beside_the_main_jsons_run_of_its_settings(r
     def other_lr(data):
         data["runs"]["runs/more"]["settings"]["train"]["lr"] /= 2  # another command: no comparison
     _edit(root, "sanet_ablations.json", other_lr)
-    assert "More episodes:" not in report.results_markdown(root)
+    assert "More episodes: `runs/more`" not in report.results_markdown(root)
+
+    def later_run(data):  # a later run of the main JSON (sanet eval --keep-main) is compared the same way
+        data["runs"]["runs/more"] = more
+    _edit(root, "sanet_quick.json", later_run)
+    assert f"More episodes: `runs/more` on {2 * peer['episodes']} episodes" in report.results_markdown(root)
 
 
 def test_an_ablation_runs_robustness_scores_sit_beside_the_main_runs_fold_1(root: Path):
