@@ -703,9 +703,9 @@ def _sanet_preset_comparisons(runs: dict[str, Any]) -> list[str]:
 def _sanet_more_data(runs: dict[str, Any], main_runs: dict[str, Any]) -> list[str]:
     """A paragraph per full-model run (of the ablation table or ``sanet_quick.json``) on more episodes than
     a run of ``sanet_quick.json`` trained with the same settings, network, CPU and precision (episodes of
-    the same length and frame size): both's fold 1 (its vote sharpness chosen on validation, as in the main table; fold 1 of each
-    data's own split), and over the folds each scored the mean accuracy, Z, the voted TCP's z error and
-    Z pointing South, where Z goes wrong most."""
+    the same length and frame size): both's fold 1 (its vote sharpness chosen on validation, as in the
+    main table; fold 1 of each data's own split), and over the folds each scored the mean accuracy, Z,
+    the voted TCP's z error and Z pointing South, where Z goes wrong most."""
     def same_but_episodes(run: dict[str, Any], peer: dict[str, Any]) -> bool:
         return (run["settings"]["ablation"] == peer["settings"]["ablation"] == "none"
                 and run["settings"]["train"] == peer["settings"]["train"] and run.get("model") == peer.get("model")
