@@ -852,20 +852,24 @@ def _sanet_tcp_errors(errors: dict | None) -> str:
             + "% (the heads add the bottom stream's logits to it).")
 
 
-def _sanet_step_benchmark(bench: dict[str, Any] | None) -> str:
-    """The training step timed on the CPU that ran ``benchmarks/sanet_train_step.py``, and the main run's
-    steps projected onto it: the training time depends on the CPU more than on anything else here."""
-    if bench is None:
-        return ""
+def _sanet_step_benchmarks(results: Results) -> str:
+    """One bullet per ``sanet_train_step*.json`` (``benchmarks/sanet_train_step.py --json``, one file per CPU
+    timed): the training time depends on the CPU more than on anything else here."""
+    names = results.names("sanet_train_step*.json")
+    return "".join(_sanet_step_benchmark(name, results.get(name), lead="The training time depends on the CPU"
+                                         if index == 0 else "On another CPU") for index, name in enumerate(names))
+
+
+def _sanet_step_benchmark(name: str, bench: dict[str, Any], lead: str) -> str:
+    """The training step timed on the CPU that wrote ``name``, and the main run's steps projected onto it."""
     ms, main_run, auto = bench["ms_per_step"], bench["main_run"], bench["auto"]
-    variants = ", ".join(f"{name} {value:.0f} ms" + (" (what `--precision auto` runs there)" if name == auto else "")
-                         for name, value in ms.items())
+    variants = ", ".join(f"{variant} {value:.0f} ms" + (" (what `--precision auto` runs there)" if variant == auto else "")
+                         for variant, value in ms.items())
     trained_on = (f"on {main_run['cpu']}" if main_run.get("cpu") else
                   "on a CPU with bfloat16 instructions (`--precision auto` chose bfloat16)"
                   if main_run["precision"] == "bf16" else "on the CPU that trained it")
-    return (f"\n- The training time depends on the CPU: `python benchmarks/sanet_train_step.py` (`docs/results/"
-            f"sanet_train_step.json`) timed the quick preset's training step (the batch's read included, the "
-            f"variants in turns) on {bench['cpu']}, {'with' if bench['bf16_instructions'] else 'without'} bfloat16 "
+    return (f"\n- {lead}: `python benchmarks/sanet_train_step.py --json docs/results/{name}` timed the quick preset's"
+            f" training step (the batch's read included, the variants in turns) on {bench['cpu']}, {'with' if bench['bf16_instructions'] else 'without'} bfloat16 "
             f"instructions, {bench['threads']} torch threads{_freed_memory_text(bench)}: {variants}. At that, the main run's about "
             f"{main_run['steps']} training steps would take {minutes(bench['projected_train_seconds'])} there, "
             f"validation aside, against its epochs' {minutes(main_run['train_seconds'])} "
@@ -1069,7 +1073,7 @@ Machine: {machine_text(results, main)}.
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
 - {time_text}; goal under 45 minutes for the quick preset: {time_goal_text}."""
-             + _sanet_step_benchmark(results.get("sanet_train_step.json"))
+             + _sanet_step_benchmarks(results)
              + _sanet_allocator_comparison(results.get("sanet_allocator.json"))
              + ("" if "fold_seeds" in run else "\n- This run was trained before each fold's initial weights had a seed"
                 " of their own (`seed * 1000 + fold`; they were one generator's successive draws then): a rerun of its"

@@ -600,6 +600,8 @@ def test_the_training_step_benchmark_projects_the_main_runs_steps_onto_its_cpu(r
              "ms_per_step": {"bfloat16 compiled": 550.0, "float32 compiled": 250.0, "float32 eager": 340.0},
              "auto": "float32 compiled", "projected_train_seconds": 6000.0,
              "main_run": {"run": "runs/s", "steps": 24000, "train_seconds": 3240.0, "precision": "bf16", "cpu": None}}
+    for other_cpu in (root / "docs" / "results").glob("sanet_train_step_*.json"):
+        other_cpu.unlink()  # the one benchmark this test writes is the only one
     (root / "docs" / "results" / "sanet_train_step.json").write_text(json.dumps(bench))
     page = report.results_markdown(root)
     assert ("on Intel(R) Xeon(R) Processor @ 2.00GHz, without bfloat16 instructions, 2 torch threads: bfloat16 compiled "
@@ -624,3 +626,17 @@ def test_the_training_step_benchmark_projects_the_main_runs_steps_onto_its_cpu(r
                        (False, "2 torch threads, malloc's defaults (`--malloc-defaults`; `sanet train` keeps freed memory): bfloat16")):
         (root / "docs" / "results" / "sanet_train_step.json").write_text(json.dumps(bench | {"kept_freed_memory": kept}))
         assert text in report.results_markdown(root)
+
+
+def test_each_cpus_training_step_benchmark_gets_a_bullet_of_its_own(root: Path):
+    bench = {"bf16_instructions": False, "threads": 2, "peer": "float32 eager", "auto": "float32 compiled",
+             "ms_per_step": {"float32 compiled": 250.0, "float32 eager": 340.0}, "projected_train_seconds": 6000.0,
+             "main_run": {"run": "runs/s", "steps": 24000, "train_seconds": 3240.0, "precision": "bf16", "cpu": None}}
+    for name, cpu in (("sanet_train_step.json", "Intel Xeon"), ("sanet_train_step_amd_epyc.json", "AMD EPYC")):
+        (root / "docs" / "results" / name).write_text(json.dumps(bench | {"cpu": cpu}))
+    page = report.results_markdown(root)
+    assert ("- The training time depends on the CPU: `python benchmarks/sanet_train_step.py --json"
+            " docs/results/sanet_train_step.json` timed the quick preset's training step") in page
+    assert ("- On another CPU: `python benchmarks/sanet_train_step.py --json docs/results/sanet_train_step_amd_epyc.json`"
+            " timed the quick preset's training step (the batch's read included, the variants in turns) on AMD EPYC,") in page
+    assert page.index("on Intel Xeon,") < page.index("on AMD EPYC,")
