@@ -4,6 +4,9 @@ run's steps would take here.
 
     python benchmarks/sanet_train_step.py [--episodes 40] [--rounds 6] [--steps-per-round 5] [--malloc-defaults] [--json docs/results/sanet_train_step.json]
 
+On another CPU, give it a file of its own (``--json docs/results/sanet_train_step_amd_epyc.json``): ``kukapick
+report`` writes a bullet for each ``docs/results/sanet_train_step*.json``.
+
 The peer is the eager float32 step (``sanet train --no-compile --precision fp32``); each variant's ratio is
 against it. A step is what ``sanet train``'s loop does per batch: read the batch from the input cache,
 brighten it, forward, loss, backward, Adam, with freed memory kept as ``sanet train`` keeps it
