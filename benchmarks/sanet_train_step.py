@@ -28,7 +28,6 @@ here even at that rate.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import tempfile
 import time
@@ -39,7 +38,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from kukapick.io import write_json_atomic
+from kukapick.io import read_json, write_json_atomic
 from kukapick.machine import cpu_has_bf16, cpu_model, keep_freed_memory
 from kukapick.sanet.inputs import CachedStream, InputCache, index_samples
 from kukapick.sanet.model import SANet, SANetConfig
@@ -118,7 +117,7 @@ class MatrixProduct:
 def main_run_steps(results_json: Path) -> dict:
     """The main run of ``sanet_quick.json``: its training steps (about: folds split the samples evenly) and
     its epochs' seconds."""
-    results = json.loads(results_json.read_text())
+    results = read_json(results_json)
     if results.get("main_run") not in results.get("runs", {}):
         raise SystemExit(f"{results_json}: no main run (a 'main_run' naming one of its 'runs', as sanet eval writes)")
     run = results["runs"][results["main_run"]]

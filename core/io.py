@@ -1,4 +1,4 @@
-"""Artifact writing: every file kukapick produces is written to a temporary file and renamed."""
+"""Artifact writing (every file kukapick produces is written to a temporary file and renamed) and reading."""
 
 from __future__ import annotations
 
@@ -34,6 +34,14 @@ def save_figure_atomic(figure: Any, path: Path, dpi: int = 100) -> None:
     figure.savefig(temporary, dpi=dpi)
     os.replace(temporary, path)
     plt.close(figure)
+
+
+def read_json(path: Path) -> Any:
+    """``path``'s JSON; a file that is not JSON (a hand edit gone wrong, say) raises ValueError naming it."""
+    try:
+        return json.loads(Path(path).read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is not valid JSON: {error}") from error
 
 
 def write_json_atomic(path: Path, payload: Any) -> None:

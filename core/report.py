@@ -11,7 +11,6 @@ evaluations, a detector's per-epoch validation history) and ``--record-machine``
 from __future__ import annotations
 
 import csv
-import json
 import os
 import platform
 from collections.abc import Callable
@@ -21,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from kukapick.io import read_json
 from kukapick.machine import cpu_model
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -75,7 +75,7 @@ class Results:
     def get(self, name: str) -> Any:
         if name not in self._cache:
             path = self.folder / name
-            self._cache[name] = json.loads(path.read_text()) if path.is_file() else None
+            self._cache[name] = read_json(path) if path.is_file() else None
         return self._cache[name]
 
     def need(self, name: str) -> Any:
@@ -1488,7 +1488,7 @@ def summarise_run(run_dir: Path) -> dict[str, Any]:
                                       "mean_return": [float(v) for v in data["results"].mean(axis=1)]}
     elif (run_dir / "model.json").is_file():
         summary["kind"] = "detector"
-        summary["config"] = json.loads((run_dir / "model.json").read_text())
+        summary["config"] = read_json(run_dir / "model.json")
         if (run_dir / "last.pth").is_file():
             import torch
 

@@ -19,7 +19,6 @@ a torchvision state dict. Every file is read with ``torch.load(..., weights_only
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import asdict, dataclass, field
 from functools import partial
@@ -34,6 +33,8 @@ from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import mobilenet_backbone, resnet_fpn_backbone
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
 from torchvision.ops.misc import FrozenBatchNorm2d
+
+from kukapick.io import read_json, write_json_atomic
 
 BACKBONES = ("resnet50", "mobilenet_v3", "tiny")
 #: torchvision's file names in the hub cache, by (backbone, weights).
@@ -246,7 +247,7 @@ class Detector:
         meta = weights.with_suffix(".json")
         state = load_state_dict_file(weights)
         if meta.is_file():
-            config = DetectorConfig(**json.loads(meta.read_text()))
+            config = DetectorConfig(**read_json(meta))
             if classes and classes != config.classes:
                 raise ValueError(f"{weights} was trained for {config.classes}, not {classes}")
         elif classes:
@@ -294,8 +295,6 @@ class Detector:
 
 def save_model(model: nn.Module, config: DetectorConfig, weights_path: Path) -> None:
     """Write the state dict and its config; BatchNorm's step counters are left out so detecto loads it."""
-    from kukapick.io import write_json_atomic
-
     weights_path = Path(weights_path)
     weights_path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}

@@ -14,13 +14,12 @@ run are left out) and the mapping's test-split errors in ``mapping``.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from pathlib import Path
 from typing import Any
 
-from kukapick.io import write_json_atomic
+from kukapick.io import read_json, write_json_atomic
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_DQN = REPO_ROOT / "models" / "dqn_default.zip"
@@ -83,7 +82,7 @@ def run_pipeline(preset: str, workdir: Path, json_path: Path | None = None, dqn:
     report["oracle_successes_same_seeds"] = oracle["successes"]
     report["preset"] = preset
     report["stage_seconds"] = stage_seconds
-    mapping_report = json.loads((mapping / "report.json").read_text()) if (mapping / "report.json").is_file() else {}
+    mapping_report = read_json(mapping / "report.json") if (mapping / "report.json").is_file() else {}
     if "mlp" in mapping_report:
         report["mapping"] = {"samples": mapping_report["samples"], "per_class_models": mapping_report.get("per_class_models", False),
                              **{k: mapping_report["mlp"][k] for k in ("median_m", "p95_m", "max_m")}}

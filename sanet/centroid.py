@@ -25,7 +25,7 @@ from kukapick.envs.kuka_pick_env import ACTION_DIRECTIONS
 from kukapick.envs.robot import ArmConfig
 from kukapick.sanet.inputs import Sample
 from kukapick.sanet.labels import GRID, HEADING_DIRECTIONS, heading_label
-from kukapick.sanet.recording import SANET_CAMERA, load_shard
+from kukapick.sanet.recording import SANET_CAMERA, RecordingConfig, SANetDataError, load_shard
 
 ROBOT_BASE_M = np.array(ArmConfig().base_position_m)
 
@@ -38,28 +38,30 @@ class CentroidTracker:
     colour_threshold: float
     tcp_offset_m: np.ndarray
     camera: Camera = SANET_CAMERA
-    action_step_m: float = 0.02
+    action_step_m: float = RecordingConfig.action_step_m  # the recorded arm's step per action
 
     @classmethod
     def calibrate(cls, shards: Sequence[Path], camera: Camera = SANET_CAMERA) -> CentroidTracker:
-        """Gripper colour, threshold and centroid-to-TCP offset from training shards."""
-        colours, offsets = [], []
+        """Gripper colour, threshold and centroid-to-TCP offset from training shards (every 5th frame)."""
+        frames = []  # each shard read once; copies, so that the rest of its frames can go
         for path in shards:
             arrays = load_shard(path)
-            for t in range(0, len(arrays["rgb"]), 5):
-                mask = arrays["gripper_mask"][t]
-                if mask.sum() >= 20:
-                    colours.append(arrays["rgb"][t][mask].astype(np.float32))
+            frames += [{name: arrays[name][t].copy() for name in ("rgb", "depth_mm", "tcp_m", "gripper_mask")}
+                       for t in range(0, len(arrays["rgb"]), 5)]
+        colours = [frame["rgb"][frame["gripper_mask"]].astype(np.float32) for frame in frames
+                   if frame["gripper_mask"].sum() >= 20]
+        if not colours:
+            raise SANetDataError(f"no frame of the {len(shards)} calibration shard(s) from {Path(shards[0]).parent} "
+                                 "shows 20 px of the gripper: the centroid tracker has no colour to learn")
         colours = np.concatenate(colours)
         mean = colours.mean(axis=0)
         threshold = float(np.percentile(np.linalg.norm(colours - mean, axis=1), 90))
         tracker = cls(mean, threshold, np.zeros(3), camera)
-        for path in shards:
-            arrays = load_shard(path)
-            for t in range(0, len(arrays["rgb"]), 5):
-                point = tracker.centroid_m(arrays["rgb"][t], arrays["depth_mm"][t])[0]
-                if point is not None:
-                    offsets.append(arrays["tcp_m"][t] - point)
+        offsets = [frame["tcp_m"] - point for frame in frames
+                   if (point := tracker.centroid_m(frame["rgb"], frame["depth_mm"])[0]) is not None]
+        if not offsets:
+            raise SANetDataError(f"the gripper's colour matches no frame of the {len(shards)} calibration shard(s) "
+                                 f"from {Path(shards[0]).parent}: no centroid-to-TCP offset to learn")
         tracker.tcp_offset_m = np.median(np.array(offsets), axis=0)
         return tracker
 

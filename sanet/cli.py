@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import re
 from pathlib import Path
 
-from kukapick.io import write_json_atomic
+from kukapick.io import read_json, write_json_atomic
 
 
 def _width_height(text: str, flag: str, example: str) -> tuple[int, int]:
@@ -64,8 +63,9 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     from kukapick.sanet.evaluate import (THESIS, errors_by_heading, fold_table, format_table, hidden_gripper_errors,
-                                         plot_confusions, read_report, robustness, run_model_config, state_errors)
+                                         plot_confusions, robustness, run_model_config, state_errors)
     from kukapick.sanet.recording import dataset_settings
+    from kukapick.sanet.train import RUN_METADATA_KEYS, read_report
 
     if args.keep_main:
         _check_keep_main(args)  # before minutes of scoring
@@ -77,9 +77,7 @@ def _eval(args: argparse.Namespace) -> int:
     for run, report in reports.items():
         payload["runs"][run] = {key: report[key] for key in ("settings", "samples", "episodes", "folds_run",
                                                              "per_fold_accuracy_percent", "mean_accuracy_percent",
-                                                             "sd_accuracy_percent", "train_seconds", "wall_seconds",
-                                                             "commands", "untimed_folds",
-                                                             "torch_threads", "cpu", "fold_seeds", "compiled_step", "kept_freed_memory",
+                                                             "sd_accuracy_percent", "train_seconds", *RUN_METADATA_KEYS,
                                                              "per_fold_accuracy_as_trained_percent",
                                                              "vote_sharpness_per_fold", "calibration_seconds")
                                      if key in report}
@@ -128,7 +126,7 @@ def _eval(args: argparse.Namespace) -> int:
         if args.merge and Path(args.json).is_file():
             # Runs evaluated earlier whose folders are gone keep their rows (and the robustness sets their
             # scores, unless scored again); these runs' rows replace theirs.
-            earlier = json.loads(Path(args.json).read_text())
+            earlier = read_json(args.json)
             if not isinstance(earlier.get("runs"), dict):
                 raise ValueError(f"{args.json} holds no 'runs' of an earlier sanet eval: --merge adds to such a file")
             payload["runs"] |= {run: result for run, result in earlier["runs"].items() if run not in payload["runs"]}
@@ -156,7 +154,7 @@ def _check_keep_main(args: argparse.Namespace) -> None:
     if args.confusion_dir:
         raise ValueError("--keep-main adds later runs: the main run's confusion matrices (--confusion-dir) stay as they are")
     path = Path(args.json)
-    earlier = json.loads(path.read_text()) if path.is_file() else {}
+    earlier = read_json(path) if path.is_file() else {}
     if earlier.get("main_run") not in earlier.get("runs", {}):
         raise ValueError(f"{path} names no main run among its runs ('main_run'): nothing to keep")
 

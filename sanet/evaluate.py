@@ -9,33 +9,25 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from kukapick.io import save_figure_atomic
+from kukapick.io import read_json, save_figure_atomic
 from kukapick.sanet.centroid import CentroidTracker, centroid_predictions
 from kukapick.sanet.inputs import Sample, ShardStream, index_samples
 from kukapick.sanet.labels import GRID, HEAD_NAMES, HEADING_NAMES, NUM_CLASSES, accuracy_by_head
 from kukapick.envs.kuka_pick_env import ACTION_NAMES
 from kukapick.sanet.recording import dataset_camera, list_shards, load_shard
-from kukapick.sanet.train import fold_splits, load_model, predict_stream
+from kukapick.sanet.train import fold_splits, load_model, predict_stream, read_report
 
 CLASS_NAMES = {"theta": HEADING_NAMES, "action": ACTION_NAMES}
 #: Table 4.3 of the thesis (PhantomX arm, held-out folds), mean accuracy in percent.
 THESIS_ARM_PERCENT = {"x": 97.638, "y": 95.21, "z": 96.164, "theta": 98.172, "action": 99.132}
 #: The thesis's other figures our reports stand beside: Tables 4.12 (memory) and 4.13 (prediction time).
 THESIS = {"arm_percent": THESIS_ARM_PERCENT, "memory_mb": 742, "prediction_s_yolo": 1.1, "prediction_s_retinanet": 6.0}
-
-
-def read_report(run: Path) -> dict:
-    path = Path(run) / "report.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: train first with `kukapick sanet train --out {run}`")
-    return json.loads(path.read_text())
 
 
 def accuracy_percent(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:

@@ -297,8 +297,8 @@ class InputCache:
         self.folder = Path(folder)
         for name in self.ARRAYS:
             setattr(self, name, np.load(self.folder / f"{name}.npy", mmap_mode="r"))
-        small = np.load(self.folder / "labels.npz")
-        self.labels, self.targets = small["labels"], small["targets"]
+        with np.load(self.folder / "labels.npz") as small:
+            self.labels, self.targets = small["labels"], small["targets"]
 
     def __len__(self) -> int:
         return len(self.labels)

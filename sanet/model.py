@@ -40,8 +40,9 @@ Where the sizes differ from the thesis, and why: the thesis's frame is 640 x 480
 strides by 3; our frame is 160 x 120 (a quarter in each direction; the observer renders at 320 x 240
 and SA-Net's input is half that), so the strides after the first layers are 2 or 1 and the later
 convolutions are padded, otherwise the map would vanish before CNN5. The crops are 150 x 100
-(height x width) as in the thesis; ``Timedistributed_CNN3`` keeps stride 1 and the ConvLSTMs stride 1
-for the same reason (the map is 12 x 8 by then). Depths (32 channels, 20 LSTM filters), kernel shapes
+(height x width) as in the thesis in the ``full`` preset and half that in ``quick`` and ``fast``
+(:data:`kukapick.sanet.settings.PRESETS`); ``Timedistributed_CNN3`` keeps stride 1 and the ConvLSTMs
+stride 1 for the same reason (the map is 12 x 8 by then, 6 x 4 from the half-size crops). Depths (32 channels, 20 LSTM filters), kernel shapes
 ((3, 9) and (3, 3)) and the fully connected widths are the thesis's.
 """
 
@@ -69,6 +70,9 @@ class SANetConfig:
     frame_hw: tuple[int, int] = (120, 160)
     crop_hw: tuple[int, int] = (150, 100)
     use_depth: bool = True
+    #: Phase I crops around the gripper and masks the frame to it; off, the inputs are whole frames (the
+    #: ``no_detection`` ablation: its inputs change, not the net; :func:`kukapick.sanet.inputs.make_inputs`).
+    detection: bool = True
     relative_xy_branch: bool = True
     temporal_theta: bool = True
     box_geometry: bool = True
@@ -88,11 +92,11 @@ class SANetConfig:
 
     @classmethod
     def for_ablation(cls, ablation: str, **sizes) -> SANetConfig:
-        """The configuration of one of :data:`ABLATIONS` (``no_detection`` changes the inputs, not the net;
-        ``rgb_only`` also drops the vote branch, whose points come from the depth)."""
+        """The configuration of one of :data:`ABLATIONS` (``rgb_only`` also drops the vote branch, whose
+        points come from the depth)."""
         if ablation not in ABLATIONS:
             raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
-        return cls(**sizes, use_depth=ablation != "rgb_only",
+        return cls(**sizes, use_depth=ablation != "rgb_only", detection=ablation != "no_detection",
                    relative_xy_branch=ablation != "no_relative_xy",
                    temporal_theta=ablation != "theta_frame_t_only", box_geometry=ablation != "no_box_geometry",
                    point_votes=ablation not in ("no_point_votes", "rgb_only"),

@@ -5,8 +5,8 @@ inverse reinforcement learning. At step t the observer looks at frames t-2g, t-g
 gap ``g``, so the first ``2g`` steps get no estimate. The default, 2, is the thesis's smallest: a frame's
 action is what the arm did since the previous frame, and at the steps after a change the three frames
 show both actions, so the estimate lags the change by up to ``2g`` steps. Over the 40 episodes of the
-``test_normal`` set the action agreed with the simulator at 80% of the steps at gap 2 and 64% at gap 4,
-and at 98% and 99.8% of the steps whose frames show one action (``docs/RESULTS.md``).
+``test_normal`` set the action agreed with the simulator at 82.6% of the steps at gap 2 and 66.6% at gap
+4, and at 98.2% and 99.0% of the steps whose frames show one action (``docs/RESULTS.md``).
 """
 
 from __future__ import annotations
@@ -59,7 +59,6 @@ class SANetObserver:
                              f"the camera renders {self.camera.width} x {self.camera.height}")
         self.gap = gap
         self.device = device
-        self.detection = True  # phase I: the buffered gripper box; see kukapick.sanet.inputs
 
     def estimate(self, rgb: np.ndarray, depth_mm: np.ndarray, boxes_xyxy: np.ndarray, step: int) -> StepEstimate:
         """The estimate at ``step`` from an episode's frames ``rgb (T, H, W, 3)``, ``depth_mm (T, H, W)``
@@ -69,7 +68,7 @@ class SANetObserver:
         frames = (step - 2 * self.gap, step - self.gap, step)
         config = self.model.config
         inputs = make_inputs(rgb, depth_mm, frames, boxes_xyxy[step], config.frame_hw, config.crop_hw,
-                             self.camera, config.use_depth, self.detection)
+                             self.camera, config.use_depth, config.detection)
         with torch.no_grad():
             outputs = self.model(*(torch.from_numpy(array)[None].to(self.device) for array in inputs))
         return StepEstimate(step, *(int(outputs[name].argmax(1)) for name in HEAD_NAMES))

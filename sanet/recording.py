@@ -40,12 +40,12 @@ import numpy as np
 import pybullet as p
 from tqdm import tqdm
 
-from kukapick.io import write_bytes_atomic, write_json_atomic
+from kukapick.io import read_json, write_bytes_atomic, write_json_atomic
 from kukapick.envs.camera import Camera, Lighting
 from kukapick.envs.kuka_pick_env import ACTION_DIRECTIONS, KukaPickEnv
 from kukapick.envs.robot import GRIPPER_YAW_JOINT, RIGHT_TIP_JOINT
-from kukapick.sanet.labels import GRID, HEADING_DIRECTIONS, heading_label
-from kukapick.sanet.settings import CONDITIONS
+from kukapick.sanet.labels import GRID, HEADING_DIRECTIONS, NUM_CLASSES, heading_label
+from kukapick.sanet.settings import CONDITIONS, settings_changes
 
 #: The observer's 45-degree view (yaw 45, pitch -45, as the env's ``OBSERVER_CAMERA``), aimed at the
 #: SA-Net's workspace grid, so that all of it is in view; the gripper's box spans about 40 x 50 px of its
@@ -364,10 +364,10 @@ def record_dataset(out: Path, episodes: int, seed: int, config: RecordingConfig,
     # Through JSON and back, so that it compares equal to what an earlier run wrote.
     settings = json.loads(json.dumps({"seed": seed, "config": asdict(config), "camera": camera_dict(camera)}))
     if manifest_path.exists():
-        previous = json.loads(manifest_path.read_text())
-        if previous.get("settings") != settings:
+        previous = read_json(manifest_path)
+        if changes := settings_changes(previous.get("settings") or {}, settings):
             raise FileExistsError(f"{out} holds a dataset recorded with other settings "
-                                  f"({manifest_path}); choose another --out")
+                                  f"({manifest_path}: {'; '.join(changes)}); choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(manifest_path, {"settings": settings, "episodes": 0, "complete": False})
     recorded = [index for index in range(episodes) if shard_path(out, index).exists()]
@@ -419,13 +419,13 @@ def _is_valid_shard(path: Path) -> bool:
 
 def summarise_shards(paths: list[Path]) -> dict:
     """Frame and label counts over shards."""
-    totals = {"frames": 0, "action": np.zeros(7, int), "theta": np.zeros(6, int)}
+    totals = {"frames": 0, "action": np.zeros(NUM_CLASSES["action"], int), "theta": np.zeros(NUM_CLASSES["theta"], int)}
     for path in paths:
         arrays = load_shard(path, LABEL_FIELDS)
         totals["frames"] += len(arrays["action"])
         valid = arrays["action"] >= 0
-        totals["action"] += np.bincount(arrays["action"][valid], minlength=7)
-        totals["theta"] += np.bincount(arrays["theta"], minlength=6)
+        totals["action"] += np.bincount(arrays["action"][valid], minlength=NUM_CLASSES["action"])
+        totals["theta"] += np.bincount(arrays["theta"], minlength=NUM_CLASSES["theta"])
     return {"frames": totals["frames"], "frames_per_action": totals["action"].tolist(),
             "frames_per_theta": totals["theta"].tolist()}
 
@@ -444,7 +444,7 @@ def dataset_settings(root: Path) -> dict:
     manifest_path = Path(root) / "dataset.json"
     hint = "record the folder with `kukapick sanet dataset`"
     try:
-        settings = json.loads(manifest_path.read_text())["settings"]
+        settings = read_json(manifest_path)["settings"]
         missing = sorted({"seed", "config", "camera"} - set(settings))
     except (OSError, ValueError, KeyError, TypeError) as error:
         raise SANetDataError(f"{manifest_path}: no readable recording settings ({error!r}); {hint}") from error

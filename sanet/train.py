@@ -11,7 +11,7 @@ recognition. The thesis's learning rate (1e-5, batch 128, 26 hours a fold on a G
 a 2-core CPU; Adam at ``lr`` with batch norm trains in minutes here.
 
 Every epoch writes the fold's checkpoint atomically; an interrupted run resumes at the next epoch
-(``--resume`` is implied: finished folds are kept, a half-trained fold continues). Phase I's inputs
+(rerunning the same command resumes: finished folds are kept, a half-trained fold continues). Phase I's inputs
 are computed once per dataset and sizes into a memory-mapped cache beside the data
 (:class:`~kukapick.sanet.inputs.InputCache`), which every fold and epoch reads.
 """
@@ -35,22 +35,24 @@ from sklearn.model_selection import StratifiedGroupKFold
 from torch import nn
 from tqdm import tqdm
 
-from kukapick.io import write_bytes_atomic, write_json_atomic
+from kukapick.io import read_json, write_bytes_atomic, write_json_atomic
 from kukapick import machine
 from kukapick.sanet.inputs import CachedStream, InputCache, Sample, index_samples, labels_by_head
 from kukapick.sanet.labels import HEAD_NAMES, accuracy_by_head
 from kukapick.sanet.model import SANet, SANetConfig
 from kukapick.envs.camera import Camera
 from kukapick.sanet.recording import SANET_CAMERA, camera_dict, camera_from_dict, dataset_camera, list_shards
-from kukapick.sanet.settings import ABLATIONS, APPROACH_AXIS_WEIGHT, PRECISIONS, PRESETS, TCP_HUBER_BETA_CM, TrainPreset
+from kukapick.sanet.settings import (ABLATIONS, APPROACH_AXIS_WEIGHT, PRECISIONS, PRESETS, TCP_HUBER_BETA_CM, TrainPreset,
+                                     settings_changes)
 
 
 def autocast_dtype(precision: str, device: str) -> torch.dtype | None:
     """What the training step's forward pass computes in under autocast: ``torch.bfloat16``, or None
     for float32 throughout. ``auto`` picks bfloat16 where the device has it natively: a CUDA GPU that
     supports it, or an x86 CPU with AMX or AVX512-BF16 (as ``/proc/cpuinfo`` lists them); elsewhere
-    bfloat16 is emulated and slower than float32 (on an AVX-512 Xeon without it, 554 against 299 ms a
-    compiled quick-preset step: ``benchmarks/sanet_train_step.py``). The vote branch tallies in float32 either way."""
+    bfloat16 is emulated and slower than float32 (a compiled quick-preset step on an AVX-512 Xeon without
+    it took 559 against 295 ms, on an AMD EPYC with AVX2 2866 against 274:
+    ``benchmarks/sanet_train_step.py``). The vote branch tallies in float32 either way."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if precision != "auto":
@@ -109,10 +111,11 @@ def compiled_training_loss() -> Callable[..., torch.Tensor]:
     """:func:`forward_training_loss` through ``torch.compile`` (inductor): fused element-wise kernels
     (batch norm, ReLU, the ConvLSTM gates). On a 2-core CPU with bfloat16 instructions, in bfloat16, a
     quick-preset epoch's steps over 3000 episodes took 45 s against 70 s eager (78 against 122 ms a step,
-    the batches' loading aside); on one without them, in float32, 250-300 against 344 ms a step, the
-    batch's read included (``benchmarks/sanet_train_step.py``, the variants timed in turns). The
-    first call compiles: 40 s to 90 s the first time on a machine, seconds once inductor's cache in the
-    temp folder holds it (training's stream keeps one batch shape, so it compiles once). Where compiling fails (no C++
+    the batches' loading aside); on two without them, in float32, 295 against 358 ms (an AVX-512 Xeon) and
+    274 against 296 ms (an AMD EPYC, AVX2) a step, the batch's read included
+    (``benchmarks/sanet_train_step.py``, the variants timed in turns). The first call compiles: 40 s to
+    90 s the first time on a machine, seconds once inductor's cache in the temp folder holds it
+    (training's stream keeps one batch shape, so it compiles once). Where compiling fails (no C++
     compiler, say), it warns and the step runs eagerly."""
     compiled = torch.compile(forward_training_loss)
     step = None
@@ -178,17 +181,24 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
         # Checkpoints saved before the vote branch (its heading context) existed lack the switch: they
         # were without it; those saved before the starting sharpness and the vote branch's width and
         # dilations were settings started at 4 and had 32 channels, dilated 2 and 4. Those saved while
-        # the dense vote loss existed name it: a training-only switch, no weights of its own.
-        saved = {"point_votes": False, "vote_heading": False, "vote_sharpness": 4.0,
+        # the dense vote loss existed name it: a training-only switch, no weights of its own. Those saved
+        # before ``detection`` was recorded read as with it: a ``no_detection`` run's settings.json says
+        # otherwise, and the commands that score runs take it from there.
+        saved = {"detection": True, "point_votes": False, "vote_heading": False, "vote_sharpness": 4.0,
                  "vote_channels": 32, "vote_dilations": (2, 4), **checkpoint["config"]}
         saved.pop("dense_votes", None)
-        config = SANetConfig(**{key: tuple(value) if isinstance(value, list) else value for key, value in saved.items()})
+        config = SANetConfig(**lists_as_tuples(saved))
         model = SANet(config).to(device)
         model.load_state_dict(checkpoint["state_dict"])
     except (KeyError, TypeError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as error:
         raise ValueError(f"{path} is not an SA-Net checkpoint: {error}") from error
     model.eval()
     return model, checkpoint
+
+
+def lists_as_tuples(fields: dict) -> dict:
+    """A dataclass's fields read back from JSON or a checkpoint, its sizes (lists there) tuples again."""
+    return {key: tuple(value) if isinstance(value, list) else value for key, value in fields.items()}
 
 
 def checkpoint_camera(checkpoint: dict) -> Camera:
@@ -285,6 +295,20 @@ def score_fold(fold_dir: Path, validation: Iterable, test: Iterable, device: str
     return scores | {"accuracy": accuracy_by_head(arrays["predicted"], arrays["truth"])}
 
 
+#: What ``sanet train`` records in ``report.json`` about its own commands beside the folds' summary
+#: (:func:`train_sanet`); :func:`calibrate_run` keeps them.
+RUN_METADATA_KEYS = ("wall_seconds", "commands", "untimed_folds", "torch_threads", "cpu", "compiled_step",
+                     "kept_freed_memory", "fold_seeds")
+
+
+def read_report(run: Path) -> dict:
+    """A trained run's ``report.json`` (what ``sanet train`` wrote there)."""
+    path = Path(run) / "report.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: train first with `kukapick sanet train --out {run}`")
+    return read_json(path)
+
+
 def calibrate_run(run: Path, device: str = "cpu") -> dict:
     """Calibrate the vote sharpness of a run trained before :func:`train_sanet` did (``kukapick sanet
     calibrate``): every finished fold whose result lacks ``vote_calibration`` is scored again by
@@ -295,12 +319,9 @@ def calibrate_run(run: Path, device: str = "cpu") -> dict:
     started = time.perf_counter()
     run = Path(run)
     report_path = run / "report.json"
-    if not report_path.is_file():
-        raise FileNotFoundError(f"{report_path} not found: only a trained run can be calibrated")
-    previous = json.loads(report_path.read_text())
+    previous = read_report(run)
     run_settings = previous["settings"]
-    settings = TrainPreset(**{key: tuple(value) if isinstance(value, list) else value
-                              for key, value in run_settings["train"].items()})
+    settings = TrainPreset(**lists_as_tuples(run_settings["train"]))
     data = Path(run_settings["data"])
     shards = list_shards(data)
     samples = index_samples(shards, run_settings["seed"])
@@ -311,7 +332,7 @@ def calibrate_run(run: Path, device: str = "cpu") -> dict:
         result_path = run / f"fold_{fold}" / "result.json"
         if not result_path.is_file():
             break
-        result = json.loads(result_path.read_text())
+        result = read_json(result_path)
         fold_results.append(result)
         if "vote_calibration" in result:
             continue
@@ -335,8 +356,7 @@ def calibrate_run(run: Path, device: str = "cpu") -> dict:
     if cache is None:  # no fold needed it
         return previous
     report = summarise_folds(fold_results, run_settings, previous["samples"], previous["episodes"])
-    report |= {key: previous[key] for key in ("wall_seconds", "commands", "untimed_folds", "torch_threads", "cpu",
-                                              "compiled_step", "kept_freed_memory", "fold_seeds") if key in previous}
+    report |= {key: previous[key] for key in RUN_METADATA_KEYS if key in previous}
     report["calibration_seconds"] = previous.get("calibration_seconds", 0.0) + time.perf_counter() - started
     write_json_atomic(report_path, report)
     return report
@@ -391,19 +411,22 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     shards = list_shards(data)
     data_camera = camera_dict(dataset_camera(data))  # saved with the weights: the observer renders as the data did
     samples = index_samples(shards, seed)
-    if len(samples) < folds * 2:
-        raise ValueError(f"{data}: only {len(samples)} usable samples, too few for {folds} folds")
+    episodes = len({sample.shard for sample in samples})
+    if episodes < folds + 1:  # each fold holds out whole episodes and validates on another
+        raise ValueError(f"{data}: {episodes} episode(s) with usable samples, too few for {folds} folds (at least "
+                         f"{folds + 1}): record more with `kukapick sanet dataset --episodes N`")
     run_settings = json.loads(json.dumps({"data": str(Path(data).resolve()), "folds": folds, "preset": preset,
                                           "ablation": ablation, "seed": seed, "train": asdict(settings),
                                           "precision": "fp32" if compute_dtype is None else "bf16"}))
     settings_path = out / "settings.json"
-    if settings_path.exists() and json.loads(settings_path.read_text()) != run_settings:
-        raise FileExistsError(f"{out} holds a run with other settings ({settings_path}); choose another --out")
+    if settings_path.exists() and (changes := settings_changes(read_json(settings_path), run_settings)):
+        raise FileExistsError(f"{out} holds a run with other settings ({settings_path}: {'; '.join(changes)});"
+                              " choose another --out")
     write_json_atomic(settings_path, run_settings)
     report_path = out / "report.json"  # a resumed run's earlier commands, read before this one rewrites it
-    earlier_report = json.loads(report_path.read_text()) if report_path.is_file() else None
+    earlier_report = read_json(report_path) if report_path.is_file() else None
     build_cache = partial(InputCache.build, data, shards, samples, settings.frame_hw, settings.crop_hw,
-                          detection=ablation != "no_detection")
+                          detection=config.detection)
     cache = build_cache()
     occluded = build_cache(occluded=True) if settings.occlusion_fraction > 0 else None
     fold_results, resumed_folds = [], 0
@@ -416,7 +439,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         split = {"train_samples": len(fit_index), "validation_samples": len(validation_index),
                  "test_samples": len(test_index)}
         if result_path.exists():
-            result = json.loads(result_path.read_text())
+            result = read_json(result_path)
             _check_split(result_path, {key: result[key] for key in split if key in result}, split, data)
             fold_results.append(result)
             resumed_folds += 1

@@ -640,3 +640,9 @@ def test_each_cpus_training_step_benchmark_gets_a_bullet_of_its_own(root: Path):
     assert ("- On another CPU: `python benchmarks/sanet_train_step.py --json docs/results/sanet_train_step_amd_epyc.json`"
             " timed the quick preset's training step (the batch's read included, the variants in turns) on AMD EPYC,") in page
     assert page.index("on Intel Xeon,") < page.index("on AMD EPYC,")
+
+
+def test_a_results_file_that_is_not_json_is_named(root: Path):
+    (root / "docs" / "results" / "oracle_100.json").write_text('{"episodes": 100,')  # a hand edit cut short
+    with pytest.raises(ValueError, match=r"docs/results/oracle_100.json is not valid JSON: Expecting"):
+        report.results_markdown(root)

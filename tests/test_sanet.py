@@ -22,7 +22,7 @@ from kukapick.sanet.recording import (
     LABEL_FIELDS, SANET_CAMERA, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera, dqn_action, list_shards,
     load_shard, occlude_gripper, orientation_for, record_dataset, visible_action,
 )
-from kukapick.sanet.settings import PRESETS
+from kukapick.sanet.settings import PRESETS, settings_changes
 
 TINY = {"frame_hw": (48, 64), "crop_hw": (30, 20)}
 
@@ -303,7 +303,7 @@ def test_dataset_shards_and_manifest(tiny_dataset, tmp_path):
     again = record_dataset(root, 4, seed=3, config=RecordingConfig(frames_per_episode=16, dqn_fraction=0.0,
                                                                    segment_steps=(12, 16)))
     assert again["frames"] == manifest["frames"]                   # resumed: nothing re-recorded
-    with pytest.raises(FileExistsError, match="other settings"):
+    with pytest.raises(FileExistsError, match=r"other settings \(.*dataset.json: config.segment_steps: .*; seed: 3 -> 4\)"):
         record_dataset(root, 4, seed=4, config=RecordingConfig(frames_per_episode=16, dqn_fraction=0.0))
     assert dataset_camera(root) == SANET_CAMERA                    # phase I back-projects with it
     with pytest.raises(SANetDataError, match="dataset.json: no readable recording settings"):
@@ -359,6 +359,14 @@ def test_bad_shards_are_named(tmp_path):
         load_shard(missing)
     with pytest.raises(SANetDataError, match="no episode_"):
         list_shards(tmp_path / "empty")
+
+
+def test_training_refuses_fewer_episodes_than_folds_and_one_to_validate_on(tiny_dataset, tmp_path):
+    from kukapick.sanet.train import train_sanet
+
+    with pytest.raises(ValueError, match=r"4 episode\(s\) with usable samples, too few for 4 folds \(at least 5\)"):
+        train_sanet(tiny_dataset[0], tmp_path / "run", folds=4)
+    assert not (tmp_path / "run").exists()
 
 
 def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_path):
@@ -576,6 +584,38 @@ def test_a_resumed_run_adds_the_earlier_commands_time():
     assert _commands_timed(resumed, 5, 0, 9.0) == resumed  # run again when finished: the same time
     killed = _commands_timed(two_folds, 3, 2, 80.0)       # a third fold finished by a command killed before its report
     assert killed == {"wall_seconds": 80.0, "commands": [{"folds_trained": 2, "wall_seconds": 80.0}], "untimed_folds": 3}
+
+
+def test_the_centroid_tracker_refuses_shards_that_never_show_the_gripper(tmp_path, monkeypatch):
+    from kukapick.sanet import centroid
+
+    blank = {"rgb": np.zeros((6, 24, 32, 3), np.uint8), "depth_mm": np.full((6, 24, 32), 1500, np.uint16),
+             "tcp_m": np.zeros((6, 3)), "gripper_mask": np.zeros((6, 24, 32), bool)}
+    monkeypatch.setattr(centroid, "load_shard", lambda path: blank)
+    with pytest.raises(SANetDataError, match=f"calibration shard\\(s\\) from {tmp_path} shows 20 px of the gripper"):
+        centroid.CentroidTracker.calibrate([tmp_path / "episode_000000.npz"])
+
+
+def test_settings_changes_name_each_differing_setting_nested_keys_dotted():
+    saved = {"seed": 0, "train": {"lr": 0.008, "batch_size": 32}, "precision": "bf16"}
+    wanted = {"seed": 0, "train": {"lr": 0.001, "batch_size": 32}, "precision": "fp32", "folds": 5}
+    assert settings_changes(saved, wanted) == ["folds: None -> 5", "precision: 'bf16' -> 'fp32'", "train.lr: 0.008 -> 0.001"]
+    assert settings_changes(saved, saved) == []
+
+
+def test_the_observer_feeds_a_no_detection_model_whole_frames(tiny_dataset, tmp_path, monkeypatch):
+    from kukapick.sanet import observer as observer_module
+    from kukapick.sanet.train import save_checkpoint
+
+    arrays = load_shard(list_shards(tiny_dataset[0])[0])
+    for ablation, detection in (("no_detection", False), ("none", True)):
+        save_checkpoint(tmp_path / f"{ablation}.pt", SANet(SANetConfig.for_ablation(ablation, **TINY)), {})
+        observer = observer_module.SANetObserver(tmp_path / f"{ablation}.pt", gap=2)
+        calls = []
+        monkeypatch.setattr(observer_module, "make_inputs",
+                            lambda *args, **kwargs: calls.append(args) or make_inputs(*args, **kwargs))
+        observer.estimate(arrays["rgb"], arrays["depth_mm"], arrays["gripper_box_xyxy"], step=6)
+        assert calls[0][-1] is detection  # phase I's crop and mask, as the model was trained
 
 
 def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
