@@ -700,6 +700,14 @@ def _sanet_preset_comparisons(runs: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _sanet_network(run: dict[str, Any], *ignored: str) -> dict[str, Any] | None:
+    """A run's network as ``sanet eval`` recorded it (``model``), less the fields ``ignored`` and
+    ``detection``: runs evaluated before it was a field of the network's configuration lack it, and it
+    follows from the run's ablation."""
+    model = run.get("model")
+    return None if model is None else {key: value for key, value in model.items() if key not in ("detection", *ignored)}
+
+
 def _sanet_more_data(runs: dict[str, Any], main_runs: dict[str, Any]) -> list[str]:
     """A paragraph per full-model run (of the ablation table or ``sanet_quick.json``) on more episodes than
     a run of ``sanet_quick.json`` trained with the same settings, network, CPU and precision (episodes of
@@ -708,7 +716,7 @@ def _sanet_more_data(runs: dict[str, Any], main_runs: dict[str, Any]) -> list[st
     the voted TCP's z error and Z pointing South, where Z goes wrong most."""
     def same_but_episodes(run: dict[str, Any], peer: dict[str, Any]) -> bool:
         return (run["settings"]["ablation"] == peer["settings"]["ablation"] == "none"
-                and run["settings"]["train"] == peer["settings"]["train"] and run.get("model") == peer.get("model")
+                and run["settings"]["train"] == peer["settings"]["train"] and _sanet_network(run) == _sanet_network(peer)
                 and _sanet_same_machine(run, peer) and _sanet_data(run)[1:] == _sanet_data(peer)[1:]
                 and _sanet_data(run)[0] > _sanet_data(peer)[0]
                 and all("vote_sharpness_per_fold" in report and "errors_by_heading" in report for report in (run, peer)))
@@ -1228,9 +1236,7 @@ def _sanet_overrides(name: str, run: dict[str, Any], main_run: dict[str, Any]) -
     changed = {key: value for key, value in train.items() if value != main_train.get(key)}
     unknown = sorted(set(changed) - set(SANET_TRAIN_FLAGS))
     # --frame-size sets the network's frame_hw as well as the training's: the rest of the network must agree
-    network, main_network = ({key: value for key, value in report.get("model", {}).items() if key != "frame_hw"}
-                             for report in (run, main_run))
-    if unknown or run["settings"]["ablation"] != "none" or network != main_network:
+    if unknown or run["settings"]["ablation"] != "none" or _sanet_network(run, "frame_hw") != _sanet_network(main_run, "frame_hw"):
         raise ValueError(f"sanet_quick.json: run {name!r} differs from the first run by more than its data and"
                          f" {', '.join(SANET_TRAIN_FLAGS.values())} ({', '.join(unknown) or 'ablation or network'});"
                          " it belongs in sanet_ablations.json")

@@ -295,6 +295,8 @@ def test_a_run_on_more_episodes_sits_beside_the_main_jsons_run_of_its_settings(r
     more["errors_by_heading"] = [row | {"z": 12.5} if row["heading"] == "south" else row for row in more["errors_by_heading"]]
     more["settings"]["data"] = "elsewhere/larger"
 
+    more["model"] = {**peer["model"], "detection": True}  # evaluated since the network's config records it
+
     def add(data):
         data["runs"] = {"runs/more": more}
     _edit(root, "sanet_ablations.json", add)
