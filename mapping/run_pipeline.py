@@ -9,7 +9,7 @@
    the same seeds, with oracle perception for comparison.
 
 The report holds each stage's wall-clock seconds in ``stage_seconds`` (stages reused from an earlier
-run are left out) and the mapping's test-split errors in ``mapping``.
+run are left out), the CPU they ran on in ``cpu`` and the mapping's test-split errors in ``mapping``.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from kukapick.io import read_json, write_json_atomic
+from kukapick.machine import cpu_model
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_DQN = REPO_ROOT / "models" / "dqn_default.zip"
@@ -82,6 +83,7 @@ def run_pipeline(preset: str, workdir: Path, json_path: Path | None = None, dqn:
     report["oracle_successes_same_seeds"] = oracle["successes"]
     report["preset"] = preset
     report["stage_seconds"] = stage_seconds
+    report["cpu"] = cpu_model()  # the stage times are this CPU's, and so is training's floating-point order
     mapping_report = read_json(mapping / "report.json") if (mapping / "report.json").is_file() else {}
     if "mlp" in mapping_report:
         report["mapping"] = {"samples": mapping_report["samples"], "per_class_models": mapping_report.get("per_class_models", False),
