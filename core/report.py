@@ -494,25 +494,40 @@ mapping runs above, stage 5 the shipped `models/dqn_default.zip`. Evaluation on 
 """, goal_text, stage_text]
     scratch, scratch_run = results.get("pipeline_quick_from_scratch.json"), results.get("run_pipeline_scratch.json")
     if scratch:
-        line = "- From nothing: `kukapick pipeline --preset quick --workdir runs/pipeline_scratch` in an empty folder"
-        if scratch.get("stage_seconds"):  # the report's own stage timer; older runs only left file times
-            scratch_run = {"span_s": sum(scratch["stage_seconds"].values())}
-            line += (f" ran all six stages in **{minutes(scratch_run['span_s'])}** ("
-                     + ", ".join(f"{name.replace('_', ' ')} {minutes(scratch['stage_seconds'][name])}"
-                                 for name in PIPELINE_STAGES if name in scratch["stage_seconds"])
-                     + ")")
-        elif scratch_run:
-            line += (f" ran all six stages in **{minutes(scratch_run['span_s'])}** (first file to last, "
-                     "`docs/results/run_pipeline_scratch.json`)")
-        if scratch_run:
-            within = scratch_run["span_s"] <= 60 * goals["pipeline_minutes_max"]
-        line += f" and picked {count(scratch)}"
-        line += (" (the same as above: training is seeded and deterministic)" if scratch["successes"] == report["successes"]
-                 else "") + "; `docs/results/pipeline_quick_from_scratch.json`."
-        if scratch_run:
-            line += f" Goal under {goals['pipeline_minutes_max']} minutes: {met(within)}."
-        lines.append(line + "\n  `--preset full` (ResNet-50) has not been run (see the detector section).")
+        lines.append(_pipeline_from_scratch("pipeline_quick_from_scratch.json", scratch, scratch_run, report, goals)
+                     + "\n  `--preset full` (ResNet-50) has not been run (see the detector section).")
+    for name in results.names("pipeline_quick_from_scratch_*.json"):  # the same command on another CPU
+        lines.append(_pipeline_from_scratch(name, results.get(name), None, report, goals))
     return "\n".join(lines)
+
+
+def _pipeline_from_scratch(name: str, scratch: dict[str, Any], scratch_run: dict[str, Any] | None,
+                           report: dict[str, Any], goals: dict[str, Any]) -> str:
+    """A bullet on ``kukapick pipeline`` run in an empty folder (``name``): its stages' time against the
+    goal and its picks against ``report``'s (the main table's). ``scratch_run``: the file times of a run
+    from before the pipeline timed its stages."""
+    on_cpu = f" on {scratch['cpu']}" if scratch.get("cpu") else ""
+    line = f"- From nothing{on_cpu}: `kukapick pipeline --preset quick --workdir runs/pipeline_scratch` in an empty folder"
+    if scratch.get("stage_seconds"):  # the report's own stage timer; older runs only left file times
+        scratch_run = {"span_s": sum(scratch["stage_seconds"].values())}
+        line += (f" ran all six stages in **{minutes(scratch_run['span_s'])}** ("
+                 + ", ".join(f"{stage.replace('_', ' ')} {minutes(scratch['stage_seconds'][stage])}"
+                             for stage in PIPELINE_STAGES if stage in scratch["stage_seconds"])
+                 + ")")
+    elif scratch_run:
+        line += (f" ran all six stages in **{minutes(scratch_run['span_s'])}** (first file to last, "
+                 "`docs/results/run_pipeline_scratch.json`)")
+    line += f" and picked {count(scratch)}"
+    if scratch["successes"] == report["successes"]:
+        line += " (the same as above: training is seeded and deterministic)"
+    elif on_cpu:
+        line += (f" against {count(report)} above: training is seeded, but torch's floating-point kernels round"
+                 " differently on another CPU, and the detector and mapping train to other weights")
+    line += f"; `docs/results/{name}`."
+    if scratch_run:
+        line += (f" Goal under {goals['pipeline_minutes_max']} minutes:"
+                 f" {met(scratch_run['span_s'] <= 60 * goals['pipeline_minutes_max'])}{on_cpu}.")
+    return line
 
 
 #: ``kukapick sanet dataset``'s default frame size (width, height; px), which reports from before
@@ -1407,10 +1422,12 @@ def readme_table(root: Path = REPO_ROOT) -> str:
         rows.append(["pick success, detector + mapping in the loop",
                      count(pipeline) + (f" (oracle {oracle_same} on the same seeds)" if oracle_same is not None else ""),
                      f"{original['dqn_successes']}/{original['dqn_episodes']}"])
-    scratch = results.get("pipeline_quick_from_scratch.json")
-    if scratch and scratch.get("stage_seconds"):
-        rows.append(["`./run demo` from an empty folder (quick preset, 2 CPU cores)",
-                     f"{minutes(sum(scratch['stage_seconds'].values()))}, {count(scratch)}", ""])
+    for name in ("pipeline_quick_from_scratch.json", *results.names("pipeline_quick_from_scratch_*.json")):
+        scratch = results.get(name)
+        if scratch and scratch.get("stage_seconds"):
+            on_cpu = f", {scratch['cpu']}" if scratch.get("cpu") else ""
+            rows.append([f"`./run demo` from an empty folder (quick preset, 2 CPU cores{on_cpu})",
+                         f"{minutes(sum(scratch['stage_seconds'].values()))}, {count(scratch)}", ""])
     sanet = results.get("sanet_quick.json")
     if sanet:
         runs = _sanet_main_first(sanet)

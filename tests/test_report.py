@@ -255,6 +255,23 @@ def test_from_scratch_time_comes_from_the_pipelines_own_stage_timer(root: Path):
     assert "Goal under 30 minutes: **met**" in page
 
 
+def test_a_from_scratch_run_on_another_cpu_gets_a_bullet_naming_it(root: Path):
+    main = json.loads((root / "docs" / "results" / "pipeline_quick.json").read_text())
+    other = {**main, "successes": main["successes"] - 2, "cpu": "AMD EPYC",
+             "stage_seconds": {"render_dataset": 300.0, "train_detector": 2400.0, "evaluate_detector": 100.0}}
+    (root / "docs" / "results" / "pipeline_quick_from_scratch_amd_epyc.json").write_text(json.dumps(other))
+    page = report.results_markdown(root)
+    assert ("- From nothing on AMD EPYC: `kukapick pipeline --preset quick --workdir runs/pipeline_scratch` in an empty"
+            " folder ran all six stages in **46 min 40 s** (render dataset 5 min 0 s, train detector 40 min 0 s") in page
+    assert (f"and picked {main['successes'] - 2}/100 against {main['successes']}/100 above: training is seeded, but"
+            " torch's floating-point kernels round differently on another CPU") in page
+    assert ("`docs/results/pipeline_quick_from_scratch_amd_epyc.json`. Goal under 30 minutes: **not met** on AMD EPYC."
+            in page)
+    assert page.index("From nothing:") < page.index("From nothing on AMD EPYC")
+    assert (f"| `./run demo` from an empty folder (quick preset, 2 CPU cores, AMD EPYC) | 46 min 40 s,"
+            f" {main['successes'] - 2}/100 |") in report.readme_table(root)
+
+
 def test_a_later_runs_robustness_scores_sit_beside_the_main_runs_on_each_set(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
     main_name, test_set = main_json["main_run"], next(name for name in main_json["robustness"] if "occlusion" in name)
