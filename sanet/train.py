@@ -10,9 +10,9 @@ nearly the same image, and letting them straddle the train/test split would meas
 recognition. The thesis's learning rate (1e-5, batch 128, 26 hours a fold on a GTX 1080) does not fit
 a 2-core CPU; Adam at ``lr`` with batch norm trains in minutes here.
 
-Every epoch writes the fold's checkpoint atomically; an interrupted run resumes at the next epoch
-(rerunning the same command resumes: finished folds are kept, a half-trained fold continues). Phase I's inputs
-are computed once per dataset and sizes into a memory-mapped cache beside the data
+Every epoch writes the fold's checkpoint atomically; the same command run again resumes an
+interrupted run at the next epoch (finished folds are kept, a half-trained fold continues). Phase I's
+inputs are computed once per dataset and sizes into a memory-mapped cache beside the data
 (:class:`~kukapick.sanet.inputs.InputCache`), which every fold and epoch reads.
 """
 
