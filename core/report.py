@@ -507,7 +507,7 @@ def _pipeline_from_scratch(name: str, scratch: dict[str, Any], scratch_run: dict
     goal and its picks against ``report``'s (the main table's). ``scratch_run``: the file times of a run
     from before the pipeline timed its stages."""
     on_cpu = f" on {scratch['cpu']}" if scratch.get("cpu") else ""
-    line = f"- From nothing{on_cpu}: `kukapick pipeline --preset quick --workdir runs/pipeline_scratch` in an empty folder"
+    line = f"- From nothing{on_cpu}: `kukapick pipeline --preset quick` in an empty work folder"
     if scratch.get("stage_seconds"):  # the report's own stage timer; older runs only left file times
         scratch_run = {"span_s": sum(scratch["stage_seconds"].values())}
         line += (f" ran all six stages in **{minutes(scratch_run['span_s'])}** ("

@@ -261,7 +261,7 @@ def test_a_from_scratch_run_on_another_cpu_gets_a_bullet_naming_it(root: Path):
              "stage_seconds": {"render_dataset": 300.0, "train_detector": 2400.0, "evaluate_detector": 100.0}}
     (root / "docs" / "results" / "pipeline_quick_from_scratch_amd_epyc.json").write_text(json.dumps(other))
     page = report.results_markdown(root)
-    assert ("- From nothing on AMD EPYC: `kukapick pipeline --preset quick --workdir runs/pipeline_scratch` in an empty"
+    assert ("- From nothing on AMD EPYC: `kukapick pipeline --preset quick` in an empty work"
             " folder ran all six stages in **46 min 40 s** (render dataset 5 min 0 s, train detector 40 min 0 s") in page
     assert (f"and picked {main['successes'] - 2}/100 against {main['successes']}/100 above: training is seeded, but"
             " torch's floating-point kernels round differently on another CPU") in page
