@@ -23,6 +23,9 @@ def offline_detecto(tmp_path, monkeypatch):
     return Model
 
 
+# detecto 1.2.2 builds its model with torchvision's pre-0.13 ``pretrained=`` arguments; the warnings are its own.
+@pytest.mark.filterwarnings("ignore:The parameter 'pretrained' is deprecated:UserWarning",
+                            "ignore:Arguments other than a weight enum:UserWarning")
 def test_ours_loads_in_detecto_and_detectos_loads_in_ours(tmp_path, offline_detecto):
     from kukapick.detection.model import Detector, DetectorConfig, build_model, save_model
 
