@@ -36,6 +36,7 @@ import torch
 from tqdm import tqdm
 
 from kukapick.envs.camera import Camera
+from kukapick.io import read_json
 from kukapick.sanet.labels import HEAD_NAMES
 from kukapick.sanet.recording import LABEL_FIELDS, camera_dict, dataset_camera, load_shard, occlude_gripper
 
@@ -317,7 +318,7 @@ class InputCache:
                                          camera_dict(camera), BOX_GEOMETRY_SIZE, cls.ARRAYS, TARGET_SIZE]).encode()
                              ).hexdigest()
         meta = folder / "meta.json"
-        if meta.is_file() and json.loads(meta.read_text()).get("key") == key:
+        if meta.is_file() and read_json(meta).get("key") == key:
             return cls(folder)
         folder.parent.mkdir(parents=True, exist_ok=True)
         partial = Path(tempfile.mkdtemp(prefix=f"{folder.name}.partial.", dir=folder.parent))
