@@ -57,7 +57,7 @@ from torch import nn
 
 from kukapick.sanet.inputs import BOX_GEOMETRY_SIZE
 from kukapick.sanet.labels import GRID, NUM_CLASSES
-from kukapick.sanet.settings import ABLATIONS
+from kukapick.sanet.settings import ABLATIONS, PRESETS
 
 #: The vote branch's offsets reach at most this far (m) from the surface point that casts them.
 VOTE_REACH_M = 0.25
@@ -65,10 +65,11 @@ VOTE_REACH_M = 0.25
 
 @dataclass(frozen=True)
 class SANetConfig:
-    """Input sizes (pixels) and the ablation switches of :class:`SANet`."""
+    """Input sizes (pixels) and the ablation switches of :class:`SANet`; by default the ``quick``
+    preset's network (:data:`kukapick.sanet.settings.PRESETS`)."""
 
-    frame_hw: tuple[int, int] = (120, 160)
-    crop_hw: tuple[int, int] = (150, 100)
+    frame_hw: tuple[int, int] = PRESETS["quick"].frame_hw
+    crop_hw: tuple[int, int] = PRESETS["quick"].crop_hw
     use_depth: bool = True
     #: Phase I crops around the gripper and masks the frame to it; off, the inputs are whole frames (the
     #: ``no_detection`` ablation: its inputs change, not the net; :func:`kukapick.sanet.inputs.make_inputs`).
@@ -82,7 +83,7 @@ class SANetConfig:
     #: The vote branch's cell-logit sharpness at the start of training (learned; see :meth:`PointVotes.cell_logits`).
     vote_sharpness: float = 4.0
     #: Channels of the vote branch's convolutions (:class:`PointVotes`; 64 doubles a training step's time).
-    vote_channels: int = 32
+    vote_channels: int = PRESETS["quick"].vote_channels
     #: Dilations of the vote branch's dilated convolutions, in order (:class:`PointVotes`).
     vote_dilations: tuple[int, ...] = (2, 4, 8)
 

@@ -74,6 +74,10 @@ def test_each_preset_builds_a_net_for_its_input_sizes(preset):
     assert model.point_votes.features[0][0].out_channels == sizes["vote_channels"]
 
 
+def test_the_default_config_is_the_quick_presets_network():
+    assert SANetConfig() == SANetConfig.for_ablation("none", **PRESETS["quick"].model_sizes())
+
+
 @pytest.mark.parametrize(("override", "message"), [({"lr": 0.0}, "lr must be positive, got 0.0"),
                                                     ({"occlusion_fraction": 1.5}, r"occlusion_fraction must lie in \[0, 1\], got 1.5"),
                                                     ({"max_epochs": 0}, "max_epochs must be at least 1, got 0"),
