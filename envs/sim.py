@@ -102,6 +102,12 @@ class Simulation:
         p.resetBasePositionAndOrientation(body_id, list(position_m), list(orientation_xyzw), physicsClientId=cid)
         p.resetBaseVelocity(body_id, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=cid)
 
+    def reset_joints(self, body_id: int) -> None:
+        """Every joint of a body at position 0 and at rest."""
+        cid = self.client_id
+        for joint in range(p.getNumJoints(body_id, physicsClientId=cid)):
+            p.resetJointState(body_id, joint, 0.0, 0.0, physicsClientId=cid)
+
     def close(self) -> None:
         """Disconnect the client; safe to call twice."""
         if self.client_id >= 0:

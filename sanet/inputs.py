@@ -38,7 +38,7 @@ from tqdm import tqdm
 from kukapick.envs.camera import Camera
 from kukapick.io import read_json
 from kukapick.sanet.labels import HEAD_NAMES
-from kukapick.sanet.recording import LABEL_FIELDS, camera_dict, dataset_camera, load_shard, occlude_gripper
+from kukapick.sanet.recording import LABEL_FIELDS, dataset_camera, dataset_settings, load_shard, occlude_gripper
 
 CROP_MIN_PX = 10.0
 CROP_FACTOR = 0.1
@@ -314,8 +314,10 @@ class InputCache:
         kind = ("box" if detection else "full") + ("_occluded" if occluded else "")
         folder = Path(data) / ".sanet_cache" / f"{frame_hw[0]}x{frame_hw[1]}_{crop_hw[0]}x{crop_hw[1]}_{kind}"
         camera = dataset_camera(data)
+        # The recording's settings (its camera among them), not only its labels: a folder re-recorded in
+        # another condition has the same labels and boxes, and other frames.
         key = hashlib.sha256(json.dumps([[Path(path).name for path in shards], [(s.shard, s.frames) for s in samples],
-                                         camera_dict(camera), BOX_GEOMETRY_SIZE, cls.ARRAYS, TARGET_SIZE]).encode()
+                                         dataset_settings(data), BOX_GEOMETRY_SIZE, cls.ARRAYS, TARGET_SIZE]).encode()
                              ).hexdigest()
         meta = folder / "meta.json"
         if meta.is_file() and read_json(meta).get("key") == key:

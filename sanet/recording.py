@@ -31,6 +31,7 @@ import json
 import math
 import multiprocessing
 import zipfile
+import zlib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from functools import partial
@@ -180,9 +181,9 @@ class EpisodeRecorder:
                  camera: Camera = SANET_CAMERA) -> None:
         self.config = config
         self.camera = camera
+        self._policy = load_dqn_driver(config, dqn_model_path)  # first: a bad model leaves no client open
         self.env = KukaPickEnv(obs_mode="state")
         self.lighting = DIM_LIGHT if config.condition == "dim" else NORMAL_LIGHT
-        self._policy = load_dqn_driver(config, dqn_model_path)
         self._distractor_id: int | None = None
 
     def close(self) -> None:
@@ -282,6 +283,9 @@ class EpisodeRecorder:
         position = (rng.uniform(0.45, 0.8), rng.uniform(-0.25, 0.35), -0.1 + rng.uniform(0.0, 0.25))
         orientation = p.getQuaternionFromEuler(tuple(rng.uniform(-math.pi, math.pi, size=3)))
         sim.set_body_pose(self._distractor_id, np.array(position), np.array(orientation))
+        # Its fingers keep whatever the last episode's physics left them at: reset, so that an episode's
+        # frames depend on its seed alone, not on the episodes this recorder recorded before it.
+        sim.reset_joints(self._distractor_id)
 
 
 def occlude_gripper(rgb: np.ndarray, depth_m: np.ndarray, gripper_mask: np.ndarray, box: np.ndarray, side: int) -> None:
@@ -330,11 +334,14 @@ def load_shard(path: Path, fields: Sequence[str] | None = None) -> dict[str, np.
             arrays = {name: archive[name] for name in names if name in archive.files}
     except FileNotFoundError:
         raise SANetDataError(f"{path}: shard not found") from None
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as error:
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as error:
         raise SANetDataError(f"{path}: truncated or not an NPZ shard ({error})") from None
     if missing:
         raise SANetDataError(f"{path}: missing array(s) {missing}")
-    frames = len(arrays["action"]) if "action" in arrays else len(next(iter(arrays.values())))
+    counted = "action" if "action" in arrays else next(iter(arrays))  # its length is the shard's frame count
+    if arrays[counted].ndim == 0:
+        raise SANetDataError(f"{path}: array {counted!r} is a scalar, expected one entry per frame")
+    frames = len(arrays[counted])
     height, width = arrays["rgb"].shape[1:3] if "rgb" in arrays and arrays["rgb"].ndim == 4 else (None, None)
     sizes = {"H": height, "W": width}
     for name, array in arrays.items():
@@ -354,6 +361,10 @@ def record_dataset(out: Path, episodes: int, seed: int, config: RecordingConfig,
     ``dataset.json``; returns that manifest. ``workers`` processes record at once, each with its own
     :class:`EpisodeRecorder`; episode ``k``'s seed depends only on ``k``, so the shards are the same
     for any number of workers."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    if seed < 0:  # numpy's generators take no negative seed
+        raise ValueError(f"seed must not be negative, got {seed}")
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
     # Here, before anything is written: a worker whose recorder fails to start is respawned by the pool
@@ -431,10 +442,23 @@ def summarise_shards(paths: list[Path]) -> dict:
 
 
 def list_shards(root: Path) -> list[Path]:
-    """The shards of a dataset folder in index order; :class:`SANetDataError` if there are none."""
-    shards = sorted(Path(root).glob("episode_*.npz"))
-    if not shards:
-        raise SANetDataError(f"{root}: no episode_*.npz shards (make them with `kukapick sanet dataset`)")
+    """The shards its ``dataset.json`` lists of a dataset folder, in index order (not every
+    ``episode_*.npz`` there: a folder re-recorded with fewer ``--episodes`` keeps the others);
+    :class:`SANetDataError` if there is no manifest, the recording did not finish or a shard is gone."""
+    manifest_path = Path(root) / "dataset.json"
+    if not manifest_path.exists():
+        raise SANetDataError(f"{root}: no dataset.json (make the folder with `kukapick sanet dataset`)")
+    manifest = read_json(manifest_path)
+    manifest = manifest if isinstance(manifest, dict) else {}
+    episodes = manifest.get("episodes")
+    if not manifest.get("complete") or not isinstance(episodes, int) or episodes < 1:
+        raise SANetDataError(f"{manifest_path}: the recording did not finish (complete: {manifest.get('complete')!r}, "
+                             f"episodes: {episodes!r}); run its `kukapick sanet dataset` command again to resume it")
+    shards = [shard_path(root, index) for index in range(episodes)]
+    missing = [path.name for path in shards if not path.exists()]
+    if missing:
+        raise SANetDataError(f"{root}: {len(missing)} of the {episodes} shards {manifest_path.name} lists are gone "
+                             f"(first {missing[0]})")
     return shards
 
 

@@ -222,6 +222,9 @@ def fold_splits(samples: Sequence[Sample], folds: int, seed: int, validation_fra
     splitter = StratifiedGroupKFold(n_splits=folds, shuffle=True, random_state=seed)
     for fold, (train_index, test_index) in enumerate(splitter.split(np.zeros(len(samples)), actions, groups)):
         train_groups = np.unique(groups[train_index])
+        if len(train_groups) < 2:  # the splitter balances actions, not episodes: a fold can keep only one
+            raise ValueError(f"fold {fold + 1} of {folds} keeps {len(train_groups)} training episode(s), too few to "
+                             "fit on one and validate on another: record more with `kukapick sanet dataset --episodes N`")
         validation_groups = np.random.default_rng([seed, fold]).choice(
             train_groups, max(1, int(len(train_groups) * validation_fraction)), replace=False)
         is_validation = np.isin(groups[train_index], validation_groups)
@@ -415,6 +418,10 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     if episodes < folds + 1:  # each fold holds out whole episodes and validates on another
         raise ValueError(f"{data}: {episodes} episode(s) with usable samples, too few for {folds} folds (at least "
                          f"{folds + 1}): record more with `kukapick sanet dataset --episodes N`")
+    try:
+        splits = list(fold_splits(samples, folds, seed, settings.validation_fraction))
+    except ValueError as error:
+        raise ValueError(f"{data}: {error}") from None
     run_settings = json.loads(json.dumps({"data": str(Path(data).resolve()), "folds": folds, "preset": preset,
                                           "ablation": ablation, "seed": seed, "train": asdict(settings),
                                           "precision": "fp32" if compute_dtype is None else "bf16"}))
@@ -430,8 +437,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     cache = build_cache()
     occluded = build_cache(occluded=True) if settings.occlusion_fraction > 0 else None
     fold_results, resumed_folds = [], 0
-    for fold, (fit_index, validation_index, test_index) in enumerate(
-            fold_splits(samples, folds, seed, settings.validation_fraction)):
+    for fold, (fit_index, validation_index, test_index) in enumerate(splits):
         if only_folds is not None and fold >= only_folds:
             break
         fold_dir = out / f"fold_{fold}"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import re
@@ -19,7 +20,7 @@ from kukapick.sanet.inputs import (BOX_GEOMETRY_SIZE, CachedStream, InputCache, 
 from kukapick.sanet.labels import GRID, HEADING_NAMES, heading_label
 from kukapick.sanet.model import ConvLSTMCell, PointVotes, SANet, SANetConfig
 from kukapick.sanet.recording import (
-    LABEL_FIELDS, SANET_CAMERA, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera, dqn_action, list_shards,
+    LABEL_FIELDS, SANET_CAMERA, SHARD_FIELDS, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera, dqn_action, list_shards,
     load_shard, occlude_gripper, orientation_for, record_dataset, visible_action,
 )
 from kukapick.sanet.settings import PRESETS, settings_changes
@@ -84,7 +85,7 @@ def test_the_default_config_is_the_quick_presets_network():
                                                     ({"only_folds": 0}, r"only_folds must lie in \[1, folds=5\], got 0"),
                                                     ({"seed": -1}, "seed must not be negative, got -1"),
                                                     ({"frame_hw": (30, 40)}, r"frame_hw \(30, 40\) \(height, width\) is too small"),
-                                                    ({}, "data: no episode_\\*.npz shards")])  # a wrong --data
+                                                    ({}, "data: no dataset.json")])  # a wrong --data
 def test_training_rejects_a_bad_override_before_writing_anything(tmp_path, override, message):
     from kukapick.sanet.train import train_sanet
 
@@ -314,6 +315,38 @@ def test_dataset_shards_and_manifest(tiny_dataset, tmp_path):
         dataset_camera(tmp_path)
 
 
+def _copy_with_episodes(root, out, episodes: int):
+    """A copy of the tiny dataset (no input cache), re-recorded with its first ``episodes`` episodes."""
+    shutil.copytree(root, out, ignore=shutil.ignore_patterns(".sanet_cache"))
+    record_dataset(out, episodes, seed=3, config=RecordingConfig(frames_per_episode=16, dqn_fraction=0.0,
+                                                                 segment_steps=(12, 16)))
+    return out
+
+
+def test_a_datasets_shards_are_those_its_manifest_lists(tiny_dataset, tmp_path):
+    data = _copy_with_episodes(tiny_dataset[0], tmp_path / "data", 3)   # the fourth shard stays on disk
+    assert [path.name for path in list_shards(data)] == [f"episode_{index:05d}.npz" for index in range(3)]
+    (data / "episode_00001.npz").unlink()
+    with pytest.raises(SANetDataError, match=r"1 of the 3 shards dataset.json lists are gone \(first episode_00001.npz\)"):
+        list_shards(data)
+    manifest = json.loads((data / "dataset.json").read_text())
+    (data / "dataset.json").write_text(json.dumps(manifest | {"complete": False}))  # as an interrupted recording leaves it
+    with pytest.raises(SANetDataError, match="dataset.json: the recording did not finish"):
+        list_shards(data)
+    with pytest.raises(SANetDataError, match="no dataset.json"):
+        list_shards(tmp_path / "empty")
+
+
+@pytest.mark.filterwarnings("ignore:The least populated class in y:UserWarning")  # sklearn on 3 episodes
+def test_training_refuses_a_fold_that_keeps_one_training_episode(tiny_dataset, tmp_path):
+    from kukapick.sanet.train import train_sanet
+
+    data = _copy_with_episodes(tiny_dataset[0], tmp_path / "data", 3)  # 2 folds of 3 episodes: one keeps 1 to train on
+    with pytest.raises(ValueError, match=r"data: fold \d of 2 keeps 1 training episode\(s\), too few"):
+        train_sanet(data, tmp_path / "run", folds=2)
+    assert not (tmp_path / "run").exists()
+
+
 def test_two_workers_record_the_same_shards_as_one(tiny_dataset, tmp_path):
     root, manifest = tiny_dataset
     config = RecordingConfig(frames_per_episode=16, dqn_fraction=0.0, segment_steps=(12, 16))
@@ -324,6 +357,11 @@ def test_two_workers_record_the_same_shards_as_one(tiny_dataset, tmp_path):
         assert all(np.array_equal(a[name], b[name]) for name in a), one.name
     with pytest.raises(ValueError, match="workers must be at least 1"):
         record_dataset(tmp_path / "none", 1, seed=3, config=config, workers=0)
+    with pytest.raises(ValueError, match="episodes must be at least 1, got 0"):
+        record_dataset(tmp_path / "none", 0, seed=3, config=config)
+    with pytest.raises(ValueError, match="seed must not be negative, got -1"):
+        record_dataset(tmp_path / "none", 1, seed=-1, config=config)
+    assert not (tmp_path / "none").exists()
 
 
 def test_episodes_are_reproducible_from_their_seed():
@@ -331,6 +369,17 @@ def test_episodes_are_reproducible_from_their_seed():
     first, second = EpisodeRecorder(config), EpisodeRecorder(config)
     a, b = first.record(11), second.record(11)
     first.close(), second.close()
+    assert all(np.array_equal(a[name], b[name]) for name in a)
+
+
+def test_a_distractor_episode_does_not_depend_on_the_episodes_recorded_before_it():
+    config = RecordingConfig(frames_per_episode=3, dqn_fraction=0.0, condition="distractor")
+    camera = replace(SANET_CAMERA, width=80, height=60)
+    used, fresh = EpisodeRecorder(config, camera=camera), EpisodeRecorder(config, camera=camera)
+    for seed in range(100, 106):  # each leaves the loose gripper's fingers where its physics put them
+        used.record(seed)
+    a, b = used.record(30), fresh.record(30)  # without the fingers' reset, 18 of episode 30's RGB values differ
+    used.close(), fresh.close()
     assert all(np.array_equal(a[name], b[name]) for name in a)
 
 
@@ -361,8 +410,17 @@ def test_bad_shards_are_named(tmp_path):
     np.savez_compressed(missing, rgb=np.zeros((2, 4, 4, 3), np.uint8))
     with pytest.raises(SANetDataError, match=r"episode_00001.npz: missing array"):
         load_shard(missing)
-    with pytest.raises(SANetDataError, match="no episode_"):
-        list_shards(tmp_path / "empty")
+    good = io.BytesIO()
+    np.savez_compressed(good, **{name: np.zeros((2, 4, 4, 3), np.uint8) for name in LABEL_FIELDS})
+    corrupt = bytearray(good.getvalue())
+    corrupt[60:90] = b"\xff" * 30  # inside the first member's compressed bytes: zlib's error, not a zip's
+    (tmp_path / "episode_00002.npz").write_bytes(bytes(corrupt))
+    with pytest.raises(SANetDataError, match="episode_00002.npz: truncated or not an NPZ shard"):
+        load_shard(tmp_path / "episode_00002.npz", LABEL_FIELDS)
+    scalar = tmp_path / "episode_00003.npz"
+    np.savez_compressed(scalar, **{name: np.int8(0) for name in SHARD_FIELDS})
+    with pytest.raises(SANetDataError, match="episode_00003.npz: array 'action' is a scalar"):
+        load_shard(scalar)
 
 
 def test_training_refuses_fewer_episodes_than_folds_and_one_to_validate_on(tiny_dataset, tmp_path):
@@ -516,6 +574,20 @@ def test_the_input_cache_matches_the_shard_stream_and_is_reused(tiny_dataset):
     assert [len(batch[4]) for batch in CachedStream(cache, rows[:2], 3, drop_last=True)] == [2]
     fewer = InputCache.build(root, shards, samples[:-1], **TINY, progress=False)
     assert len(fewer) == len(samples) - 1 and meta.stat().st_mtime_ns != built_ns    # samples changed: rebuilt
+
+
+def test_the_input_cache_is_rebuilt_for_a_folder_recorded_again_in_another_condition(tiny_dataset, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(tiny_dataset[0], data, ignore=shutil.ignore_patterns(".sanet_cache"))
+    shards = list_shards(data)
+    samples = index_samples(shards)[:4]
+    first = InputCache.build(data, shards, samples, **TINY, progress=False)
+    key = json.loads((first.folder / "meta.json").read_text())["key"]
+    manifest = json.loads((data / "dataset.json").read_text())
+    manifest["settings"]["config"]["condition"] = "dim"   # the same labels and boxes, other frames
+    (data / "dataset.json").write_text(json.dumps(manifest))
+    again = InputCache.build(data, shards, samples, **TINY, progress=False)
+    assert json.loads((again.folder / "meta.json").read_text())["key"] != key
 
 
 def test_a_bad_dqn_fails_before_any_worker_starts_or_anything_is_written(tmp_path):
