@@ -26,6 +26,7 @@ painted into the image in front of it) and ``dim`` (ambient and diffuse light ha
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -373,7 +374,10 @@ def record_dataset(out: Path, episodes: int, seed: int, config: RecordingConfig,
     out = Path(out)
     manifest_path = out / "dataset.json"
     # Through JSON and back, so that it compares equal to what an earlier run wrote.
-    settings = json.loads(json.dumps({"seed": seed, "config": asdict(config), "camera": camera_dict(camera)}))
+    # The driver's file by its hash: resuming with another --dqn would mix two drivers' episodes.
+    dqn_sha256 = None if config.dqn_fraction == 0 else hashlib.sha256(Path(dqn_model_path).read_bytes()).hexdigest()
+    settings = json.loads(json.dumps({"seed": seed, "config": asdict(config), "camera": camera_dict(camera),
+                                      "dqn_sha256": dqn_sha256}))
     if manifest_path.exists():
         previous = read_json(manifest_path)
         if changes := settings_changes(previous.get("settings") or {}, settings):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -9,6 +10,7 @@ import re
 import shutil
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -595,6 +597,22 @@ def test_a_bad_dqn_fails_before_any_worker_starts_or_anything_is_written(tmp_pat
     with pytest.raises(FileNotFoundError, match="model not found: .*missing.zip"):  # a pool would respawn its workers forever
         record_dataset(tmp_path / "data", 2, seed=0, config=config, dqn_model_path=tmp_path / "missing.zip", workers=2)
     assert not (tmp_path / "data").exists()
+
+
+def test_a_dataset_driven_by_one_dqn_is_not_resumed_with_another(tmp_path):
+    import zipfile
+
+    ours = Path(__file__).resolve().parents[1] / "models" / "dqn_default.zip"
+    other = tmp_path / "other.zip"
+    shutil.copy(ours, other)
+    with zipfile.ZipFile(other, "a") as archive:  # the same policy, another file: SB3 ignores the extra member
+        archive.writestr("note.txt", "a retrained driver")
+    config = RecordingConfig(frames_per_episode=3, dqn_fraction=1.0)
+    camera = replace(SANET_CAMERA, width=80, height=60)
+    manifest = record_dataset(tmp_path / "data", 1, seed=0, config=config, dqn_model_path=ours, camera=camera)
+    assert manifest["settings"]["dqn_sha256"] == hashlib.sha256(ours.read_bytes()).hexdigest()
+    with pytest.raises(FileExistsError, match="other settings .*dqn_sha256: "):
+        record_dataset(tmp_path / "data", 2, seed=0, config=config, dqn_model_path=other, camera=camera)
 
 
 @pytest.mark.parametrize(("box", "side"), [([18.6, 5.0, 20.0, 15.0], 0),   # 1 px wide: its left half is empty
