@@ -41,6 +41,7 @@ setup(
         "torchmetrics>=1.4,<2",
         "faster-coco-eval>=1.6,<2",
         "scikit-learn>=1.4,<2",
+        "filelock>=3.12,<5",
     ],
     extras_require={
         # detecto itself is installed by ./run with --no-deps (its opencv-python would shadow the

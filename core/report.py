@@ -857,7 +857,7 @@ def _sanet_state_errors(errors: dict | None, image_size: tuple[int, int]) -> str
                         f" those the neighbouring cell" for name, axis in errors.items())
             + ". The arm moves continuously, so its TCP lies anywhere in a cell: "
             + ", ".join(f"{axis['near_face_percent_of_samples']:.0f}%" for axis in errors.values())
-            + " of the samples (x, y, z) lie within 1 cm of a cell face (the grid's outer faces counted too), where"
+            + " of the held-out samples (x, y, z) lie within 1 cm of a cell face (the grid's outer faces counted too), where"
               " an estimate a centimetre off can name the neighbour. An estimate off by e along an axis names the wrong cell"
               " for about e / (cell size) of uniformly placed samples, so the thesis's 95% on cells 9 cm wide"
               f" needs the TCP to within about 4 mm on average, from a {width} x {height} view in which a pixel spans"

@@ -6,6 +6,7 @@ import argparse
 import re
 from pathlib import Path
 
+from kukapick.cli import _positive_int
 from kukapick.io import read_json, write_json_atomic
 
 
@@ -35,7 +36,7 @@ def _train(args: argparse.Namespace) -> int:
     from kukapick.sanet.evaluate import fold_table
     from kukapick.sanet.train import train_sanet
 
-    if args.threads:
+    if args.threads is not None:
         torch.set_num_threads(args.threads)
 
     report = train_sanet(Path(args.data), Path(args.out), folds=args.folds, preset=args.preset,
@@ -54,7 +55,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     from kukapick.sanet.evaluate import fold_table
     from kukapick.sanet.train import calibrate_run
 
-    if args.threads:
+    if args.threads is not None:
         torch.set_num_threads(args.threads)
     for run in args.run:
         print(fold_table(calibrate_run(Path(run), args.device)))
@@ -100,7 +101,7 @@ def _eval(args: argparse.Namespace) -> int:
     print()
     for name, errors in payload["state_errors"].items():
         print(f"{name}: {errors['error_percent']:.1f}% wrong, {errors['neighbour_percent_of_errors']:.0f}% of them the "
-              f"neighbouring cell; {errors['near_face_percent_of_samples']:.0f}% of the samples lie within 1 cm of a cell face")
+              f"neighbouring cell; {errors['near_face_percent_of_samples']:.0f}% of the held-out samples lie within 1 cm of a cell face")
         if "tcp_error_mm_mean" in errors:
             print(f"   voted TCP off by {errors['tcp_error_mm_mean']:.1f} mm on average (median "
                   f"{errors['tcp_error_mm_median']:.1f}); its cell alone is right for {errors['voted_cell_accuracy_percent']:.1f}%")
@@ -242,7 +243,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--frame-size", metavar="WxH", help="override the preset's masked frame size (the bottom stream's input)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
-    train.add_argument("--threads", type=int, help="torch CPU threads; 1 is much faster when another job holds a core")
+    train.add_argument("--threads", type=_positive_int, help="torch CPU threads; 1 is much faster when another job holds a core")
     train.add_argument("--precision", choices=PRECISIONS, default="auto",
                        help="the training step's compute type; auto: bf16 where the CPU or GPU has it natively")
     train.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
@@ -253,7 +254,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     calibrate = sanet.add_parser("calibrate", help="choose the vote sharpness of runs trained before training did it")
     calibrate.add_argument("--run", required=True, nargs="+", metavar="RUN")
     calibrate.add_argument("--device", default="cpu")
-    calibrate.add_argument("--threads", type=int, help="torch CPU threads")
+    calibrate.add_argument("--threads", type=_positive_int, help="torch CPU threads")
     calibrate.set_defaults(func=_calibrate)
 
     evaluate = sanet.add_parser("eval", help="accuracy tables per fold, ablations, robustness, confusion PNGs")

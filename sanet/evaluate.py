@@ -79,12 +79,18 @@ def held_out_arrays(run: Path) -> dict[str, np.ndarray]:
     return {name: np.concatenate([fold[name] for fold in folds]) for name in sorted(shared)}
 
 
+def fold_model_paths(run: Path) -> list[Path]:
+    """The ``model.pt`` of each scored fold, in fold order (a fold still training has its best epoch's
+    ``model.pt``, uncalibrated, and no held-out predictions yet)."""
+    paths = [path.parent / "model.pt" for _, path in _scored_folds(run)]
+    if not paths:
+        raise FileNotFoundError(f"{run}: no fold_*/test_predictions.npz; is the run trained?")
+    return paths
+
+
 def run_model_config(run: Path) -> dict:
     """The network configuration (:class:`~kukapick.sanet.model.SANetConfig` as a dict) of a run's first fold."""
-    paths = sorted(Path(run).glob("fold_*/model.pt"))
-    if not paths:
-        raise FileNotFoundError(f"{run}: no fold_*/model.pt; is the run trained?")
-    return load_model(paths[0])[0].config.to_dict()
+    return load_model(fold_model_paths(run)[0])[0].config.to_dict()
 
 
 def _run_samples(run: Path) -> tuple[list[Path], list[Sample]]:
@@ -96,13 +102,12 @@ def _run_samples(run: Path) -> tuple[list[Path], list[Sample]]:
 
 def state_errors(run: Path, near_m: float = 0.01) -> dict[str, dict[str, float]]:
     """Where the grid-cell heads go wrong, per axis: the held-out error rate, the share of the errors
-    that name a neighbouring cell, and the share of the run's samples whose TCP lies within ``near_m``
+    that name a neighbouring cell, and the share of the held-out samples whose TCP lies within ``near_m``
     of a cell face along that axis (where a centimetre of error changes the cell). With the vote branch,
     also the voted TCP's mean and median absolute error (mm) and the accuracy of its cell alone."""
-    arrays = held_out_arrays(run)
+    arrays, samples, _ = _checked_held_out(run)
     predicted, truth = arrays["predicted"], arrays["truth"]
     voted = (arrays["tcp_m"], arrays["true_tcp_m"]) if "tcp_m" in arrays else None
-    samples = _run_samples(run)[1]
     near_face = GRID.distance_to_face_m(np.array([sample.tcp_m for sample in samples])) < near_m
     voted_cells = None if voted is None else np.array([GRID.cell(point) for point in voted[0]])
     result = {}
@@ -128,6 +133,16 @@ def held_out_samples(run: Path) -> tuple[list[Sample], list[Path]]:
                                                   settings["train"]["validation_fraction"])]
     rows = np.concatenate([tests[fold] for fold, _ in _scored_folds(run)])
     return [samples[row] for row in rows], shards
+
+
+def _checked_held_out(run: Path) -> tuple[dict[str, np.ndarray], list[Sample], list[Path]]:
+    """:func:`held_out_arrays` and :func:`held_out_samples`, checked to hold the same labels row by row."""
+    arrays = held_out_arrays(run)
+    samples, shards = held_out_samples(run)
+    if not np.array_equal(np.array([sample.labels for sample in samples]).reshape(-1, 5), arrays["truth"]):
+        raise ValueError(f"{run}: its held-out predictions do not match the folds cut from its data now"
+                         " (was the data recorded again, or the run trained on other folds?)")
+    return arrays, samples, shards
 
 
 def _state_accuracy(predicted: np.ndarray, truth: np.ndarray, where: np.ndarray) -> dict[str, float]:
@@ -165,12 +180,8 @@ def hidden_gripper_errors(run: Path, max_visible_px: int = HIDDEN_GRIPPER_PX) ->
     frame t (``hidden``; phase I's fallback projects its links all the same) and where it shows more
     (``visible``), with their shares of the samples, and the headings of the hidden ones (% of them).
     Reads every shard's gripper masks."""
-    arrays = held_out_arrays(run)
+    arrays, samples, shards = _checked_held_out(run)
     predicted, truth = arrays["predicted"], arrays["truth"]
-    samples, shards = held_out_samples(run)
-    if not np.array_equal(np.array([sample.labels for sample in samples]).reshape(truth.shape), truth):
-        raise ValueError(f"{run}: its held-out predictions do not match the folds cut from its data now"
-                         " (was the data recorded again, or the run trained on other folds?)")
     visible_px = np.zeros(len(samples), dtype=int)
     masks, loaded = None, None
     for row, sample in enumerate(samples):
@@ -219,11 +230,14 @@ def robustness(run: Path, test_sets: Sequence[Path], device: str = "cpu",
     train_shards = list_shards(Path(settings["data"]))
     trained_on = dataset_camera(Path(settings["data"]))
     tracker = CentroidTracker.calibrate(train_shards[:calibration_episodes], trained_on)
-    models = [load_model(path, device)[0] for path in sorted(Path(run).glob("fold_*/model.pt"))]
+    models = [load_model(path, device)[0] for path in fold_model_paths(run)]
     results = {}
     for test_set in test_sets:
         shards = list_shards(test_set)
         samples = index_samples(shards, settings["seed"])
+        if not samples:
+            raise ValueError(f"{test_set}: no usable samples (no frame triple with a gap of 2 or more inside one "
+                             "action); record it with more --frames")
         camera = dataset_camera(test_set)
         if camera.size_px != trained_on.size_px:
             raise ValueError(f"{test_set} was recorded at {camera.width} x {camera.height}, {run}'s training data "

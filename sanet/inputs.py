@@ -33,6 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from filelock import FileLock
 from tqdm import tqdm
 
 from kukapick.envs.camera import Camera
@@ -320,19 +321,22 @@ class InputCache:
                                          dataset_settings(data), BOX_GEOMETRY_SIZE, cls.ARRAYS, TARGET_SIZE]).encode()
                              ).hexdigest()
         meta = folder / "meta.json"
-        if meta.is_file() and read_json(meta).get("key") == key:
-            return cls(folder)
         folder.parent.mkdir(parents=True, exist_ok=True)
-        partial = Path(tempfile.mkdtemp(prefix=f"{folder.name}.partial.", dir=folder.parent))
-        try:
-            cls._write(partial, shards, samples, frame_hw, crop_hw, camera, detection, progress, occluded)
-        except BaseException:  # an interrupt or a bad shard leaves no half-written folder behind
-            shutil.rmtree(partial, ignore_errors=True)
-            raise
-        (partial / "meta.json").write_text(json.dumps({"key": key, "samples": len(samples)}))
-        shutil.rmtree(folder, ignore_errors=True)
-        partial.rename(folder)
-        return cls(folder)
+        # One build of a folder at a time: two commands on the same data and sizes (two ablations started
+        # together) would otherwise replace each other's folder between its rename and its opening.
+        with FileLock(folder.parent / f"{folder.name}.lock"):
+            if meta.is_file() and read_json(meta).get("key") == key:
+                return cls(folder)
+            partial = Path(tempfile.mkdtemp(prefix=f"{folder.name}.partial.", dir=folder.parent))
+            try:
+                cls._write(partial, shards, samples, frame_hw, crop_hw, camera, detection, progress, occluded)
+            except BaseException:  # an interrupt or a bad shard leaves no half-written folder behind
+                shutil.rmtree(partial, ignore_errors=True)
+                raise
+            (partial / "meta.json").write_text(json.dumps({"key": key, "samples": len(samples)}))
+            shutil.rmtree(folder, ignore_errors=True)
+            partial.rename(folder)
+            return cls(folder)
 
     @classmethod
     def _write(cls, partial: Path, shards: Sequence[Path], samples: Sequence[Sample], frame_hw: tuple[int, int],

@@ -397,8 +397,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         raise ValueError(f"max_epochs must be at least 1, got {settings.max_epochs}")
     if only_folds is not None and not 1 <= only_folds <= folds:
         raise ValueError(f"only_folds must lie in [1, folds={folds}], got {only_folds}")
-    if seed < 0:
-        raise ValueError(f"seed must not be negative, got {seed}")
+    if not 0 <= seed < 2**32:  # scikit-learn's splitter takes no larger seed
+        raise ValueError(f"seed must lie in [0, 2**32 - 1], got {seed}")
     config = SANetConfig.for_ablation(ablation, **settings.model_sizes())
     try:
         SANet(config)  # milliseconds, where a frame too small for the bottom stream would fail after the input cache
@@ -438,10 +438,10 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     occluded = build_cache(occluded=True) if settings.occlusion_fraction > 0 else None
     fold_results, resumed_folds = [], 0
     for fold, (fit_index, validation_index, test_index) in enumerate(splits):
-        if only_folds is not None and fold >= only_folds:
-            break
         fold_dir = out / f"fold_{fold}"
         result_path = fold_dir / "result.json"
+        if only_folds is not None and fold >= only_folds and not result_path.exists():
+            break  # folds beyond only_folds that an earlier command finished stay in the report
         split = {"train_samples": len(fit_index), "validation_samples": len(validation_index),
                  "test_samples": len(test_index)}
         if result_path.exists():
@@ -542,13 +542,16 @@ def _commands_timed(earlier_report: dict | None, resumed_folds: int, trained_fol
     the run: ``folds_trained``, ``wall_seconds``), this one's last. A resumed run adds the commands its
     earlier report lists (one from before reports listed them counts as one command); where they do not
     account for exactly the folds found finished (an earlier command was killed after a fold, or a fold was
-    trained again), their times are left out and ``untimed_folds`` says how many folds that leaves."""
+    trained again), their times are left out and ``untimed_folds`` says how many folds that leaves (the
+    earlier report's own untimed folds carried over)."""
     earlier: list[dict] = []
+    earlier_untimed = 0
     if resumed_folds and earlier_report is not None:
         earlier = earlier_report.get("commands") or ([{"folds_trained": earlier_report["folds_run"],
                                                        "wall_seconds": earlier_report["wall_seconds"]}]
                                                      if "wall_seconds" in earlier_report else [])
-    if sum(command["folds_trained"] for command in earlier) != resumed_folds:
+        earlier_untimed = earlier_report.get("untimed_folds", 0)
+    if sum(command["folds_trained"] for command in earlier) + earlier_untimed != resumed_folds:
         earlier = []
     if trained_folds == 0 and earlier:  # nothing trained: opening the cache again adds no training time
         commands = earlier

@@ -92,7 +92,7 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     assert "inputs are 80 x 60 (frame) and 50 x 75 (crops) in the quick preset" in page
     assert "kukapick sanet dataset --out sanet10 --episodes 10 --frames 12 --image-size 480x360 --seed 0" in page
     assert "100 samples (frame triples with gaps of 2-6 inside one action) from 10 episodes of 12 frames at 480 x 360;" in page
-    assert "y 10.0% wrong, 97% of those the neighbouring cell" in page and "20%, 20%, 20% of the samples" in page
+    assert "y 10.0% wrong, 97% of those the neighbouring cell" in page and "20%, 20%, 20% of the held-out samples" in page
     assert "TCP is off by 18.4, 18.4, 18.4 mm on average (median 13.0, 13.0, 13.0)" in page and "88.2 / 88.2 / 88.2%" in page
     run["compiled_step"] = True
     (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))

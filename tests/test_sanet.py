@@ -85,7 +85,8 @@ def test_the_default_config_is_the_quick_presets_network():
                                                     ({"occlusion_fraction": 1.5}, r"occlusion_fraction must lie in \[0, 1\], got 1.5"),
                                                     ({"max_epochs": 0}, "max_epochs must be at least 1, got 0"),
                                                     ({"only_folds": 0}, r"only_folds must lie in \[1, folds=5\], got 0"),
-                                                    ({"seed": -1}, "seed must not be negative, got -1"),
+                                                    ({"seed": -1}, r"seed must lie in \[0, 2\*\*32 - 1\], got -1"),
+                                                    ({"seed": 2**32}, r"seed must lie in \[0, 2\*\*32 - 1\], got 4294967296"),
                                                     ({"frame_hw": (30, 40)}, r"frame_hw \(30, 40\) \(height, width\) is too small"),
                                                     ({}, "data: no dataset.json")])  # a wrong --data
 def test_training_rejects_a_bad_override_before_writing_anything(tmp_path, override, message):
@@ -657,6 +658,33 @@ def test_occlusion_augmentation_reproduces_the_occlusion_test_sets_frames(tiny_d
     assert all(a != b for a, b in zip(source["hidden"], source["plain"])) and any(source["hidden"]) and any(source["plain"])
 
 
+def test_an_input_cache_is_built_under_a_lock_that_other_builds_wait_for(tiny_dataset, tmp_path, monkeypatch):
+    import threading
+
+    from filelock import FileLock, Timeout
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_dataset[0], data, ignore=shutil.ignore_patterns(".sanet_cache"))
+    shards = list_shards(data)
+    held = []
+    write = InputCache._write.__func__
+
+    def write_and_try_the_lock(cls, partial, *args):
+        def another_command():  # its own lock object on the same file, as another process would have
+            try:
+                FileLock(partial.parent / f"{partial.name.split('.partial.')[0]}.lock").acquire(timeout=0)
+                held.append(False)
+            except Timeout:
+                held.append(True)
+        thread = threading.Thread(target=another_command)
+        thread.start(), thread.join()
+        write(cls, partial, *args)
+
+    monkeypatch.setattr(InputCache, "_write", classmethod(write_and_try_the_lock))
+    InputCache.build(data, shards, index_samples(shards)[:2], **TINY, progress=False)
+    assert held == [True]
+
+
 def test_a_failed_cache_build_leaves_no_partial_folder(tiny_dataset, tmp_path):
     root, _ = tiny_dataset
     shards = list_shards(root)
@@ -665,6 +693,28 @@ def test_a_failed_cache_build_leaves_no_partial_folder(tiny_dataset, tmp_path):
     with pytest.raises(SANetDataError, match=f"{bad.name}: truncated"):
         InputCache.build(root, [bad, *shards[1:]], index_samples(shards), **TINY, detection=False, progress=False)
     assert not list((root / ".sanet_cache").glob("*.partial.*"))
+
+
+def test_only_scored_folds_models_are_scored_in_fold_order(tmp_path):
+    from kukapick.sanet.evaluate import fold_model_paths
+
+    for fold, scored in ((0, True), (2, True), (10, True), (11, False)):  # fold 11 still training
+        (tmp_path / f"fold_{fold}").mkdir()
+        (tmp_path / f"fold_{fold}" / "model.pt").write_bytes(b"")
+        if scored:
+            (tmp_path / f"fold_{fold}" / "test_predictions.npz").write_bytes(b"")
+    assert fold_model_paths(tmp_path) == [tmp_path / f"fold_{fold}" / "model.pt" for fold in (0, 2, 10)]
+    with pytest.raises(FileNotFoundError, match="no fold_.*test_predictions.npz; is the run trained"):
+        fold_model_paths(tmp_path / "fold_11")
+
+
+def test_the_threads_options_take_only_a_positive_count(capsys):
+    from kukapick.cli import main
+
+    for command in (["train", "--data", "d", "--out", "o"], ["calibrate", "--run", "r"]):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["sanet", *command, "--threads", "0"])
+        assert exit_info.value.code == 2 and "--threads: must be a positive integer, got 0" in capsys.readouterr().err
 
 
 def test_a_resumed_run_adds_the_earlier_commands_time():
@@ -678,6 +728,7 @@ def test_a_resumed_run_adds_the_earlier_commands_time():
     assert _commands_timed(resumed, 5, 0, 9.0) == resumed  # run again when finished: the same time
     killed = _commands_timed(two_folds, 3, 2, 80.0)       # a third fold finished by a command killed before its report
     assert killed == {"wall_seconds": 80.0, "commands": [{"folds_trained": 2, "wall_seconds": 80.0}], "untimed_folds": 3}
+    assert _commands_timed(killed, 5, 0, 9.0) == killed   # run again when finished: its untimed folds stay untimed
 
 
 def test_the_centroid_tracker_refuses_shards_that_never_show_the_gripper(tmp_path, monkeypatch):
@@ -714,7 +765,7 @@ def test_the_observer_feeds_a_no_detection_model_whole_frames(tiny_dataset, tmp_
 
 def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     from kukapick.cli import main
-    from kukapick.sanet.evaluate import held_out_arrays, hidden_gripper_errors
+    from kukapick.sanet.evaluate import held_out_arrays, hidden_gripper_errors, robustness as score_test_sets, state_errors
     from kukapick.sanet.observer import SANetObserver
 
     root, _ = tiny_dataset
@@ -744,6 +795,10 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     assert main(["sanet", "train", "--data", str(root), "--out", str(resumed), *train_args]) == 2
     assert "fold_0/result.json was trained on another split" in capsys.readouterr().err
     assert report["folds_run"] == 2 and set(report["mean_accuracy_percent"]) == {"x", "y", "z", "theta", "action"}
+    # the finished run trained again with --only-folds 1 keeps its second fold, and both folds' time
+    assert main(["sanet", "train", "--data", str(root), "--out", str(run), *train_args, "--only-folds", "1"]) == 0
+    again = json.loads((run / "report.json").read_text())
+    assert again["folds_run"] == 2 and again["commands"] == report["commands"] and "untimed_folds" not in again
     # each fold's vote sharpness was chosen on its validation slice and saved with the weights
     calibration = json.loads((run / "fold_0" / "result.json").read_text())["vote_calibration"]
     saved = torch.load(run / "fold_0" / "model.pt", weights_only=True)
@@ -852,6 +907,15 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     np.savez(shuffled / "fold_0" / "test_predictions.npz", **(fold_arrays | {"truth": fold_arrays["truth"][::-1]}))
     with pytest.raises(ValueError, match="do not match the folds cut from its data now"):
         hidden_gripper_errors(shuffled)
+    np.savez(shuffled / "fold_0" / "test_predictions.npz", **(fold_arrays | {"truth": fold_arrays["truth"][:-1]}))
+    for check in (hidden_gripper_errors, state_errors):  # a row fewer, as when the data grew since training
+        with pytest.raises(ValueError, match="do not match the folds cut from its data now"):
+            check(shuffled)
+    short = tmp_path / "short"  # a test set with no frame triple inside one action
+    record_dataset(short, 1, seed=0, config=RecordingConfig(frames_per_episode=3, dqn_fraction=0.0),
+                   camera=SANET_CAMERA.resized(80, 60))
+    with pytest.raises(ValueError, match="short: no usable samples"):
+        score_test_sets(run, [short])
     observer = SANetObserver(run / "fold_0" / "model.pt", gap=3)
     assert observer.camera == SANET_CAMERA                     # the training data's, saved with the weights
     with pytest.raises(ValueError, match="trained on 320 x 240 frames; the camera renders 480 x 360"):
