@@ -130,7 +130,7 @@ def _detector_train(args: argparse.Namespace) -> int:
         data_dir=Path(args.data), out_dir=Path(args.out), classes=args.classes, weights=args.weights,
         val_dir=Path(args.val) if args.val else None,
         annotations_dir=Path(args.annotations) if args.annotations else None, skip_bad=args.skip_bad,
-        resume=args.resume, device=args.device, seed=args.seed, **chosen,
+        resume=args.resume, device=args.device, seed=args.seed, max_train_images=args.max_train_images, **chosen,
     ))
     print(f"best validation mAP {summary['best_val_map']:.3f}; model in {args.out}/model.pth")
     return 0
@@ -299,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     dtrain.add_argument("--out", required=True, metavar="RUN")
     dtrain.add_argument("--classes", nargs="+", help="class names (default: collected from the data)")
     dtrain.add_argument("--preset", choices=sorted(PRESETS), default="full",
-                        help="quick: MobileNetV3 for a CPU; full: ResNet-50 FPN (default)")
+                        help="quick: a small CNN trained from scratch on a CPU; full: ResNet-50 FPN (default)")
     dtrain.add_argument("--backbone", choices=("resnet50", "mobilenet_v3", "tiny"), help="overrides the preset")
     dtrain.add_argument("--weights", default="none", help="none, coco, imagenet (local torch hub cache) or a .pth")
     dtrain.add_argument("--epochs", type=_positive_int)
@@ -307,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     dtrain.add_argument("--learning-rate", type=float)
     dtrain.add_argument("--min-size", type=_positive_int, help="shorter image side inside the model (px)")
     dtrain.add_argument("--max-size", type=_positive_int, help="longer image side inside the model (px)")
-    dtrain.add_argument("--max-train-images", type=_positive_int)
+    dtrain.add_argument("--max-train-images", type=_positive_int, help="train on the first N images only")
     dtrain.add_argument("--val", metavar="DIR", help="validation folder (default DATA/val)")
     dtrain.add_argument("--annotations", metavar="DIR", help="XML folder, if not beside the images")
     dtrain.add_argument("--skip-bad", action="store_true", help="leave bad files out (each is listed)")

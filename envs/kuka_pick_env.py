@@ -97,16 +97,19 @@ class KukaPickEnv(gym.Env):
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / (self.n_substeps * TIME_STEP_S)))}
 
         self.sim = Simulation(gui=render_mode == "human")
-        self.arm = KukaArm(self.sim)
-        self.task = PickTask(self.sim, TaskConfig(scale_range=tuple(scale_range)))
-        floor_z = self.sim.layout.tray_floor_z_m
-        self._floor = np.array([0.0, 0.0, floor_z])
-        self.grasp_height_m = float(self.workspace_low_m[2])
-        self.detector_camera = DETECTOR_CAMERA.resized(image_size[1], image_size[0])
-        self.render_camera = OBSERVER_CAMERA.resized(render_size[1], render_size[0])
-
-        self.action_space = spaces.Discrete(len(ACTION_NAMES))
-        self.observation_space = self._make_observation_space(image_size)
+        try:  # the task and the cameras check their own arguments: a bad one must not leave the client connected
+            self.arm = KukaArm(self.sim)
+            self.task = PickTask(self.sim, TaskConfig(scale_range=tuple(scale_range)))
+            floor_z = self.sim.layout.tray_floor_z_m
+            self._floor = np.array([0.0, 0.0, floor_z])
+            self.grasp_height_m = float(self.workspace_low_m[2])
+            self.detector_camera = DETECTOR_CAMERA.resized(image_size[1], image_size[0])
+            self.render_camera = OBSERVER_CAMERA.resized(render_size[1], render_size[0])
+            self.action_space = spaces.Discrete(len(ACTION_NAMES))
+            self.observation_space = self._make_observation_space(image_size)
+        except BaseException:
+            self.sim.close()
+            raise
         self._commanded_tcp = self.home_tcp_m + self._floor
         self._distance_m = 0.0
 

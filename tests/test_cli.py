@@ -76,3 +76,13 @@ def test_a_forked_worker_still_ends_on_sigterm():
         worker.terminate()
         worker.join(10)
     assert worker.exitcode == -signal.SIGTERM  # ended by the signal, not by a KeyboardInterrupt traceback
+
+
+def test_detector_train_passes_every_option_on(monkeypatch, tmp_path):
+    from kukapick.detection import train
+
+    passed = []
+    monkeypatch.setattr(train, "train_detector", lambda settings: passed.append(settings) or {"best_val_map": 0.5})
+    assert main(["detector", "train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--preset", "quick",
+                 "--max-train-images", "10", "--epochs", "2"]) == 0
+    assert passed[0].max_train_images == 10 and passed[0].epochs == 2 and passed[0].backbone == "tiny"

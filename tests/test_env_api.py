@@ -107,3 +107,17 @@ def test_close_frees_the_client():
     env.close()
     assert not p.isConnected(client)
     env.close()  # twice is harmless
+
+
+@pytest.mark.parametrize(("options", "message"), [({"image_size": (0, 0)}, "camera size must be positive"),
+                                                  ({"scale_range": (0, 1)}, "scale_range must satisfy")])
+def test_a_rejected_argument_leaves_no_client_connected(options, message):
+    import pybullet as p
+
+    def connected() -> set[int]:
+        return {client for client in range(64) if p.isConnected(client)}
+
+    before = connected()
+    with pytest.raises(ValueError, match=message):
+        KukaPickEnv(**options)
+    assert connected() == before
