@@ -173,6 +173,8 @@ def train(settings: TrainSettings) -> Path:
     evaluation = EvalCallback(eval_env, n_eval_episodes=settings.eval_episodes, best_model_save_path=str(out),
                               log_path=str(out), eval_freq=max(settings.eval_every_steps // settings.n_envs, 1),
                               deterministic=True, verbose=0)
+    if settings.resume:
+        restore_evaluations(evaluation, out / "evaluations.npz")
     remaining = total_steps - model.num_timesteps
     try:
         if remaining > 0:
@@ -189,6 +191,22 @@ def train(settings: TrainSettings) -> Path:
         eval_env.close()
     plot_learning_curve(out / "evaluations.npz", out / "learning_curve.png")
     return final
+
+
+def restore_evaluations(evaluation: EvalCallback, evaluations: Path) -> None:
+    """Give a resumed run's ``EvalCallback`` the evaluations logged before it stopped. SB3 starts the
+    callback afresh: its first evaluation would replace a better ``best_model.zip`` and rewrite
+    ``evaluations.npz`` without the earlier rows."""
+    if not Path(evaluations).is_file():
+        return
+    with np.load(evaluations) as data:
+        evaluation.evaluations_timesteps = data["timesteps"].tolist()
+        evaluation.evaluations_results = data["results"].tolist()
+        evaluation.evaluations_length = data["ep_lengths"].tolist()
+        if "successes" in data:
+            evaluation.evaluations_successes = data["successes"].tolist()
+    if evaluation.evaluations_results:
+        evaluation.best_mean_reward = float(max(np.mean(results) for results in evaluation.evaluations_results))
 
 
 def _describe(policy_kwargs: dict[str, Any]) -> dict[str, Any]:

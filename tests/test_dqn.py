@@ -1,5 +1,6 @@
 import json
 import math
+import shutil
 
 import gymnasium as gym
 import numpy as np
@@ -40,6 +41,24 @@ def test_resume_continues_the_step_count(tiny_run):
     train(TrainSettings(out_dir=tiny_run, timesteps=300, overrides=TINY, resume=True, eval_every_steps=1000,
                         eval_episodes=1, progress=False, device="cpu"))
     assert DQN.load(tiny_run / "model.zip").num_timesteps == 300
+
+
+def test_a_resumed_run_keeps_its_evaluations_and_its_better_best_model(tiny_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    with np.load(run / "evaluations.npz") as data:
+        earlier = {name: data[name] for name in data.files}
+    unbeatable = earlier | {"results": np.full_like(earlier["results"], 1e9)}  # no later evaluation beats it
+    np.savez(run / "evaluations.npz", **unbeatable)
+    best = (run / "best_model.zip").read_bytes()
+    steps = DQN.load(run / "checkpoints" / "last.zip").num_timesteps
+    train(TrainSettings(out_dir=run, timesteps=steps + 100, overrides=TINY, resume=True, eval_every_steps=50,
+                        eval_episodes=1, progress=False, device="cpu"))
+    with np.load(run / "evaluations.npz") as data:
+        assert len(data["timesteps"]) == len(earlier["timesteps"]) + 2       # the earlier rows, then two new ones
+        assert np.array_equal(data["timesteps"][:len(earlier["timesteps"])], earlier["timesteps"])
+        assert list(data["timesteps"][-2:]) == [steps + 50, steps + 100]
+    assert (run / "best_model.zip").read_bytes() == best
 
 
 def test_a_second_run_into_the_same_folder_is_refused(tiny_run):
