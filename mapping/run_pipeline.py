@@ -15,6 +15,7 @@ run are left out), the CPU they ran on in ``cpu`` and the mapping's test-split e
 from __future__ import annotations
 
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -30,9 +31,26 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def render_stage(data: Path, images: int) -> bool:
+    """Stage 1: render the detector dataset into ``data``, unless a finished render is there (its
+    ``render.json``, written last); returns whether it rendered. A folder without ``render.json`` holds
+    an interrupted render, which :func:`~kukapick.detection.dataset.render_dataset` would refuse to
+    write into: rendering is seeded, so it is rendered again from the start."""
+    from kukapick.detection.dataset import render_dataset
+
+    marker = data / "render.json"
+    if marker.is_file():
+        return False
+    if data.exists():
+        print(f"      {data} holds an interrupted render (no {marker.name}): rendering it again")
+        shutil.rmtree(data)
+    print(f"[1/6] rendering {images} detector images into {data}")
+    write_json_atomic(marker, render_dataset(data, images))
+    return True
+
+
 def run_pipeline(preset: str, workdir: Path, json_path: Path | None = None, dqn: Path = SHIPPED_DQN) -> dict[str, Any]:
     from kukapick.agents.evaluate import evaluate
-    from kukapick.detection.dataset import render_dataset
     from kukapick.detection.presets import PRESETS as DETECTOR_PRESETS
     from kukapick.detection.train import DetectorTrainSettings, train_detector
     from kukapick.mapping.box_to_xy import MappingTrainSettings, record_dataset, train_mapping
@@ -54,9 +72,7 @@ def run_pipeline(preset: str, workdir: Path, json_path: Path | None = None, dqn:
         stage_seconds[stage] = round(now - clock, 1)
         clock = now
 
-    if not (data / "test").is_dir():
-        print(f"[1/6] rendering {plan['images']} detector images into {data}")
-        render_dataset(data, plan["images"])
+    if render_stage(data, plan["images"]):
         finished("render_dataset")
     if not (detector / "train_summary.json").is_file():
         print(f"[2/6] training the detector ({plan['detector_preset']} preset) in {detector}")

@@ -48,3 +48,16 @@ def test_detector_perception_needs_its_models(tiny_models):
     with pytest.raises(ValueError, match="--mapping"):
         evaluate(tiny_models / "dqn" / "model.zip", episodes=1, perception="detector",
                  perception_options={"detector": str(tiny_models / "detector")})
+
+
+def test_the_render_stage_renders_an_interrupted_render_again_and_reuses_a_finished_one(tmp_path):
+    from kukapick.mapping.run_pipeline import render_stage
+
+    data = tmp_path / "detector_data"
+    (data / "train").mkdir(parents=True)
+    (data / "train" / "000000.xml").write_text("<annotation/>")  # what an interrupted render leaves
+    assert render_stage(data, 3)
+    assert len(list(data.glob("*/*.png"))) == 3 and (data / "render.json").is_file()
+    written = {path: path.stat().st_mtime_ns for path in data.glob("*/*")}
+    assert not render_stage(data, 3)                               # finished: reused as it is
+    assert {path: path.stat().st_mtime_ns for path in data.glob("*/*")} == written
