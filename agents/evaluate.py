@@ -146,10 +146,11 @@ def evaluate(model_path: Path, episodes: int = 100, perception: str = "oracle",
     if workers == 1:
         rows = run_episodes(str(model_path), seeds, perception, perception_options, video, video_episodes)
     else:
-        # Round-robin chunks: worker 0 holds the first seeds, so it records the videos.
+        # Round-robin chunks: the first video_episodes seeds open the chunks, so each worker records
+        # as many of its first episodes as it holds of them.
         chunks = [seeds[i::workers] for i in range(workers)]
-        videos = [video] + [None] * (workers - 1)
-        episodes_to_record = [-(-video_episodes // workers)] * workers
+        episodes_to_record = [len(range(i, video_episodes, workers)) for i in range(workers)]
+        videos = [video if count else None for count in episodes_to_record]
         with ProcessPoolExecutor(workers) as pool:
             parts = pool.map(run_episodes, [str(model_path)] * workers, chunks, [perception] * workers,
                              [perception_options] * workers, videos, episodes_to_record)

@@ -152,6 +152,9 @@ def test_evaluation_video_is_a_gif_per_recorded_episode(tiny_run, tmp_path):
     assert [g.name for g in gifs] == ["seed_1000000.gif", "seed_1000001.gif"]
     frames = iio.imread(gifs[0], index=None)
     assert frames.ndim == 4 and frames.shape[0] >= 2
+    parallel = tmp_path / "parallel"  # with several workers, still the first seeds' episodes
+    evaluate(tiny_run / "model.zip", episodes=3, workers=2, video_dir=parallel, video_episodes=3)
+    assert [g.name for g in sorted(parallel.glob("seed_*.gif"))] == [f"seed_100000{i}.gif" for i in range(3)]
 
 
 def test_rl_zoo3_trains_our_env_with_our_yaml(tmp_path):
