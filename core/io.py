@@ -1,4 +1,5 @@
-"""Artifact writing (every file kukapick produces is written to a temporary file and renamed) and reading."""
+"""Artifact writing (every file kukapick produces is written to a temporary file and renamed) and reading,
+and the comparison of the settings a run or a dataset was made with against a command's."""
 
 from __future__ import annotations
 
@@ -53,3 +54,16 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def settings_changes(saved: dict, wanted: dict, prefix: str = "") -> list[str]:
+    """``"key: saved -> wanted"`` for every setting (nested keys dotted) in which two settings dicts differ:
+    what a folder's earlier run or recording was made with, against what the command asks for now."""
+    changes = []
+    for key in sorted(saved.keys() | wanted.keys()):
+        old, new = saved.get(key), wanted.get(key)
+        if isinstance(old, dict) and isinstance(new, dict):
+            changes += settings_changes(old, new, f"{prefix}{key}.")
+        elif old != new:
+            changes.append(f"{prefix}{key}: {old!r} -> {new!r}")
+    return changes

@@ -18,6 +18,7 @@ from torchmetrics.detection import MeanAveragePrecision
 from torchvision.ops import box_iou
 
 from kukapick.detection.dataset import Sample, read_rgb
+from kukapick.detection.labelimg import AnnotationError
 from kukapick.detection.model import Detector
 from kukapick.io import save_figure_atomic
 
@@ -25,7 +26,12 @@ REPORT_IOUS = (0.5, 0.8, 0.85, 0.9)
 
 
 def targets_of(sample: Sample, classes: list[str]) -> dict[str, torch.Tensor]:
+    """torchmetrics' target dict of one sample; an object of a class outside ``classes`` names its file."""
     objects = sample.annotation.objects
+    for index, box in enumerate(objects):
+        if box.name not in classes:
+            raise AnnotationError(f"{sample.xml_path}: object {index + 1} ({box.name}): unknown class, expected "
+                                  f"one of {classes}")
     return {"boxes": torch.tensor([b.xyxy for b in objects], dtype=torch.float32).reshape(-1, 4),
             "labels": torch.tensor([classes.index(b.name) + 1 for b in objects], dtype=torch.int64),
             "iscrowd": torch.tensor([int(b.difficult) for b in objects], dtype=torch.int64)}

@@ -100,8 +100,8 @@ def read_xml(path: Path) -> ImageAnnotation:
     if size is None:
         raise AnnotationError(f"{path}: missing <size>")
     width, height = _number(size, "width", path), _number(size, "height", path)
-    depth_element = size.find("depth")
-    depth = int(float(depth_element.text)) if depth_element is not None and depth_element.text else 3
+    # LabelImg always writes <depth>; other tools leave it out or empty, which means RGB.
+    depth = _number(size, "depth", path) if (size.findtext("depth") or "").strip() else 3
     objects = []
     for index, element in enumerate(root.findall("object")):
         where = f"{path}: object {index + 1}"
@@ -131,8 +131,8 @@ def _number(element: ElementTree.Element, tag: str, where: object) -> int:
     text = _text(element, tag, where)
     try:
         return int(float(text))  # LabelImg's own reader accepts "12.7"
-    except ValueError as error:
-        raise AnnotationError(f"{where}: <{tag}> is {text!r}, not a number") from error
+    except (ValueError, OverflowError) as error:  # "RGB", "nan" (ValueError) or "inf" (OverflowError)
+        raise AnnotationError(f"{where}: <{tag}> is {text!r}, not a finite number") from error
 
 
 def _flag(element: ElementTree.Element, tag: str) -> bool:

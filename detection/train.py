@@ -4,7 +4,8 @@ Data: ``DATA/train`` and ``DATA/val`` (or ``--val``), each a LabelImg folder. Au
 sim: colour jitter and horizontal flips (boxes flipped with the image). SGD with momentum, linear
 warm-up then cosine decay, a progress bar with the losses, validation mAP each epoch *in eval mode*,
 the best epoch kept as ``model.pth`` + ``model.json``, ``last.pth`` (weights, optimiser, scheduler,
-epoch) for ``--resume``; all written atomically.
+epoch, the model's config and weights source) for ``--resume``; all written atomically. A resumed run
+rebuilds the model it saved, and refuses a command whose model settings differ from it.
 """
 
 from __future__ import annotations
@@ -23,8 +24,12 @@ from tqdm import tqdm
 
 from kukapick.detection.dataset import Sample, collect_classes, load_samples, read_rgb
 from kukapick.detection.evaluate import compute_map
-from kukapick.detection.model import Detector, DetectorConfig, initial_model, save_model
-from kukapick.io import write_json_atomic
+from kukapick.detection.model import Detector, DetectorConfig, build_model, initial_model, save_model
+from kukapick.io import settings_changes, write_json_atomic
+
+#: Settings that define the model (and so must match on ``--resume``); epochs, learning rate and the
+#: like may change between a run and its resumption.
+MODEL_SETTINGS = ("classes", "backbone", "min_size", "max_size", "weights")
 
 
 @dataclass
@@ -98,29 +103,52 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
     if not settings.resume and (out / "model.pth").exists():
         raise FileExistsError(f"{out} already holds a detector; pass --resume or choose another --out")
     torch.manual_seed(settings.seed)
+    state = torch.load(last, map_location=settings.device, weights_only=True) if settings.resume else None
+    saved_config = state.get("config") if state is not None else None  # None in a last.pth of before
 
-    # 1. Data: the train and val folders, validated (a bad file stops the run unless --skip-bad).
+    # 1. Data: the train and val folders, validated (a bad file stops the run unless --skip-bad). The
+    # classes come first (given, the resumed run's, or the training data's), so that a validation
+    # object of another class names its file before training starts.
     data = Path(settings.data_dir)
     train_dir = data / "train" if (data / "train").is_dir() else data
     val_dir = Path(settings.val_dir) if settings.val_dir else data / "val"
-    train_samples, skipped = load_samples(train_dir, settings.classes, settings.annotations_dir, settings.skip_bad)
-    val_samples, val_skipped = load_samples(val_dir, settings.classes, settings.annotations_dir, settings.skip_bad)
-    for problem in skipped + val_skipped:
-        print(f"skipped: {problem}")
+    known = settings.classes or (saved_config["classes"] if saved_config else None)
+    train_samples, skipped = load_samples(train_dir, known, settings.annotations_dir, settings.skip_bad)
     if settings.max_train_images:
         train_samples = train_samples[: settings.max_train_images]
-    classes = settings.classes or collect_classes(train_samples)
-    if not train_samples or not val_samples:
-        raise ValueError(f"need training and validation images: found {len(train_samples)} in {train_dir} "
-                         f"and {len(val_samples)} in {val_dir}")
+    if not train_samples:
+        raise ValueError(f"need training images: found none usable in {train_dir}")
+    classes = known or collect_classes(train_samples)
+    if not classes:
+        raise ValueError(f"no objects in the {len(train_samples)} training image(s) of {train_dir}: nothing to learn")
+    val_samples, val_skipped = load_samples(val_dir, classes, settings.annotations_dir, settings.skip_bad)
+    for problem in skipped + val_skipped:
+        print(f"skipped: {problem}")
+    if not val_samples:
+        raise ValueError(f"need validation images: found none usable in {val_dir}")
+    # Without a scored object mAP is -1 every epoch and no epoch would ever count as the best.
+    if not any(not box.difficult for s in val_samples for box in s.annotation.objects):
+        raise ValueError(f"no validation objects to score in {val_dir} (its {len(val_samples)} image(s) hold no "
+                         f"object, or only difficult ones); annotate some or pass another --val")
     loader = DataLoader(DetectionDataset(train_samples, classes, augment=True, seed=settings.seed),
                         batch_size=settings.batch_size, shuffle=True, collate_fn=collate,
                         num_workers=settings.workers, generator=torch.Generator().manual_seed(settings.seed))
 
-    # 2. Model and optimiser: fresh from --weights, or the last epoch's state.
-    config = DetectorConfig(classes=classes, backbone=settings.backbone, min_size=settings.min_size,
-                            max_size=settings.max_size)
-    model = initial_model(config, "none" if settings.resume else settings.weights).to(settings.device)
+    # 2. Model and optimiser: fresh from --weights, or rebuilt from the config last.pth was saved with
+    # (a pretrained start freezes its norm layers and early stages, which the options alone do not say).
+    wanted = {"classes": classes, "backbone": settings.backbone, "min_size": settings.min_size,
+              "max_size": settings.max_size, "weights": str(settings.weights)}
+    if saved_config:
+        saved = {**{k: saved_config.get(k) for k in MODEL_SETTINGS if k != "weights"}, "weights": state["weights"]}
+        if changes := settings_changes(saved, wanted):
+            raise ValueError(f"{last} was trained with other model settings ({'; '.join(changes)}); resume with "
+                             f"the run's own options or choose another --out")
+        config = DetectorConfig(**saved_config)
+        model = build_model(config).to(settings.device)
+    else:  # a fresh run, or a last.pth from before the config was saved: the options describe the model
+        config = DetectorConfig(classes=classes, backbone=settings.backbone, min_size=settings.min_size,
+                                max_size=settings.max_size)
+        model = initial_model(config, "none" if settings.resume else settings.weights).to(settings.device)
     parameters = [p for p in model.parameters() if p.requires_grad]
     optimiser = torch.optim.SGD(parameters, lr=settings.learning_rate, momentum=0.9, weight_decay=1e-4)
     total_iterations = settings.epochs * len(loader)
@@ -128,13 +156,20 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda i: min(1.0, (i + 1) / warmup) * 0.5 * (
         1 + math.cos(math.pi * min(i, total_iterations) / max(total_iterations, 1))))
     start_epoch, best_map, history = 0, -1.0, []
-    if settings.resume:
-        state = torch.load(last, map_location=settings.device, weights_only=True)
-        model.load_state_dict(state["model"])
-        optimiser.load_state_dict(state["optimiser"])
+    if state is not None:
+        try:
+            model.load_state_dict(state["model"])
+            optimiser.load_state_dict(state["optimiser"])
+        except (RuntimeError, ValueError) as error:
+            raise ValueError(f"{last} does not fit the model these options build ({str(error).splitlines()[0]}); "
+                             f"resume with the run's own options or choose another --out") from error
         schedule.load_state_dict(state["schedule"])
         start_epoch, best_map = int(state["epoch"]) + 1, float(state["best_map"])
         history = list(state.get("history", []))
+    # The run's record of how its model was made: the config after initial_model set its norm.
+    run_config = asdict(config)
+    run_weights = str(state.get("weights", "none")) if state is not None else str(settings.weights)
+    out.mkdir(parents=True, exist_ok=True)  # before the first save, whichever file that is
 
     # 3. Epochs: train with a progress bar, validate in eval mode, keep the best and the last.
     validator = Detector(model, config, settings.device)
@@ -160,11 +195,13 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
                         "val_ap_80": metrics["ap"]["0.8"]})
         print(f"epoch {epoch + 1}: loss {np.mean(losses):.3f}, val mAP {metrics['map']:.3f}, "
               f"AP@0.8 {metrics['ap']['0.8']:.3f}")
-        if metrics["map"] > best_map:
-            best_map = metrics["map"]
+        # A run always leaves a model.pth, even if no epoch beats the -1 that stands for "no score".
+        if metrics["map"] > best_map or not (out / "model.pth").is_file():
+            best_map = max(best_map, metrics["map"])
             save_model(model, config, out / "model.pth")
         state = {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "schedule": schedule.state_dict(),
-                 "epoch": epoch, "best_map": best_map, "history": history}
+                 "epoch": epoch, "best_map": best_map, "history": history, "config": run_config,
+                 "weights": run_weights}
         temporary = out / ".last.pth.tmp"
         torch.save(state, temporary)
         os.replace(temporary, last)

@@ -42,12 +42,12 @@ import numpy as np
 import pybullet as p
 from tqdm import tqdm
 
-from kukapick.io import read_json, write_bytes_atomic, write_json_atomic
+from kukapick.io import read_json, settings_changes, write_bytes_atomic, write_json_atomic
 from kukapick.envs.camera import Camera, Lighting
 from kukapick.envs.kuka_pick_env import ACTION_DIRECTIONS, KukaPickEnv
 from kukapick.envs.robot import GRIPPER_YAW_JOINT, RIGHT_TIP_JOINT
 from kukapick.sanet.labels import GRID, HEADING_DIRECTIONS, NUM_CLASSES, heading_label
-from kukapick.sanet.settings import CONDITIONS, settings_changes
+from kukapick.sanet.settings import CONDITIONS
 
 #: The observer's 45-degree view (yaw 45, pitch -45, as the env's ``OBSERVER_CAMERA``), aimed at the
 #: SA-Net's workspace grid, so that all of it is in view; the gripper's box spans about 40 x 50 px of its

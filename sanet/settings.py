@@ -103,15 +103,3 @@ PRESETS = {
 #: ``kukapick sanet train --precision``: see :func:`kukapick.sanet.train.autocast_dtype`.
 PRECISIONS = ("auto", "bf16", "fp32")
 
-
-def settings_changes(saved: dict, wanted: dict, prefix: str = "") -> list[str]:
-    """``"key: saved -> wanted"`` for every setting (nested keys dotted) in which two settings dicts differ:
-    what a folder's earlier run or recording was made with, against what the command asks for now."""
-    changes = []
-    for key in sorted(saved.keys() | wanted.keys()):
-        old, new = saved.get(key), wanted.get(key)
-        if isinstance(old, dict) and isinstance(new, dict):
-            changes += settings_changes(old, new, f"{prefix}{key}.")
-        elif old != new:
-            changes.append(f"{prefix}{key}: {old!r} -> {new!r}")
-    return changes

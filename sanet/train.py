@@ -35,15 +35,14 @@ from sklearn.model_selection import StratifiedGroupKFold
 from torch import nn
 from tqdm import tqdm
 
-from kukapick.io import read_json, write_bytes_atomic, write_json_atomic
+from kukapick.io import read_json, settings_changes, write_bytes_atomic, write_json_atomic
 from kukapick import machine
 from kukapick.sanet.inputs import CachedStream, InputCache, Sample, index_samples, labels_by_head
 from kukapick.sanet.labels import HEAD_NAMES, accuracy_by_head
 from kukapick.sanet.model import SANet, SANetConfig
 from kukapick.envs.camera import Camera
 from kukapick.sanet.recording import SANET_CAMERA, camera_dict, camera_from_dict, dataset_camera, list_shards
-from kukapick.sanet.settings import (ABLATIONS, APPROACH_AXIS_WEIGHT, PRECISIONS, PRESETS, TCP_HUBER_BETA_CM, TrainPreset,
-                                     settings_changes)
+from kukapick.sanet.settings import ABLATIONS, APPROACH_AXIS_WEIGHT, PRECISIONS, PRESETS, TCP_HUBER_BETA_CM, TrainPreset
 
 
 def autocast_dtype(precision: str, device: str) -> torch.dtype | None:

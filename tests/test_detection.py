@@ -1,4 +1,5 @@
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -209,3 +210,117 @@ def test_every_backbone_builds_and_the_tiny_one_has_no_pretrained_weights():
         assert model.roi_heads.box_predictor.cls_score.out_features == 3
     with pytest.raises(ValueError, match="no coco weights for the tiny backbone"):
         initial_model(DetectorConfig(classes=["duck"], backbone="tiny"), "coco")
+
+
+@pytest.mark.parametrize("field, value, error",
+                         [("depth", "RGB", "<depth> is 'RGB'"), ("xmin", "inf", "<xmin> is 'inf'")])
+def test_a_non_numeric_depth_or_infinite_coordinate_names_the_file_and_field(tmp_path, field, value, error):
+    tiny_dataset(tmp_path, 2, seed=0)
+    xml = tmp_path / "000.xml"
+    xml.write_text(re.sub(f"<{field}>[^<]*</{field}>", f"<{field}>{value}</{field}>", xml.read_text(), count=1))
+    with pytest.raises(AnnotationError, match=error) as raised:
+        read_xml(xml)
+    assert "000.xml" in str(raised.value)
+    report = check_dataset(tmp_path)  # `detector check` lists the file instead of stopping
+    assert report["images"] == 1 and "000.xml" in report["bad_files"][0]["file"]
+    assert error in report["bad_files"][0]["reason"]
+
+
+def test_a_missing_or_empty_depth_means_rgb(tmp_path):
+    (tmp_path / "a.xml").write_text(HAND_WRITTEN.replace("<depth>3</depth>", "<depth></depth>"))
+    assert read_xml(tmp_path / "a.xml").depth == 3
+    (tmp_path / "a.xml").write_text(HAND_WRITTEN.replace("<depth>3</depth>", ""))
+    assert read_xml(tmp_path / "a.xml").depth == 3
+
+
+def test_a_validation_class_missing_from_training_names_the_file_before_training(tmp_path):
+    tiny_dataset(tmp_path / "data" / "train", 2, seed=0)
+    tiny_dataset(tmp_path / "data" / "val", 2, seed=1)
+    write_sample(tmp_path / "data" / "val", "odd", [BoxAnnotation("cube", 2, 2, 12, 12)])
+    with pytest.raises(AnnotationError, match=r"odd\.xml: object 1 \(cube\): unknown class"):
+        train_detector(DetectorTrainSettings(data_dir=tmp_path / "data", out_dir=tmp_path / "run", backbone="tiny",
+                                             epochs=1, min_size=64, max_size=64, progress=False))
+    assert not (tmp_path / "run").exists()  # refused before any training
+    from kukapick.detection.dataset import find_samples
+    from kukapick.detection.evaluate import targets_of
+
+    odd = [s for s in find_samples(tmp_path / "data" / "val")[0] if s.xml_path.name == "odd.xml"][0]
+    with pytest.raises(AnnotationError, match=r"odd\.xml: object 1 \(cube\)"):
+        targets_of(odd, ["ball", "duck"])
+
+
+def test_a_validation_set_without_objects_is_refused_naming_the_folder(tmp_path):
+    tiny_dataset(tmp_path / "data" / "train", 2, seed=0)
+    write_sample(tmp_path / "data" / "val", "empty", [])
+    with pytest.raises(ValueError, match=r"no validation objects to score in .*val"):
+        train_detector(DetectorTrainSettings(data_dir=tmp_path / "data", out_dir=tmp_path / "run", backbone="tiny",
+                                             epochs=1, min_size=64, max_size=64, progress=False))
+
+
+def test_a_run_always_leaves_a_model_even_unscored_and_in_a_new_nested_folder(tmp_path, monkeypatch):
+    import kukapick.detection.train as train_module
+
+    tiny_dataset(tmp_path / "data" / "train", 2, seed=0)
+    tiny_dataset(tmp_path / "data" / "val", 1, seed=1)
+    # mAP -1 is what torchmetrics reports when nothing can be scored: no epoch beats the starting -1.
+    monkeypatch.setattr(train_module, "compute_map", lambda *args: {"map": -1.0, "ap": {"0.8": -1.0}})
+    out = tmp_path / "runs" / "new" / "run"
+    train_detector(DetectorTrainSettings(data_dir=tmp_path / "data", out_dir=out, backbone="tiny", epochs=1,
+                                         batch_size=2, min_size=64, max_size=64, progress=False))
+    assert (out / "model.pth").is_file() and (out / "last.pth").is_file()
+
+
+def test_a_pretrained_run_resumes_with_its_frozen_norm_and_refuses_other_model_settings(tmp_path, monkeypatch):
+    import torchvision
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    (tmp_path / "torch" / "hub" / "checkpoints").mkdir(parents=True)
+    torch.save(torchvision.models.mobilenet_v3_large(weights=None).state_dict(),
+               tmp_path / "torch" / "hub" / "checkpoints" / "mobilenet_v3_large-8738ca79.pth")
+    tiny_dataset(tmp_path / "data" / "train", 2, seed=0)
+    tiny_dataset(tmp_path / "data" / "val", 1, seed=1)
+    options = {"data_dir": tmp_path / "data", "out_dir": tmp_path / "run", "backbone": "mobilenet_v3",
+               "weights": "imagenet", "batch_size": 2, "min_size": 64, "max_size": 64, "progress": False}
+    train_detector(DetectorTrainSettings(epochs=1, **options))
+    with pytest.raises(ValueError, match=r"other model settings \(min_size: 64 -> 96; weights: 'imagenet' -> 'none'\)"):
+        train_detector(DetectorTrainSettings(epochs=2, resume=True, **{**options, "min_size": 96, "weights": "none"}))
+    (tmp_path / "torch" / "hub" / "checkpoints" / "mobilenet_v3_large-8738ca79.pth").unlink()  # resuming needs none
+    resumed = train_detector(DetectorTrainSettings(epochs=2, resume=True, **options))
+    assert [e["epoch"] for e in resumed["history"]] == [1, 2]
+    assert Detector.load(tmp_path / "run").config.norm == "frozen"
+
+
+def test_a_last_pth_without_a_saved_config_still_resumes_from_the_options(tmp_path):
+    tiny_dataset(tmp_path / "data" / "train", 2, seed=0)
+    tiny_dataset(tmp_path / "data" / "val", 1, seed=1)
+    options = {"data_dir": tmp_path / "data", "out_dir": tmp_path / "run", "backbone": "tiny", "batch_size": 2,
+               "min_size": 64, "max_size": 64, "progress": False}
+    train_detector(DetectorTrainSettings(epochs=1, **options))
+    state = torch.load(tmp_path / "run" / "last.pth", weights_only=True)
+    del state["config"], state["weights"]  # as written before the config was saved
+    torch.save(state, tmp_path / "run" / "last.pth")
+    resumed = train_detector(DetectorTrainSettings(epochs=2, resume=True, **options))
+    assert [e["epoch"] for e in resumed["history"]] == [1, 2]
+    assert "config" in torch.load(tmp_path / "run" / "last.pth", weights_only=True)
+
+
+def test_predict_never_overwrites_an_input_an_existing_file_or_another_prediction(tmp_path):
+    from kukapick.detection.predict import predict_files
+
+    config = DetectorConfig(classes=["duck", "ball"], backbone="tiny", min_size=64, max_size=64)
+    save_model(build_model(config), config, tmp_path / "run" / "model.pth")
+    tiny_dataset(tmp_path / "a", 1, seed=0)
+    tiny_dataset(tmp_path / "b", 1, seed=1)
+    original = (tmp_path / "a" / "000.png").read_bytes()
+    with pytest.raises(FileExistsError, match=r"overwrite the input image .*a/000\.png"):
+        list(predict_files(tmp_path / "run", [tmp_path / "a" / "000.png"], tmp_path / "a"))
+    assert (tmp_path / "a" / "000.png").read_bytes() == original
+    with pytest.raises(ValueError, match=r"a/000\.png and .*b/000\.png would both be drawn to"):
+        list(predict_files(tmp_path / "run", [tmp_path / "a" / "000.png", tmp_path / "b" / "000.png"],
+                           tmp_path / "out"))
+    assert not (tmp_path / "out").exists()
+    assert len(list(predict_files(tmp_path / "run", [tmp_path / "a" / "000.png"], tmp_path / "out", 0.0))) == 1
+    drawn = (tmp_path / "out" / "000.png").read_bytes()
+    with pytest.raises(FileExistsError, match=r"out/000\.png already exists"):
+        list(predict_files(tmp_path / "run", [tmp_path / "b" / "000.png"], tmp_path / "out"))
+    assert (tmp_path / "out" / "000.png").read_bytes() == drawn

@@ -25,7 +25,8 @@ from kukapick.sanet.recording import (
     LABEL_FIELDS, SANET_CAMERA, SHARD_FIELDS, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera, dqn_action, list_shards,
     load_shard, occlude_gripper, orientation_for, record_dataset, visible_action,
 )
-from kukapick.sanet.settings import PRESETS, settings_changes
+from kukapick.io import settings_changes
+from kukapick.sanet.settings import PRESETS
 
 TINY = {"frame_hw": (48, 64), "crop_hw": (30, 20)}
 
