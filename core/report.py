@@ -1030,6 +1030,20 @@ def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_ro
             + table(["", *SANET_HEADS], rows))
 
 
+def _distractor_recording_note(robustness: dict) -> str:
+    """A sentence for distractor sets recorded before each episode set the look-alike's fingers at rest
+    (their results hold no ``recording``, or one without ``dqn_sha256``, which came a commit later)."""
+    early = [name for name, result in sorted(robustness.items())
+             if "distractor" in name and "dqn_sha256" not in (result.get("recording") or {})]
+    if not early:
+        return ""
+    names = ", ".join(f"`{name}`" for name in early)
+    return (f" {names} was recorded before each episode put the look-alike's fingers back at rest"
+            " (they kept the motion of the episodes recorded before, so an episode depended on those): its"
+            " command now records a slightly different set: other frames and, in some of the episodes the DQN"
+            " drives, other labels.")
+
+
 def _condition_order(test_set: str) -> int:
     """Robustness rows in the thesis's order: normal, distractor, occlusion, dim (by the folder's name)."""
     return next((rank for rank, condition in enumerate(("normal", "distractor", "occlusion", "dim"))
@@ -1176,7 +1190,8 @@ Machine: {machine_text(results, main)}.
                   f"Each set is 40 new episodes (`kukapick sanet dataset --out {set_prefix}CONDITION --episodes 40 --seed S"
                   f" --condition CONDITION{_sanet_size_flag(run)}`, seeds 1-4 for normal, distractor, occlusion, dim):"
                   " a look-alike WSG-50 gripper on the table, a cardboard patch over about half the gripper, light"
-                  " halved. SA-Net: mean ± SD over the fold models.", "", table(["", *SANET_HEADS], rows)]
+                  " halved. SA-Net: mean ± SD over the fold models." + _distractor_recording_note(robustness),
+                  "", table(["", *SANET_HEADS], rows)]
         lines += _other_run_robustness(ablations, robustness, run)
     if observe:
         lines += ["", "### Resources and the observer (Tables 4.12 and 4.13)", "",

@@ -20,7 +20,7 @@ from kukapick.sanet.centroid import CentroidTracker, centroid_predictions
 from kukapick.sanet.inputs import Sample, ShardStream, index_samples
 from kukapick.sanet.labels import GRID, HEAD_NAMES, HEADING_NAMES, NUM_CLASSES, accuracy_by_head
 from kukapick.envs.kuka_pick_env import ACTION_NAMES
-from kukapick.sanet.recording import dataset_camera, list_shards, load_shard
+from kukapick.sanet.recording import dataset_camera, dataset_settings, list_shards, load_shard
 from kukapick.sanet.train import fold_splits, load_model, predict_stream, read_report
 
 CLASS_NAMES = {"theta": HEADING_NAMES, "action": ACTION_NAMES}
@@ -250,7 +250,7 @@ def robustness(run: Path, test_sets: Sequence[Path], device: str = "cpu",
             per_fold.append(accuracy_percent(*predict_stream(model, stream, device)))
         baseline = accuracy_percent(*centroid_predictions(tracker, shards, samples))
         results[Path(test_set).name] = {
-            "samples": len(samples),
+            "samples": len(samples), "recording": dataset_settings(test_set),  # how the set was recorded
             "sanet": {name: [fold[name] for fold in per_fold] for name in HEAD_NAMES},
             "centroid": {name: [baseline[name]] for name in HEAD_NAMES},
         }

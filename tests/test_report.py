@@ -272,6 +272,18 @@ def test_a_from_scratch_run_on_another_cpu_gets_a_bullet_naming_it(root: Path):
             f" {main['successes'] - 2}/100 |") in report.readme_table(root)
 
 
+def test_a_distractor_set_recorded_before_the_fingers_were_reset_says_so(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    distractor = next(name for name in main_json["robustness"] if "distractor" in name)
+    note = f"`{distractor}` was recorded before each episode put the look-alike's fingers back at rest"
+    assert note in report.results_markdown(root)  # the committed scores: the set's recording unknown
+
+    def recorded_now(data):
+        data["robustness"][distractor]["recording"] = {"seed": 2, "config": {}, "camera": {}, "dqn_sha256": None}
+    _edit(root, "sanet_quick.json", recorded_now)
+    assert note not in report.results_markdown(root)
+
+
 def test_a_later_runs_robustness_scores_sit_beside_the_main_runs_on_each_set(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
     main_name, test_set = main_json["main_run"], next(name for name in main_json["robustness"] if "occlusion" in name)

@@ -879,6 +879,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     assert "no_main.json names no main run among its runs" in capsys.readouterr().err
     robustness = payload["robustness"]["data"]
     assert len(robustness["sanet"]["x"]) == 2 and len(robustness["centroid"]["x"]) == 1
+    assert robustness["recording"] == json.loads((root / "dataset.json").read_text())["settings"]  # how the set was made
     errors = json.loads((tmp_path / "eval.json").read_text())["state_errors"]
     assert payload["runs"][str(run)]["state_errors"] == errors  # each run's row holds its own
     arrays = held_out_arrays(run)
