@@ -327,6 +327,8 @@ class InputCache:
         with FileLock(folder.parent / f"{folder.name}.lock"):
             if meta.is_file() and read_json(meta).get("key") == key:
                 return cls(folder)
+            for stale in folder.parent.glob(f"{folder.name}.partial.*"):  # a killed build's: none other runs now
+                shutil.rmtree(stale, ignore_errors=True)
             partial = Path(tempfile.mkdtemp(prefix=f"{folder.name}.partial.", dir=folder.parent))
             try:
                 cls._write(partial, shards, samples, frame_hw, crop_hw, camera, detection, progress, occluded)

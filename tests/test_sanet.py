@@ -659,7 +659,7 @@ def test_occlusion_augmentation_reproduces_the_occlusion_test_sets_frames(tiny_d
     assert all(a != b for a, b in zip(source["hidden"], source["plain"])) and any(source["hidden"]) and any(source["plain"])
 
 
-def test_an_input_cache_is_built_under_a_lock_that_other_builds_wait_for(tiny_dataset, tmp_path, monkeypatch):
+def test_an_input_cache_is_built_under_a_lock_and_clears_a_killed_builds_folder(tiny_dataset, tmp_path, monkeypatch):
     import threading
 
     from filelock import FileLock, Timeout
@@ -682,8 +682,11 @@ def test_an_input_cache_is_built_under_a_lock_that_other_builds_wait_for(tiny_da
         write(cls, partial, *args)
 
     monkeypatch.setattr(InputCache, "_write", classmethod(write_and_try_the_lock))
-    InputCache.build(data, shards, index_samples(shards)[:2], **TINY, progress=False)
-    assert held == [True]
+    (height, width), (crop_height, crop_width) = TINY["frame_hw"], TINY["crop_hw"]
+    killed = data / ".sanet_cache" / f"{height}x{width}_{crop_height}x{crop_width}_box.partial.x1"
+    killed.mkdir(parents=True)  # what a build killed with SIGKILL leaves behind
+    cache = InputCache.build(data, shards, index_samples(shards)[:2], **TINY, progress=False)
+    assert held == [True] and not killed.exists() and cache.folder.name == killed.name.split(".partial.")[0]
 
 
 def test_a_failed_cache_build_leaves_no_partial_folder(tiny_dataset, tmp_path):
