@@ -19,7 +19,9 @@ when the TCP moved at least half a step along its axis, ``stop`` (0) when it sta
 -1 (unusable) otherwise, e.g. an unreachable target or the workspace edge.
 
 Each episode is one compressed NPZ shard (:data:`SHARD_FIELDS`), written atomically; an interrupted
-run resumes where it stopped. Conditions for the robustness sets: ``distractor`` (a look-alike WSG-50
+run resumes where it stopped. ``dataset.json`` says how the folder was recorded and, once complete, how
+many episodes it holds: :func:`list_shards` takes those, and refuses a recording that did not finish.
+Conditions for the robustness sets: ``distractor`` (a look-alike WSG-50
 gripper on the table), ``occlusion`` (a cardboard-coloured patch over about half of the gripper,
 painted into the image in front of it) and ``dim`` (ambient and diffuse light halved).
 """
