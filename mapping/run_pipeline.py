@@ -42,7 +42,8 @@ def render_stage(data: Path, images: int) -> bool:
     if marker.is_file():
         return False
     if data.exists():
-        print(f"      {data} holds an interrupted render (no {marker.name}): rendering it again")
+        print(f"      {data} has no {marker.name} (an interrupted render, or one from before it was written): "
+              "rendering it again")
         shutil.rmtree(data)
     print(f"[1/6] rendering {images} detector images into {data}")
     write_json_atomic(marker, render_dataset(data, images))
