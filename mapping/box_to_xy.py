@@ -16,6 +16,10 @@ from __future__ import annotations
 
 import io
 import os
+import pickle
+import struct
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -122,15 +126,21 @@ def load_dataset(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise FileNotFoundError(f"mapping dataset not found: {path}")
     try:
-        with np.load(path, allow_pickle=False) as data:
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):  # a .npy: one bare array
+            raise ValueError("one array, not an archive of named fields")
+        with loaded as data:
             arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError) as error:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
         raise ValueError(f"{path} is not a mapping dataset (.npz): {error}") from error
     missing = {"boxes_xyxy", "xy_m", "classes"} - set(arrays)
     if missing:
         raise ValueError(f"{path} lacks the field(s) {sorted(missing)}")
-    if arrays["boxes_xyxy"].ndim != 2 or arrays["boxes_xyxy"].shape[1] != 4 or len(arrays["xy_m"]) != len(arrays["boxes_xyxy"]):
-        raise ValueError(f"{path}: boxes_xyxy must be (N, 4) and xy_m (N, 2)")
+    n = len(arrays["boxes_xyxy"])
+    expected = {"boxes_xyxy": (n, 4), "xy_m": (n, 2), "classes": (n,), "scales": (n,), "z_m": (n,)}
+    for name, shape in expected.items():
+        if name in arrays and arrays[name].shape != shape:
+            raise ValueError(f"{path}: {name} is {arrays[name].shape}, expected {shape} (N = {n} boxes)")
     return arrays
 
 
@@ -182,8 +192,9 @@ class BoxToXY(nn.Module):
 
     @classmethod
     def load(cls, path: Path) -> BoxToXY:
-        path = _checkpoint_path(path)
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        checkpoint = _read_checkpoint(path)
+        if "hidden" not in checkpoint:
+            raise ValueError(f"{path} holds one model per class: load it with MappingSet.load")
         model = cls(tuple(int(h) for h in checkpoint["hidden"]))
         model.load_state_dict(checkpoint["state"])
         return model.eval()
@@ -258,8 +269,7 @@ class MappingSet:
     @classmethod
     def load(cls, path: Path) -> MappingSet:
         """A run folder or ``mapping.pth``; a single-model checkpoint (format 1) becomes a shared model."""
-        path = _checkpoint_path(path)
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        checkpoint = _read_checkpoint(path)
         if "models" not in checkpoint:
             return cls({cls.SHARED: BoxToXY.load(path)})
         models = {}
@@ -420,6 +430,19 @@ def plot_errors(mlp_error: np.ndarray, baseline_error: np.ndarray, png: Path, la
     axis.grid(alpha=0.3)
     figure.tight_layout()
     save_figure_atomic(figure, png)
+
+
+def _read_checkpoint(path: Path) -> dict:
+    """A mapping checkpoint (one model's ``hidden`` and ``state``, or per-class ``models``); ValueError
+    naming the file when it is none (a detector's ``model.pth``, say)."""
+    path = _checkpoint_path(path)
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, ValueError, pickle.UnpicklingError, struct.error) as error:
+        raise ValueError(f"{path} is not a mapping model: {error}") from error
+    if not isinstance(checkpoint, dict) or not ("models" in checkpoint or {"hidden", "state"} <= checkpoint.keys()):
+        raise ValueError(f"{path} is not a mapping model: it holds neither 'models' nor 'hidden' and 'state'")
+    return checkpoint
 
 
 def _checkpoint_path(path: Path) -> Path:

@@ -63,6 +63,25 @@ def test_bad_mapping_dataset_is_named(tmp_path):
     np.savez(tmp_path / "partial.npz", boxes_xyxy=np.zeros((3, 4)))
     with pytest.raises(ValueError, match="xy_m"):
         load_dataset(tmp_path / "partial.npz")
+    (tmp_path / "empty.npz").write_bytes(b"")
+    np.save(tmp_path / "bare.npy", np.zeros(3))
+    for name in ("empty.npz", "bare.npy"):
+        with pytest.raises(ValueError, match=f"{name} is not a mapping dataset"):
+            load_dataset(tmp_path / name)
+    boxes, classes = np.zeros((3, 4)), np.array(["duck"] * 3)
+    for field, fields in (("xy_m", {"xy_m": np.zeros(3), "classes": classes}),
+                          ("classes", {"xy_m": np.zeros((3, 2)), "classes": classes[:2]})):
+        np.savez(tmp_path / "shapes.npz", boxes_xyxy=boxes, **fields)
+        with pytest.raises(ValueError, match=rf"shapes.npz: {field} is \(\d+,\), expected"):
+            load_dataset(tmp_path / "shapes.npz")
+
+
+def test_a_file_that_is_no_mapping_model_is_named(tmp_path):
+    torch.save({"model": {}, "config": {}}, tmp_path / "model.pth")  # a detector's, say
+    (tmp_path / "junk.pth").write_bytes(b"junk")
+    for name in ("model.pth", "junk.pth"):
+        with pytest.raises(ValueError, match=f"{name} is not a mapping model"):
+            MappingSet.load(tmp_path / name)
 
 
 def test_one_mlp_per_class_learns_what_a_shared_one_cannot(tmp_path):
