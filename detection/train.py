@@ -27,10 +27,6 @@ from kukapick.detection.evaluate import compute_map
 from kukapick.detection.model import Detector, DetectorConfig, build_model, initial_model, save_model
 from kukapick.io import settings_changes, write_json_atomic
 
-#: Settings that define the model (and so must match on ``--resume``); epochs, learning rate and the
-#: like may change between a run and its resumption.
-MODEL_SETTINGS = ("classes", "backbone", "min_size", "max_size", "weights")
-
 
 @dataclass
 class DetectorTrainSettings:
@@ -136,10 +132,11 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
 
     # 2. Model and optimiser: fresh from --weights, or rebuilt from the config last.pth was saved with
     # (a pretrained start freezes its norm layers and early stages, which the options alone do not say).
+    # The settings that define the model must match on --resume; epochs, learning rate and the like may change.
     wanted = {"classes": classes, "backbone": settings.backbone, "min_size": settings.min_size,
               "max_size": settings.max_size, "weights": str(settings.weights)}
     if saved_config:
-        saved = {**{k: saved_config.get(k) for k in MODEL_SETTINGS if k != "weights"}, "weights": state["weights"]}
+        saved = {**{key: saved_config.get(key) for key in wanted}, "weights": state["weights"]}
         if changes := settings_changes(saved, wanted):
             raise ValueError(f"{last} was trained with other model settings ({'; '.join(changes)}); resume with "
                              f"the run's own options or choose another --out")

@@ -4,10 +4,10 @@ No learning beyond two calibrations read off the training shards: the gripper's 
 colour-distance threshold that keeps 90% of its pixels), and the median offset from the tracked 3-D
 point to the tool centre point. Per frame: pixels within the threshold of the gripper colour -> their
 points back-projected through the camera -> the per-axis median of those 3-D points -> the grid cell
-(X, Y, Z). The
-action is the axis of the centroid's largest displacement between frames t-2g and t, the first and the
-last of the triple (``stop`` below half a step per frame); theta is the principal axis of the matched pixels' 3-D points, signed away
-from the robot's base horizontally and downwards vertically. Anything of the same colour (the
+(X, Y, Z). The action is the axis of the centroid's largest displacement between frames t-2g and t,
+the first and the last of the triple (``stop`` below half a step per frame); theta is the principal
+axis of the matched pixels' 3-D points, signed away from the robot's base horizontally and downwards
+vertically. Anything of the same colour (the
 look-alike, the cardboard patch hiding it) moves the centroid: that is the weakness SA-Net's crop and
 learned features address.
 """

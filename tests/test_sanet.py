@@ -319,9 +319,15 @@ def test_dataset_shards_and_manifest(tiny_dataset, tmp_path):
         dataset_camera(tmp_path)
 
 
+def _copy_dataset(root, out):
+    """A copy of a dataset folder without its input cache."""
+    shutil.copytree(root, out, ignore=shutil.ignore_patterns(".sanet_cache"))
+    return out
+
+
 def _copy_with_episodes(root, out, episodes: int):
     """A copy of the tiny dataset (no input cache), re-recorded with its first ``episodes`` episodes."""
-    shutil.copytree(root, out, ignore=shutil.ignore_patterns(".sanet_cache"))
+    _copy_dataset(root, out)
     record_dataset(out, episodes, seed=3, config=RecordingConfig(frames_per_episode=16, dqn_fraction=0.0,
                                                                  segment_steps=(12, 16)))
     return out
@@ -581,8 +587,7 @@ def test_the_input_cache_matches_the_shard_stream_and_is_reused(tiny_dataset):
 
 
 def test_the_input_cache_is_rebuilt_for_a_folder_recorded_again_in_another_condition(tiny_dataset, tmp_path):
-    data = tmp_path / "data"
-    shutil.copytree(tiny_dataset[0], data, ignore=shutil.ignore_patterns(".sanet_cache"))
+    data = _copy_dataset(tiny_dataset[0], tmp_path / "data")
     shards = list_shards(data)
     samples = index_samples(shards)[:4]
     first = InputCache.build(data, shards, samples, **TINY, progress=False)
@@ -664,8 +669,7 @@ def test_an_input_cache_is_built_under_a_lock_and_clears_a_killed_builds_folder(
 
     from filelock import FileLock, Timeout
 
-    data = tmp_path / "data"
-    shutil.copytree(tiny_dataset[0], data, ignore=shutil.ignore_patterns(".sanet_cache"))
+    data = _copy_dataset(tiny_dataset[0], tmp_path / "data")
     shards = list_shards(data)
     held = []
     write = InputCache._write.__func__
