@@ -129,7 +129,8 @@ def _detector_train(args: argparse.Namespace) -> int:
     summary = train_detector(DetectorTrainSettings(
         data_dir=Path(args.data), out_dir=Path(args.out), classes=args.classes, weights=args.weights,
         val_dir=Path(args.val) if args.val else None,
-        annotations_dir=Path(args.annotations) if args.annotations else None, skip_bad=args.skip_bad,
+        annotations_dir=Path(args.annotations) if args.annotations else None,
+        val_annotations_dir=Path(args.val_annotations) if args.val_annotations else None, skip_bad=args.skip_bad,
         resume=args.resume, device=args.device, seed=args.seed, max_train_images=args.max_train_images, **chosen,
     ))
     print(f"best validation mAP {summary['best_val_map']:.3f}; model in {args.out}/model.pth")
@@ -144,6 +145,8 @@ def _detector_eval(args: argparse.Namespace) -> int:
     detector = Detector.load(Path(args.model), classes=args.classes, device=args.device)
     samples, _ = load_samples(Path(args.data), detector.config.classes,
                               Path(args.annotations) if args.annotations else None, args.skip_bad)
+    if not samples:
+        raise ValueError(f"no usable images in {args.data} to evaluate")
     report = evaluate_detector(detector, samples)
     print(f"{report['images']} images: mAP@[.5:.95] {report['map']:.3f}, "
           + ", ".join(f"AP@{iou} {ap:.3f}" for iou, ap in report["ap"].items())
@@ -309,7 +312,9 @@ def build_parser() -> argparse.ArgumentParser:
     dtrain.add_argument("--max-size", type=_positive_int, help="longer image side inside the model (px)")
     dtrain.add_argument("--max-train-images", type=_positive_int, help="train on the first N images only")
     dtrain.add_argument("--val", metavar="DIR", help="validation folder (default DATA/val)")
-    dtrain.add_argument("--annotations", metavar="DIR", help="XML folder, if not beside the images")
+    dtrain.add_argument("--annotations", metavar="DIR", help="XML folder of the training images, if not beside them")
+    dtrain.add_argument("--val-annotations", metavar="DIR",
+                        help="XML folder of the validation images, if not beside them")
     dtrain.add_argument("--skip-bad", action="store_true", help="leave bad files out (each is listed)")
     dtrain.add_argument("--resume", action="store_true", help="continue from RUN/last.pth")
     dtrain.add_argument("--seed", type=int, default=0)
@@ -319,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     deval.add_argument("--model", required=True, metavar="RUN", help="run folder, model.pth or a detecto .pth")
     deval.add_argument("--data", required=True, metavar="DIR")
     deval.add_argument("--classes", nargs="+", help="needed for a bare detecto file")
-    deval.add_argument("--annotations", metavar="DIR")
+    deval.add_argument("--annotations", metavar="DIR", help="XML folder, if not beside the images")
     deval.add_argument("--skip-bad", action="store_true")
     deval.add_argument("--json", metavar="PATH")
     deval.add_argument("--pr-png", metavar="PATH", help="precision-recall plot")

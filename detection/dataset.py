@@ -4,7 +4,8 @@ Reading works on any LabelImg folder, rendered or annotated by a person: XML fil
 or in a folder of their own, ``.jpg``/``.jpeg``/``.png`` images, float coordinates, ``difficult``
 objects. The XML is the index: each file names its image (``filename``), looked up in the image
 folder. Files are always taken in sorted order. Box coordinates are pixel coordinates as LabelImg
-stores them (0-based canvas positions), used as they are.
+stores them (the drawn corners' canvas positions, truncated; xmin and ymin at least 1), used as they
+are, on the image's pixels as stored (EXIF orientation ignored, as LabelImg ignores it).
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ def validate(sample: Sample, classes: list[str] | None) -> list[str]:
     where = str(sample.xml_path)
     if not sample.image_path.is_file():
         return [f"{where}: image {sample.image_path} is missing"]
-    image = cv2.imread(str(sample.image_path), cv2.IMREAD_UNCHANGED)
+    image = cv2.imread(str(sample.image_path), cv2.IMREAD_UNCHANGED)  # as stored, like read_rgb
     if image is None:
         return [f"{where}: image {sample.image_path} cannot be read"]
     problems = []
@@ -142,8 +143,12 @@ def collect_classes(samples: list[Sample]) -> list[str]:
 
 
 def read_rgb(path: Path) -> np.ndarray:
-    """An image file as (H, W, 3) uint8 RGB."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    """An image file as (H, W, 3) uint8 RGB, its pixels as stored.
+
+    A JPEG's EXIF orientation is ignored, as LabelImg ignores it (HumanSignal/labelImg#198): a phone
+    photo's boxes were drawn on the unrotated pixels, and :func:`validate` checks them against those.
+    """
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if image is None:
         raise AnnotationError(f"image {path} cannot be read")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)

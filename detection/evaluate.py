@@ -82,21 +82,25 @@ def compute_map(detector: Detector, samples: list[Sample], classes: list[str]) -
 
 def count_matches(predictions: list[dict], targets: list[dict], classes: list[str],
                   score_threshold: float = 0.95, iou_threshold: float = 0.8) -> dict[str, dict[str, int]]:
-    """TP / FN / FP per class: greedy one-to-one matching, best score first, as the seed's table."""
+    """TP / FN / FP per class: greedy one-to-one matching, best score first, as the seed's table.
+
+    As in the AP, a difficult object (``iscrowd``) is neither a hit nor a miss, and a detection of it
+    that matches no other object is not a false positive."""
     counts = {name: {"tp": 0, "fn": 0, "fp": 0} for name in classes}
     for prediction, target in zip(predictions, targets):
+        difficult = target["iscrowd"].bool()
         for class_id, name in enumerate(classes, start=1):
             keep = (prediction["labels"] == class_id) & (prediction["scores"] > score_threshold)
             boxes = prediction["boxes"][keep][prediction["scores"][keep].argsort(descending=True)]
-            truth = target["boxes"][target["labels"] == class_id]
+            of_class = target["labels"] == class_id
+            truth, ignored = target["boxes"][of_class & ~difficult], target["boxes"][of_class & difficult]
             matched = torch.zeros(len(truth), dtype=torch.bool)
-            ious = box_iou(boxes, truth) if len(boxes) and len(truth) else torch.zeros(len(boxes), len(truth))
-            for row in ious:
-                row = row.masked_fill(matched, -1.0)
-                if row.numel() and row.max() > iou_threshold:
-                    matched[row.argmax()] = True
+            for box in boxes:
+                ious = box_iou(box[None], truth)[0].masked_fill(matched, -1.0)
+                if ious.numel() and ious.max() > iou_threshold:
+                    matched[ious.argmax()] = True
                     counts[name]["tp"] += 1
-                else:
+                elif not (len(ignored) and box_iou(box[None], ignored).max() > iou_threshold):
                     counts[name]["fp"] += 1
             counts[name]["fn"] += int((~matched).sum())
     return counts

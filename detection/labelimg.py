@@ -10,7 +10,7 @@ accepts float coordinates (``int(float(x))``); so does ours. User files are pars
 from __future__ import annotations
 
 import xml.etree.ElementTree as ElementTree
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import defusedxml.ElementTree as SafeElementTree
@@ -23,7 +23,8 @@ class AnnotationError(ValueError):
 
 @dataclass(frozen=True)
 class BoxAnnotation:
-    """One object: class name and pixel box (xmin, ymin, xmax, ymax), LabelImg's 1-based integers."""
+    """One object: class name and pixel box (xmin, ymin, xmax, ymax) as LabelImg writes it: the
+    canvas positions of the drawn corners truncated to integers, xmin and ymin raised to at least 1."""
 
     name: str
     xmin: int
@@ -50,7 +51,6 @@ class ImageAnnotation:
     verified: bool = False
     folder: str = ""
     path: str = ""
-    extra: dict = field(default_factory=dict, compare=False)
 
 
 def to_xml(annotation: ImageAnnotation) -> str:
@@ -112,7 +112,8 @@ def read_xml(path: Path) -> ImageAnnotation:
         xmin, ymin, xmax, ymax = (_number(bndbox, tag, f"{where} ({name})")
                                   for tag in ("xmin", "ymin", "xmax", "ymax"))
         objects.append(BoxAnnotation(name, xmin, ymin, xmax, ymax,
-                                     difficult=_flag(element, "difficult"), truncated=_flag(element, "truncated")))
+                                     difficult=_flag(element, "difficult", f"{where} ({name})"),
+                                     truncated=_flag(element, "truncated", f"{where} ({name})")))
     return ImageAnnotation(
         filename=filename, width=width, height=height, depth=depth, objects=tuple(objects),
         verified=root.get("verified") == "yes", folder=(root.findtext("folder") or ""),
@@ -135,6 +136,11 @@ def _number(element: ElementTree.Element, tag: str, where: object) -> int:
         raise AnnotationError(f"{where}: <{tag}> is {text!r}, not a finite number") from error
 
 
-def _flag(element: ElementTree.Element, tag: str) -> bool:
-    text = element.findtext(tag)
-    return bool(text and text.strip() not in ("0", ""))
+def _flag(element: ElementTree.Element, tag: str, where: object) -> bool:
+    """LabelImg's 0/1 flags; absent or empty means 0, and "true"/"false" (other tools) are understood."""
+    text = (element.findtext(tag) or "").strip()
+    if text.lower() in ("", "0", "false"):
+        return False
+    if text.lower() in ("1", "true"):
+        return True
+    raise AnnotationError(f"{where}: <{tag}> is {text!r}, expected 0 or 1")

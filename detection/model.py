@@ -3,8 +3,9 @@
 Why torchvision directly and not detecto: detecto 1.2.2 is used only as a *format*. Its model is
 torchvision's Faster R-CNN with a replaced box predictor and ``["__background__"] + classes`` as
 labels, and ``Model.save`` writes the plain ``state_dict``; we keep exactly that layout, so a
-``model.pth`` saved by detecto loads here (``Detector.load(path, classes=[...])``) and ours loads in
-``detecto.core.Model.load``. Everything else of detecto is left out because of its defects on
+``model.pth`` saved by detecto loads here (``Detector.load(path, classes=[...])``), and one of our
+ResNet-50 models loads in ``detecto.core.Model.load`` (detecto builds only that backbone; it then feeds
+the model ImageNet-normalised images rescaled to 800 px, so its predictions differ from ours). Everything else of detecto is left out because of its defects on
 today's stack: building its model downloads weights even with ``pretrained=False`` (it never passes
 ``weights_backbone``), its ``Dataset`` breaks under pandas 3 and drops images without objects, file
 order is unsorted, images are normalised twice (its ImageNet ``Normalize`` and then torchvision's),
@@ -59,7 +60,8 @@ class DetectorConfig:
     max_size: int = 640
     #: "frozen" (FrozenBatchNorm2d, as pretrained torchvision and detecto models) or "batch".
     norm: str = "batch"
-    #: FrozenBatchNorm2d's epsilon: torchvision sets 0 for its COCO weights, and detecto inherits that.
+    #: FrozenBatchNorm2d's epsilon: torchvision sets 0 for its ResNet-50 COCO weights (not for its
+    #: MobileNet ones), and detecto inherits that.
     frozen_norm_eps: float = 1e-5
     #: "torchvision" (inputs in [0, 1]) or "detecto" (ImageNet-normalised before torchvision's own).
     input_normalisation: str = "torchvision"
@@ -99,7 +101,8 @@ def build_model(config: DetectorConfig, num_classes: int | None = None) -> Faste
     features = mobilenet_backbone(backbone_name="mobilenet_v3_large", weights=None, fpn=True,
                                   norm_layer=norm_layer, trainable_layers=3 if frozen else 6)
     # torchvision's MobileNet anchors start at 32 px; at the quick preset's 320 px rescale the objects
-    # are about 27 px across, too small to overlap a 32 px anchor by the RPN's 0.7 IoU.
+    # are about 27 px across, too small to overlap a 32 px anchor by the RPN's 0.7 IoU. (COCO weights'
+    # RPN learned its box offsets on those larger anchors; fine-tuning relearns them.)
     anchors = AnchorGenerator(((16, 32, 64, 128, 256),) * 3, ((0.5, 1.0, 2.0),) * 3)
     return FasterRCNN(features, num_classes, rpn_anchor_generator=anchors, **kwargs)
 
@@ -161,7 +164,8 @@ def initial_model(config: DetectorConfig, weights: str) -> FasterRCNN:
     if weights == "none":
         return build_model(config)
     if weights == "coco":
-        config.norm, config.frozen_norm_eps = "frozen", 0.0
+        # torchvision overwrites the epsilon with 0 only for fasterrcnn_resnet50_fpn's COCO weights.
+        config.norm, config.frozen_norm_eps = "frozen", 0.0 if config.backbone == "resnet50" else 1e-5
         model = build_model(config, num_classes=91)
         model.load_state_dict(load_state_dict_file(hub_weights_path(config.backbone, "coco")))
         in_features = model.roi_heads.box_predictor.cls_score.in_features
@@ -178,7 +182,12 @@ def initial_model(config: DetectorConfig, weights: str) -> FasterRCNN:
             raise ValueError(f"ImageNet weights do not fit the {config.backbone} backbone: missing {missing[:5]}")
         return model
     state = load_state_dict_file(Path(weights))
-    config.norm = "batch" if any(k.endswith("num_batches_tracked") for k in state) else "frozen"
+    meta = Path(weights).with_suffix(".json")
+    if meta.is_file():  # one of our model.pth files: its model.json says how its norm layers were built
+        source = read_json(meta)
+        config.norm, config.frozen_norm_eps = source["norm"], source["frozen_norm_eps"]
+    else:  # save_model leaves BatchNorm's step counters out, so only a bare file can be judged by them
+        config.norm = "batch" if any(k.endswith("num_batches_tracked") for k in state) else "frozen"
     model = build_model(config)
     _load_matching(model, state, Path(weights))
     return model
@@ -198,7 +207,7 @@ def _load_matching(model: nn.Module, state: dict[str, torch.Tensor], source: Pat
     head = ("roi_heads.box_predictor.",)
     usable = {k: v for k, v in state.items() if k in own and (own[k].shape == v.shape or not k.startswith(head))}
     skipped_head = [k for k in state if k.startswith(head) and k in own and own[k].shape != state[k].shape]
-    missing = [k for k in own if k not in usable and not k.startswith(head)]
+    missing = [k for k in own if k not in usable and not k.startswith(head) and not k.endswith("num_batches_tracked")]
     if missing:
         raise ValueError(f"{source} does not fit a {model.__class__.__name__} of this backbone: "
                          f"missing {missing[:5]}{' ...' if len(missing) > 5 else ''}")

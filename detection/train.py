@@ -4,8 +4,10 @@ Data: ``DATA/train`` and ``DATA/val`` (or ``--val``), each a LabelImg folder. Au
 sim: colour jitter and horizontal flips (boxes flipped with the image). SGD with momentum, linear
 warm-up then cosine decay, a progress bar with the losses, validation mAP each epoch *in eval mode*,
 the best epoch kept as ``model.pth`` + ``model.json``, ``last.pth`` (weights, optimiser, scheduler,
-epoch, the model's config and weights source) for ``--resume``; all written atomically. A resumed run
-rebuilds the model it saved, and refuses a command whose model settings differ from it.
+epoch, random generators, the model's config and weights source) for ``--resume``; all written
+atomically. A resumed run rebuilds the model it saved, refuses a command whose model settings differ
+from it, and goes on with the data order, augmentations and box sampling an uninterrupted run would have
+drawn.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ class DetectorTrainSettings:
     max_size: int = 640
     val_dir: Path | None = None
     annotations_dir: Path | None = None
+    val_annotations_dir: Path | None = None
     skip_bad: bool = False
     resume: bool = False
     max_train_images: int | None = None
@@ -71,8 +74,7 @@ class DetectionDataset(Dataset):
         labels = torch.tensor([self.class_index[b.name] for b in objects], dtype=torch.int64)
         if self.augment:
             image, boxes = self._augment(image, boxes)
-        return image, {"boxes": boxes, "labels": labels,
-                       "iscrowd": torch.tensor([b.difficult for b in objects], dtype=torch.int64)}
+        return image, {"boxes": boxes, "labels": labels}
 
     def _augment(self, image: torch.Tensor, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         brightness, contrast = self.rng.uniform(0.75, 1.25), self.rng.uniform(0.8, 1.2)
@@ -88,6 +90,19 @@ class DetectionDataset(Dataset):
 
 def collate(batch: list) -> tuple[list, list]:
     return [item[0] for item in batch], [item[1] for item in batch]
+
+
+def _seed_worker_augmentation(worker_id: int) -> None:
+    """Give each loader worker's copy of the dataset its own augmentation stream: the copies would
+    otherwise all repeat the main process's, every epoch. DataLoader seeds torch per worker and epoch."""
+    info = torch.utils.data.get_worker_info()
+    info.dataset.rng.seed(torch.initial_seed())
+
+
+def _as_random_state(saved: Any) -> tuple:
+    """``random.Random.getstate()`` back from ``torch.load``, which may return its tuples as lists."""
+    version, internal, gauss = saved
+    return int(version), tuple(int(v) for v in internal), gauss
 
 
 def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
@@ -117,7 +132,7 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
     classes = known or collect_classes(train_samples)
     if not classes:
         raise ValueError(f"no objects in the {len(train_samples)} training image(s) of {train_dir}: nothing to learn")
-    val_samples, val_skipped = load_samples(val_dir, classes, settings.annotations_dir, settings.skip_bad)
+    val_samples, val_skipped = load_samples(val_dir, classes, settings.val_annotations_dir, settings.skip_bad)
     for problem in skipped + val_skipped:
         print(f"skipped: {problem}")
     if not val_samples:
@@ -126,9 +141,10 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
     if not any(not box.difficult for s in val_samples for box in s.annotation.objects):
         raise ValueError(f"no validation objects to score in {val_dir} (its {len(val_samples)} image(s) hold no "
                          f"object, or only difficult ones); annotate some or pass another --val")
-    loader = DataLoader(DetectionDataset(train_samples, classes, augment=True, seed=settings.seed),
-                        batch_size=settings.batch_size, shuffle=True, collate_fn=collate,
-                        num_workers=settings.workers, generator=torch.Generator().manual_seed(settings.seed))
+    train_set = DetectionDataset(train_samples, classes, augment=True, seed=settings.seed)
+    loader = DataLoader(train_set, batch_size=settings.batch_size, shuffle=True, collate_fn=collate,
+                        num_workers=settings.workers, generator=torch.Generator().manual_seed(settings.seed),
+                        worker_init_fn=_seed_worker_augmentation)
 
     # 2. Model and optimiser: fresh from --weights, or rebuilt from the config last.pth was saved with
     # (a pretrained start freezes its norm layers and early stages, which the options alone do not say).
@@ -150,8 +166,12 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
     optimiser = torch.optim.SGD(parameters, lr=settings.learning_rate, momentum=0.9, weight_decay=1e-4)
     total_iterations = settings.epochs * len(loader)
     warmup = min(200, max(total_iterations // 10, 1))
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda i: min(1.0, (i + 1) / warmup) * 0.5 * (
-        1 + math.cos(math.pi * min(i, total_iterations) / max(total_iterations, 1))))
+
+    def lr_factor(iteration: int) -> float:
+        return min(1.0, (iteration + 1) / warmup) * 0.5 * (
+            1 + math.cos(math.pi * min(iteration, total_iterations) / max(total_iterations, 1)))
+
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lr_factor)
     start_epoch, best_map, history = 0, -1.0, []
     if state is not None:
         try:
@@ -161,8 +181,17 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
             raise ValueError(f"{last} does not fit the model these options build ({str(error).splitlines()[0]}); "
                              f"resume with the run's own options or choose another --out") from error
         schedule.load_state_dict(state["schedule"])
+        # The saved schedule holds the learning rate the run started with: a new --learning-rate takes over.
+        for group in optimiser.param_groups:
+            group["initial_lr"], group["lr"] = settings.learning_rate, settings.learning_rate * lr_factor(
+                schedule.last_epoch)
+        schedule.base_lrs = [settings.learning_rate] * len(optimiser.param_groups)
         start_epoch, best_map = int(state["epoch"]) + 1, float(state["best_map"])
         history = list(state.get("history", []))
+        if "random" in state:  # absent in a last.pth of before: the generators then start afresh
+            loader.generator.set_state(state["random"]["order"])
+            train_set.rng.setstate(_as_random_state(state["random"]["augmentation"]))
+            torch.set_rng_state(state["random"]["torch"])  # the RPN's and box head's sampling of boxes
     # The run's record of how its model was made: the config after initial_model set its norm.
     run_config = asdict(config)
     run_weights = str(state.get("weights", "none")) if state is not None else str(settings.weights)
@@ -176,7 +205,7 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
         losses = []
         for images, targets in bar:
             images = [image.to(settings.device) for image in images]
-            targets = [{k: v.to(settings.device) for k, v in t.items() if k != "iscrowd"} for t in targets]
+            targets = [{k: v.to(settings.device) for k, v in t.items()} for t in targets]
             loss_parts = model(images, targets)
             loss = sum(loss_parts.values())
             optimiser.zero_grad()
@@ -198,7 +227,9 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
             save_model(model, config, out / "model.pth")
         state = {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "schedule": schedule.state_dict(),
                  "epoch": epoch, "best_map": best_map, "history": history, "config": run_config,
-                 "weights": run_weights}
+                 "weights": run_weights, "random": {"order": loader.generator.get_state(),
+                                                    "augmentation": train_set.rng.getstate(),
+                                                    "torch": torch.get_rng_state()}}
         temporary = out / ".last.pth.tmp"
         torch.save(state, temporary)
         os.replace(temporary, last)

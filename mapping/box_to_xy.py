@@ -365,6 +365,11 @@ def train_mapping(settings: MappingTrainSettings) -> dict[str, Any]:
     fits: dict[str, Any] = {}
     for name, member in groups.items():
         train, val = parts["train"][member[parts["train"]]], parts["val"][member[parts["val"]]]
+        if len(train) == 0 or len(val) == 0:
+            group = "the dataset" if name == MappingSet.SHARED else f"class {name!r}"
+            raise ValueError(f"{settings.data_file}: {group} has {int(member.sum())} row(s), {len(train)} of them "
+                             f"for training and {len(val)} for validation; record more samples"
+                             + (" or fit one MLP for all classes (--shared)" if settings.per_class else ""))
         tries = [fit_mlp(boxes, xy, train, val, settings, settings.seed + k) for k in range(settings.restarts)]
         best = min(range(len(tries)), key=lambda k: tries[k][1])
         models[name] = tries[best][0]

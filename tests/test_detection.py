@@ -324,3 +324,118 @@ def test_predict_never_overwrites_an_input_an_existing_file_or_another_predictio
     with pytest.raises(FileExistsError, match=r"out/000\.png already exists"):
         list(predict_files(tmp_path / "run", [tmp_path / "b" / "000.png"], tmp_path / "out"))
     assert (tmp_path / "out" / "000.png").read_bytes() == drawn
+
+
+def test_a_jpeg_with_an_exif_rotation_is_read_as_stored_like_labelimg(tmp_path):
+    from PIL import Image
+
+    from kukapick.detection.dataset import read_rgb
+
+    tiny_dataset(tmp_path, 1, seed=0)
+    pixels = cv2.cvtColor(cv2.imread(str(tmp_path / "000.png")), cv2.COLOR_BGR2RGB)
+    exif = Image.Exif()
+    exif[0x0112] = 6  # "rotate 90 CW to display", as a phone in portrait writes it
+    Image.fromarray(pixels).save(tmp_path / "000.jpg", exif=exif, quality=95)
+    (tmp_path / "000.png").unlink()
+    xml = tmp_path / "000.xml"
+    xml.write_text(xml.read_text().replace("000.png", "000.jpg"))
+    assert len(load_samples(tmp_path, ["duck", "ball"])[0]) == 1  # the boxes fit the stored 64 x 48
+    assert read_rgb(tmp_path / "000.jpg").shape == (48, 64, 3)
+
+
+def test_validation_xml_in_a_folder_of_its_own_is_read_for_the_validation_images(tmp_path):
+    from kukapick.cli import main
+
+    tiny_dataset(tmp_path / "data" / "train", 2, seed=0)
+    tiny_dataset(tmp_path / "data" / "val", 1, seed=1)
+    for split in ("train", "val"):  # the same file names in both splits, each split's XML elsewhere
+        (tmp_path / "xml" / split).mkdir(parents=True)
+        for xml in (tmp_path / "data" / split).glob("*.xml"):
+            xml.rename(tmp_path / "xml" / split / xml.name)
+    common = ["detector", "train", "--data", str(tmp_path / "data"), "--backbone", "tiny", "--epochs", "1",
+              "--min-size", "64", "--max-size", "64", "--annotations", str(tmp_path / "xml" / "train")]
+    assert main([*common, "--out", str(tmp_path / "run")]) == 2  # val has no XML beside its images
+    assert main([*common, "--out", str(tmp_path / "run"), "--val-annotations", str(tmp_path / "xml" / "val")]) == 0
+    assert json.loads((tmp_path / "run" / "train_summary.json").read_text())["val_images"] == 1
+
+
+def test_a_resumed_run_trains_as_the_uninterrupted_one_and_takes_a_new_learning_rate(tmp_path, monkeypatch):
+    import kukapick.detection.train as train_module
+
+    tiny_dataset(tmp_path / "data" / "train", 6, seed=0)
+    tiny_dataset(tmp_path / "data" / "val", 1, seed=1)
+    options = {"data_dir": tmp_path / "data", "backbone": "tiny", "epochs": 2, "batch_size": 2, "min_size": 64,
+               "max_size": 64, "progress": False}
+    train_detector(DetectorTrainSettings(out_dir=tmp_path / "whole", **options))
+    scored = train_module.compute_map
+    epochs_scored = []
+
+    def interrupted_after_one_epoch(*args):
+        epochs_scored.append(1)
+        if len(epochs_scored) == 2:
+            raise KeyboardInterrupt
+        return scored(*args)
+
+    monkeypatch.setattr(train_module, "compute_map", interrupted_after_one_epoch)
+    with pytest.raises(KeyboardInterrupt):
+        train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", **options))
+    monkeypatch.setattr(train_module, "compute_map", scored)
+    train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", resume=True, **options))
+    whole, parts = (torch.load(tmp_path / run / "last.pth", weights_only=True)["model"] for run in ("whole", "parts"))
+    assert all(torch.equal(whole[key], parts[key]) for key in whole)
+    train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", resume=True,
+                                         **{**options, "epochs": 3, "learning_rate": 0.002}))
+    state = torch.load(tmp_path / "parts" / "last.pth", weights_only=True)
+    assert state["optimiser"]["param_groups"][0]["initial_lr"] == 0.002 and state["schedule"]["base_lrs"] == [0.002]
+
+
+def test_fine_tuning_from_our_own_batch_norm_run_keeps_its_batch_norm(tmp_path):
+    config = DetectorConfig(classes=["duck", "ball"], backbone="mobilenet_v3")
+    save_model(build_model(config), config, tmp_path / "run" / "model.pth")  # no BatchNorm step counters saved
+    fine_tuned = DetectorConfig(classes=["duck", "ball"], backbone="mobilenet_v3")
+    model = initial_model(fine_tuned, str(tmp_path / "run" / "model.pth"))
+    assert fine_tuned.norm == "batch" and isinstance(model.backbone.body["0"][1], torch.nn.BatchNorm2d)
+
+
+def test_mobilenet_coco_weights_keep_torchvision_s_norm_epsilon(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    (tmp_path / "hub" / "checkpoints").mkdir(parents=True)
+    coco = DetectorConfig(classes=["duck"], backbone="mobilenet_v3", norm="frozen")
+    torch.save(build_model(coco, num_classes=91).state_dict(),
+               tmp_path / "hub" / "checkpoints" / "fasterrcnn_mobilenet_v3_large_fpn-fb6a3cc7.pth")
+    config = DetectorConfig(classes=["duck", "ball"], backbone="mobilenet_v3")
+    model = initial_model(config, "coco")
+    assert config.frozen_norm_eps == 1e-5 and model.backbone.body["0"][1].eps == 1e-5
+
+
+def test_difficult_objects_are_neither_hits_nor_misses_in_the_counts():
+    targets = [{"boxes": torch.tensor([[0.0, 0, 10, 10], [20, 20, 30, 30]]), "labels": torch.tensor([1, 1]),
+                "iscrowd": torch.tensor([0, 1])}]
+    found_both = [{"boxes": torch.tensor([[0.0, 0, 10, 10], [20, 20, 30, 30]]), "scores": torch.tensor([0.9, 0.8]),
+                   "labels": torch.tensor([1, 1])}]
+    assert count_matches(found_both, targets, ["duck"], 0.5, 0.8) == {"duck": {"tp": 1, "fn": 0, "fp": 0}}
+    found_none = [{"boxes": torch.zeros((0, 4)), "scores": torch.zeros(0), "labels": torch.zeros(0, dtype=torch.int64)}]
+    assert count_matches(found_none, targets, ["duck"], 0.5, 0.8) == {"duck": {"tp": 0, "fn": 1, "fp": 0}}
+
+
+@pytest.mark.parametrize("text, difficult", [("0", False), ("1", True), ("false", False), ("True", True)])
+def test_difficult_flags_are_read_as_labelimg_and_other_tools_write_them(tmp_path, text, difficult):
+    (tmp_path / "a.xml").write_text(HAND_WRITTEN.replace("<difficult>1</difficult>", f"<difficult>{text}</difficult>"))
+    assert read_xml(tmp_path / "a.xml").objects[0].difficult is difficult
+
+
+def test_an_unreadable_flag_names_the_file_and_field(tmp_path):
+    (tmp_path / "a.xml").write_text(HAND_WRITTEN.replace("<truncated>1</truncated>", "<truncated>yes</truncated>"))
+    with pytest.raises(AnnotationError, match=r"a\.xml: object 1 \(duck\): <truncated> is 'yes', expected 0 or 1"):
+        read_xml(tmp_path / "a.xml")
+
+
+def test_eval_on_a_folder_with_no_usable_image_names_it(tmp_path, capsys):
+    from kukapick.cli import main
+
+    config = DetectorConfig(classes=["duck", "ball"], backbone="tiny", min_size=64, max_size=64)
+    save_model(build_model(config), config, tmp_path / "run" / "model.pth")
+    write_sample(tmp_path / "data", "bad", [BoxAnnotation("duck", 10, 10, 10, 20)])
+    assert main(["detector", "eval", "--model", str(tmp_path / "run"), "--data", str(tmp_path / "data"),
+                 "--skip-bad"]) == 2
+    assert "no usable images in" in capsys.readouterr().err

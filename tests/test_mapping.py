@@ -101,6 +101,15 @@ def test_one_mlp_per_class_learns_what_a_shared_one_cannot(tmp_path):
         mapping.predict(box, "cup")
 
 
+def test_a_class_too_rare_to_split_is_named_with_its_rows(tmp_path):
+    boxes, xy = synthetic_dataset(tmp_path / "data.npz", n=60)
+    classes = np.array(["duck"] * 58 + ["ball"] * 2)  # too few balls to fall in both the train and val split
+    np.savez(tmp_path / "rare.npz", boxes_xyxy=boxes, xy_m=xy, classes=classes, scales=np.ones(60, np.float32))
+    with pytest.raises(ValueError, match=r"rare\.npz: class 'ball' has 2 row\(s\), .*\(--shared\)"):
+        train_mapping(MappingTrainSettings(tmp_path / "rare.npz", tmp_path / "run", restarts=1))
+    assert not (tmp_path / "run").exists()
+
+
 def test_restarts_keep_the_seed_with_the_lowest_validation_loss(tmp_path):
     synthetic_dataset(tmp_path / "data.npz")
     report = train_mapping(MappingTrainSettings(tmp_path / "data.npz", tmp_path / "run", max_epochs=60, patience=20,
