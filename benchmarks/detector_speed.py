@@ -1,6 +1,6 @@
 """CPU inference ms per 640x480 detector-camera image for each detector backbone, in one run.
 
-    python benchmarks/detector_speed.py [--repeats 5] [--json docs/results/detector_speed.json]
+    python benchmarks/detector_speed.py [--repeats 5] [--json runs/bench/detector_speed.json]
 
 Weights do not change the cost, so untrained models of each architecture are timed, with the
 sizes of their presets (480x640 for all three here) and our reduced proposal counts.
@@ -20,12 +20,13 @@ import kukapick  # noqa: F401
 from kukapick.detection.model import BACKBONES, Detector, DetectorConfig, build_model
 from kukapick.envs import DETECTOR_CAMERA
 from kukapick.io import write_json_atomic
+from kukapick.machine import cpu_model
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--json", default="docs/results/detector_speed.json")
+    parser.add_argument("--json", default="runs/bench/detector_speed.json")  # docs/results/ only when asked
     args = parser.parse_args()
     env = gym.make("KukaPick-v0")
     env.reset(seed=0)
@@ -43,7 +44,8 @@ def main() -> None:
             times.append(1000 * (time.perf_counter() - started))
         results[backbone] = statistics.median(times)
         print(f"{backbone:13s} {results[backbone]:7.1f} ms per 640x480 image (median of {args.repeats})")
-    write_json_atomic(Path(args.json), {"threads": torch.get_num_threads(), "ms_per_image": results})
+    write_json_atomic(Path(args.json), {"machine": cpu_model(), "threads": torch.get_num_threads(),
+                                        "ms_per_image": results})
     print(f"wrote {args.json}")
 
 

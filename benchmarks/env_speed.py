@@ -1,6 +1,6 @@
 """Env speed: KukaPick-v0 against pybullet's KukaGymEnv and panda-gym's PandaPickAndPlace-v3, same run.
 
-    python benchmarks/env_speed.py [--steps 2000] [--resets 50] [--json docs/results/env_speed.json]
+    python benchmarks/env_speed.py [--steps 2000] [--resets 50] [--json runs/bench/env_speed.json]
 
 Prints median reset and step times (ms) for each env and our ratios against each peer, plus the cost of
 one camera frame; needs the ``[bench]`` extra (panda-gym, and gym 0.26 for the old pybullet_envs).
@@ -9,7 +9,7 @@ one camera frame; needs the ``[bench]`` extra (panda-gym, and gym 0.26 for the o
 from __future__ import annotations
 
 import argparse
-import platform
+import os
 import statistics
 import sys
 import time
@@ -23,6 +23,7 @@ import numpy as np
 import kukapick  # noqa: F401  (registers KukaPick-v0)
 from kukapick.envs import DETECTOR_CAMERA
 from kukapick.io import write_json_atomic
+from kukapick.machine import cpu_model
 
 
 def time_env(reset: Callable[[int], None], step: Callable[[], bool], n_steps: int, n_resets: int) -> dict:
@@ -106,7 +107,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--resets", type=int, default=50)
-    parser.add_argument("--json", default="docs/results/env_speed.json")
+    # Outside docs/ by default: the committed figures change only when asked (then `kukapick report`).
+    parser.add_argument("--json", default="runs/bench/env_speed.json")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
 
@@ -137,7 +139,7 @@ def main() -> None:
     for size, ms in frames.items():
         print(f"camera frame {size} (TinyRenderer): {ms:.1f} ms")
     write_json_atomic(Path(args.json), {
-        "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
+        "machine": f"{cpu_model()}, {os.cpu_count()} cores",
         "steps": args.steps, "resets": args.resets, "envs": results, "ratios": ratios,
         "camera_frame_ms": frames,
     })

@@ -1,6 +1,6 @@
 """End-effector tracking error against the IK step, as in the seed's Figure 3.2.
 
-    python benchmarks/ik_step_error.py [--png docs/ik_step_error.png] [--json docs/results/ik_step_error.json]
+    python benchmarks/ik_step_error.py [--png runs/bench/ik_step_error.png] [--json runs/bench/ik_step_error.json]
 
 The TCP follows the same 0.36 m path (0.12 m forward, 0.12 m left, 0.12 m down) twice per step size:
 - "IK per increment": the seed's scheme, the target advances one IK step per physics sub-step and IK is
@@ -27,7 +27,8 @@ from kukapick.envs.robot import KukaArm
 from kukapick.envs.sim import Simulation
 from kukapick.io import save_figure_atomic, write_json_atomic
 
-IK_STEPS_M = (0.0005, 0.001, 0.002, 0.004, 0.005, 0.01, 0.02, 0.05)
+#: Each divides the path's 0.12 m legs, so the waypoints lie exactly one step apart.
+IK_STEPS_M = (0.0005, 0.001, 0.002, 0.004, 0.005, 0.01, 0.02, 0.06)
 ACTION_STEP_M = 0.02
 START_M = np.array([0.55, 0.0, 0.1])
 LEGS_M = (np.array([0.12, 0, 0]), np.array([0, 0.12, 0]), np.array([0, 0, -0.12]))
@@ -38,6 +39,8 @@ def waypoints(step_m: float) -> list[np.ndarray]:
     points, here = [], START_M.copy()
     for leg in LEGS_M:
         n = int(round(np.linalg.norm(leg) / step_m))
+        if not np.isclose(n * step_m, np.linalg.norm(leg)):
+            raise ValueError(f"an IK step of {step_m} m does not divide the {np.linalg.norm(leg)} m leg")
         points += [here + leg * (k / n) for k in range(1, n + 1)]
         here = here + leg
     return points
@@ -74,8 +77,9 @@ def track(arm: KukaArm, step_m: float, per_action: bool) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--png", default="docs/ik_step_error.png")
-    parser.add_argument("--json", default="docs/results/ik_step_error.json")
+    # Outside docs/ by default: the committed figures change only when asked (then `kukapick report`).
+    parser.add_argument("--png", default="runs/bench/ik_step_error.png")
+    parser.add_argument("--json", default="runs/bench/ik_step_error.json")
     args = parser.parse_args()
     sim = Simulation()
     arm = KukaArm(sim)

@@ -2,10 +2,11 @@
 ``torch.compile``, and the fast preset's (``sanet train --preset fast``), in one run, and what the main
 run's steps would take here.
 
-    python benchmarks/sanet_train_step.py [--episodes 40] [--rounds 6] [--steps-per-round 5] [--malloc-defaults] [--json docs/results/sanet_train_step.json]
+    python benchmarks/sanet_train_step.py [--episodes 40] [--rounds 6] [--steps-per-round 5] [--malloc-defaults] [--json runs/bench/sanet_train_step.json]
 
-On another CPU, give it a file of its own (``--json docs/results/sanet_train_step_amd_epyc.json``): ``kukapick
-report`` writes a bullet for each ``docs/results/sanet_train_step*.json``.
+To publish it, write it under ``docs/results/``, one file per CPU (``--json
+docs/results/sanet_train_step_amd_epyc.json``): ``kukapick report`` writes a bullet for each
+``docs/results/sanet_train_step*.json``.
 
 The peer is the eager float32 step (``sanet train --no-compile --precision fp32``); each variant's ratio is
 against it. A step is what ``sanet train``'s loop does per batch: read the batch from the input cache,
@@ -135,7 +136,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=6, help="turns of timing, each variant in each")
     parser.add_argument("--steps-per-round", type=int, default=5, help="timed steps per variant and turn")
     parser.add_argument("--main-run", default="docs/results/sanet_quick.json", help="the projection's run")
-    parser.add_argument("--json", default="docs/results/sanet_train_step.json")
+    parser.add_argument("--json", default="runs/bench/sanet_train_step.json")  # docs/results/ only when asked
     parser.add_argument("--malloc-defaults", action="store_true",
                         help="leave glibc's malloc as it is (sanet train keeps freed memory: kukapick.machine.keep_freed_memory)")
     args = parser.parse_args()

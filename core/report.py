@@ -134,7 +134,7 @@ def _environment(results: Results) -> str:
     ratios = "; ".join(f"KukaPick-v0 / {name.split(' ')[-1] if 'Kuka' in name else name.split(' ')[0]} step "
                        f"x{ratio['step']:.3g}, reset x{ratio['reset']:.3g}" for name, ratio in speed["ratios"].items())
     panda = speed["ratios"].get("panda-gym PandaPickAndPlace-v3")
-    text = [f"""## Environment speed (`./run bench`, i.e. `python benchmarks/env_speed.py`)
+    text = [f"""## Environment speed (`python benchmarks/env_speed.py --json docs/results/env_speed.json` in `.venv-bench`)
 
 Machine: {machine_text(results, speed)}. Medians over {speed['steps']} random-action steps and {speed['resets']}
 resets, all envs in the same run (`docs/results/env_speed.json`):
@@ -173,7 +173,7 @@ def _ik_step(results: Results) -> str:
     flat = [per_increment[step]["relative_error"] for step in per_increment if 0.0005 <= step <= 0.002]
     default, coarse = per_increment[0.001], per_increment[0.01]
     ours = per_action[0.001]
-    return f"""## IK step (`python benchmarks/ik_step_error.py`)
+    return f"""## IK step (`python benchmarks/ik_step_error.py --png docs/ik_step_error.png --json docs/results/ik_step_error.json`)
 
 Machine: {machine_text(results, report)}.
 
@@ -364,7 +364,7 @@ Quick preset (the `{settings['backbone']}` backbone: a five-layer CNN in torchvi
     if speed:
         times = speed["ms_per_image"]
         fast = min(times, key=times.get)
-        speed_line += (f" `python benchmarks/detector_speed.py` times each architecture in one run "
+        speed_line += (f" `python benchmarks/detector_speed.py --json docs/results/detector_speed.json` times each architecture in one run "
                        f"(`docs/results/detector_speed.json`, {speed['threads']} threads): "
                        + ", ".join(f"{name} {value:.0f} ms" for name, value in times.items())
                        + f" per image. Goals: fast backbone at most {goals['detector_fast_ms_max']} ms "
@@ -1143,7 +1143,7 @@ Machine: {machine_text(results, main)}.
              f" {settings['train']['max_epochs']} epochs on this CPU, with Adam at a learning rate of {settings['train']['lr']:g}.",
              "", "Confusion matrices over all held-out folds (row-normalised):", "",
              " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS),
-             *(_sanet_later_run(name, later, run, thesis, robustness) for name, later in later_runs)]
+             *(_sanet_later_run(name, later, run, thesis, robustness, dict(later_runs)) for name, later in later_runs)]
     if ablations:
         groups = [(dict(sorted(runs.items(), key=lambda item: _sanet_row_order(item[1], reference or run))), reference)
                   for runs, reference in _ablation_groups(ablations["runs"], run)]
@@ -1195,8 +1195,9 @@ Machine: {machine_text(results, main)}.
         lines += _other_run_robustness(ablations, robustness, run)
     if observe:
         lines += ["", "### Resources and the observer (Tables 4.12 and 4.13)", "",
-                  f"    kukapick sanet observe --model {run_name}/fold_0/model.pt --seed {observe.get('seed', 0)} "
+                  f"    kukapick sanet observe --model {observe['model']} --seed {observe.get('seed', 0)} "
                   "--out docs/results/sanet_observe.csv --json docs/results/sanet_observe.json", "",
+                  *_sanet_observer_model(observe["model"], run_name, run, ablations),
                   table(["", "kukapick (this CPU)", "thesis"], [
                       ["prediction per observation (phase I crop + SA-Net)", f"{observe['mean_ms_per_observation']:.1f} ms",
                        f"{thesis['prediction_s_yolo']} s (SA-Net + YOLOv2)"],
@@ -1280,10 +1281,12 @@ def _filled_train_settings(report: dict[str, Any]) -> dict[str, Any]:
 
 
 def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
-                     thesis: dict[str, Any], main_robustness: dict[str, Any] | None = None) -> str:
+                     thesis: dict[str, Any], main_robustness: dict[str, Any] | None = None,
+                     later_runs: dict[str, dict[str, Any]] | None = None) -> str:
     """A run after the first in ``sanet_quick.json``: the main run's command again, on its data or on a set
     of another size, with preset settings overridden or not (e.g. trained for more epochs), its folds in
-    Table 4.3's shape, and its robustness scores where it has them."""
+    Table 4.3's shape, its robustness scores where it has them, and, for a run with a flag trained on
+    another CPU or in another precision than the main run, the main command on that CPU (``later_runs``)."""
     flags, settings = _sanet_overrides(name, run, main_run), main_run["settings"]
     tcp_errors = _sanet_tcp_errors(run.get("state_errors"))
     other_data = _sanet_data(run) != _sanet_data(main_run)
@@ -1316,7 +1319,27 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
 - Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds{_sanet_commands_text(run)}{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.""" + (f"\n-{tcp_errors}" if tcp_errors else "") + _sanet_pose_errors(run) \
-        + _later_run_robustness(run, main_run, main_robustness)
+        + _later_run_robustness(run, main_run, main_robustness) \
+        + (_sanet_like_for_like(name, run, main_run, later_runs) if flags and machine else "")
+
+
+def _sanet_like_for_like(name: str, run: dict[str, Any], main_run: dict[str, Any],
+                         later_runs: dict[str, dict[str, Any]] | None) -> str:
+    """A bullet (with a leading newline) setting a flagged run beside the main command run on its data, CPU and
+    precision, or "" where there is none: the main run's own figures come from other fold weights or another
+    precision, which move X, Y, Z by as much as the flags might."""
+    twins = [(other_name, other) for other_name, other in (later_runs or {}).items()
+             if other_name != name and not _sanet_overrides(other_name, other, main_run)
+             and _sanet_data(other) == _sanet_data(run) and _sanet_same_machine(other, run)]
+    if not twins:
+        return ""
+    twin_name, twin = twins[0]
+
+    def means(report: dict[str, Any]) -> str:
+        return " / ".join(f"{report['mean_accuracy_percent'][head]:.2f}" for head in SANET_HEADS)
+    return (f"\n- Beside the main command on the same data, CPU and precision (`{twin_name}`): X / Y / Z / theta /"
+            f" action {means(run)} against {means(twin)}; its epochs took {minutes(run['train_seconds'])} against"
+            f" {minutes(twin['train_seconds'])} ({twin['train_seconds'] / run['train_seconds']:.2f}x as fast).")
 
 
 def _sanet_commands_text(run: dict[str, Any]) -> str:
@@ -1377,6 +1400,23 @@ def _sanet_trained_on(run: dict[str, Any]) -> str:
     where = (f" on {run['cpu']}" if run.get("cpu") else
              " on a CPU with bfloat16 instructions" if run["settings"].get("precision") == "bf16" else " on another CPU")
     return f"{where}, in {_precision(run)}"
+
+
+def _sanet_observer_model(model: str, run_name: str, run: dict[str, Any], ablations: dict[str, Any] | None) -> list[str]:
+    """A paragraph naming the observer's model where it is not one of the main run's folds: its run and how
+    that run's network differs from the main run's."""
+    model_run = Path(model).parent.parent.as_posix()
+    if model_run == run_name:
+        return []
+    other = (ablations or {}).get("runs", {}).get(model_run)
+    changed = sorted(key for key in {*run["model"], *(other or {}).get("model", {})}
+                     if other and run["model"].get(key) != other["model"].get(key))
+    if other and changed == ["dense_votes"]:
+        how = ("the main run's network, trained with the dense vote loss as well (every vote towards the TCP): "
+               "a training-only loss, so the same network and the same cost per observation")
+    else:
+        how = "not a fold of the main run" + (f" (its network differs in {', '.join(changed)})" if changed else "")
+    return [f"The model is `{model_run}`'s fold 1: {how}.", ""]
 
 
 def _sanet_observer_gaps(results: Results) -> list[str]:
@@ -1451,8 +1491,10 @@ def readme_table(root: Path = REPO_ROOT) -> str:
             flags = "" if sanet_run is main_run else _sanet_overrides(run_name, sanet_run, main_run)
             again = (sanet_run is not main_run and not flags
                      and _sanet_data(sanet_run) == _sanet_data(main_run))  # its data cell would not tell the rows apart
+            # Every row trained elsewhere says where: accuracy moves with the precision and the fold seeds.
             machine = "" if _sanet_same_machine(sanet_run, main_run) else _sanet_trained_on(sanet_run)
-            suffix = f", `{flags}`" if flags else f", the same command again{machine}" if again else ""
+            said = ([f"`{flags}`"] if flags else ["the same command again"] if again else []) + [machine.strip()]
+            suffix = ", " + " ".join(part for part in said if part) if any(said) else ""
             rows.append(["SA-Net held-out accuracy x / y / z / theta / action (%)" + suffix,
                          " / ".join(f"{sanet_run['mean_accuracy_percent'][name]:.1f}" for name in SANET_HEADS)
                          + f" ({sanet_run['folds_run']} folds, {_sanet_data_text(sanet_run)})",

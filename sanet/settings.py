@@ -90,10 +90,10 @@ class TrainPreset:
 #: quick preset with the masked frame alone at 80 x 60 (``--frame-size 80x60``) scored 96.03 / 93.48 / 93.14 / 99.50 /
 #: 98.52 on the same folds, within their spread of quick's. On one day, with freed memory kept, a fold's epochs took
 #: about 530 s so (its second; its first, 630 s, included compiling its step) against quick's 735 and fast's 402.
-#: Over the 5 folds of the quick set, though (``--frame-size 80x60``, float32 on that Xeon, its epochs 83 minutes),
-#: it scored X / Y / Z / theta / action 97.17 / 94.93 / 94.80 / 99.83 / 99.31 against quick's 97.16 / 94.81 / 95.30 /
-#: 99.83 / 99.27, Z lower on 4 folds of 5 (``docs/RESULTS.md``): quick keeps its 160 x 120 frame for Z, the
-#: head furthest from the thesis.
+#: Over the 5 folds of the quick set (``--frame-size 80x60``, float32 on that Xeon) it scored X / Y / Z / theta /
+#: action 97.17 / 94.93 / 94.80 / 99.83 / 99.31 against 97.31 / 95.02 / 94.83 / 99.80 / 99.32 for quick on the same
+#: CPU in the same precision, its epochs 83 against 133 minutes (``docs/RESULTS.md``): quick keeps its 160 x 120
+#: frame only because its published figures were measured with it.
 PRESETS = {
     "quick": TrainPreset(frame_hw=(120, 160), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=6),
     "fast": TrainPreset(frame_hw=(60, 80), crop_hw=(75, 50), batch_size=32, lr=8e-3, max_epochs=6, vote_channels=16),

@@ -182,6 +182,8 @@ def test_a_later_run_at_another_frame_size_and_cpu_shows_its_flag_and_where_each
     assert ("for the 5 folds on Intel(R) Xeon(R) Processor @ 2.00GHz, in float32, against "
             in page)
     assert "(up to 6 epochs) on a CPU with bfloat16 instructions, in bfloat16." in page
+    assert ("| SA-Net held-out accuracy x / y / z / theta / action (%), `--frame-size 80x60` on Intel(R) Xeon(R)"
+            " Processor @ 2.00GHz, in float32 |") in report.readme_table(root)
 
     def rerun(data):  # the main command again on another CPU: its README row says so
         again = json.loads(json.dumps(smaller))
@@ -197,6 +199,29 @@ def test_a_later_run_at_another_frame_size_and_cpu_shows_its_flag_and_where_each
     _edit(root, "sanet_quick.json", narrower_votes)
     with pytest.raises(ValueError, match="run 'runs/smaller' differs from the first run by more than its data"):
         report.results_markdown(root)
+
+
+def test_a_flagged_run_trained_elsewhere_sits_beside_the_main_command_on_its_cpu(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    main_run = main_json["runs"][main_json["main_run"]]
+    elsewhere = json.loads(json.dumps(main_run))
+    elsewhere["settings"]["precision"], elsewhere["cpu"] = "fp32", "Intel(R) Xeon(R) Processor @ 2.00GHz"
+    flagged = json.loads(json.dumps(elsewhere))
+    flagged["settings"]["train"]["max_epochs"] = 10
+    flagged["train_seconds"], elsewhere["train_seconds"] = 1000.0, 1500.0
+    flagged["mean_accuracy_percent"] = {head: 90.0 for head in report.SANET_HEADS}
+
+    def only(*runs):
+        def edit(data):
+            data["runs"] = {data["main_run"]: main_run, **dict(runs)}
+        return edit
+    _edit(root, "sanet_quick.json", only(("runs/longer", flagged)))
+    assert "Beside the main command" not in report.results_markdown(root)  # no run of the main command there
+    _edit(root, "sanet_quick.json", only(("runs/longer", flagged), ("runs/there", elsewhere)))
+    means = " / ".join(f"{main_run['mean_accuracy_percent'][head]:.2f}" for head in report.SANET_HEADS)
+    assert ("- Beside the main command on the same data, CPU and precision (`runs/there`): X / Y / Z / theta /"
+            f" action 90.00 / 90.00 / 90.00 / 90.00 / 90.00 against {means}; its epochs took 16 min 40 s against"
+            " 25 min 0 s (1.50x as fast).") in report.results_markdown(root)
 
 
 def test_a_later_run_on_more_episodes_shows_how_its_data_was_recorded(root: Path):
@@ -677,3 +702,20 @@ def test_a_results_file_that_is_not_json_is_named(root: Path):
     (root / "docs" / "results" / "oracle_100.json").write_text('{"episodes": 100,')  # a hand edit cut short
     with pytest.raises(ValueError, match=r"docs/results/oracle_100.json is not valid JSON: Expecting"):
         report.results_markdown(root)
+
+
+def test_the_observer_section_names_the_model_it_measured(root: Path):
+    main_name = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())["main_run"]
+
+    def observe_with(model):
+        def edit(data):
+            data["model"] = model
+        return edit
+    _edit(root, "sanet_observe.json", observe_with(f"{main_name}/fold_0/model.pt"))
+    page = report.results_markdown(root)
+    assert f"kukapick sanet observe --model {main_name}/fold_0/model.pt --seed" in page
+    assert "The model is `" not in page
+    _edit(root, "sanet_observe.json", observe_with("runs/elsewhere/fold_0/model.pt"))
+    page = report.results_markdown(root)
+    assert "kukapick sanet observe --model runs/elsewhere/fold_0/model.pt --seed" in page
+    assert "The model is `runs/elsewhere`'s fold 1: not a fold of the main run." in page
