@@ -265,8 +265,8 @@ def _dqn(results: Results) -> str:
         seconds = run["span_s"]
         timing = (f"- Training wall time: **{minutes(seconds)}** on this 2-core machine, periodic evaluation of "
                   f"{run['evaluations']['episodes']} episodes every {run['evaluations']['every_steps'] // 1000}k steps "
-                  "included (from `config.yml` to `model.zip` in the run folder, `docs/results/run_dqn_default.json`, "
-                  f"written by `kukapick report --summarise-run runs/dqn_default`). Goal at most "
+                  "included (from `config.yml` to `model.zip` in the run folder, written by `kukapick report "
+                  "--summarise-run runs/dqn_default --json docs/results/run_dqn_default.json`). Goal at most "
                   f"{goals['dqn_training_minutes_max']} minutes: {met(seconds <= 60 * goals['dqn_training_minutes_max'])}"
                   + ("" if seconds <= 60 * goals['dqn_training_minutes_max'] else
                      f", by {minutes(seconds - 60 * goals['dqn_training_minutes_max'])}; `--eval-every 25000` trims "
@@ -336,10 +336,10 @@ def _detector(results: Results) -> str:
 Machine: {machine_text(results, test)}. Data, rendered from the detector camera (640x480) with random poses, sizes,
 light, arm pose and up to two distractors; boxes from the segmentation mask:
 
-    kukapick detector dataset --out data/det1000 --images 1000 --seed 0          # 800/100/100{dataset_time}
-    kukapick detector dataset --out data/det_test240 --images 240 --seed 12345 --split 0 0 1
-    kukapick detector train --data data/det1000 --classes duck ball --preset quick --out runs/det_quick
-    kukapick detector eval --model runs/det_quick --data data/det_test240/test \\
+    kukapick detector dataset --out runs/det1000 --images 1000 --seed 0          # 800/100/100{dataset_time}
+    kukapick detector dataset --out runs/det_test240 --images 240 --seed 12345 --split 0 0 1
+    kukapick detector train --data runs/det1000 --classes duck ball --preset quick --out runs/det_quick
+    kukapick detector eval --model runs/det_quick --data runs/det_test240/test \\
         --json docs/results/detector_quick_test240.json --pr-png docs/detector_quick_pr.png
 
 Quick preset (the `{settings['backbone']}` backbone: a five-layer CNN in torchvision's Faster R-CNN, from scratch,
@@ -566,6 +566,11 @@ def _sanet_row_order(report: dict[str, Any], reference: dict[str, Any]) -> tuple
         return 1, -report["folds_run"], other_lr, lr, other_design
     episodes, frames, _ = _sanet_data(report)
     return 2, episodes, frames or 0, other_design
+
+
+def _data_args(names: list[str]) -> str:
+    """Dataset folders as this page's commands name them: under ``runs/``, which git ignores."""
+    return " ".join(f"runs/{name}" for name in names)
 
 
 def _dataset(report: dict[str, Any]) -> str:
@@ -982,7 +987,7 @@ def _other_run_robustness(ablations: dict[str, Any] | None, robustness: dict[str
         if same_data and test_set in robustness:
             rows.append([f"SA-Net, fold 1, {test_set}", *(f"{robustness[test_set]['sanet'][head][0]:.1f}" for head in SANET_HEADS)])
         rows.append([f"{label}, {test_set}", *(f"{np.mean(result['sanet'][head]):.1f}" for head in SANET_HEADS)])
-    sets = " ".join(sorted(ablations["robustness"], key=_condition_order))
+    sets = sorted(ablations["robustness"], key=_condition_order)
     if same_data:
         where = " beside the main run's fold 1 model (the same split)"
     elif set(ablations["robustness"]) <= set(robustness):  # the main table's sets, another training set
@@ -990,7 +995,7 @@ def _other_run_robustness(ablations: dict[str, Any] | None, robustness: dict[str
     else:
         where = f", on the robustness sets of its own data ({_sanet_data_text(run)}), not the main run's"
     return ["", f"Robustness sets scored by `{name}` of the ablation tables{where}: `kukapick sanet eval --run {name}"
-                f" --test-data {sets} --json docs/results/sanet_ablations.json --merge`.", "",
+                f" --test-data {_data_args(sets)} --json docs/results/sanet_ablations.json --merge`.", "",
             table(["", *SANET_HEADS], rows)]
 
 
@@ -1098,9 +1103,9 @@ def _sanet(results: Results) -> str:
 Machine: {machine_text(results, main)}.
 
     {_sanet_dataset_command(run)}
-    kukapick sanet train --data {data_name} --out {run_name} --folds {settings['folds']} --preset {settings['preset']}{threads_flag}{calibrate_line}
+    kukapick sanet train --data {_data_args([data_name])} --out {run_name} --folds {settings['folds']} --preset {settings['preset']}{threads_flag}{calibrate_line}
     kukapick sanet eval --run {run_name} --confusion-dir docs --json docs/results/sanet_quick.json \\
-        --test-data {" ".join(test_sets)}
+        --test-data {_data_args(test_sets)}
 
 {run['samples']} samples (frame triples with gaps of 2-6 inside one action) from {_sanet_data_text(run)};
 {settings['folds']} folds stratified by action and grouped by episode, early stopping with patience
@@ -1187,7 +1192,7 @@ Machine: {machine_text(results, main)}.
                 for row in (_robustness_row("SA-Net", name, result, "sanet"),
                             _robustness_row("centroid tracking", name, result, "centroid"))]
         lines += ["", "### Robustness (Tables 4.5 and 4.6): the fold models on separately recorded test sets", "",
-                  f"Each set is 40 new episodes (`kukapick sanet dataset --out {set_prefix}CONDITION --episodes 40 --seed S"
+                  f"Each set is 40 new episodes (`kukapick sanet dataset --out {_data_args([set_prefix + 'CONDITION'])} --episodes 40 --seed S"
                   f" --condition CONDITION{_sanet_size_flag(run)}`, seeds 1-4 for normal, distractor, occlusion, dim):"
                   " a look-alike WSG-50 gripper on the table, a cardboard patch over about half the gripper, light"
                   " halved. SA-Net: mean ± SD over the fold models." + _distractor_recording_note(robustness),
@@ -1246,7 +1251,7 @@ def _sanet_size_flag(run: dict[str, Any]) -> str:
 def _sanet_dataset_command(run: dict[str, Any]) -> str:
     """The ``sanet dataset`` command that recorded a run's data (seed 0, as every training set here)."""
     episodes, frames, _ = _sanet_data(run)
-    return (f"kukapick sanet dataset --out {Path(run['settings']['data']).name} --episodes {episodes}"
+    return (f"kukapick sanet dataset --out {_data_args([_dataset(run)])} --episodes {episodes}"
             + (f" --frames {frames}" if frames else "") + _sanet_size_flag(run) + " --seed 0")
 
 
@@ -1298,10 +1303,10 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
     label = " ".join(([f"on {_sanet_data_text(run, main_run)}"] if other_data else [])
                      + ([f"with `{flags}`"] if flags else [])) or "again"
     test_sets = sorted(run.get("robustness", ()), key=_condition_order)
-    test_data = " \\\n        --test-data " + " ".join(test_sets) if test_sets else ""
+    test_data = " \\\n        --test-data " + _data_args(test_sets) if test_sets else ""
     if other_data:
         dataset_line = f"    {_sanet_dataset_command(run)}\n"
-        same = (f"The main table's network and command on {_sanet_data_text(run, main_run)} (`{_dataset(run)}`)"
+        same = (f"The main table's network and command on {_sanet_data_text(run, main_run)} (`{_data_args([_dataset(run)])}`)"
                 + (f", with `{flags}`" if flags else "") + ": its folds are another split.")
     else:
         dataset_line = ""
@@ -1310,7 +1315,7 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
     return f"""
 ### The main run's command {label}
 
-{dataset_line}    kukapick sanet train --data {_dataset(run)} --out {name} --folds {settings['folds']} --preset {settings['preset']}{' ' + flags if flags else ''}
+{dataset_line}    kukapick sanet train --data {_data_args([_dataset(run)])} --out {name} --folds {settings['folds']} --preset {settings['preset']}{' ' + flags if flags else ''}
     kukapick sanet eval --run {name} --json docs/results/sanet_quick.json --merge --keep-main{test_data}
 
 {same} Held-out accuracy (%):

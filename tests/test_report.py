@@ -90,7 +90,7 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     assert "torch.compile" not in page  # a run trained before the step was compiled (or with --no-compile)
     assert "for at most 10 epochs on this CPU, with Adam at a learning rate of 0.008." in page
     assert "inputs are 80 x 60 (frame) and 50 x 75 (crops) in the quick preset" in page
-    assert "kukapick sanet dataset --out sanet10 --episodes 10 --frames 12 --image-size 480x360 --seed 0" in page
+    assert "kukapick sanet dataset --out runs/sanet10 --episodes 10 --frames 12 --image-size 480x360 --seed 0" in page
     assert "100 samples (frame triples with gaps of 2-6 inside one action) from 10 episodes of 12 frames at 480 x 360;" in page
     assert "y 10.0% wrong, 97% of those the neighbouring cell" in page and "20%, 20%, 20% of the held-out samples" in page
     assert "TCP is off by 18.4, 18.4, 18.4 mm on average (median 13.0, 13.0, 13.0)" in page and "88.2 / 88.2 / 88.2%" in page
@@ -238,9 +238,9 @@ def test_a_later_run_on_more_episodes_shows_how_its_data_was_recorded(root: Path
     page = report.results_markdown(root)
     frames = main_run["recording"]["frames_per_episode"]
     assert f"### The main run's command on {episodes} episodes of {frames} frames\n" in page
-    assert f"    kukapick sanet dataset --out big --episodes {episodes} --frames {frames} --seed 0\n" in page
-    assert "    kukapick sanet train --data big --out runs/big --folds 5 --preset quick\n" in page
-    assert f"(`big`): its folds are another split." in page
+    assert f"    kukapick sanet dataset --out runs/big --episodes {episodes} --frames {frames} --seed 0\n" in page
+    assert "    kukapick sanet train --data runs/big --out runs/big --folds 5 --preset quick\n" in page
+    assert f"(`runs/big`): its folds are another split." in page
     assert f"for the main table's ({main_run['episodes']} episodes of {frames} frames, up to 6 epochs)" in page
     row = [line for line in report.readme_table(root).splitlines() if f"{episodes} episodes" in line]
     assert len(row) == 1 and row[0].startswith("| SA-Net held-out accuracy x / y / z / theta / action (%) |")
@@ -323,7 +323,7 @@ def test_a_later_runs_robustness_scores_sit_beside_the_main_runs_on_each_set(roo
     page = report.results_markdown(root)
     section = page[page.index("--out runs/again"):]
     section = section[:section.index("###")]  # the run's own section
-    assert f"--merge --keep-main \\\n        --test-data {test_set}\n" in section
+    assert f"--merge --keep-main \\\n        --test-data runs/{test_set}\n" in section
     main_scores = main_json["robustness"][test_set]
     assert f"| SA-Net, this run, {test_set} (12 samples) | 75.0 ± 7.1 |" in section
     assert f"| SA-Net, the main run, {test_set} ({main_scores['samples']} samples) | {np.mean(main_scores['sanet']['x']):.1f} ±" in section
