@@ -324,11 +324,15 @@ def _detector(results: Results) -> str:
                      f"{counts['tp']} / {counts['fn']} / {counts['fp']}"])
     rows.append([f"original work ({original['detector_ap80_note']})", "", "", f"{original['detector_ap80']:.3f}", "", "", ""])
     history = ", ".join(f"{row['val_map']:.2f}" for row in train["history"])
-    scratch = results.get("run_pipeline_scratch.json")
-    train_minutes = None
-    if scratch and {"detector_data", "detector"} <= set(scratch.get("stage_finished_s", {})):
+    # The from-scratch pipeline run's own stage timer, else (runs before it had one) its files' times.
+    timed, scratch = results.get("pipeline_quick_from_scratch.json"), results.get("run_pipeline_scratch.json")
+    train_minutes, scratch_json = None, None
+    if timed and "train_detector" in timed.get("stage_seconds", {}):
+        train_minutes, scratch_json = timed["stage_seconds"]["train_detector"] / 60, "pipeline_quick_from_scratch.json"
+    elif scratch and {"detector_data", "detector"} <= set(scratch.get("stage_finished_s", {})):
         stages = scratch["stage_finished_s"]
         train_minutes = (stages["detector"] - stages["detector_data"]) / 60
+        scratch_json = "run_pipeline_scratch.json"
     rendered = results.get("run_detector_data_det1000.json")
     dataset_time = f", {minutes(rendered['span_s'])}" if rendered else ""
     lines = [f"""## Detector (`kukapick detector ...`)
@@ -356,7 +360,7 @@ Quick preset (the `{settings['backbone']}` backbone: a five-layer CNN in torchvi
     lines.append(f"- Validation mAP by epoch {history} (`docs/results/detector_quick_train.json`, "
                  f"{train['train_images']} training and {train['val_images']} validation images)."
                  + (f" The same training in the from-scratch pipeline run took {minutes(60 * train_minutes)} "
-                    "(`docs/results/run_pipeline_scratch.json`)." if train_minutes is not None else "")
+                    f"(`docs/results/{scratch_json}`)." if train_minutes is not None else "")
                  + f" Goal \"quick preset from scratch under {goals['detector_quick_minutes_max']} minutes with AP@0.8 >= "
                  f"{goals['detector_ap80_min']}\": {met(quick_ok)} ({ap['0.8']:.3f}"
                  + (f" in {train_minutes:.0f} min)." if train_minutes is not None else ")."))

@@ -278,6 +278,8 @@ def test_from_scratch_time_comes_from_the_pipelines_own_stage_timer(root: Path):
     page = report.results_markdown(root)
     assert "ran all six stages in **20 min 40 s** (render dataset 3 min 20 s, train detector 16 min 40 s" in page
     assert "Goal under 30 minutes: **met**" in page
+    assert ("The same training in the from-scratch pipeline run took 16 min 40 s "
+            "(`docs/results/pipeline_quick_from_scratch.json`).") in page  # the detector section: the same run
 
 
 def test_a_from_scratch_run_on_another_cpu_gets_a_bullet_naming_it(root: Path):
