@@ -193,9 +193,10 @@ def _mapping_train(args: argparse.Namespace) -> int:
 
 
 def _pipeline(args: argparse.Namespace) -> int:
-    from kukapick.mapping.run_pipeline import run_pipeline
+    from kukapick.mapping.run_pipeline import SHIPPED_DQN, run_pipeline
 
-    report = run_pipeline(args.preset, Path(args.workdir), json_path=Path(args.json) if args.json else None)
+    report = run_pipeline(args.preset, Path(args.workdir), json_path=Path(args.json) if args.json else None,
+                          dqn=Path(args.dqn) if args.dqn else SHIPPED_DQN)
     print(f"pipeline ({args.preset}): picked {report['successes']}/{report['episodes']} with the detector and "
           f"mapping in the loop; failures {report['failures']}")
     return 0
@@ -357,10 +358,13 @@ def build_parser() -> argparse.ArgumentParser:
     mtrain.add_argument("--shared", action="store_true", help="one MLP for all classes instead of one per class")
     mtrain.set_defaults(func=_mapping_train)
 
-    pipeline = groups.add_parser("pipeline", help="everything from nothing: dataset, detector, mapping, DQN, evaluation")
+    pipeline = groups.add_parser("pipeline", help="from nothing: dataset, detector, mapping, then a DQN's pick "
+                                                  "success with them in the loop")
     pipeline.add_argument("--preset", choices=("quick", "full"), default="quick")
     pipeline.add_argument("--workdir", default="runs/pipeline", metavar="DIR", help="finished stages here are reused")
     pipeline.add_argument("--json", metavar="PATH", help="also write the evaluation report here")
+    pipeline.add_argument("--dqn", metavar="ZIP",
+                          help="the policy to evaluate (default: the shipped models/dqn_default.zip)")
     pipeline.set_defaults(func=_pipeline)
 
     report = groups.add_parser("report", help="regenerate docs/RESULTS.md and the README's results from docs/results")

@@ -4,7 +4,7 @@
 2. train the detector (the detector preset of the same name; an unfinished run resumes);
 3. record the box-to-XY dataset with that detector (4000 samples, over up to 2 processes),
    and 4. fit one 4-6-10-2 MLP per class (best of 5 seeds on the validation split);
-5. take the shipped DQN (``models/dqn_default.zip``);
+5. take a trained DQN (the shipped ``models/dqn_default.zip`` unless ``--dqn``; the pipeline trains none);
 6. evaluate pick success over 100 seeded episodes with the detector and mapping in the loop, and, on
    the same seeds, with oracle perception for comparison.
 

@@ -86,3 +86,19 @@ def test_detector_train_passes_every_option_on(monkeypatch, tmp_path):
     assert main(["detector", "train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--preset", "quick",
                  "--max-train-images", "10", "--epochs", "2"]) == 0
     assert passed[0].max_train_images == 10 and passed[0].epochs == 2 and passed[0].backbone == "tiny"
+
+
+def test_pipeline_evaluates_the_dqn_it_is_given_and_names_a_missing_one(tmp_path, capsys, monkeypatch):
+    import kukapick.mapping.run_pipeline as run_pipeline_module
+
+    given = {}
+    monkeypatch.setattr(run_pipeline_module, "run_pipeline",
+                        lambda preset, workdir, json_path=None, dqn=None: given.update(dqn=dqn) or
+                        {"successes": 1, "episodes": 1, "failures": {}})
+    main(["pipeline", "--workdir", str(tmp_path / "work"), "--dqn", str(tmp_path / "mine.zip")])
+    assert given["dqn"] == tmp_path / "mine.zip"
+    main(["pipeline", "--workdir", str(tmp_path / "work")])
+    assert given["dqn"] == run_pipeline_module.SHIPPED_DQN
+    monkeypatch.undo()
+    assert main(["pipeline", "--workdir", str(tmp_path / "work"), "--dqn", str(tmp_path / "none.zip")]) == 2
+    assert "DQN model not found" in capsys.readouterr().err and not (tmp_path / "work").exists()
