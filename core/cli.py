@@ -232,14 +232,14 @@ def build_parser() -> argparse.ArgumentParser:
     env = groups.add_parser("env", help="the KukaPick-v0 environment").add_subparsers(
         dest="command", required=True, metavar="COMMAND")
     demo = env.add_parser("demo", help="scripted oracle picks over seeded episodes; prints the success count")
-    demo.add_argument("--episodes", type=_positive_int, default=20)
+    demo.add_argument("--episodes", type=_positive_int, default=20, help="episodes to run")
     demo.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1 each)")
     demo.add_argument("--target", choices=("duck", "ball"), default=None, help="fix the target (default: drawn)")
     demo.add_argument("--json", metavar="PATH", help="also write the summary as JSON")
     demo.set_defaults(func=_env_demo)
     render = env.add_parser("render", help="save the detector and observer camera views (RGB, depth, mask) as PNG")
-    render.add_argument("--out", required=True, metavar="DIR")
-    render.add_argument("--seed", type=int, default=0)
+    render.add_argument("--out", required=True, metavar="DIR", help="folder for the PNG files")
+    render.add_argument("--seed", type=int, default=0, help="the episode's seed")
     render.set_defaults(func=_env_render)
     check = env.add_parser("check", help="run the gymnasium and stable-baselines3 environment checkers")
     check.set_defaults(func=_env_check)
@@ -252,32 +252,35 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--policy", choices=("default", "seed"), default="default",
                        help="seed: the original 3 x 10 tanh net on the 3-d observation")
     train.add_argument("--n-envs", type=_positive_int, default=1, help="training envs (SubprocVecEnv when > 1)")
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--seed", type=int, default=0, help="seeds the envs, the network and the exploration")
     train.add_argument("--timesteps", type=_positive_int, default=None, help="default: n_timesteps of the YAML")
     train.add_argument("--resume", action="store_true", help="continue from RUN/checkpoints/last.zip")
     train.add_argument("--conf", default=str(DEFAULT_HYPERPARAMS), help="zoo-format hyperparameter YAML")
     train.add_argument("--hp", nargs="*", default=[], metavar="KEY=VALUE", help="override hyperparameters")
-    train.add_argument("--eval-every", type=_positive_int, default=10_000, metavar="STEPS")
-    train.add_argument("--eval-episodes", type=_positive_int, default=20)
-    train.add_argument("--checkpoint-every", type=_positive_int, default=10_000, metavar="STEPS")
+    train.add_argument("--eval-every", type=_positive_int, default=10_000, metavar="STEPS",
+                       help="periodic evaluation (best_model.zip, evaluations.npz) every STEPS steps")
+    train.add_argument("--eval-episodes", type=_positive_int, default=20, help="episodes per periodic evaluation")
+    train.add_argument("--checkpoint-every", type=_positive_int, default=10_000, metavar="STEPS",
+                       help="checkpoint for --resume every STEPS steps")
     train.add_argument("--device", default="auto", help="torch device (cpu, cuda, auto)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(func=_train)
 
     evaluate = groups.add_parser("evaluate", help="pick-success evaluation of a trained DQN")
-    evaluate.add_argument("--model", required=True, metavar="PATH")
-    evaluate.add_argument("--episodes", type=_positive_int, default=100)
+    evaluate.add_argument("--model", required=True, metavar="PATH", help="a DQN .zip")
+    evaluate.add_argument("--episodes", type=_positive_int, default=100, help="seeded episodes to run")
     evaluate.add_argument("--perception", choices=("oracle", "detector"), default="oracle",
                           help="oracle: true positions; detector: camera -> detector -> box-to-XY MLP")
     evaluate.add_argument("--detector", metavar="RUN", help="detector run folder (with --perception detector)")
     evaluate.add_argument("--mapping", metavar="RUN", help="mapping run folder (with --perception detector)")
-    evaluate.add_argument("--redetect-every", type=_positive_int, default=10, metavar="STEPS")
+    evaluate.add_argument("--redetect-every", type=_positive_int, default=10, metavar="STEPS",
+                          help="run camera -> detector -> MLP again every STEPS steps")
     evaluate.add_argument("--seed", type=int, default=EVAL_FIRST_SEED, help="seed of the first episode")
     evaluate.add_argument("--workers", type=_positive_int, default=1, help="parallel processes")
     evaluate.add_argument("--json", metavar="PATH", help="write the report as JSON")
     evaluate.add_argument("--csv", metavar="PATH", help="write one row per episode as CSV")
     evaluate.add_argument("--video", metavar="DIR", help="save the first episodes as GIFs (observer camera)")
-    evaluate.add_argument("--video-episodes", type=_positive_int, default=3)
+    evaluate.add_argument("--video-episodes", type=_positive_int, default=3, help="how many GIFs --video saves")
     evaluate.set_defaults(func=_evaluate)
 
     from kukapick.detection.presets import PRESETS
@@ -286,7 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
         dest="command", required=True, metavar="COMMAND")
     dataset = detector.add_parser("dataset", help="render a LabelImg dataset from the detector camera")
     dataset.add_argument("--out", required=True, metavar="DIR")
-    dataset.add_argument("--images", type=_positive_int, default=1000)
+    dataset.add_argument("--images", type=_positive_int, default=1000, help="images to render")
     dataset.add_argument("--seed", type=int, default=0)
     dataset.add_argument("--no-distractors", action="store_true", help="only the duck and the ball in the tray")
     dataset.add_argument("--split", nargs=3, type=float, default=(0.8, 0.1, 0.1), metavar=("TRAIN", "VAL", "TEST"),
@@ -344,7 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
         dest="command", required=True, metavar="COMMAND")
     mdata = mapping.add_parser("dataset", help="detector boxes of randomly placed objects beside their true XY")
     mdata.add_argument("--detector", required=True, metavar="RUN")
-    mdata.add_argument("--samples", type=_positive_int, default=4000)
+    mdata.add_argument("--samples", type=_positive_int, default=4000, help="detected boxes to record")
     mdata.add_argument("--out", required=True, metavar="FILE", help=".npz to write (never overwritten)")
     mdata.add_argument("--seed", type=int, default=0)
     mdata.add_argument("--workers", type=_positive_int, default=1, help="processes (the samples equal the serial run's)")
@@ -378,7 +381,20 @@ def build_parser() -> argparse.ArgumentParser:
     from kukapick.sanet.cli import add_sanet_commands
 
     add_sanet_commands(groups)
+    _show_defaults(parser)
     return parser
+
+
+def _show_defaults(parser: argparse.ArgumentParser) -> None:
+    """Append every option's default to its help, through all subcommands: argparse's own
+    ArgumentDefaultsHelpFormatter shows it only for options with a help text."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for command in action.choices.values():
+                _show_defaults(command)
+        elif (action.option_strings and not any(action.default is empty for empty in (None, False, argparse.SUPPRESS))
+              and action.default != [] and "default" not in (action.help or "")):
+            action.help = f"{action.help} (default: %(default)s)" if action.help else "default: %(default)s"
 
 
 @contextlib.contextmanager

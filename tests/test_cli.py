@@ -2,6 +2,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from kukapick.cli import main
 
 
@@ -102,3 +104,11 @@ def test_pipeline_evaluates_the_dqn_it_is_given_and_names_a_missing_one(tmp_path
     monkeypatch.undo()
     assert main(["pipeline", "--workdir", str(tmp_path / "work"), "--dqn", str(tmp_path / "none.zip")]) == 2
     assert "DQN model not found" in capsys.readouterr().err and not (tmp_path / "work").exists()
+
+
+@pytest.mark.parametrize("command, shown", [(["evaluate"], "(default: 100)"), (["sanet", "train"], "--seed SEED           default: 0"),
+                                            (["train"], "(default: 10000)")])
+def test_every_option_s_help_shows_its_default(capsys, command, shown):
+    with pytest.raises(SystemExit):
+        main([*command, "--help"])
+    assert shown in capsys.readouterr().out
