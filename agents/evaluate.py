@@ -64,46 +64,48 @@ def run_episodes(model_path: str, seeds: list[int], perception: str, perception_
 
     model, obs_mode = load_policy(Path(model_path))
     env = make_env(obs_mode, perception, perception_options, render_mode="rgb_array" if video_dir else None)
-    seer = env.perception
-    rows = []
-    for index, seed in enumerate(seeds):
-        stages_before = dict(getattr(seer, "stage_seconds", {}))
-        physics_before = env.physics_seconds
-        obs, info = env.reset(seed=seed)
-        mapping_error_m = float(np.linalg.norm(info["perceived_target_position"][:2] - info["target_position"][:2]))
-        recording = video_dir is not None and index < video_episodes
-        frames = [env.render()] if recording else []
-        done, steps, step_seconds, policy_seconds, video_seconds = False, 0, 0.0, 0.0, 0.0
-        episode_started = time.perf_counter()
-        while not done:
-            started = time.perf_counter()
-            action, _ = model.predict(obs, deterministic=True)
-            acted = time.perf_counter()
-            obs, _, terminated, truncated, info = env.step(int(action))
-            step_seconds += time.perf_counter() - acted
-            policy_seconds += acted - started
-            steps += 1
-            done = terminated or truncated
+    try:
+        seer = env.perception
+        rows = []
+        for index, seed in enumerate(seeds):
+            stages_before = dict(getattr(seer, "stage_seconds", {}))
+            physics_before = env.physics_seconds
+            obs, info = env.reset(seed=seed)
+            mapping_error_m = float(np.linalg.norm(info["perceived_target_position"][:2] - info["target_position"][:2]))
+            recording = video_dir is not None and index < video_episodes
+            frames = [env.render()] if recording else []
+            done, steps, step_seconds, policy_seconds, video_seconds = False, 0, 0.0, 0.0, 0.0
+            episode_started = time.perf_counter()
+            while not done:
+                started = time.perf_counter()
+                action, _ = model.predict(obs, deterministic=True)
+                acted = time.perf_counter()
+                obs, _, terminated, truncated, info = env.step(int(action))
+                step_seconds += time.perf_counter() - acted
+                policy_seconds += acted - started
+                steps += 1
+                done = terminated or truncated
+                if recording:
+                    render_started = time.perf_counter()
+                    frames.append(env.render())
+                    video_seconds += time.perf_counter() - render_started
             if recording:
-                render_started = time.perf_counter()
-                frames.append(env.render())
-                video_seconds += time.perf_counter() - render_started
-        if recording:
-            save_gif(Path(video_dir) / f"seed_{seed}.gif", frames)
-        stage_ms = {name: 1000 * (value - stages_before.get(name, 0.0))
-                    for name, value in getattr(seer, "stage_seconds", {}).items()}
-        stage_ms.update(policy=1000 * policy_seconds, physics=1000 * (env.physics_seconds - physics_before))
-        rows.append({"seed": seed, "success": bool(info["is_success"]),
-                     "failure_cause": failure_cause(info, terminated, getattr(seer, "missed_detection", False),
-                                                    mapping_error_m),
-                     "steps": steps, "target_class": info["target_class"],
-                     "target_scale": round(float(info["target_scale"]), 4),
-                     "final_distance_m": round(float(info["distance_m"]), 5),
-                     "mapping_error_m": round(mapping_error_m, 5),
-                     "step_ms": 1000 * step_seconds / steps,
-                     "episode_ms": 1000 * (time.perf_counter() - episode_started - video_seconds),
-                     **{f"{name}_ms": round(ms, 3) for name, ms in stage_ms.items()}})
-    env.close()
+                save_gif(Path(video_dir) / f"seed_{seed}.gif", frames)
+            stage_ms = {name: 1000 * (value - stages_before.get(name, 0.0))
+                        for name, value in getattr(seer, "stage_seconds", {}).items()}
+            stage_ms.update(policy=1000 * policy_seconds, physics=1000 * (env.physics_seconds - physics_before))
+            rows.append({"seed": seed, "success": bool(info["is_success"]),
+                         "failure_cause": failure_cause(info, terminated, getattr(seer, "missed_detection", False),
+                                                        mapping_error_m),
+                         "steps": steps, "target_class": info["target_class"],
+                         "target_scale": round(float(info["target_scale"]), 4),
+                         "final_distance_m": round(float(info["distance_m"]), 5),
+                         "mapping_error_m": round(mapping_error_m, 5),
+                         "step_ms": 1000 * step_seconds / steps,
+                         "episode_ms": 1000 * (time.perf_counter() - episode_started - video_seconds),
+                         **{f"{name}_ms": round(ms, 3) for name, ms in stage_ms.items()}})
+    finally:
+        env.close()
     return rows
 
 

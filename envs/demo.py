@@ -27,22 +27,24 @@ def run_oracle_episodes(
     if episodes <= 0:
         raise ValueError(f"episodes must be positive, got {episodes}")
     env = gym.make("KukaPick-v0", target=target)
-    per_class = {name: {"episodes": 0, "successes": 0} for name in OBJECT_CLASSES}
-    steps_per_episode: list[int] = []
-    step_seconds = 0.0
-    for seed in tqdm(range(first_seed, first_seed + episodes), desc="oracle picks", disable=not progress):
-        _, info = env.reset(seed=seed)
-        done, steps = False, 0
-        while not done:
-            started = time.perf_counter()
-            _, _, terminated, truncated, info = env.step(oracle_action(info))
-            step_seconds += time.perf_counter() - started
-            steps += 1
-            done = terminated or truncated
-        per_class[info["target_class"]]["episodes"] += 1
-        per_class[info["target_class"]]["successes"] += int(info["is_success"])
-        steps_per_episode.append(steps)
-    env.close()
+    try:
+        per_class = {name: {"episodes": 0, "successes": 0} for name in OBJECT_CLASSES}
+        steps_per_episode: list[int] = []
+        step_seconds = 0.0
+        for seed in tqdm(range(first_seed, first_seed + episodes), desc="oracle picks", disable=not progress):
+            _, info = env.reset(seed=seed)
+            done, steps = False, 0
+            while not done:
+                started = time.perf_counter()
+                _, _, terminated, truncated, info = env.step(oracle_action(info))
+                step_seconds += time.perf_counter() - started
+                steps += 1
+                done = terminated or truncated
+            per_class[info["target_class"]]["episodes"] += 1
+            per_class[info["target_class"]]["successes"] += int(info["is_success"])
+            steps_per_episode.append(steps)
+    finally:
+        env.close()
     successes = sum(c["successes"] for c in per_class.values())
     return {
         "episodes": episodes,

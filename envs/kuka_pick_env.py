@@ -8,8 +8,8 @@ Actions, ``Discrete(7)``: 0 stop, 1 left (+y), 2 right (-y), 3 down (-z), 4 forw
 5 backward (-x), 6 up (+z). Each moves the commanded TCP target ``action_step_m`` (default 0.02 m)
 along its axis, clamped to the workspace, in ``action_step_m / ik_step_m`` physics sub-steps of
 1/240 s (default 20; see :mod:`kukapick.envs.robot` for the motion scheme). With the start pose
-0.28 m above the tray floor and objects at most about 0.35 m away sideways, a reach takes 15-35
-actions, well inside the 50-step limit.
+0.28 m above the tray floor and the objects placed in ``TaskConfig``'s placement region, the scripted
+oracle's episodes take 21 actions on average (``docs/RESULTS.md``), well inside the 50-step limit.
 
 Grasp: the action that brings the commanded TCP down to ``grasp_height_m`` above the tray floor (the
 floor of the workspace) closes the fingers, lifts the TCP by ``lift_m`` and holds; the episode then

@@ -31,3 +31,20 @@ def test_a_misaligned_grasp_fails(make_env):
     env = make_env(target="ball")
     results = [run_episode(env, seed, offset_m=(0.0, 0.05)) for seed in range(100, 105)]
     assert not any(info["is_success"] for info, _, _ in results)
+
+
+def test_an_oracle_run_that_fails_midway_still_closes_its_pybullet_client(monkeypatch):
+    import gymnasium as gym
+    import pybullet as p
+
+    import kukapick.envs.demo as demo
+
+    made, make = [], gym.make
+    monkeypatch.setattr(demo.gym, "make", lambda *args, **kwargs: made.append(make(*args, **kwargs)) or made[-1])
+
+    def broken_policy(info):
+        raise RuntimeError("policy failed")
+    monkeypatch.setattr(demo, "oracle_action", broken_policy)
+    with pytest.raises(RuntimeError, match="policy failed"):
+        demo.run_oracle_episodes(1)
+    assert not p.isConnected(physicsClientId=made[0].unwrapped.sim.client_id)
