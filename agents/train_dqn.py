@@ -9,13 +9,19 @@ own height or the gripper, so it learns slower (see docs/RESULTS.md).
 
 The run folder holds ``config.yml`` (the resolved settings), ``model.zip`` (final), ``best_model.zip``
 (best periodic evaluation), ``checkpoints/last.zip`` + ``last_replay_buffer.pkl`` (written atomically,
-for ``--resume``), ``evaluations.npz``, ``learning_curve.png`` and ``tensorboard/``.
+for ``--resume``), ``evaluations.npz``, ``learning_curve.png`` and ``tensorboard/``. ``--resume`` takes the
+options of the run it continues (config.yml's); only ``--timesteps`` may change.
 """
 
 from __future__ import annotations
 
 import ast
+import contextlib
+import inspect
+import math
 import os
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,17 +33,23 @@ import yaml
 from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 import kukapick  # noqa: F401  (registers KukaPick-v0)
 from kukapick.agents.perception import PerceivedTargetWrapper, make_perception
-from kukapick.io import save_figure_atomic, write_bytes_atomic
+from kukapick.io import save_figure_atomic, settings_changes, write_bytes_atomic
 
 ENV_ID = "KukaPick-v0"
 from kukapick.agents.hyperparams import DEFAULT_HYPERPARAMS  # noqa: E402
 SEED_POLICY = {"obs_mode": "seed", "policy_kwargs": {"net_arch": [10, 10, 10], "activation_fn": torch.nn.Tanh}}
 #: Keys of the zoo format that are not DQN constructor arguments.
 _ZOO_ONLY_KEYS = ("n_timesteps", "policy", "env_wrapper", "normalize", "frame_stack", "callback", "n_envs")
+#: The keys a hyperparameter file or override may set: DQN's constructor arguments, less those that ``train``
+#: passes itself (from its own options: a second value would be a TypeError), plus the zoo-only keys.
+_HYPERPARAM_KEYS = frozenset(inspect.signature(DQN.__init__).parameters) - {
+    "self", "policy", "env", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model"} | set(_ZOO_ONLY_KEYS)
+#: The activation classes ``policy_kwargs`` may name, as the zoo writes them (the only names it may hold).
+_ACTIVATIONS = ("nn.Tanh", "nn.ReLU", "th.nn.Tanh", "th.nn.ReLU")
 
 
 @dataclass
@@ -66,28 +78,57 @@ def load_hyperparams(path: Path, overrides: tuple[str, ...] = ()) -> dict[str, A
     if ENV_ID not in document:
         raise ValueError(f"{path} has no block for {ENV_ID} (found {sorted(document)})")
     params = dict(document[ENV_ID])
+    for key in params:
+        _check_hyperparam_key(key, str(path))
     for override in overrides:
         key, sep, value = override.partition("=")
         if not sep or not key:
             raise ValueError(f"override must look like key=value, got {override!r}")
-        params[key] = yaml.safe_load(value)
+        _check_hyperparam_key(key, f"override {override!r}")
+        params[key] = _parse_override_value(value)
     if isinstance(params.get("policy_kwargs"), str):
         params["policy_kwargs"] = _parse_policy_kwargs(params["policy_kwargs"])
     return params
 
 
+def _check_hyperparam_key(key: str, source: str) -> None:
+    """Refuse a key DQN does not take (a typo would otherwise fail deep inside SB3, or be ignored)."""
+    if key not in _HYPERPARAM_KEYS:
+        raise ValueError(f"{source}: {key!r} is not a DQN hyperparameter "
+                         f"(known: {', '.join(sorted(_HYPERPARAM_KEYS))})")
+
+
+def _parse_override_value(text: str) -> Any:
+    """An override's value as YAML reads it, except that a number YAML 1.1 leaves a string for want of a dot
+    (``1e-4``) is a float."""
+    value = yaml.safe_load(text)
+    if isinstance(value, str):
+        with contextlib.suppress(ValueError):
+            if math.isfinite(float(value)):  # "inf" and "nan" stay as written
+                return float(value)
+    return value
+
+
 def _parse_policy_kwargs(text: str) -> dict[str, Any]:
     """Parse the zoo's ``"dict(net_arch=[64, 64])"`` without evaluating code."""
-    tree = ast.parse(text, mode="eval").body
-    if not (isinstance(tree, ast.Call) and isinstance(tree.func, ast.Name) and tree.func.id == "dict" and not tree.args):
+    try:
+        tree = ast.parse(text, mode="eval").body
+    except SyntaxError:
+        tree = None
+    if not (isinstance(tree, ast.Call) and isinstance(tree.func, ast.Name) and tree.func.id == "dict"
+            and not tree.args):
         raise ValueError(f"policy_kwargs must be dict(key=literal, ...), got {text!r}")
     parsed = {}
     for keyword in tree.keywords:
         value = keyword.value
-        if isinstance(value, ast.Attribute) and ast.unparse(value) in ("nn.Tanh", "nn.ReLU", "th.nn.Tanh", "th.nn.ReLU"):
+        if isinstance(value, ast.Attribute) and ast.unparse(value) in _ACTIVATIONS:
             parsed[keyword.arg] = getattr(torch.nn, value.attr)
-        else:
+            continue
+        try:
             parsed[keyword.arg] = ast.literal_eval(value)
+        except ValueError:  # a name, call or other class: code, which is not run
+            raise ValueError(f"policy_kwargs.{keyword.arg} must be a literal or one of {', '.join(_ACTIVATIONS)}, "
+                             f"got {ast.unparse(value)!r}") from None
     return parsed
 
 
@@ -106,6 +147,10 @@ class AtomicCheckpoint(BaseCallback):
         self.folder = Path(folder)
         self.every_steps = every_steps
         self._last_saved = 0
+
+    def _on_training_start(self) -> None:
+        # A resumed model starts at its checkpoint's step: the next checkpoint is due every_steps after it.
+        self._last_saved = self.model.num_timesteps
 
     def _on_step(self) -> bool:
         if self.num_timesteps - self._last_saved >= self.every_steps:
@@ -135,8 +180,10 @@ def train(settings: TrainSettings) -> Path:
         raise ValueError(f"policy must be 'default' or 'seed', got {settings.policy!r}")
     if settings.n_envs <= 0:
         raise ValueError(f"n_envs must be positive, got {settings.n_envs}")
-    if settings.resume and not (checkpoints / "last.zip").is_file():
-        raise FileNotFoundError(f"nothing to resume: {checkpoints / 'last.zip'} does not exist")
+    if settings.resume:
+        for needed in (checkpoints / "last.zip", out / "config.yml"):
+            if not needed.is_file():
+                raise FileNotFoundError(f"nothing to resume: {needed} does not exist")
     if not settings.resume and (out / "config.yml").exists():
         raise FileExistsError(f"{out} already holds a run; pass --resume or choose another --out")
 
@@ -151,46 +198,72 @@ def train(settings: TrainSettings) -> Path:
     config = {"env_id": ENV_ID, "obs_mode": obs_mode, "policy": settings.policy, "n_envs": settings.n_envs,
               "seed": settings.seed, "total_timesteps": total_steps,
               "hyperparams": {**params, "policy_kwargs": _describe(params.get("policy_kwargs", {}))}}
-    out.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(out / "config.yml", yaml.safe_dump(config, sort_keys=False).encode())
-
-    # 2. Environments: N training envs, one evaluation env on seeds of its own.
-    vec_cls = SubprocVecEnv if settings.n_envs > 1 else DummyVecEnv
-    envs = make_vec_env(make_env, n_envs=settings.n_envs, seed=settings.seed, vec_env_cls=vec_cls,
-                        env_kwargs={"obs_mode": obs_mode})
-    eval_env = make_vec_env(make_env, n_envs=1, seed=settings.seed + 10_000, env_kwargs={"obs_mode": obs_mode})
-
-    # 3. The model: fresh, or the last checkpoint with its replay buffer.
+    config = yaml.safe_load(yaml.safe_dump(config, sort_keys=False))  # as config.yml holds it, to compare
+    # A resumed run keeps its model's settings (DQN.load takes them from the checkpoint, not from the options):
+    # only a new total step count may differ, and config.yml is rewritten only for that.
+    saved = None
     if settings.resume:
-        model = DQN.load(checkpoints / "last.zip", env=envs, device=settings.device)
-        model.load_replay_buffer(checkpoints / "last_replay_buffer.pkl")
-    else:
-        model = DQN(params.get("policy", "MlpPolicy"), envs, seed=settings.seed, device=settings.device,
-                    tensorboard_log=str(out / "tensorboard"), verbose=0, **dqn_kwargs)
+        saved = yaml.safe_load((out / "config.yml").read_text()) or {}
+        wanted, config = config, {**saved, "total_timesteps": total_steps}
+        if changes := settings_changes(config, wanted):
+            raise ValueError(f"{out} holds a run with other settings ({'; '.join(changes)}); resume with its own "
+                             f"options or choose another --out")
 
-    # 4. Learn, with periodic evaluation (best model kept) and atomic checkpoints; Ctrl-C keeps both.
-    checkpoint = AtomicCheckpoint(checkpoints, max(settings.checkpoint_every_steps // settings.n_envs, 1) * settings.n_envs)
-    evaluation = EvalCallback(eval_env, n_eval_episodes=settings.eval_episodes, best_model_save_path=str(out),
-                              log_path=str(out), eval_freq=max(settings.eval_every_steps // settings.n_envs, 1),
-                              deterministic=True, verbose=0)
-    if settings.resume:
-        restore_evaluations(evaluation, out / "evaluations.npz")
-    remaining = total_steps - model.num_timesteps
-    try:
-        if remaining > 0:
-            model.learn(remaining, callback=CallbackList([evaluation, checkpoint]), progress_bar=settings.progress,
-                        reset_num_timesteps=not settings.resume, tb_log_name="dqn")
-    except KeyboardInterrupt:
-        print(f"interrupted at step {model.num_timesteps}: saving the model and a checkpoint")
-    finally:
-        save_run_state(model, checkpoints)
-        final = out / "model.zip"
-        model.save(out / ".model.tmp.zip")  # SB3 keeps a path that already ends in .zip as it is
-        os.replace(out / ".model.tmp.zip", final)
-        envs.close()
-        eval_env.close()
+    with contextlib.ExitStack() as closing:  # the envs are closed however training ends
+        # 2. The model: the last checkpoint (loaded first, for its step count) or, once the envs exist, a fresh one.
+        # It logs into this folder's tensorboard/, not the one the checkpoint was written in (a copied or moved run).
+        model = DQN.load(checkpoints / "last.zip", device=settings.device,
+                         tensorboard_log=str(out / "tensorboard")) if settings.resume else None
+        steps_done = 0 if model is None else model.num_timesteps
+
+        # 3. Environments: N training envs, one evaluation env on seeds of its own. A resumed run's seeds move on
+        # by the steps done, so that it does not replay the episodes it began with.
+        vec_cls = SubprocVecEnv if settings.n_envs > 1 else DummyVecEnv
+        envs = make_vec_env(make_env, n_envs=settings.n_envs, seed=settings.seed + steps_done, vec_env_cls=vec_cls,
+                            env_kwargs={"obs_mode": obs_mode})
+        closing.callback(_close_env, envs)
+        eval_env = make_vec_env(make_env, n_envs=1, seed=settings.seed + 10_000 + steps_done,
+                                env_kwargs={"obs_mode": obs_mode})
+        closing.callback(_close_env, eval_env)
+        if model is not None:
+            model.set_env(envs)
+            model.load_replay_buffer(checkpoints / "last_replay_buffer.pkl")
+        else:
+            model = DQN(params.get("policy", "MlpPolicy"), envs, seed=settings.seed, device=settings.device,
+                        tensorboard_log=str(out / "tensorboard"), verbose=0, **dqn_kwargs)
+
+        # 4. Learn, with periodic evaluation (best model kept) and atomic checkpoints; Ctrl-C keeps both.
+        checkpoint = AtomicCheckpoint(checkpoints,
+                                      max(settings.checkpoint_every_steps // settings.n_envs, 1) * settings.n_envs)
+        evaluation = EvalCallback(eval_env, n_eval_episodes=settings.eval_episodes, best_model_save_path=str(out),
+                                  log_path=str(out), eval_freq=max(settings.eval_every_steps // settings.n_envs, 1),
+                                  deterministic=True, verbose=0)
+        if settings.resume:
+            restore_evaluations(evaluation, out / "evaluations.npz")
+        # Written once the model is built: settings it cannot be built with leave no run to refuse a rerun.
+        if config != saved:
+            write_bytes_atomic(out / "config.yml", yaml.safe_dump(config, sort_keys=False).encode())
+        remaining = total_steps - model.num_timesteps
+        try:
+            if remaining > 0:
+                model.learn(remaining, callback=CallbackList([evaluation, checkpoint]), progress_bar=settings.progress,
+                            reset_num_timesteps=not settings.resume, tb_log_name="dqn")
+        except KeyboardInterrupt:
+            print(f"interrupted at step {model.num_timesteps}: saving the model and a checkpoint")
+        finally:
+            save_run_state(model, checkpoints)
+            final = out / "model.zip"
+            model.save(out / ".model.tmp.zip")  # SB3 keeps a path that already ends in .zip as it is
+            os.replace(out / ".model.tmp.zip", final)
     plot_learning_curve(out / "evaluations.npz", out / "learning_curve.png")
     return final
+
+
+def _close_env(env: VecEnv) -> None:
+    """Close ``env``. Ctrl-C and SIGTERM also end a SubprocVecEnv's workers, whose pipes then fail on close
+    (EOFError and the like): that says only that they are gone already."""
+    with contextlib.suppress(EOFError, BrokenPipeError, ConnectionResetError):
+        env.close()
 
 
 def restore_evaluations(evaluation: EvalCallback, evaluations: Path) -> None:
@@ -199,12 +272,16 @@ def restore_evaluations(evaluation: EvalCallback, evaluations: Path) -> None:
     ``evaluations.npz`` without the earlier rows."""
     if not Path(evaluations).is_file():
         return
-    with np.load(evaluations) as data:
-        evaluation.evaluations_timesteps = data["timesteps"].tolist()
-        evaluation.evaluations_results = data["results"].tolist()
-        evaluation.evaluations_length = data["ep_lengths"].tolist()
-        if "successes" in data:
-            evaluation.evaluations_successes = data["successes"].tolist()
+    try:
+        with np.load(evaluations) as data:
+            evaluation.evaluations_timesteps = data["timesteps"].tolist()
+            evaluation.evaluations_results = data["results"].tolist()
+            evaluation.evaluations_length = data["ep_lengths"].tolist()
+            if "successes" in data:
+                evaluation.evaluations_successes = data["successes"].tolist()
+    except (zipfile.BadZipFile, zlib.error, EOFError, KeyError, ValueError) as error:  # truncated, junk, a field gone
+        raise ValueError(f"{evaluations} is not a readable evaluations file "
+                         f"({type(error).__name__}: {error})") from None
     if evaluation.evaluations_results:
         evaluation.best_mean_reward = float(max(np.mean(results) for results in evaluation.evaluations_results))
 

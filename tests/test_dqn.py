@@ -1,19 +1,58 @@
 import json
 import math
+import os
+import re
 import shutil
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+import yaml
 from stable_baselines3 import DQN
+from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv
 
+from kukapick.agents import train_dqn
 from kukapick.agents.evaluate import evaluate, load_policy, wilson_interval
 from kukapick.agents.perception import OraclePerception, PerceivedTargetWrapper
-from kukapick.agents.train_dqn import DEFAULT_HYPERPARAMS, TrainSettings, load_hyperparams, train
+from kukapick.agents.train_dqn import (DEFAULT_HYPERPARAMS, TrainSettings, load_hyperparams, restore_evaluations,
+                                       train)
 from kukapick.cli import main
 
 TINY = ("learning_starts=50", "buffer_size=500", "batch_size=16")
+
+
+def track_envs(monkeypatch):
+    """The envs ``train`` makes from now on, as (seed, env); each env's ``was_closed`` is set by its close()."""
+    made = []
+
+    def tracked(*args, **kwargs):
+        env = make_vec_env(*args, **kwargs)
+        close = env.close
+
+        def flag_and_close():
+            env.was_closed = True
+            close()
+
+        env.close, env.was_closed = flag_and_close, False
+        made.append((kwargs["seed"], env))
+        return env
+
+    monkeypatch.setattr(train_dqn, "make_vec_env", tracked)
+    return made
+
+
+def resume(run, timesteps, **options):
+    """Resume ``run`` with the tiny runs' options up to ``timesteps`` steps, without evaluations unless asked."""
+    return train(TrainSettings(out_dir=run, timesteps=timesteps, resume=True, **{
+        "overrides": TINY, "eval_every_steps": 1000, "eval_episodes": 1, "progress": False, "device": "cpu",
+        **options}))
+
+
+def last_checkpoint_steps(run):
+    return DQN.load(run / "checkpoints" / "last.zip").num_timesteps
 
 
 @pytest.fixture(scope="module")
@@ -64,6 +103,89 @@ def test_a_resumed_run_keeps_its_evaluations_and_its_better_best_model(tiny_run,
 def test_a_second_run_into_the_same_folder_is_refused(tiny_run):
     with pytest.raises(FileExistsError, match="--resume"):
         train(TrainSettings(out_dir=tiny_run, timesteps=10, progress=False))
+
+
+def test_resume_refuses_other_settings_before_writing_anything(tiny_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    config, checkpoint = (run / "config.yml").read_bytes(), (run / "checkpoints" / "last.zip").read_bytes()
+    steps = last_checkpoint_steps(run)
+    for options, change in ((dict(overrides=TINY + ("gamma=0.9",)), "hyperparams.gamma: 0.97 -> 0.9"),
+                            (dict(policy="seed"), "policy: 'default' -> 'seed'"),
+                            (dict(n_envs=2), "n_envs: 1 -> 2"), (dict(seed=1), "seed: 0 -> 1")):
+        with pytest.raises(ValueError, match=re.escape(change) + ".*choose another --out"):
+            resume(run, steps + 50, **options)
+    assert (run / "config.yml").read_bytes() == config
+    assert (run / "checkpoints" / "last.zip").read_bytes() == checkpoint
+
+
+def test_resume_rewrites_config_yml_only_for_a_new_step_count(tiny_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    saved = yaml.safe_load((run / "config.yml").read_text())
+    inode = os.stat(run / "config.yml").st_ino
+    resume(run, saved["total_timesteps"])
+    assert os.stat(run / "config.yml").st_ino == inode  # not rewritten
+    resume(run, saved["total_timesteps"] + 20)
+    rewritten = yaml.safe_load((run / "config.yml").read_text())
+    assert list(rewritten.items()) == list({**saved, "total_timesteps": saved["total_timesteps"] + 20}.items())
+
+
+def test_a_copied_run_resumes_logging_into_its_own_folder(tiny_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    original_logs = sorted((tiny_run / "tensorboard").rglob("*"))
+    copied_events = len(list((run / "tensorboard").rglob("events.*")))
+    resume(run, last_checkpoint_steps(run) + 20)
+    assert sorted((tiny_run / "tensorboard").rglob("*")) == original_logs
+    assert len(list((run / "tensorboard").rglob("events.*"))) == copied_events + 1
+
+
+def test_a_resumed_run_goes_on_with_new_env_seeds(tmp_path, monkeypatch):
+    made = track_envs(monkeypatch)
+    train(TrainSettings(out_dir=tmp_path / "run", timesteps=60, overrides=TINY, eval_every_steps=1000,
+                        progress=False, device="cpu"))
+    resume(tmp_path / "run", 100)
+    assert [seed for seed, _ in made] == [0, 10_000, 60, 10_060]  # training, evaluation; then both moved on by 60
+
+
+def test_a_resumed_run_checkpoints_every_steps_after_its_start(tiny_run, tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    steps, saved_at = last_checkpoint_steps(run), []
+    save = train_dqn.AtomicCheckpoint.save
+
+    def recording_save(self):
+        saved_at.append(self.num_timesteps)
+        save(self)
+
+    monkeypatch.setattr(train_dqn.AtomicCheckpoint, "save", recording_save)
+    resume(run, steps + 150, checkpoint_every_steps=100)
+    assert saved_at == [steps + 100]
+
+
+def test_a_corrupt_evaluations_file_is_named(tiny_run, tmp_path):
+    evaluation = EvalCallback(DummyVecEnv([lambda: gym.make("CartPole-v1")]))
+    written = (tiny_run / "evaluations.npz").read_bytes()
+    broken = tmp_path / "evaluations.npz"
+    for content, problem in ((written[:len(written) // 2], "BadZipFile"), (b"", "EOFError")):
+        broken.write_bytes(content)
+        with pytest.raises(ValueError, match=re.escape(str(broken)) + f".*{problem}"):
+            restore_evaluations(evaluation, broken)
+    np.savez(broken, timesteps=np.arange(2))  # no results
+    with pytest.raises(ValueError, match=re.escape(str(broken)) + ".*results"):
+        restore_evaluations(evaluation, broken)
+
+
+def test_a_model_that_cannot_be_built_leaves_no_run_and_no_open_envs(tmp_path, monkeypatch):
+    made = track_envs(monkeypatch)
+    settings = dict(out_dir=tmp_path / "run", timesteps=60, eval_every_steps=1000, progress=False, device="cpu")
+    with pytest.raises(TypeError, match="foo"):
+        train(TrainSettings(overrides=TINY + ("policy_kwargs=dict(foo=1)",), **settings))
+    assert not (tmp_path / "run" / "config.yml").exists()
+    assert made and all(env.was_closed for _, env in made)
+    train(TrainSettings(overrides=TINY, **settings))  # the same folder takes the corrected run
+    assert (tmp_path / "run" / "model.zip").is_file()
 
 
 def test_seed_policy_uses_the_original_net(tmp_path):
@@ -135,6 +257,34 @@ def test_policy_kwargs_are_parsed_not_executed(tmp_path):
         load_hyperparams(conf)
 
 
+def test_overrides_read_exponents_without_a_dot_as_floats():
+    params = load_hyperparams(DEFAULT_HYPERPARAMS, ("learning_rate=1e-4", "exploration_final_eps=5E-2",
+                                                    "batch_size=32", "policy=MlpPolicy"))
+    assert type(params["learning_rate"]) is float and params["learning_rate"] == 1e-4
+    assert type(params["exploration_final_eps"]) is float and params["exploration_final_eps"] == 0.05
+    assert type(params["batch_size"]) is int and params["policy"] == "MlpPolicy"
+
+
+def test_unknown_hyperparameters_are_named_with_their_source(tmp_path):
+    with pytest.raises(ValueError, match=r"override 'lerning_rate=1e-3': 'lerning_rate' is not a DQN hyperparameter"):
+        load_hyperparams(DEFAULT_HYPERPARAMS, ("lerning_rate=1e-3",))
+    with pytest.raises(ValueError, match="'seed' is not"):  # kukapick train's --seed sets it
+        load_hyperparams(DEFAULT_HYPERPARAMS, ("seed=3",))
+    conf = tmp_path / "typo.yml"
+    conf.write_text("KukaPick-v0:\n  n_timesteps: 100\n  bufer_size: 500\n")
+    with pytest.raises(ValueError, match=re.escape(str(conf)) + ": 'bufer_size' is not"):
+        load_hyperparams(conf)
+
+
+def test_policy_kwargs_name_only_the_known_activations():
+    for activation in ("nn.GELU", "foo.bar", "print()"):
+        named = rf"policy_kwargs\.activation_fn .*nn\.Tanh, nn\.ReLU.*{re.escape(activation)}"
+        with pytest.raises(ValueError, match=named):
+            load_hyperparams(DEFAULT_HYPERPARAMS, (f"policy_kwargs=dict(activation_fn={activation})",))
+    with pytest.raises(ValueError, match="policy_kwargs must be dict"):
+        load_hyperparams(DEFAULT_HYPERPARAMS, ("policy_kwargs=dict(net_arch=[64,",))
+
+
 def test_oracle_perception_leaves_the_observation_unchanged():
     env = PerceivedTargetWrapper(gym.make("KukaPick-v0"), OraclePerception())
     raw = gym.make("KukaPick-v0")
@@ -188,3 +338,45 @@ def test_ctrl_c_keeps_a_usable_model_and_checkpoint(tmp_path, monkeypatch):
     model, _ = load_policy(final)
     assert model.num_timesteps == 80
     assert DQN.load(tmp_path / "run" / "checkpoints" / "last.zip").num_timesteps == 80
+
+
+
+def test_ctrl_c_with_worker_processes_closes_every_env_and_draws_the_curve(tmp_path, monkeypatch):
+    class EndedWorkers(DummyVecEnv):
+        """A SubprocVecEnv after Ctrl-C: its workers got the interrupt too, so closing fails on their pipes."""
+
+        def close(self):
+            super().close()
+            raise EOFError
+
+    def interrupt(self):
+        if self.num_timesteps >= 40:
+            raise KeyboardInterrupt
+        return True
+
+    monkeypatch.setattr(train_dqn, "SubprocVecEnv", EndedWorkers)
+    monkeypatch.setattr(train_dqn.AtomicCheckpoint, "_on_step", interrupt)
+    made = track_envs(monkeypatch)
+    final = train(TrainSettings(out_dir=tmp_path / "run", n_envs=2, timesteps=10_000, overrides=TINY,
+                                eval_every_steps=20, eval_episodes=1, progress=False, device="cpu"))
+    assert load_policy(final)[0].num_timesteps == 40
+    assert [type(env) for _, env in made] == [EndedWorkers, DummyVecEnv]
+    assert all(env.was_closed for _, env in made)
+    assert (tmp_path / "run" / "learning_curve.png").is_file()
+
+
+def test_an_evaluation_that_fails_midway_still_closes_its_pybullet_client(monkeypatch):
+    import pybullet as p
+
+    import kukapick.agents.evaluate as evaluate_module
+
+    class FailingPolicy:
+        def predict(self, obs, deterministic=True):
+            raise RuntimeError("policy failed")
+
+    made, make = [], train_dqn.make_env
+    monkeypatch.setattr(train_dqn, "make_env", lambda *args, **kwargs: made.append(make(*args, **kwargs)) or made[-1])
+    monkeypatch.setattr(evaluate_module, "load_policy", lambda path: (FailingPolicy(), "state"))
+    with pytest.raises(RuntimeError, match="policy failed"):
+        evaluate_module.run_episodes("unused.zip", [0], "oracle")
+    assert not p.isConnected(physicsClientId=made[0].unwrapped.sim.client_id)
