@@ -261,7 +261,9 @@ class Detector:
                 raise ValueError(f"{weights} was trained for {config.classes}, not {classes}")
         elif classes:
             norm = "batch" if any(k.endswith("num_batches_tracked") for k in state) else "frozen"
-            # detecto builds torchvision's model with all of torchvision's defaults: reproduce them.
+            # detecto builds torchvision's model with all of torchvision's defaults: reproduce them. Its default
+            # Model(pretrained=True) starts from COCO, whose frozen norm has eps 0; a file trained from
+            # Model(pretrained=False) (ImageNet backbone, eps 1e-5) is read with 0 too, a slight difference.
             config = DetectorConfig(classes=list(classes), norm=norm, input_normalisation="detecto",
                                     min_size=800, max_size=1333, frozen_norm_eps=0.0,
                                     rpn_post_nms_top_n_train=2000, rpn_pre_nms_top_n_test=1000,
