@@ -9,8 +9,9 @@ own height or the gripper, so it learns slower (see docs/RESULTS.md).
 
 The run folder holds ``config.yml`` (the resolved settings), ``model.zip`` (final), ``best_model.zip``
 (best periodic evaluation), ``checkpoints/last.zip`` + ``last_replay_buffer.pkl`` (written atomically,
-for ``--resume``), ``evaluations.npz``, ``learning_curve.png`` and ``tensorboard/``. ``--resume`` takes the
-options of the run it continues (config.yml's); only ``--timesteps`` may change.
+for ``--resume``), ``evaluations.npz``, ``learning_curve.png`` and ``tensorboard/``. ``--resume`` needs the
+settings config.yml holds (policy, envs, seed, hyperparameters); ``--timesteps`` (default: the run's own
+total), the evaluation and checkpoint intervals and ``--device`` may change.
 """
 
 from __future__ import annotations
@@ -100,12 +101,13 @@ def _check_hyperparam_key(key: str, source: str) -> None:
 
 def _parse_override_value(text: str) -> Any:
     """An override's value as YAML reads it, except that a number YAML 1.1 leaves a string for want of a dot
-    (``1e-4``) is a float."""
+    is a number: ``1e-4`` a float, ``1e4`` an int (the counts: buffer_size, learning_starts, ...)."""
     value = yaml.safe_load(text)
     if isinstance(value, str):
         with contextlib.suppress(ValueError):
-            if math.isfinite(float(value)):  # "inf" and "nan" stay as written
-                return float(value)
+            number = float(value)
+            if math.isfinite(number):  # "inf" and "nan" stay as written
+                return int(number) if number.is_integer() else number
     return value
 
 
@@ -187,9 +189,11 @@ def train(settings: TrainSettings) -> Path:
     if not settings.resume and (out / "config.yml").exists():
         raise FileExistsError(f"{out} already holds a run; pass --resume or choose another --out")
 
-    # 1. Settings: zoo hyperparameters, then the seed policy's net and observation if asked.
+    # 1. Settings: zoo hyperparameters, then the seed policy's net and observation if asked. A resumed run
+    # without --timesteps goes on to its own total, not the file's.
+    saved = (yaml.safe_load((out / "config.yml").read_text()) or {}) if settings.resume else None
     params = load_hyperparams(settings.hyperparams_file, settings.overrides)
-    total_steps = int(settings.timesteps or params["n_timesteps"])
+    total_steps = int(settings.timesteps or (saved or {}).get("total_timesteps") or params["n_timesteps"])
     obs_mode = "state"
     if settings.policy == "seed":
         obs_mode = SEED_POLICY["obs_mode"]
@@ -201,9 +205,7 @@ def train(settings: TrainSettings) -> Path:
     config = yaml.safe_load(yaml.safe_dump(config, sort_keys=False))  # as config.yml holds it, to compare
     # A resumed run keeps its model's settings (DQN.load takes them from the checkpoint, not from the options):
     # only a new total step count may differ, and config.yml is rewritten only for that.
-    saved = None
-    if settings.resume:
-        saved = yaml.safe_load((out / "config.yml").read_text()) or {}
+    if saved is not None:
         wanted, config = config, {**saved, "total_timesteps": total_steps}
         if changes := settings_changes(config, wanted):
             raise ValueError(f"{out} holds a run with other settings ({'; '.join(changes)}); resume with its own "
@@ -229,8 +231,13 @@ def train(settings: TrainSettings) -> Path:
             model.set_env(envs)
             model.load_replay_buffer(checkpoints / "last_replay_buffer.pkl")
         else:
-            model = DQN(params.get("policy", "MlpPolicy"), envs, seed=settings.seed, device=settings.device,
-                        tensorboard_log=str(out / "tensorboard"), verbose=0, **dqn_kwargs)
+            try:
+                model = DQN(params.get("policy", "MlpPolicy"), envs, seed=settings.seed, device=settings.device,
+                            tensorboard_log=str(out / "tensorboard"), verbose=0, **dqn_kwargs)
+            except TypeError as error:  # a value of the wrong kind, e.g. an unknown policy_kwargs key
+                raise ValueError(f"the hyperparameters of {settings.hyperparams_file}"
+                                 f"{' with --hp ' + ' '.join(settings.overrides) if settings.overrides else ''}"
+                                 f" do not build a DQN: {error}") from error
 
         # 4. Learn, with periodic evaluation (best model kept) and atomic checkpoints; Ctrl-C keeps both.
         checkpoint = AtomicCheckpoint(checkpoints,

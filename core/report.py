@@ -1414,7 +1414,8 @@ def _sanet_trained_on(run: dict[str, Any]) -> str:
 def _sanet_observer_model(model: str, run_name: str, run: dict[str, Any], ablations: dict[str, Any] | None) -> list[str]:
     """A paragraph naming the observer's model where it is not one of the main run's folds: its run and how
     that run's network differs from the main run's."""
-    model_run = Path(model).parent.parent.as_posix()
+    fold_dir = Path(model).parent  # RUN/fold_K/model.pt
+    model_run, fold = fold_dir.parent.as_posix(), int(fold_dir.name.removeprefix("fold_")) + 1
     if model_run == run_name:
         return []
     other = (ablations or {}).get("runs", {}).get(model_run)
@@ -1425,7 +1426,7 @@ def _sanet_observer_model(model: str, run_name: str, run: dict[str, Any], ablati
                "a training-only loss, so the same network and the same cost per observation")
     else:
         how = "not a fold of the main run" + (f" (its network differs in {', '.join(changed)})" if changed else "")
-    return [f"The model is `{model_run}`'s fold 1: {how}.", ""]
+    return [f"The model is `{model_run}`'s fold {fold}: {how}.", ""]
 
 
 def _sanet_observer_gaps(results: Results) -> list[str]:

@@ -4,13 +4,14 @@ Why torchvision directly and not detecto: detecto 1.2.2 is used only as a *forma
 torchvision's Faster R-CNN with a replaced box predictor and ``["__background__"] + classes`` as
 labels, and ``Model.save`` writes the plain ``state_dict``; we keep exactly that layout, so a
 ``model.pth`` saved by detecto loads here (``Detector.load(path, classes=[...])``), and one of our
-ResNet-50 models loads in ``detecto.core.Model.load`` (detecto builds only that backbone; it then feeds
-the model ImageNet-normalised images rescaled to 800 px, so its predictions differ from ours). Everything else of detecto is left out because of its defects on
-today's stack: building its model downloads weights even with ``pretrained=False`` (it never passes
-``weights_backbone``), its ``Dataset`` breaks under pandas 3 and drops images without objects, file
-order is unsorted, images are normalised twice (its ImageNet ``Normalize`` and then torchvision's),
-and validation runs in train mode. Our checkpoints record how inputs are normalised: a bare detecto
-file is assumed to want detecto's double normalisation, which we reproduce for it alone.
+ResNet-50 models loads in ``detecto.core.Model.load`` (detecto builds only that backbone; it then
+feeds the model ImageNet-normalised images rescaled to 800 px, so its predictions differ from ours).
+Everything else of detecto is left out because of its defects on today's stack: building its model
+downloads weights even with ``pretrained=False`` (it never passes ``weights_backbone``), its
+``Dataset`` breaks under pandas 3 and drops images without objects, file order is unsorted, images
+are normalised twice (its ImageNet ``Normalize`` and then torchvision's), and validation runs in
+train mode. Our checkpoints record how inputs are normalised: a bare detecto file is assumed to want
+detecto's double normalisation, which we reproduce for it alone.
 
 Weights never come from the network: ``none`` trains from scratch; ``coco`` / ``imagenet`` load
 torchvision's own files from the local torch hub cache (``torch.hub.get_dir()/checkpoints``), with an
@@ -184,8 +185,8 @@ def initial_model(config: DetectorConfig, weights: str) -> FasterRCNN:
     state = load_state_dict_file(Path(weights))
     meta = Path(weights).with_suffix(".json")
     if meta.is_file():  # one of our model.pth files: its model.json says how its norm layers were built
-        source = read_json(meta)
-        config.norm, config.frozen_norm_eps = source["norm"], source["frozen_norm_eps"]
+        source = DetectorConfig(**read_json(meta))
+        config.norm, config.frozen_norm_eps = source.norm, source.frozen_norm_eps
     else:  # save_model leaves BatchNorm's step counters out, so only a bare file can be judged by them
         config.norm = "batch" if any(k.endswith("num_batches_tracked") for k in state) else "frozen"
     model = build_model(config)

@@ -6,8 +6,8 @@ warm-up then cosine decay, a progress bar with the losses, validation mAP each e
 the best epoch kept as ``model.pth`` + ``model.json``, ``last.pth`` (weights, optimiser, scheduler,
 epoch, random generators, the model's config and weights source) for ``--resume``; all written
 atomically. A resumed run rebuilds the model it saved, refuses a command whose model settings differ
-from it, and goes on with the data order, augmentations and box sampling an uninterrupted run would have
-drawn.
+from it, keeps its learning rate unless given another, and goes on with the data order, augmentations
+and (on the CPU) box sampling an uninterrupted run would have drawn.
 """
 
 from __future__ import annotations
@@ -39,7 +39,8 @@ class DetectorTrainSettings:
     weights: str = "none"
     epochs: int = 10
     batch_size: int = 2
-    learning_rate: float = 0.01
+    #: None: 0.01 for a new run, the run's own rate on --resume (a rate given then takes over).
+    learning_rate: float | None = None
     min_size: int = 480
     max_size: int = 640
     val_dir: Path | None = None
@@ -114,7 +115,8 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
     if not settings.resume and (out / "model.pth").exists():
         raise FileExistsError(f"{out} already holds a detector; pass --resume or choose another --out")
     torch.manual_seed(settings.seed)
-    state = torch.load(last, map_location=settings.device, weights_only=True) if settings.resume else None
+    # On the CPU: the random generators' states must be CPU tensors; the weights move with load_state_dict.
+    state = torch.load(last, map_location="cpu", weights_only=True) if settings.resume else None
     saved_config = state.get("config") if state is not None else None  # None in a last.pth of before
 
     # 1. Data: the train and val folders, validated (a bad file stops the run unless --skip-bad). The
@@ -163,7 +165,7 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
                                 max_size=settings.max_size)
         model = initial_model(config, "none" if settings.resume else settings.weights).to(settings.device)
     parameters = [p for p in model.parameters() if p.requires_grad]
-    optimiser = torch.optim.SGD(parameters, lr=settings.learning_rate, momentum=0.9, weight_decay=1e-4)
+    optimiser = torch.optim.SGD(parameters, lr=0.01 if settings.learning_rate is None else settings.learning_rate, momentum=0.9, weight_decay=1e-4)
     total_iterations = settings.epochs * len(loader)
     warmup = min(200, max(total_iterations // 10, 1))
 
@@ -180,18 +182,20 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
         except (RuntimeError, ValueError) as error:
             raise ValueError(f"{last} does not fit the model these options build ({str(error).splitlines()[0]}); "
                              f"resume with the run's own options or choose another --out") from error
-        schedule.load_state_dict(state["schedule"])
-        # The saved schedule holds the learning rate the run started with: a new --learning-rate takes over.
-        for group in optimiser.param_groups:
-            group["initial_lr"], group["lr"] = settings.learning_rate, settings.learning_rate * lr_factor(
-                schedule.last_epoch)
-        schedule.base_lrs = [settings.learning_rate] * len(optimiser.param_groups)
+        schedule.load_state_dict(state["schedule"])  # it holds the rate the run started with
         start_epoch, best_map = int(state["epoch"]) + 1, float(state["best_map"])
         history = list(state.get("history", []))
+        if settings.learning_rate is not None and settings.learning_rate != schedule.base_lrs[0]:
+            print(f"learning rate {schedule.base_lrs[0]:g} -> {settings.learning_rate:g} from epoch {start_epoch + 1}")
+            for group in optimiser.param_groups:
+                group["initial_lr"] = settings.learning_rate
+                group["lr"] = settings.learning_rate * lr_factor(schedule.last_epoch)
+            schedule.base_lrs = [settings.learning_rate] * len(optimiser.param_groups)
         if "random" in state:  # absent in a last.pth of before: the generators then start afresh
             loader.generator.set_state(state["random"]["order"])
             train_set.rng.setstate(_as_random_state(state["random"]["augmentation"]))
-            torch.set_rng_state(state["random"]["torch"])  # the RPN's and box head's sampling of boxes
+            # The RPN's and box head's sampling of boxes, on the CPU (a GPU's own generator is not saved).
+            torch.set_rng_state(state["random"]["torch"])
     # The run's record of how its model was made: the config after initial_model set its norm.
     run_config = asdict(config)
     run_weights = str(state.get("weights", "none")) if state is not None else str(settings.weights)
@@ -235,7 +239,7 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
         os.replace(temporary, last)
     summary = {"settings": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(settings).items()},
                "classes": classes, "train_images": len(train_samples), "val_images": len(val_samples),
-               "best_val_map": best_map, "history": history}
+               "learning_rate": schedule.base_lrs[0], "best_val_map": best_map, "history": history}
     write_json_atomic(out / "train_summary.json", summary)
     return summary
 

@@ -243,7 +243,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--frame-size", metavar="WxH", help="override the preset's masked frame size (the bottom stream's input)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
-    train.add_argument("--threads", type=_positive_int, help="torch CPU threads; 1 is much faster when another job holds a core")
+    train.add_argument("--threads", type=_positive_int, help="torch CPU threads; 1 is much faster when another job holds a core "
+                                                                "(default: torch's own, a thread per core)")
     train.add_argument("--precision", choices=PRECISIONS, default="auto",
                        help="the training step's compute type; auto: bf16 where the CPU or GPU has it natively")
     train.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,

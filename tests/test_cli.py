@@ -88,6 +88,9 @@ def test_detector_train_passes_every_option_on(monkeypatch, tmp_path):
     assert main(["detector", "train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--preset", "quick",
                  "--max-train-images", "10", "--epochs", "2"]) == 0
     assert passed[0].max_train_images == 10 and passed[0].epochs == 2 and passed[0].backbone == "tiny"
+    assert passed[0].learning_rate == 0.02  # the quick preset's
+    assert main(["detector", "train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--resume"]) == 0
+    assert passed[1].learning_rate is None  # the resumed run's own rate, not the preset's
 
 
 def test_pipeline_evaluates_the_dqn_it_is_given_and_names_a_missing_one(tmp_path, capsys, monkeypatch):

@@ -359,7 +359,7 @@ def test_validation_xml_in_a_folder_of_its_own_is_read_for_the_validation_images
     assert json.loads((tmp_path / "run" / "train_summary.json").read_text())["val_images"] == 1
 
 
-def test_a_resumed_run_trains_as_the_uninterrupted_one_and_takes_a_new_learning_rate(tmp_path, monkeypatch):
+def test_a_resumed_run_trains_as_the_uninterrupted_one_and_keeps_its_learning_rate_unless_given(tmp_path, monkeypatch):
     import kukapick.detection.train as train_module
 
     tiny_dataset(tmp_path / "data" / "train", 6, seed=0)
@@ -387,6 +387,8 @@ def test_a_resumed_run_trains_as_the_uninterrupted_one_and_takes_a_new_learning_
                                          **{**options, "epochs": 3, "learning_rate": 0.002}))
     state = torch.load(tmp_path / "parts" / "last.pth", weights_only=True)
     assert state["optimiser"]["param_groups"][0]["initial_lr"] == 0.002 and state["schedule"]["base_lrs"] == [0.002]
+    train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", resume=True, **{**options, "epochs": 4}))
+    assert torch.load(tmp_path / "parts" / "last.pth", weights_only=True)["schedule"]["base_lrs"] == [0.002]
 
 
 def test_fine_tuning_from_our_own_batch_norm_run_keeps_its_batch_norm(tmp_path):

@@ -25,18 +25,23 @@ TINY = ("learning_starts=50", "buffer_size=500", "batch_size=16")
 
 
 def track_envs(monkeypatch):
-    """The envs ``train`` makes from now on, as (seed, env); each env's ``was_closed`` is set by its close()."""
+    """The envs ``train`` makes from now on, as (seed, env); each env's ``was_closed`` is set by its close(),
+    and ``reset_seeds`` holds the seeds each of its resets used (SB3 keeps them in ``_seeds`` until then)."""
     made = []
 
     def tracked(*args, **kwargs):
         env = make_vec_env(*args, **kwargs)
-        close = env.close
+        close, reset = env.close, env.reset
 
         def flag_and_close():
             env.was_closed = True
             close()
 
-        env.close, env.was_closed = flag_and_close, False
+        def recording_reset():
+            env.reset_seeds.append(list(env._seeds))
+            return reset()
+
+        env.close, env.was_closed, env.reset, env.reset_seeds = flag_and_close, False, recording_reset, []
         made.append((kwargs["seed"], env))
         return env
 
@@ -147,6 +152,16 @@ def test_a_resumed_run_goes_on_with_new_env_seeds(tmp_path, monkeypatch):
                         progress=False, device="cpu"))
     resume(tmp_path / "run", 100)
     assert [seed for seed, _ in made] == [0, 10_000, 60, 10_060]  # training, evaluation; then both moved on by 60
+    assert made[0][1].reset_seeds[0] == [0] and made[2][1].reset_seeds[0] == [60]  # what the first episodes used
+
+
+def test_a_resume_without_timesteps_goes_on_to_the_run_s_own_total(tiny_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    config = (run / "config.yml").read_bytes()
+    resume(run, None)
+    assert (run / "config.yml").read_bytes() == config  # not the hyperparameter file's n_timesteps
+    assert DQN.load(run / "model.zip").num_timesteps == yaml.safe_load(config)["total_timesteps"]
 
 
 def test_a_resumed_run_checkpoints_every_steps_after_its_start(tiny_run, tmp_path, monkeypatch):
@@ -180,7 +195,7 @@ def test_a_corrupt_evaluations_file_is_named(tiny_run, tmp_path):
 def test_a_model_that_cannot_be_built_leaves_no_run_and_no_open_envs(tmp_path, monkeypatch):
     made = track_envs(monkeypatch)
     settings = dict(out_dir=tmp_path / "run", timesteps=60, eval_every_steps=1000, progress=False, device="cpu")
-    with pytest.raises(TypeError, match="foo"):
+    with pytest.raises(ValueError, match=r"with --hp .*policy_kwargs=dict\(foo=1\) do not build a DQN: .*foo"):
         train(TrainSettings(overrides=TINY + ("policy_kwargs=dict(foo=1)",), **settings))
     assert not (tmp_path / "run" / "config.yml").exists()
     assert made and all(env.was_closed for _, env in made)
@@ -257,9 +272,10 @@ def test_policy_kwargs_are_parsed_not_executed(tmp_path):
         load_hyperparams(conf)
 
 
-def test_overrides_read_exponents_without_a_dot_as_floats():
+def test_overrides_read_exponents_without_a_dot_as_numbers():
     params = load_hyperparams(DEFAULT_HYPERPARAMS, ("learning_rate=1e-4", "exploration_final_eps=5E-2",
-                                                    "batch_size=32", "policy=MlpPolicy"))
+                                                    "batch_size=32", "policy=MlpPolicy", "buffer_size=1e4"))
+    assert type(params["buffer_size"]) is int and params["buffer_size"] == 10_000
     assert type(params["learning_rate"]) is float and params["learning_rate"] == 1e-4
     assert type(params["exploration_final_eps"]) is float and params["exploration_final_eps"] == 0.05
     assert type(params["batch_size"]) is int and params["policy"] == "MlpPolicy"
