@@ -1003,16 +1003,21 @@ def _other_run_robustness(ablations: dict[str, Any] | None, robustness: dict[str
             table(["", *SANET_HEADS], rows)]
 
 
-def _robustness_row(label: str, test_set: str, result: dict[str, Any], method: str) -> list[str]:
+def _robustness_row(label: str, test_set: str, result: dict[str, Any], method: str,
+                    baseline: dict[str, Any] | None = None) -> list[str]:
     """A robustness table's row: ``method``'s ("sanet" or "centroid") accuracy on one set, mean ± SD over
-    the fold models where there are several."""
+    the fold models where there are several. The centroid's comes from ``baseline``
+    (``sanet_centroid.json``, ``kukapick sanet baseline``) where that scored the set."""
+    if method == "centroid" and test_set in (baseline or {}).get("robustness", {}):
+        result = baseline["robustness"][test_set]
     values = result[method]
     return [f"{label}, {test_set} ({result['samples']} samples)",
             *(f"{np.mean(values[head]):.1f}" + (f" ± {np.std(values[head], ddof=1):.1f}" if len(values[head]) > 1 else "")
               for head in SANET_HEADS)]
 
 
-def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_robustness: dict[str, Any] | None) -> str:
+def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_robustness: dict[str, Any] | None,
+                          baseline: dict[str, Any] | None = None) -> str:
     """A later run's scores on the robustness sets (``sanet eval --keep-main --test-data``), each set's rows
     beside the main run's on the set of the same name: a paragraph and table with a leading blank line, or
     "" for a run without them."""
@@ -1020,23 +1025,54 @@ def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_ro
     if not scores:
         return ""
     main_robustness = main_robustness or {}
+    # The baseline is calibrated on the training data's first episodes, so with the same training data
+    # its scores tell whether a set of the same name (recorded again, say) holds the frames the main run's
+    # scores came from: then the main table's centroid rows (the baseline's own scoring) stand here too.
+    same_sets = _dataset(run) == _dataset(main_run) and all(
+        name in main_robustness and (result["samples"], result["centroid"])
+        == (main_robustness[name]["samples"], main_robustness[name]["centroid"]) for name, result in scores.items())
     rows = []
     for name, result in sorted(scores.items(), key=lambda item: _condition_order(item[0])):
         rows.append(_robustness_row("SA-Net, this run", name, result, "sanet"))
         if name in main_robustness:
             rows.append(_robustness_row("SA-Net, the main run", name, main_robustness[name], "sanet"))
-        rows.append(_robustness_row("centroid tracking", name, result, "centroid"))
-    # The baseline is calibrated on the training data's first episodes, so with the same training data
-    # its scores tell whether a set of the same name (recorded again, say) holds the frames the main run's
-    # scores came from.
-    same_sets = _dataset(run) == _dataset(main_run) and all(
-        name in main_robustness and (result["samples"], result["centroid"])
-        == (main_robustness[name]["samples"], main_robustness[name]["centroid"]) for name, result in scores.items())
+        rows.append(_robustness_row("centroid tracking", name, result, "centroid", baseline if same_sets else None))
     return ("\n\nIts fold models on the robustness sets (`--test-data`; the sets of the Robustness section below,"
             " mean ± SD over the folds), beside the main run's on the set of the same name"
-            + (" (each set's sample count and the centroid baseline's scores are those of the main run's scoring,"
-               " to the digit: the same frames, as far as the baseline tells)" if same_sets else "") + ":\n\n"
+            + (" (each set's sample count and the centroid baseline's scores in this run's `sanet eval` were those"
+               " of the main run's, to the digit: the same frames, as far as the baseline tells)" if same_sets else "")
+            + ":\n\n"
             + table(["", *SANET_HEADS], rows))
+
+
+def _centroid_baseline_note(baseline: dict[str, Any] | None, robustness: dict[str, Any]) -> list[str]:
+    """A paragraph on the centroid rows where ``kukapick sanet baseline`` scored them (``sanet_centroid.json``):
+    its command, how it tracks, the scores of the colour-only version the SA-Net rows were first set beside,
+    and the sets whose frames differ from those SA-Net was scored on (by their sample counts)."""
+    if not baseline:
+        return []
+    scored = sorted(baseline["robustness"], key=_condition_order)
+    calibration = baseline["calibration"]
+    recorded = calibration["recording"]
+    text = (f"Centroid tracking: `kukapick sanet baseline --data {calibration['data']} --test-data {_data_args(scored)}"
+            f" --json docs/results/sanet_centroid.json`, calibrated on the {calibration['episodes']} episodes of"
+            f" `kukapick sanet dataset --out {calibration['data']} --episodes {calibration['episodes']} --frames"
+            f" {recorded['config']['frames_per_episode']} --seed {recorded['seed']}` (an episode's frames depend only"
+            " on its index and the seed: these are the quick set's first episodes, which `sanet eval` calibrates it"
+            " on). It counts a pixel when it lies at least 2 cm in front of the static scene and has the gripper's"
+            " colour.")
+    normal = next((name for name in scored if name.endswith("normal") and name in robustness), None)
+    if normal:
+        old = robustness[normal]["centroid"]
+        text += (" The colour-only version SA-Net's rows were first set beside matched the grey table and tray as"
+                 f" well (on `{normal}`, X / Y / Z / theta / action "
+                 + " / ".join(f"{old[head][0]:.1f}" for head in SANET_HEADS) + ").")
+    other = [f"`{name}` ({baseline['robustness'][name]['samples']} samples against {robustness[name]['samples']})"
+             for name in scored if name in robustness and baseline["robustness"][name]["samples"] != robustness[name]["samples"]]
+    if other:
+        text += (f" Recorded again for it: {', '.join(other)}, since the look-alike's fingers are now put back at"
+                 " rest each episode.")
+    return ["", text]
 
 
 def _distractor_recording_note(robustness: dict) -> str:
@@ -1075,6 +1111,7 @@ def _sanet(results: Results) -> str:
     """SA-Net's tables: held-out folds (Table 4.3), ablations (4.7-4.10), robustness (4.5, 4.6), resources."""
     main, ablations, observe = (results.get("sanet_quick.json"), results.get("sanet_ablations.json"),
                                 results.get("sanet_observe.json"))
+    baseline = results.get("sanet_centroid.json")  # the centroid baseline scored on its own
     if main is None:
         return ""
     thesis = main["thesis"]
@@ -1152,7 +1189,8 @@ Machine: {machine_text(results, main)}.
              f" {settings['train']['max_epochs']} epochs on this CPU, with Adam at a learning rate of {settings['train']['lr']:g}.",
              "", "Confusion matrices over all held-out folds (row-normalised):", "",
              " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS),
-             *(_sanet_later_run(name, later, run, thesis, robustness, dict(later_runs)) for name, later in later_runs)]
+             *(_sanet_later_run(name, later, run, thesis, robustness, dict(later_runs), baseline)
+               for name, later in later_runs)]
     if ablations:
         groups = [(dict(sorted(runs.items(), key=lambda item: _sanet_row_order(item[1], reference or run))), reference)
                   for runs, reference in _ablation_groups(ablations["runs"], run)]
@@ -1194,13 +1232,13 @@ Machine: {machine_text(results, main)}.
         set_prefix = test_sets[0].removesuffix("normal")
         rows = [row for name, result in sorted(robustness.items(), key=lambda item: _condition_order(item[0]))
                 for row in (_robustness_row("SA-Net", name, result, "sanet"),
-                            _robustness_row("centroid tracking", name, result, "centroid"))]
+                            _robustness_row("centroid tracking", name, result, "centroid", baseline))]
         lines += ["", "### Robustness (Tables 4.5 and 4.6): the fold models on separately recorded test sets", "",
                   f"Each set is 40 new episodes (`kukapick sanet dataset --out {_data_args([set_prefix + 'CONDITION'])} --episodes 40 --seed S"
                   f" --condition CONDITION{_sanet_size_flag(run)}`, seeds 1-4 for normal, distractor, occlusion, dim):"
                   " a look-alike WSG-50 gripper on the table, a cardboard patch over about half the gripper, light"
                   " halved. SA-Net: mean ± SD over the fold models." + _distractor_recording_note(robustness),
-                  "", table(["", *SANET_HEADS], rows)]
+                  "", table(["", *SANET_HEADS], rows), *_centroid_baseline_note(baseline, robustness)]
         lines += _other_run_robustness(ablations, robustness, run)
     if observe:
         lines += ["", "### Resources and the observer (Tables 4.12 and 4.13)", "",
@@ -1291,7 +1329,8 @@ def _filled_train_settings(report: dict[str, Any]) -> dict[str, Any]:
 
 def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
                      thesis: dict[str, Any], main_robustness: dict[str, Any] | None = None,
-                     later_runs: dict[str, dict[str, Any]] | None = None) -> str:
+                     later_runs: dict[str, dict[str, Any]] | None = None, baseline: dict[str, Any] | None = None
+                     ) -> str:
     """A run after the first in ``sanet_quick.json``: the main run's command again, on its data or on a set
     of another size, with preset settings overridden or not (e.g. trained for more epochs), its folds in
     Table 4.3's shape, its robustness scores where it has them, and, for a run with a flag trained on
@@ -1328,7 +1367,7 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
 - Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds{_sanet_commands_text(run)}{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.""" + (f"\n-{tcp_errors}" if tcp_errors else "") + _sanet_pose_errors(run) \
-        + _later_run_robustness(run, main_run, main_robustness) \
+        + _later_run_robustness(run, main_run, main_robustness, baseline) \
         + (_sanet_like_for_like(name, run, main_run, later_runs) if flags and machine else "")
 
 

@@ -1,10 +1,14 @@
 """The centroid-tracking baseline the thesis compares SA-Net with (its Tables 4.5 and 4.6).
 
-No learning beyond two calibrations read off the training shards: the gripper's mean colour (and a
-colour-distance threshold that keeps 90% of its pixels), and the median offset from the tracked 3-D
-point to the tool centre point. Per frame: pixels within the threshold of the gripper colour -> their
-points back-projected through the camera -> the per-axis median of those 3-D points -> the grid cell
-(X, Y, Z). The action is the axis of the centroid's largest displacement between frames t-2g and t,
+No learning beyond three calibrations read off the training shards: the static scene's depth (each
+pixel's 90th percentile over the calibration frames, in which the arm moves), the gripper's mean
+colour (and a colour-distance threshold that keeps 90% of its pixels), and the median offset from the
+tracked 3-D point to the tool centre point. Per frame: pixels at least 2 cm in front of the static
+scene (what moves: the arm, and what a test set adds) and within the threshold of the gripper colour
+-> their points back-projected through the camera -> the per-axis median of those 3-D points -> the
+grid cell (X, Y, Z). The foreground is the thesis's blob: its marker's colour stood out from the room,
+whereas the gripper's grey is also the table's and the tray's (on colour alone 86% of the matched pixels
+were scenery, and the centroid stood still). The action is the axis of the centroid's largest displacement between frames t-2g and t,
 the first and the last of the triple (``stop`` below half a step per frame); theta is the principal
 axis of the matched pixels' 3-D points, signed away from the robot's base horizontally and downwards
 vertically. Anything of the same colour (the
@@ -28,6 +32,8 @@ from kukapick.sanet.labels import GRID, HEADING_DIRECTIONS, heading_label
 from kukapick.sanet.recording import SANET_CAMERA, RecordingConfig, SANetDataError, load_shard
 
 ROBOT_BASE_M = np.array(ArmConfig().base_position_m)
+#: How far in front of the static scene a pixel must be to count as moving (mm): depth is stored in mm.
+FOREGROUND_MARGIN_MM = 20.0
 
 
 @dataclass
@@ -37,12 +43,14 @@ class CentroidTracker:
     gripper_rgb: np.ndarray
     colour_threshold: float
     tcp_offset_m: np.ndarray
+    background_depth_mm: np.ndarray  # (H, W): the static scene
     camera: Camera = SANET_CAMERA
     action_step_m: float = RecordingConfig.action_step_m  # the recorded arm's step per action
 
     @classmethod
     def calibrate(cls, shards: Sequence[Path], camera: Camera = SANET_CAMERA) -> CentroidTracker:
-        """Gripper colour, threshold and centroid-to-TCP offset from training shards (every 5th frame)."""
+        """Static scene, gripper colour, threshold and centroid-to-TCP offset from training shards (every
+        5th frame)."""
         frames = []  # each shard read once; copies, so that the rest of its frames can go
         for path in shards:
             arrays = load_shard(path)
@@ -56,7 +64,8 @@ class CentroidTracker:
         colours = np.concatenate(colours)
         mean = colours.mean(axis=0)
         threshold = float(np.percentile(np.linalg.norm(colours - mean, axis=1), 90))
-        tracker = cls(mean, threshold, np.zeros(3), camera)
+        background = np.percentile(np.stack([frame["depth_mm"] for frame in frames]), 90, axis=0)
+        tracker = cls(mean, threshold, np.zeros(3), background.astype(np.float32), camera)
         offsets = [frame["tcp_m"] - point for frame in frames
                    if (point := tracker.centroid_m(frame["rgb"], frame["depth_mm"])[0]) is not None]
         if not offsets:
@@ -66,8 +75,12 @@ class CentroidTracker:
         return tracker
 
     def points_m(self, rgb: np.ndarray, depth_mm: np.ndarray) -> np.ndarray:
-        """World points (N, 3) of the pixels that match the gripper's colour."""
-        match = np.linalg.norm(rgb.astype(np.float32) - self.gripper_rgb, axis=2) <= self.colour_threshold
+        """World points (N, 3) of the pixels in front of the static scene that match the gripper's colour."""
+        if depth_mm.shape != self.background_depth_mm.shape:
+            raise SANetDataError(f"frames of {depth_mm.shape[1]} x {depth_mm.shape[0]} px, the tracker was calibrated"
+                                 f" on {self.background_depth_mm.shape[1]} x {self.background_depth_mm.shape[0]}")
+        moving = depth_mm < self.background_depth_mm - FOREGROUND_MARGIN_MM
+        match = moving & (np.linalg.norm(rgb.astype(np.float32) - self.gripper_rgb, axis=2) <= self.colour_threshold)
         v, u = np.nonzero(match)
         if len(u) == 0:
             return np.zeros((0, 3))

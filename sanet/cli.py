@@ -62,6 +62,22 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _baseline(args: argparse.Namespace) -> int:
+    from kukapick.sanet.evaluate import CENTROID_CALIBRATION_EPISODES, centroid_robustness, format_table
+    from kukapick.sanet.recording import dataset_settings
+
+    results = centroid_robustness(Path(args.data), [Path(path) for path in args.test_data], args.seed)
+    print(format_table({f"centroid, {name} ({result['samples']} samples)": result["centroid"]
+                        for name, result in results.items()},
+                       f"the centroid baseline, calibrated on {args.data}'s first {CENTROID_CALIBRATION_EPISODES} "
+                       "episodes: accuracy (%)"))
+    if args.json:
+        calibration = {"data": args.data, "episodes": CENTROID_CALIBRATION_EPISODES,
+                       "recording": dataset_settings(Path(args.data))}
+        write_json_atomic(Path(args.json), {"calibration": calibration, "seed": args.seed, "robustness": results})
+    return 0
+
+
 def _eval(args: argparse.Namespace) -> int:
     from kukapick.sanet.evaluate import (THESIS, errors_by_heading, fold_table, format_table, hidden_gripper_errors,
                                          plot_confusions, robustness, run_model_config, state_errors)
@@ -258,6 +274,13 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     calibrate.add_argument("--threads", type=_positive_int, help="torch CPU threads")
     calibrate.set_defaults(func=_calibrate)
 
+    baseline = sanet.add_parser("baseline", help="the centroid-tracking baseline alone on robustness sets")
+    baseline.add_argument("--data", required=True, metavar="DIR",
+                          help="training data: the baseline is calibrated on its first episodes")
+    baseline.add_argument("--test-data", required=True, nargs="+", metavar="DIR", help="the sets to score")
+    baseline.add_argument("--seed", type=int, default=0, help="a run's --seed: which frame triples are scored")
+    baseline.add_argument("--json", metavar="PATH")
+    baseline.set_defaults(func=_baseline)
     evaluate = sanet.add_parser("eval", help="accuracy tables per fold, ablations, robustness, confusion PNGs")
     evaluate.add_argument("--run", required=True, nargs="+", metavar="RUN", help="one run, or several for the ablation table")
     evaluate.add_argument("--test-data", nargs="*", metavar="DIR", help="robustness sets (with the centroid baseline)")

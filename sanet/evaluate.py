@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,8 @@ from kukapick.sanet.recording import dataset_camera, dataset_settings, list_shar
 from kukapick.sanet.train import fold_splits, load_model, predict_stream, read_report
 
 CLASS_NAMES = {"theta": HEADING_NAMES, "action": ACTION_NAMES}
+#: The centroid baseline's calibration: a training set's first episodes.
+CENTROID_CALIBRATION_EPISODES = 30
 #: Table 4.3 of the thesis (PhantomX arm, held-out folds), mean accuracy in percent.
 THESIS_ARM_PERCENT = {"x": 97.638, "y": 95.21, "z": 96.164, "theta": 98.172, "action": 99.132}
 #: The thesis's other figures our reports stand beside: Tables 4.12 (memory) and 4.13 (prediction time).
@@ -222,36 +225,47 @@ def plot_confusions(run: Path, out_dir: Path) -> list[Path]:
 
 
 def robustness(run: Path, test_sets: Sequence[Path], device: str = "cpu",
-               calibration_episodes: int = 30) -> dict[str, dict[str, dict[str, list[float]]]]:
+               calibration_episodes: int = CENTROID_CALIBRATION_EPISODES) -> dict[str, dict[str, dict[str, list[float]]]]:
     """Per test set: each fold model's accuracy (``sanet``) and the centroid baseline's (``centroid``),
     the baseline calibrated on the run's first training episodes."""
     report = read_report(run)
     settings = report["settings"]
-    train_shards = list_shards(Path(settings["data"]))
-    trained_on = dataset_camera(Path(settings["data"]))
-    tracker = CentroidTracker.calibrate(train_shards[:calibration_episodes], trained_on)
     models = [load_model(path, device)[0] for path in fold_model_paths(run)]
-    results = {}
+    results = centroid_robustness(Path(settings["data"]), test_sets, settings["seed"], calibration_episodes)
     for test_set in test_sets:
         shards = list_shards(test_set)
         samples = index_samples(shards, settings["seed"])
-        if not samples:
-            raise ValueError(f"{test_set}: no usable samples (no frame triple with a gap of 2 or more inside one "
-                             "action); record it with more --frames")
         camera = dataset_camera(test_set)
-        if camera.size_px != trained_on.size_px:
-            raise ValueError(f"{test_set} was recorded at {camera.width} x {camera.height}, {run}'s training data "
-                             f"at {trained_on.width} x {trained_on.height}: record it with the same --image-size")
         per_fold = []
         for model in tqdm(models, desc=f"scoring {Path(test_set).name}", unit="fold model"):
             config = model.config
             stream = ShardStream(shards, samples, 64, config.frame_hw, config.crop_hw, camera, config.use_depth,
                                  detection=settings["ablation"] != "no_detection", shuffle=False)
             per_fold.append(accuracy_percent(*predict_stream(model, stream, device)))
-        baseline = accuracy_percent(*centroid_predictions(tracker, shards, samples))
-        results[Path(test_set).name] = {
-            "samples": len(samples), "recording": dataset_settings(test_set),  # how the set was recorded
-            "sanet": {name: [fold[name] for fold in per_fold] for name in HEAD_NAMES},
-            "centroid": {name: [baseline[name]] for name in HEAD_NAMES},
-        }
+        results[Path(test_set).name]["sanet"] = {name: [fold[name] for fold in per_fold] for name in HEAD_NAMES}
+    return results
+
+
+def centroid_robustness(train_data: Path, test_sets: Sequence[Path], seed: int = 0,
+                        calibration_episodes: int = CENTROID_CALIBRATION_EPISODES) -> dict[str, dict]:
+    """Per test set: its sample count, how it was recorded and the centroid baseline's accuracy
+    (``centroid``), the baseline calibrated on ``train_data``'s first episodes; the samples are those
+    :func:`index_samples` draws with ``seed`` (a run's seed: the samples its fold models are scored on)."""
+    trained_on = dataset_camera(train_data)
+    tracker = CentroidTracker.calibrate(list_shards(train_data)[:calibration_episodes], trained_on)
+    results = {}
+    for test_set in test_sets:
+        shards = list_shards(test_set)
+        samples = index_samples(shards, seed)
+        if not samples:
+            raise ValueError(f"{test_set}: no usable samples (no frame triple with a gap of 2 or more inside one "
+                             "action); record it with more --frames")
+        camera = dataset_camera(test_set)
+        if camera.size_px != trained_on.size_px:
+            raise ValueError(f"{test_set} was recorded at {camera.width} x {camera.height}, the training data "
+                             f"{train_data} at {trained_on.width} x {trained_on.height}: record it with the same "
+                             "--image-size")
+        baseline = accuracy_percent(*centroid_predictions(replace(tracker, camera=camera), shards, samples))
+        results[Path(test_set).name] = {"samples": len(samples), "recording": dataset_settings(test_set),
+                                        "centroid": {name: [baseline[name]] for name in HEAD_NAMES}}
     return results

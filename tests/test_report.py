@@ -721,3 +721,25 @@ def test_the_observer_section_names_the_model_it_measured(root: Path):
     page = report.results_markdown(root)
     assert "kukapick sanet observe --model runs/elsewhere/fold_0/model.pt --seed" in page
     assert "The model is `runs/elsewhere`'s fold 1: not a fold of the main run." in page
+
+
+def test_centroid_rows_come_from_the_baseline_s_own_scoring_where_it_scored_a_set(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    robustness = main_json["robustness"]
+    normal, distractor = (next(name for name in robustness if name.endswith(kind)) for kind in ("normal", "distractor"))
+    heads = report.SANET_HEADS
+    baseline = {"calibration": {"data": "runs/quick30", "episodes": 30, "recording": {"seed": 0, "config": {
+        "frames_per_episode": 12}}}, "seed": 0, "robustness": {
+        normal: {"samples": robustness[normal]["samples"], "centroid": {head: [61.0] for head in heads}},
+        distractor: {"samples": robustness[distractor]["samples"] - 1, "centroid": {head: [42.0] for head in heads}}}}
+    (root / "docs" / "results" / "sanet_centroid.json").write_text(json.dumps(baseline))
+    page = report.results_markdown(root)
+    assert f"| centroid tracking, {normal} ({robustness[normal]['samples']} samples) | 61.0 | 61.0 |" in page
+    assert f"| centroid tracking, {distractor} ({robustness[distractor]['samples'] - 1} samples) | 42.0 |" in page
+    old = " / ".join(f"{robustness[normal]['centroid'][head][0]:.1f}" for head in heads)
+    assert (f"Centroid tracking: `kukapick sanet baseline --data runs/quick30 --test-data runs/{normal} runs/{distractor}"
+            " --json docs/results/sanet_centroid.json`, calibrated on the 30 episodes of `kukapick sanet dataset --out"
+            " runs/quick30 --episodes 30 --frames 12 --seed 0`") in page
+    assert f"(on `{normal}`, X / Y / Z / theta / action {old})" in page
+    assert (f"Recorded again for it: `{distractor}` ({robustness[distractor]['samples'] - 1} samples against "
+            f"{robustness[distractor]['samples']})") in page

@@ -19,11 +19,11 @@ import torch
 from kukapick.machine import cpu_has_bf16, cpu_model
 from kukapick.sanet.inputs import (BOX_GEOMETRY_SIZE, CachedStream, InputCache, ShardStream, brighten, buffered_box,
                                    index_samples, make_inputs, occluded_frames, samples_of_shard)
-from kukapick.sanet.labels import GRID, HEADING_NAMES, heading_label
+from kukapick.sanet.labels import GRID, HEAD_NAMES, HEADING_NAMES, heading_label
 from kukapick.sanet.model import ConvLSTMCell, PointVotes, SANet, SANetConfig
 from kukapick.sanet.recording import (
-    LABEL_FIELDS, SANET_CAMERA, SHARD_FIELDS, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera, dqn_action, list_shards,
-    load_shard, occlude_gripper, orientation_for, record_dataset, visible_action,
+    LABEL_FIELDS, SANET_CAMERA, SHARD_FIELDS, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera,
+    dataset_settings, dqn_action, list_shards, load_shard, occlude_gripper, orientation_for, record_dataset, visible_action,
 )
 from kukapick.io import settings_changes
 from kukapick.sanet.settings import PRESETS
@@ -747,6 +747,43 @@ def test_the_centroid_tracker_refuses_shards_that_never_show_the_gripper(tmp_pat
     monkeypatch.setattr(centroid, "load_shard", lambda path: blank)
     with pytest.raises(SANetDataError, match=f"calibration shard\\(s\\) from {tmp_path} shows 20 px of the gripper"):
         centroid.CentroidTracker.calibrate([tmp_path / "episode_000000.npz"])
+
+
+def test_the_centroid_tracker_follows_the_moving_gripper_not_the_grey_scenery(tiny_dataset):
+    from kukapick.sanet.centroid import CentroidTracker
+
+    root, _ = tiny_dataset
+    shards = list_shards(root)
+    tracker = CentroidTracker.calibrate(shards, dataset_camera(root))
+    # Colour alone, as before: every pixel counts as in front of the scene.
+    colour_only = replace(tracker, background_depth_mm=np.full_like(tracker.background_depth_mm, np.inf))
+
+    def mean_tcp_error_m(chosen):
+        errors = []
+        for path in shards:
+            arrays = load_shard(path)
+            for rgb, depth_mm, tcp_m in zip(arrays["rgb"], arrays["depth_mm"], arrays["tcp_m"]):
+                centre, _ = chosen.centroid_m(rgb, depth_mm)
+                if centre is not None:
+                    errors.append(np.linalg.norm(centre + chosen.tcp_offset_m - tcp_m))
+        return np.mean(errors)
+    assert mean_tcp_error_m(tracker) < 0.5 * mean_tcp_error_m(colour_only)
+    with pytest.raises(SANetDataError, match="frames of 32 x 24 px, the tracker was calibrated on 320 x 240"):
+        tracker.points_m(np.zeros((24, 32, 3), np.uint8), np.zeros((24, 32), np.uint16))
+
+
+def test_sanet_baseline_scores_the_centroid_alone_on_each_set(tiny_dataset, tmp_path, capsys):
+    from kukapick.cli import main
+
+    root, _ = tiny_dataset
+    assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(root), "--json",
+                 str(tmp_path / "baseline.json")]) == 0
+    assert "centroid, data (" in capsys.readouterr().out
+    written = json.loads((tmp_path / "baseline.json").read_text())
+    assert written["calibration"] == {"data": str(root), "episodes": 30, "recording": dataset_settings(root)}
+    assert written["seed"] == 0
+    scored = written["robustness"]["data"]
+    assert scored["samples"] == len(index_samples(list_shards(root), 0)) and set(scored["centroid"]) == set(HEAD_NAMES)
 
 
 def test_settings_changes_name_each_differing_setting_nested_keys_dotted():
