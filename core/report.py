@@ -1150,7 +1150,8 @@ Machine: {machine_text(results, main)}.
 
 {run['samples']} samples (frame triples with gaps of 2-6 inside one action) from {_sanet_data_text(run)};
 {settings['folds']} folds stratified by action and grouped by episode, early stopping with patience
-{settings['train']['patience']}. Held-out accuracy (%), the shape of the thesis's Table 4.3:
+{settings['train']['patience']}. Held-out accuracy (%), the shape of the thesis's Table 4.3 (± the folds' sample
+standard deviation):
 
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
@@ -1249,9 +1250,12 @@ Machine: {machine_text(results, main)}.
                       ["prediction per observation (phase I crop + SA-Net)", f"{observe['mean_ms_per_observation']:.1f} ms",
                        f"{thesis['prediction_s_yolo']} s (SA-Net + YOLOv2)"],
                       ["peak memory of the observing process (the episode is recorded in a child process)",
-                       f"{observe['peak_memory_mb']:.0f} MB", f"{thesis['memory_mb']} MB"]]),
+                       _peak_memory_text(observe), f"{thesis['memory_mb']} MB"]]),
                   "", f"- Goals: at most 50 ms per observation {met(observe['mean_ms_per_observation'] <= 50)}; peak "
-                  f"memory under {thesis['memory_mb']} MB {met(observe['peak_memory_mb'] < thesis['memory_mb'])}.",
+                  f"memory under {thesis['memory_mb']} MB {met(_peak_memory_mb(observe) < thesis['memory_mb'])}.",
+                  "- Phase I is the projection of the known gripper links (no detector with a `gripper` class was"
+                  " trained), so the time holds no detector, where the thesis's holds YOLOv2; on the robustness sets"
+                  " too, the box never lands on the look-alike, and the occluding patch does not shrink it.",
                   "- Agreement of the estimated trajectory with the simulator over that episode's "
                   f"{observe['steps']} steps: " + ", ".join(f"{name} {100 * value:.0f}%" for name, value in observe["agreement"].items()
                                                           if value is not None) + "."]
@@ -1448,6 +1452,17 @@ def _sanet_trained_on(run: dict[str, Any]) -> str:
     where = (f" on {run['cpu']}" if run.get("cpu") else
              " on a CPU with bfloat16 instructions" if run["settings"].get("precision") == "bf16" else " on another CPU")
     return f"{where}, in {_precision(run)}"
+
+
+def _peak_memory_mb(observe: dict[str, Any]) -> float:
+    """The observer's peak memory in MB (10^6 bytes, the thesis's unit): ``peak_memory_bytes``, or the
+    ``peak_memory_mb`` of reports from before it, which held MiB."""
+    return observe["peak_memory_bytes"] / 1e6 if "peak_memory_bytes" in observe else observe["peak_memory_mb"] * 2**20 / 1e6
+
+
+def _peak_memory_text(observe: dict[str, Any]) -> str:
+    mib = "" if "peak_memory_bytes" in observe else f" ({observe['peak_memory_mb']:.0f} MiB, which its report called MB)"
+    return f"{_peak_memory_mb(observe):.0f} MB{mib}"
 
 
 def _sanet_observer_model(model: str, run_name: str, run: dict[str, Any], ablations: dict[str, Any] | None) -> list[str]:

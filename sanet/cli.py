@@ -218,7 +218,7 @@ def _observe(args: argparse.Namespace) -> int:
         agreement += f" (action {summary['action_agreement_steady']:.3f} over the {summary['steady_steps']} steps of one action)"
     print(f"{args.out}: {summary['episodes']} episode(s), {summary['steps']} steps; agreement with the simulator: "
           f"{agreement}; {summary['mean_ms_per_observation']:.1f} ms per observation, "
-          f"peak memory {summary['peak_memory_mb']:.0f} MB")
+          f"peak memory {summary['peak_memory_bytes'] / 1e6:.0f} MB")
     if args.json:
         write_json_atomic(Path(args.json), summary)
     return 0

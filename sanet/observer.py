@@ -115,7 +115,7 @@ class SANetObserver:
             "state_action_agreement": _agreement(both, lambda row: all(row[f"{n}_estimated"] == row[f"{n}_true"]
                                                                         for n in HEAD_NAMES)),
             "mean_ms_per_observation": float(1000 * np.mean(seconds[1:] or seconds)) if seconds else None,
-            "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "peak_memory_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,  # Linux: KiB
         }
         return rows, summary
 

@@ -743,3 +743,16 @@ def test_centroid_rows_come_from_the_baseline_s_own_scoring_where_it_scored_a_se
     assert f"(on `{normal}`, X / Y / Z / theta / action {old})" in page
     assert (f"Recorded again for it: `{distractor}` ({robustness[distractor]['samples'] - 1} samples against "
             f"{robustness[distractor]['samples']})") in page
+
+
+def test_the_observer_s_peak_memory_is_in_mb_and_an_older_report_s_mib_converted(root: Path):
+    def observed(**memory):
+        def edit(data):
+            data.pop("peak_memory_mb", None)
+            data.update(memory)
+        return edit
+    _edit(root, "sanet_observe.json", observed(peak_memory_mb=700.0))  # as sanet observe wrote it before: MiB
+    assert "| 734 MB (700 MiB, which its report called MB) | 742 MB |" in report.results_markdown(root)
+    _edit(root, "sanet_observe.json", observed(peak_memory_bytes=750_000_000))
+    page = report.results_markdown(root)
+    assert "| 750 MB | 742 MB |" in page and "peak memory under 742 MB **not met**" in page

@@ -968,7 +968,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
         SANetObserver(run / "fold_0" / "model.pt", camera=SANET_CAMERA.resized(480, 360))
     rows, summary = observer.observe(load_shard(list_shards(root)[0]))
     assert len(rows) == 16 - 6 and summary["steps"] == 10
-    assert 0.0 <= summary["agreement"]["x"] <= 1.0 and summary["peak_memory_mb"] > 0
+    assert 0.0 <= summary["agreement"]["x"] <= 1.0 and summary["peak_memory_bytes"] > 0
     assert {"x_estimated", "x_true", "action_name"} <= set(rows[0])
     assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--shard",
                  str(list_shards(root)[1]), "--out", str(tmp_path / "obs.csv")]) == 0
