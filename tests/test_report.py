@@ -713,14 +713,12 @@ def test_the_observer_section_names_the_model_it_measured(root: Path):
         def edit(data):
             data["model"] = model
         return edit
-    _edit(root, "sanet_observe.json", observe_with(f"{main_name}/fold_0/model.pt"))
-    page = report.results_markdown(root)
-    assert f"kukapick sanet observe --model {main_name}/fold_0/model.pt --seed" in page
-    assert "The model is `" not in page
-    _edit(root, "sanet_observe.json", observe_with("runs/elsewhere/fold_0/model.pt"))
-    page = report.results_markdown(root)
-    assert "kukapick sanet observe --model runs/elsewhere/fold_0/model.pt --seed" in page
-    assert "The model is `runs/elsewhere`'s fold 1: not a fold of the main run." in page
+    for model, named in ((f"{main_name}/fold_0/model.pt", None),
+                         ("runs/elsewhere/fold_1/model.pt", "The model is `runs/elsewhere`'s fold 2: not a fold of the main run.")):
+        _edit(root, "sanet_observe.json", observe_with(model))
+        page = report.results_markdown(root)
+        assert f"kukapick sanet observe --model {model} --seed" in page
+        assert (named in page) if named else "The model is `" not in page
 
 
 def test_centroid_rows_come_from_the_baseline_s_own_scoring_where_it_scored_a_set(root: Path):
