@@ -1,19 +1,18 @@
 """The centroid-tracking baseline the thesis compares SA-Net with (its Tables 4.5 and 4.6).
 
 No learning beyond three calibrations read off the training shards: the static scene's depth (each
-pixel's 90th percentile over the calibration frames, in which the arm moves), the gripper's mean
-colour (and a colour-distance threshold that keeps 90% of its pixels), and the median offset from the
-tracked 3-D point to the tool centre point. Per frame: pixels at least 2 cm in front of the static
-scene (what moves: the arm, and what a test set adds) and within the threshold of the gripper colour
--> their points back-projected through the camera -> the per-axis median of those 3-D points -> the
-grid cell (X, Y, Z). The foreground is the thesis's blob: its marker's colour stood out from the room,
-whereas the gripper's grey is also the table's and the tray's (on colour alone 86% of the matched pixels
-were scenery, and the centroid stood still). The action is the axis of the centroid's largest displacement between frames t-2g and t,
-the first and the last of the triple (``stop`` below half a step per frame); theta is the principal
-axis of the matched pixels' 3-D points, signed away from the robot's base horizontally and downwards
-vertically. Anything of the same colour (the
-look-alike, the cardboard patch hiding it) moves the centroid: that is the weakness SA-Net's crop and
-learned features address.
+pixel's 90th percentile over the calibration frames, in which the arm moves), the gripper's mean colour
+(and a colour-distance threshold that keeps 90% of its pixels), and the median offset from the tracked
+3-D point to the tool centre point. Per frame: pixels at least 2 cm in front of the static scene (what
+moves: the arm, and what a test set adds) and within the threshold of the gripper colour -> their points
+back-projected through the camera -> the per-axis median of those 3-D points -> the grid cell (X, Y, Z).
+The foreground is the thesis's blob: its marker's colour stood out from the room, whereas the gripper's
+grey is also the table's and the tray's (on colour alone 86% of the matched pixels were scenery, and the
+centroid stood still). The action is the axis of the centroid's largest displacement between frames t-2g
+and t, the first and the last of the triple (``stop`` below half a step per frame); theta is the
+principal axis of the matched pixels' 3-D points, signed away from the robot's base horizontally and
+downwards vertically. Anything of the same colour (the look-alike, the cardboard patch hiding it) moves
+the centroid: that is the weakness SA-Net's crop and learned features address.
 """
 
 from __future__ import annotations
