@@ -198,20 +198,30 @@ def hidden_gripper_errors(run: Path, max_visible_px: int = HIDDEN_GRIPPER_PX) ->
             "hidden_headings_percent": {name: float(100 * share) for name, share in zip(HEADING_NAMES, headings)}}
 
 
+def row_normalised_confusion(truth: np.ndarray, predicted: np.ndarray, labels: list[int]) -> np.ndarray:
+    """The confusion matrix with each true class's row summing to 1; a class with no sample gets a row of
+    NaN (drawn "nan"), where scikit-learn's zeros would read as a class never recognised."""
+    from sklearn.metrics import confusion_matrix
+
+    matrix = confusion_matrix(truth, predicted, labels=labels, normalize="true")
+    matrix[~np.isin(labels, truth)] = np.nan
+    return matrix
+
+
 def plot_confusions(run: Path, out_dir: Path) -> list[Path]:
     """One confusion-matrix PNG per head, over every fold's held-out predictions (row-normalised)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from sklearn.metrics import ConfusionMatrixDisplay, confusion_matrix
+    from sklearn.metrics import ConfusionMatrixDisplay
 
     arrays = held_out_arrays(run)
     predicted, truth = arrays["predicted"], arrays["truth"]
     written = []
     for i, name in enumerate(HEAD_NAMES):
         labels = list(range(NUM_CLASSES[name]))
-        matrix = confusion_matrix(truth[:, i], predicted[:, i], labels=labels, normalize="true")
+        matrix = row_normalised_confusion(truth[:, i], predicted[:, i], labels)
         figure, axes = plt.subplots(figsize=(5.5, 5))
         display_labels = CLASS_NAMES.get(name, [str(label) for label in labels])
         ConfusionMatrixDisplay(matrix, display_labels=display_labels).plot(

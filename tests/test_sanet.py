@@ -786,6 +786,13 @@ def test_sanet_baseline_scores_the_centroid_alone_on_each_set(tiny_dataset, tmp_
     assert scored["samples"] == len(index_samples(list_shards(root), 0)) and set(scored["centroid"]) == set(HEAD_NAMES)
 
 
+def test_a_confusion_row_without_samples_is_nan_not_zeros():
+    from kukapick.sanet.evaluate import row_normalised_confusion
+
+    matrix = row_normalised_confusion(np.array([0, 0, 1]), np.array([0, 1, 1]), [0, 1, 2])
+    assert np.allclose(matrix[:2], [[0.5, 0.5, 0.0], [0.0, 1.0, 0.0]]) and np.isnan(matrix[2]).all()
+
+
 def test_settings_changes_name_each_differing_setting_nested_keys_dotted():
     saved = {"seed": 0, "train": {"lr": 0.008, "batch_size": 32}, "precision": "bf16"}
     wanted = {"seed": 0, "train": {"lr": 0.001, "batch_size": 32}, "precision": "fp32", "folds": 5}
