@@ -165,7 +165,8 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
                                 max_size=settings.max_size)
         model = initial_model(config, "none" if settings.resume else settings.weights).to(settings.device)
     parameters = [p for p in model.parameters() if p.requires_grad]
-    optimiser = torch.optim.SGD(parameters, lr=0.01 if settings.learning_rate is None else settings.learning_rate, momentum=0.9, weight_decay=1e-4)
+    learning_rate = 0.01 if settings.learning_rate is None else settings.learning_rate  # a resume loads its own
+    optimiser = torch.optim.SGD(parameters, lr=learning_rate, momentum=0.9, weight_decay=1e-4)
     total_iterations = settings.epochs * len(loader)
     warmup = min(200, max(total_iterations // 10, 1))
 
