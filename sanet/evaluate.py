@@ -20,6 +20,7 @@ from kukapick.io import read_json, save_figure_atomic
 from kukapick.sanet.centroid import CentroidTracker, centroid_predictions
 from kukapick.sanet.inputs import Sample, ShardStream, index_samples
 from kukapick.sanet.labels import GRID, HEAD_NAMES, HEADING_NAMES, NUM_CLASSES, accuracy_by_head
+from kukapick.envs.camera import Camera
 from kukapick.envs.kuka_pick_env import ACTION_NAMES
 from kukapick.sanet.recording import dataset_camera, dataset_settings, list_shards, load_shard
 from kukapick.sanet.train import fold_splits, load_model, predict_stream, read_report
@@ -241,18 +242,16 @@ def robustness(run: Path, test_sets: Sequence[Path], device: str = "cpu",
     report = read_report(run)
     settings = report["settings"]
     models = [load_model(path, device)[0] for path in fold_model_paths(run)]
-    results = centroid_robustness(Path(settings["data"]), test_sets, settings["seed"], calibration_episodes)
-    for test_set in test_sets:
-        shards = list_shards(test_set)
-        samples = index_samples(shards, settings["seed"])
-        camera = dataset_camera(test_set)
+    prepared = _prepared_test_sets(Path(settings["data"]), test_sets, settings["seed"])
+    results = _centroid_scores(Path(settings["data"]), prepared, calibration_episodes)
+    for name, (_, shards, samples, camera) in prepared.items():
         per_fold = []
-        for model in tqdm(models, desc=f"scoring {Path(test_set).name}", unit="fold model"):
+        for model in tqdm(models, desc=f"scoring {name}", unit="fold model"):
             config = model.config
             stream = ShardStream(shards, samples, 64, config.frame_hw, config.crop_hw, camera, config.use_depth,
                                  detection=settings["ablation"] != "no_detection", shuffle=False)
             per_fold.append(accuracy_percent(*predict_stream(model, stream, device)))
-        results[Path(test_set).name]["sanet"] = {name: [fold[name] for fold in per_fold] for name in HEAD_NAMES}
+        results[name]["sanet"] = {head: [fold[head] for fold in per_fold] for head in HEAD_NAMES}
     return results
 
 
@@ -261,9 +260,15 @@ def centroid_robustness(train_data: Path, test_sets: Sequence[Path], seed: int =
     """Per test set: its sample count, how it was recorded and the centroid baseline's accuracy
     (``centroid``), the baseline calibrated on ``train_data``'s first episodes; the samples are those
     :func:`index_samples` draws with ``seed`` (a run's seed: the samples its fold models are scored on)."""
+    return _centroid_scores(train_data, _prepared_test_sets(train_data, test_sets, seed), calibration_episodes)
+
+
+def _prepared_test_sets(train_data: Path, test_sets: Sequence[Path], seed: int
+                        ) -> dict[str, tuple[Path, list[Path], list[Sample], Camera]]:
+    """Each test set's folder, shards, samples (drawn with ``seed``) and camera, by its folder's name; a set with
+    no usable sample, or recorded at another size than ``train_data``, is refused before any scoring."""
     trained_on = dataset_camera(train_data)
-    tracker = CentroidTracker.calibrate(list_shards(train_data)[:calibration_episodes], trained_on)
-    results = {}
+    prepared = {}
     for test_set in test_sets:
         shards = list_shards(test_set)
         samples = index_samples(shards, seed)
@@ -275,7 +280,18 @@ def centroid_robustness(train_data: Path, test_sets: Sequence[Path], seed: int =
             raise ValueError(f"{test_set} was recorded at {camera.width} x {camera.height}, the training data "
                              f"{train_data} at {trained_on.width} x {trained_on.height}: record it with the same "
                              "--image-size")
+        prepared[Path(test_set).name] = (Path(test_set), shards, samples, camera)
+    return prepared
+
+
+def _centroid_scores(train_data: Path, prepared: dict[str, tuple[Path, list[Path], list[Sample], Camera]],
+                     calibration_episodes: int) -> dict[str, dict]:
+    """The centroid baseline, calibrated on ``train_data``'s first episodes, on each prepared test set: its
+    sample count, how it was recorded and the baseline's accuracy (``centroid``)."""
+    tracker = CentroidTracker.calibrate(list_shards(train_data)[:calibration_episodes], dataset_camera(train_data))
+    results = {}
+    for name, (folder, shards, samples, camera) in prepared.items():
         baseline = accuracy_percent(*centroid_predictions(replace(tracker, camera=camera), shards, samples))
-        results[Path(test_set).name] = {"samples": len(samples), "recording": dataset_settings(test_set),
-                                        "centroid": {name: [baseline[name]] for name in HEAD_NAMES}}
+        results[name] = {"samples": len(samples), "recording": dataset_settings(folder),
+                         "centroid": {head: [baseline[head]] for head in HEAD_NAMES}}
     return results
