@@ -9,7 +9,6 @@ sizes of their presets (480x640 for all three here) and our reduced proposal cou
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 from pathlib import Path
@@ -21,7 +20,7 @@ import kukapick  # noqa: F401
 from kukapick.detection.model import BACKBONES, Detector, DetectorConfig, build_model
 from kukapick.envs import DETECTOR_CAMERA
 from kukapick.io import write_json_atomic
-from kukapick.machine import cpu_model
+from kukapick.machine import cpu_and_cores
 
 
 def main() -> None:
@@ -45,8 +44,7 @@ def main() -> None:
             times.append(1000 * (time.perf_counter() - started))
         results[backbone] = statistics.median(times)
         print(f"{backbone:13s} {results[backbone]:7.1f} ms per 640x480 image (median of {args.repeats})")
-    write_json_atomic(Path(args.json), {"machine": f"{cpu_model()}, {os.cpu_count()} cores",
-                                        "threads": torch.get_num_threads(),
+    write_json_atomic(Path(args.json), {"machine": cpu_and_cores(), "threads": torch.get_num_threads(),
                                         "ms_per_image": results})
     print(f"wrote {args.json}")
 

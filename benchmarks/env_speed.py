@@ -9,7 +9,6 @@ one camera frame; needs the ``[bench]`` extra (panda-gym, and gym 0.26 for the o
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import sys
 import time
@@ -23,7 +22,7 @@ import numpy as np
 import kukapick  # noqa: F401  (registers KukaPick-v0)
 from kukapick.envs import DETECTOR_CAMERA
 from kukapick.io import write_json_atomic
-from kukapick.machine import cpu_model
+from kukapick.machine import cpu_and_cores
 
 
 def time_env(reset: Callable[[int], None], step: Callable[[], bool], n_steps: int, n_resets: int) -> dict:
@@ -139,7 +138,7 @@ def main() -> None:
     for size, ms in frames.items():
         print(f"camera frame {size} (TinyRenderer): {ms:.1f} ms")
     write_json_atomic(Path(args.json), {
-        "machine": f"{cpu_model()}, {os.cpu_count()} cores",
+        "machine": cpu_and_cores(),
         "steps": args.steps, "resets": args.resets, "envs": results, "ratios": ratios,
         "camera_frame_ms": frames,
     })

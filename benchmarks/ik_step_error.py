@@ -14,7 +14,6 @@ divides it by the step size. Also reported: ms of compute per metre travelled.
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import numpy as np
 from kukapick.envs.robot import KukaArm
 from kukapick.envs.sim import Simulation
 from kukapick.io import save_figure_atomic, write_json_atomic
-from kukapick.machine import cpu_model
+from kukapick.machine import cpu_and_cores
 
 #: Each divides the path's 0.12 m legs, so the waypoints lie exactly one step apart.
 IK_STEPS_M = (0.0005, 0.001, 0.002, 0.004, 0.005, 0.01, 0.02, 0.06)
@@ -114,8 +113,7 @@ def main() -> None:
     figure.tight_layout()
     png = Path(args.png)
     save_figure_atomic(figure, png, dpi=110)
-    write_json_atomic(Path(args.json), {"machine": f"{cpu_model()}, {os.cpu_count()} cores",
-                                        "action_step_m": ACTION_STEP_M, "rows": rows})
+    write_json_atomic(Path(args.json), {"machine": cpu_and_cores(), "action_step_m": ACTION_STEP_M, "rows": rows})
     print(f"wrote {png} and {args.json}")
 
 

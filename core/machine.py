@@ -9,6 +9,7 @@ so a time is only meaningful beside the CPU that measured it. Kept free of torch
 from __future__ import annotations
 
 import ctypes
+import os
 import platform
 import re
 from pathlib import Path
@@ -27,6 +28,11 @@ def cpu_model() -> str:
     """The CPU's model name (Linux's ``/proc/cpuinfo``; elsewhere what :func:`platform.processor` says)."""
     found = re.search(r"^model name\s*:\s*(.+)$", _cpuinfo(), re.MULTILINE)
     return found.group(1).strip() if found else (platform.processor() or platform.machine())
+
+
+def cpu_and_cores() -> str:
+    """The CPU's model and this machine's core count, e.g. "AMD EPYC, 2 cores": a benchmark's ``machine``."""
+    return f"{cpu_model()}, {os.cpu_count()} cores"
 
 
 def cpu_has_bf16() -> bool:

@@ -1386,11 +1386,8 @@ def _sanet_like_for_like(name: str, run: dict[str, Any], main_run: dict[str, Any
     if not twins:
         return ""
     twin_name, twin = twins[0]
-
-    def means(report: dict[str, Any]) -> str:
-        return " / ".join(f"{report['mean_accuracy_percent'][head]:.2f}" for head in SANET_HEADS)
     return (f"\n- Beside the main command on the same data, CPU and precision (`{twin_name}`): X / Y / Z / theta /"
-            f" action {means(run)} against {means(twin)}; its epochs took {minutes(run['train_seconds'])} against"
+            f" action {_mean_accuracy_text(run)} against {_mean_accuracy_text(twin)}; its epochs took {minutes(run['train_seconds'])} against"
             f" {minutes(twin['train_seconds'])} ({twin['train_seconds'] / run['train_seconds']:.2f}x as fast).")
 
 
