@@ -1025,10 +1025,13 @@ def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_ro
     if not scores:
         return ""
     main_robustness = main_robustness or {}
-    # The baseline is calibrated on the training data's first episodes, so with the same training data
-    # its scores tell whether a set of the same name (recorded again, say) holds the frames the main run's
-    # scores came from: then the main table's centroid rows (the baseline's own scoring) stand here too.
-    same_sets = _dataset(run) == _dataset(main_run) and all(
+    # `sanet eval` calibrates the baseline on the training data's first episodes, which depend only on the
+    # recording's settings and seed, not on how many episodes follow (the 12000-episode set starts with the
+    # 6000-episode set's). So for data recorded with the main run's settings, the baseline's scores, sample
+    # counts included, tell whether a set of the same name (recorded again, say) holds the frames the main
+    # run's scores came from, and whether the calibration episodes were the same (another seed would move
+    # them): then the main table's centroid rows (the baseline's own scoring) stand here too.
+    same_sets = run.get("recording") == main_run.get("recording") and all(
         name in main_robustness and (result["samples"], result["centroid"])
         == (main_robustness[name]["samples"], main_robustness[name]["centroid"]) for name, result in scores.items())
     rows = []

@@ -332,12 +332,22 @@ def test_a_later_runs_robustness_scores_sit_beside_the_main_runs_on_each_set(roo
     assert f"| centroid tracking, {test_set} (12 samples) | 11.1 |" in section
     assert "as far as the baseline tells" not in section  # another sample count, another baseline score
 
-    def same_set(data):
-        data["runs"]["runs/again"]["robustness"] = {test_set: main_json["robustness"][test_set]}
-    _edit(root, "sanet_quick.json", same_set)
+    def same_set(data, data_folder=None, frames_per_episode=None):
+        again = data["runs"]["runs/again"]
+        again["robustness"] = {test_set: main_json["robustness"][test_set]}
+        again["settings"]["data"] = data_folder or again["settings"]["data"]
+        again["recording"]["frames_per_episode"] = frames_per_episode or again["recording"]["frames_per_episode"]
+    # the same data, or more episodes recorded with the same settings (whose first episodes are the same)
+    for data_folder in (None, "runs/quick12000f12"):
+        _edit(root, "sanet_quick.json", lambda data: same_set(data, data_folder))
+        page = report.results_markdown(root)
+        section = page[page.index("--out runs/again"):]
+        section = section[:section.index("###")]
+        assert "the same frames, as far as the baseline tells" in section, data_folder
+    _edit(root, "sanet_quick.json", lambda data: same_set(data, "runs/other", frames_per_episode=7))
     page = report.results_markdown(root)
     section = page[page.index("--out runs/again"):]
-    assert "the same frames, as far as the baseline tells" in section[:section.index("###")]
+    assert "as far as the baseline tells" not in section[:section.index("###")]  # other recording settings
 
 
 def test_a_run_on_more_episodes_sits_beside_the_main_jsons_run_of_its_settings(root: Path):
