@@ -108,6 +108,8 @@ def count_matches(predictions: list[dict], targets: list[dict], classes: list[st
 
 def evaluate_detector(detector: Detector, samples: list[Sample]) -> dict[str, Any]:
     """The report of ``kukapick detector eval``."""
+    if not samples:
+        raise ValueError("evaluate_detector: no samples to evaluate (an mAP over no image is undefined)")
     classes = detector.config.classes
     predictions, targets, seconds = [], [], 0.0
     for sample in samples:

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from kukapick.detection.dataset import boxes_from_segmentation, check_dataset, load_samples
-from kukapick.detection.evaluate import average_precision, count_matches
+from kukapick.detection.evaluate import average_precision, count_matches, evaluate_detector
 from kukapick.detection.labelimg import AnnotationError, BoxAnnotation, ImageAnnotation, read_xml, to_xml
 from kukapick.detection.model import Detector, DetectorConfig, build_model, initial_model, save_model
 from kukapick.detection.train import DetectorTrainSettings, train_detector
@@ -441,3 +441,9 @@ def test_eval_on_a_folder_with_no_usable_image_names_it(tmp_path, capsys):
     assert main(["detector", "eval", "--model", str(tmp_path / "run"), "--data", str(tmp_path / "data"),
                  "--skip-bad"]) == 2
     assert "no usable images in" in capsys.readouterr().err
+
+
+def test_evaluating_no_sample_from_python_is_a_named_error():
+    config = DetectorConfig(classes=["duck", "ball"], backbone="tiny", min_size=64, max_size=64)
+    with pytest.raises(ValueError, match="evaluate_detector: no samples to evaluate"):
+        evaluate_detector(Detector(build_model(config), config), [])
