@@ -9,6 +9,7 @@ import math
 import re
 import shutil
 import sys
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -20,7 +21,7 @@ from kukapick.machine import cpu_has_bf16, cpu_model
 from kukapick.sanet.inputs import (BOX_GEOMETRY_SIZE, CachedStream, InputCache, ShardStream, brighten, buffered_box,
                                    index_samples, make_inputs, occluded_frames, samples_of_shard)
 from kukapick.sanet.labels import GRID, HEAD_NAMES, HEADING_NAMES, heading_label
-from kukapick.sanet.model import ConvLSTMCell, PointVotes, SANet, SANetConfig
+from kukapick.sanet.model import ConvLSTM, ConvLSTMCell, PointVotes, SANet, SANetConfig
 from kukapick.sanet.recording import (
     LABEL_FIELDS, SANET_CAMERA, SHARD_FIELDS, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera,
     dataset_settings, dqn_action, list_shards, load_shard, occlude_gripper, orientation_for, record_dataset, visible_action,
@@ -48,6 +49,28 @@ def test_conv_lstm_cell_matches_a_hand_computed_step():
     h_next, c_next = cell(torch.full((1, 1, 2, 2), x), state)
     assert torch.allclose(c_next, torch.full_like(c_next, c_expected), atol=1e-6)
     assert torch.allclose(h_next, torch.full_like(h_next, h_expected), atol=1e-6)
+
+
+def test_conv_lstm_layer_carries_its_state_across_steps_with_the_gates_in_order():
+    """Two hidden channels over three steps against the equations written per pixel: a layer that
+    dropped the state between steps, or read the gates in another order, would differ."""
+    torch.manual_seed(0)
+    layer = ConvLSTM(in_channels=2, hidden_channels=2, kernel_size=1)
+    sequence = torch.randn(1, 3, 2, 1, 1)
+    weight = layer.cell.gates.weight.detach()[:, :, 0, 0]  # (4 gates x 2 hidden, 2 inputs + 2 hidden)
+    bias = layer.cell.gates.bias.detach()
+    h, c = torch.zeros(2), torch.zeros(2)
+    expected = []
+    for step in range(3):
+        gates = weight @ torch.cat([sequence[0, step, :, 0, 0], h]) + bias
+        i, f, o, g = gates[0:2], gates[2:4], gates[4:6], gates[6:8]
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        expected.append(h)
+    with torch.no_grad():
+        outputs = layer(sequence)[0, :, :, 0, 0]
+    assert torch.allclose(outputs, torch.stack(expected), atol=1e-6)
+    assert not torch.allclose(outputs[2], layer.cell(sequence[:, 2])[0][0, :, 0, 0].detach(), atol=1e-3)
 
 
 @pytest.mark.parametrize("ablation", ["none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_box_geometry",
@@ -113,6 +136,15 @@ def test_training_precision_and_the_votes_tally_in_float32_under_bfloat16():
         out = model(*inputs)
     # bfloat16 holds 8 bits of mantissa, about 4 mm at 1 m: the voted TCP must not pass through it
     assert out["tcp_m"].dtype == torch.float32
+    votes = PointVotes(in_channels=4)
+    with torch.no_grad():
+        for parameter in votes.features.parameters():  # uniform weights, zero offsets: the points' mean
+            parameter.zero_()
+        points = 1.0 + 0.0003 * torch.arange(3 * 6 * 4, dtype=torch.float32).reshape(1, 3, 6, 4) / 72
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            tallied = votes(torch.zeros(1, 4, 6, 4), points)
+    voters = points[:, :, ::2, ::2].flatten(2).mean(2)  # the votes sit at half the crop's size
+    assert torch.allclose(tallied, voters, atol=1e-6)  # in bfloat16 each would round to 1.0
 
 
 def _tiny_training_batch(batch: int = 4) -> tuple[SANet, list[torch.Tensor], torch.Tensor, torch.Tensor]:
@@ -131,8 +163,11 @@ def _tiny_training_batch(batch: int = 4) -> tuple[SANet, list[torch.Tensor], tor
 def test_a_training_step_whose_compilation_fails_warns_and_runs_eagerly(monkeypatch):
     from kukapick.sanet.train import compiled_training_loss, forward_training_loss
 
+    attempts = []
+
     def no_compiler(function):
         def fails(*args):
+            attempts.append(args)
             raise RuntimeError("no C++ compiler")
         return fails
 
@@ -143,7 +178,10 @@ def test_a_training_step_whose_compilation_fails_warns_and_runs_eagerly(monkeypa
     with pytest.warns(RuntimeWarning, match="torch.compile failed .RuntimeError: no C.. compiler.; training without it"):
         first = step(*args)
     assert first.item() == pytest.approx(forward_training_loss(*args).item(), rel=1e-6)
-    assert step(*args).item() == pytest.approx(first.item(), rel=1e-6)  # it tries once, then stays eager
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no second warning
+        assert step(*args).item() == pytest.approx(first.item(), rel=1e-6)
+    assert len(attempts) == 1  # it tries once, then stays eager
 
 
 @pytest.mark.slow
@@ -257,7 +295,7 @@ def test_masking_and_crops_on_a_synthetic_frame():
     expected = camera.back_project(left + column + 0.5, top + row + 0.5, depth[2, top + row, left + column] / 1000)
     assert np.allclose(points[:, 12, 10], expected, atol=1e-5)
     assert frame[4, 25, 35] > 0 and frame[4, 52, 2] == 0 and np.isclose(frame[4, 25, 79 - 1], 0)  # coordinates in the box
-    assert frame[:3, 52, 2].max() == 0                        # masked out
+    assert frame[:3, 52, 2].max() == 0 and frame[3, 52, 2] == 0  # masked out, the depth too
     assert np.isclose(frame[1, 25, 35], 200 / 255)            # kept
     assert np.isclose(frame[3, 25, 37], 2.0 / 3.0)            # depth in units of 3 m
     assert crops[0, 0].mean() < crops[2, 0].mean()            # the crops are of their own frames
