@@ -81,10 +81,12 @@ def test_tiny_training_writes_model_checkpoint_config_that_load_and_act(tiny_run
     env.close()
 
 
-def test_resume_continues_the_step_count(tiny_run):
-    train(TrainSettings(out_dir=tiny_run, timesteps=300, overrides=TINY, resume=True, eval_every_steps=1000,
+def test_resume_continues_the_step_count(tiny_run, tmp_path):
+    run = tmp_path / "run"  # a copy: the module's run stays as the other tests expect it
+    shutil.copytree(tiny_run, run)
+    train(TrainSettings(out_dir=run, timesteps=300, overrides=TINY, resume=True, eval_every_steps=1000,
                         eval_episodes=1, progress=False, device="cpu"))
-    assert DQN.load(tiny_run / "model.zip").num_timesteps == 300
+    assert DQN.load(run / "model.zip").num_timesteps == 300
 
 
 def test_a_resumed_run_keeps_its_evaluations_and_its_better_best_model(tiny_run, tmp_path):

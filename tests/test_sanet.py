@@ -347,9 +347,11 @@ def test_dataset_shards_and_manifest(tiny_dataset, tmp_path):
     v, u = np.nonzero(arrays["gripper_mask"][0])
     assert box[0] <= u.min() + 1 and box[2] >= u.max() - 1 and box[1] <= v.min() + 1 and box[3] >= v.max() - 1
     assert json.loads((root / "dataset.json").read_text())["episodes"] == 4
+    written = {shard: (shard.stat().st_ino, shard.stat().st_mtime_ns) for shard in shards}
     again = record_dataset(root, 4, seed=3, config=RecordingConfig(frames_per_episode=16, dqn_fraction=0.0,
                                                                    segment_steps=(12, 16)))
     assert again["frames"] == manifest["frames"]                   # resumed: nothing re-recorded
+    assert {shard: (shard.stat().st_ino, shard.stat().st_mtime_ns) for shard in shards} == written
     with pytest.raises(FileExistsError, match=r"other settings \(.*dataset.json: config.segment_steps: .*; seed: 3 -> 4\)"):
         record_dataset(root, 4, seed=4, config=RecordingConfig(frames_per_episode=16, dqn_fraction=0.0))
     assert dataset_camera(root) == SANET_CAMERA                    # phase I back-projects with it
@@ -480,7 +482,8 @@ def test_training_refuses_fewer_episodes_than_folds_and_one_to_validate_on(tiny_
 
 
 def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_path):
-    from kukapick.sanet.train import APPROACH_AXIS_WEIGHT, load_model, predict_stream, sanet_loss, save_checkpoint
+    from kukapick.sanet.train import (APPROACH_AXIS_WEIGHT, forward_training_loss, load_model, predict_stream,
+                                      sanet_loss, save_checkpoint, training_step)
 
     root, _ = tiny_dataset
     shards = list_shards(root)
@@ -494,13 +497,9 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
                           atol=1e-5)                                     # the TCP in world metres
     mean, std = targets[:, :3].mean(0), targets[:, :3].std(0) + 1e-6
     optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
-    losses = []
-    for _ in range(15):
-        loss = sanet_loss(model(*inputs), labels, targets, mean, std)
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
-        losses.append(loss.item())
+    settings = PRESETS["quick"]  # training's own step: its loss (with the preset's weights), backward, Adam
+    losses = [training_step(forward_training_loss, model, optimiser, (*inputs, labels, targets), mean, std, settings,
+                            None).item() for _ in range(15)]
     assert losses[-1] < 0.5 * losses[0]
     outputs = model(*inputs)  # the approach axis's MSE enters the loss times its weight
     axis_mse = torch.nn.functional.mse_loss(outputs["approach_axis"], targets[:, 3:6])
