@@ -78,3 +78,29 @@ def test_two_envs_in_one_process_do_not_interfere(make_env):
             done_b = term or trunc
     assert np.array_equal(np.array(seen_a), alone_a[0])
     assert np.array_equal(np.array(seen_b), alone_b[0])
+
+
+def _rgbd_rollout(envs_and_seeds, n_steps=8):
+    """Each env's camera frames over one episode, the envs stepped in turns: a list of (rgb, depth)
+    stacks, one per env."""
+    frames = []
+    for env, seed in envs_and_seeds:
+        obs, _ = env.reset(seed=seed)
+        frames.append([obs])
+    actions = np.random.default_rng(0).integers(0, 7, size=n_steps)
+    for action in actions:
+        for (env, _), seen in zip(envs_and_seeds, frames):
+            seen.append(env.step(action)[0])
+    return [{key: np.stack([obs[key] for obs in seen]) for key in seen[0]} for seen in frames]
+
+
+def test_camera_observations_repeat_with_the_seed_and_each_env_renders_its_own_scene(make_env):
+    def rgbd_env():
+        return make_env(obs_mode="rgbd", image_size=(32, 32))
+    (alone_a,), (alone_b,) = _rgbd_rollout([(rgbd_env(), 1)]), _rgbd_rollout([(rgbd_env(), 2)])
+    together_a, together_b = _rgbd_rollout([(rgbd_env(), 1), (rgbd_env(), 2)])
+    assert set(alone_a) >= {"rgb", "depth"}
+    for key in alone_a:
+        assert np.array_equal(together_a[key], alone_a[key]), key
+        assert np.array_equal(together_b[key], alone_b[key]), key
+    assert not np.array_equal(alone_a["rgb"], alone_b["rgb"])  # two scenes, not one rendered twice
