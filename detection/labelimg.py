@@ -89,8 +89,10 @@ def read_xml(path: Path) -> ImageAnnotation:
     path = Path(path)
     try:
         root = SafeElementTree.parse(path).getroot()
-    except (ElementTree.ParseError, DefusedXmlException) as error:
+    except ElementTree.ParseError as error:
         raise AnnotationError(f"{path}: malformed XML ({error})") from error
+    except DefusedXmlException as error:  # LabelImg writes none: such a file is hostile or foreign
+        raise AnnotationError(f"{path}: refused, it declares entities or external references ({error!r})") from error
     except OSError as error:
         raise AnnotationError(f"{path}: cannot read ({error})") from error
     if root.tag != "annotation":

@@ -1,0 +1,47 @@
+"""Checkpoints are unpickled with ``torch.load(..., weights_only=True)`` and LabelImg XML is parsed with
+defusedxml: a file that would run code or expand entities is refused with an error naming it."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from kukapick.detection.labelimg import AnnotationError, read_xml
+from kukapick.detection.model import load_state_dict_file
+from kukapick.mapping.box_to_xy import MappingSet
+from kukapick.sanet.train import load_model
+
+UNPICKLED: list[str] = []
+
+
+def _run_on_unpickling() -> dict:
+    UNPICKLED.append("ran")
+    return {}
+
+
+class _RunsCode:
+    """Unpickling this calls :func:`_run_on_unpickling`, as a hostile checkpoint would call anything."""
+
+    def __reduce__(self):
+        return _run_on_unpickling, ()
+
+
+@pytest.mark.parametrize(("load", "message"), [(load_state_dict_file, "is not a torch weights file"),
+                                               (MappingSet.load, "is not a mapping model"),
+                                               (load_model, "is not an SA-Net checkpoint")])
+def test_a_checkpoint_that_would_run_code_is_refused_unrun(tmp_path: Path, load, message):
+    path = tmp_path / "hostile.pth"
+    torch.save({"model": _RunsCode(), "models": _RunsCode(), "config": _RunsCode(), "state_dict": _RunsCode()}, path)
+    UNPICKLED.clear()
+    with pytest.raises(ValueError, match=f"hostile.pth {message}: .*Weights only load failed"):
+        load(path)
+    assert not UNPICKLED
+
+
+def test_xml_with_entities_is_refused_naming_the_file(tmp_path: Path):
+    path = tmp_path / "bomb.xml"
+    path.write_text('<?xml version="1.0"?>\n<!DOCTYPE annotation [<!ENTITY lol "lol"><!ENTITY lol2 "&lol;&lol;">]>\n'
+                    "<annotation><filename>&lol2;</filename><size><width>4</width><height>4</height>"
+                    "<depth>3</depth></size></annotation>\n")
+    with pytest.raises(AnnotationError, match=r"bomb\.xml: refused, it declares entities or external references \(EntitiesForbidden"):
+        read_xml(path)
