@@ -15,6 +15,7 @@ run are left out), the CPU they ran on in ``cpu`` and the mapping's test-split e
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -42,12 +43,27 @@ def render_stage(data: Path, images: int) -> bool:
     if marker.is_file():
         return False
     if data.exists():
+        foreign = next((path for path in sorted(data.rglob("*")) if not _rendered_here(data, path)), None)
+        if foreign is not None:  # not ours to delete: a user's own data, say
+            raise FileExistsError(f"{data} has no {marker.name} and holds {foreign}, which no render writes: "
+                                  "move it, or choose another --workdir")
         print(f"      {data} has no {marker.name} (an interrupted render, or one from before it was written): "
               "rendering it again")
         shutil.rmtree(data)
     print(f"[1/6] rendering {images} detector images into {data}")
     write_json_atomic(marker, render_dataset(data, images))
     return True
+
+
+def _rendered_here(data: Path, path: Path) -> bool:
+    """Whether ``path`` under ``data`` is what :func:`~kukapick.detection.dataset.render_dataset` writes:
+    the split folders, their ``000123.png`` / ``.xml`` files and the atomic writes' temporary files."""
+    from kukapick.detection.dataset import SPLITS
+
+    parts = path.relative_to(data).parts
+    if parts[0] not in SPLITS or len(parts) > 2:
+        return False
+    return len(parts) == 1 or bool(re.fullmatch(r"\.?\d{6}\.(png|xml)(\..+\.tmp)?", parts[1]))
 
 
 def run_pipeline(preset: str, workdir: Path, json_path: Path | None = None, dqn: Path = SHIPPED_DQN) -> dict[str, Any]:

@@ -61,3 +61,15 @@ def test_the_render_stage_renders_an_interrupted_render_again_and_reuses_a_finis
     written = {path: path.stat().st_mtime_ns for path in data.glob("*/*")}
     assert not render_stage(data, 3)                               # finished: reused as it is
     assert {path: path.stat().st_mtime_ns for path in data.glob("*/*")} == written
+
+
+def test_the_render_stage_deletes_no_folder_it_did_not_render(tmp_path):
+    from kukapick.mapping.run_pipeline import render_stage
+
+    data = tmp_path / "detector_data"
+    (data / "train").mkdir(parents=True)
+    (data / "train" / "000000.xml").write_text("<annotation/>")
+    (data / "NOTES.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match=r"detector_data has no render.json and holds .*NOTES.txt, which no render"):
+        render_stage(data, 3)
+    assert (data / "NOTES.txt").read_text() == "mine" and (data / "train" / "000000.xml").is_file()
