@@ -21,6 +21,35 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _seed(text: str) -> int:
+    value = int(text)
+    if value < 0:  # gymnasium and numpy take none
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text}")
+    return value
+
+
+def _output(text: str, folder: bool) -> str:
+    """An output path checked before any work: an existing file where a folder must be (the path itself
+    for an output folder, or a parent) would otherwise fail only when the long job writes its result."""
+    path = Path(text)
+    ancestor = next((parent for parent in path.parents if parent.exists()), None)
+    if ancestor is not None and not ancestor.is_dir():
+        raise argparse.ArgumentTypeError(f"{ancestor} is a file, not a folder")
+    if folder and path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{path} is a file, not a folder")
+    if not folder and path.is_dir():
+        raise argparse.ArgumentTypeError(f"{path} is a folder, not a file")
+    return text
+
+
+def _output_file(text: str) -> str:
+    return _output(text, folder=False)
+
+
+def _output_dir(text: str) -> str:
+    return _output(text, folder=True)
+
+
 def _env_demo(args: argparse.Namespace) -> int:
     from kukapick.envs.demo import run_oracle_episodes
 
@@ -235,13 +264,13 @@ def build_parser() -> argparse.ArgumentParser:
         dest="command", required=True, metavar="COMMAND")
     demo = env.add_parser("demo", help="scripted oracle picks over seeded episodes; prints the success count")
     demo.add_argument("--episodes", type=_positive_int, default=20, help="episodes to run")
-    demo.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1 each)")
+    demo.add_argument("--seed", type=_seed, default=0, help="seed of the first episode (then +1 each)")
     demo.add_argument("--target", choices=("duck", "ball"), default=None, help="fix the target (default: drawn)")
-    demo.add_argument("--json", metavar="PATH", help="also write the summary as JSON")
+    demo.add_argument("--json", type=_output_file, metavar="PATH", help="also write the summary as JSON")
     demo.set_defaults(func=_env_demo)
     render = env.add_parser("render", help="save the detector and observer camera views (RGB, depth, mask) as PNG")
-    render.add_argument("--out", required=True, metavar="DIR", help="folder for the PNG files")
-    render.add_argument("--seed", type=int, default=0, help="the episode's seed")
+    render.add_argument("--out", type=_output_dir, required=True, metavar="DIR", help="folder for the PNG files")
+    render.add_argument("--seed", type=_seed, default=0, help="the episode's seed")
     render.set_defaults(func=_env_render)
     check = env.add_parser("check", help="run the gymnasium and stable-baselines3 environment checkers")
     check.set_defaults(func=_env_check)
@@ -250,11 +279,11 @@ def build_parser() -> argparse.ArgumentParser:
     from kukapick.agents.hyperparams import DEFAULT_HYPERPARAMS
 
     train = groups.add_parser("train", help="train a DQN reacher on KukaPick-v0")
-    train.add_argument("--out", required=True, metavar="RUN", help="run folder (model, config, checkpoints, plots)")
+    train.add_argument("--out", type=_output_dir, required=True, metavar="RUN", help="run folder (model, config, checkpoints, plots)")
     train.add_argument("--policy", choices=("default", "seed"), default="default",
                        help="seed: the original 3 x 10 tanh net on the 3-d observation")
     train.add_argument("--n-envs", type=_positive_int, default=1, help="training envs (SubprocVecEnv when > 1)")
-    train.add_argument("--seed", type=int, default=0, help="seeds the envs, the network and the exploration")
+    train.add_argument("--seed", type=_seed, default=0, help="seeds the envs, the network and the exploration")
     train.add_argument("--timesteps", type=_positive_int, default=None, help="default: n_timesteps of the YAML")
     train.add_argument("--resume", action="store_true", help="continue from RUN/checkpoints/last.zip")
     train.add_argument("--conf", default=str(DEFAULT_HYPERPARAMS), help="zoo-format hyperparameter YAML")
@@ -277,11 +306,11 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--mapping", metavar="RUN", help="mapping run folder (with --perception detector)")
     evaluate.add_argument("--redetect-every", type=_positive_int, default=10, metavar="STEPS",
                           help="run camera -> detector -> MLP again every STEPS steps")
-    evaluate.add_argument("--seed", type=int, default=EVAL_FIRST_SEED, help="seed of the first episode")
+    evaluate.add_argument("--seed", type=_seed, default=EVAL_FIRST_SEED, help="seed of the first episode")
     evaluate.add_argument("--workers", type=_positive_int, default=1, help="parallel processes")
-    evaluate.add_argument("--json", metavar="PATH", help="write the report as JSON")
-    evaluate.add_argument("--csv", metavar="PATH", help="write one row per episode as CSV")
-    evaluate.add_argument("--video", metavar="DIR", help="save the first episodes as GIFs (observer camera)")
+    evaluate.add_argument("--json", type=_output_file, metavar="PATH", help="write the report as JSON")
+    evaluate.add_argument("--csv", type=_output_file, metavar="PATH", help="write one row per episode as CSV")
+    evaluate.add_argument("--video", type=_output_dir, metavar="DIR", help="save the first episodes as GIFs (observer camera)")
     evaluate.add_argument("--video-episodes", type=_positive_int, default=3, help="how many GIFs --video saves")
     evaluate.set_defaults(func=_evaluate)
 
@@ -290,9 +319,9 @@ def build_parser() -> argparse.ArgumentParser:
     detector = groups.add_parser("detector", help="Faster R-CNN: LabelImg datasets, training, mAP").add_subparsers(
         dest="command", required=True, metavar="COMMAND")
     dataset = detector.add_parser("dataset", help="render a LabelImg dataset from the detector camera")
-    dataset.add_argument("--out", required=True, metavar="DIR")
+    dataset.add_argument("--out", type=_output_dir, required=True, metavar="DIR")
     dataset.add_argument("--images", type=_positive_int, default=1000, help="images to render")
-    dataset.add_argument("--seed", type=int, default=0)
+    dataset.add_argument("--seed", type=_seed, default=0)
     dataset.add_argument("--no-distractors", action="store_true", help="only the duck and the ball in the tray")
     dataset.add_argument("--split", nargs=3, type=float, default=(0.8, 0.1, 0.1), metavar=("TRAIN", "VAL", "TEST"),
                          help="fractions of the images for train/, val/ and test/")
@@ -301,11 +330,11 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--data", required=True, metavar="DIR", help="folder of images (and XML)")
     check.add_argument("--annotations", metavar="DIR", help="folder of the XML files, if not beside the images")
     check.add_argument("--classes", nargs="+", help="known classes (default: whatever the data holds)")
-    check.add_argument("--json", metavar="PATH")
+    check.add_argument("--json", type=_output_file, metavar="PATH")
     check.set_defaults(func=_detector_check)
     dtrain = detector.add_parser("train", help="fine-tune Faster R-CNN (ResNet-50 FPN by default)")
     dtrain.add_argument("--data", required=True, metavar="DIR", help="holds train/ and val/ LabelImg folders")
-    dtrain.add_argument("--out", required=True, metavar="RUN")
+    dtrain.add_argument("--out", type=_output_dir, required=True, metavar="RUN")
     dtrain.add_argument("--classes", nargs="+", help="class names (default: collected from the data)")
     dtrain.add_argument("--preset", choices=sorted(PRESETS), default="full",
                         help="quick: a small CNN trained from scratch on a CPU; full: ResNet-50 FPN (default)")
@@ -326,7 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="XML folder of the validation images, if not beside them")
     dtrain.add_argument("--skip-bad", action="store_true", help="leave bad files out (each is listed)")
     dtrain.add_argument("--resume", action="store_true", help="continue from RUN/last.pth")
-    dtrain.add_argument("--seed", type=int, default=0)
+    dtrain.add_argument("--seed", type=_seed, default=0)
     dtrain.add_argument("--device", default="cpu")
     dtrain.set_defaults(func=_detector_train)
     deval = detector.add_parser("eval", help="mAP, AP at IoU 0.5/0.8/0.85/0.9 per class, PR plot, speed")
@@ -335,14 +364,14 @@ def build_parser() -> argparse.ArgumentParser:
     deval.add_argument("--classes", nargs="+", help="needed for a bare detecto file")
     deval.add_argument("--annotations", metavar="DIR", help="XML folder, if not beside the images")
     deval.add_argument("--skip-bad", action="store_true")
-    deval.add_argument("--json", metavar="PATH")
-    deval.add_argument("--pr-png", metavar="PATH", help="precision-recall plot")
+    deval.add_argument("--json", type=_output_file, metavar="PATH")
+    deval.add_argument("--pr-png", type=_output_file, metavar="PATH", help="precision-recall plot")
     deval.add_argument("--device", default="cpu")
     deval.set_defaults(func=_detector_eval)
     predict = detector.add_parser("predict", help="draw boxes on images and print them as JSON")
     predict.add_argument("images", nargs="+", metavar="IMAGE")
     predict.add_argument("--model", required=True, metavar="RUN")
-    predict.add_argument("--out", default="predictions", metavar="DIR", help="where the drawn images go")
+    predict.add_argument("--out", type=_output_dir, default="predictions", metavar="DIR", help="where the drawn images go")
     predict.add_argument("--score", type=float, default=0.5, help="minimum score")
     predict.add_argument("--classes", nargs="+", help="needed for a bare detecto file")
     predict.add_argument("--device", default="cpu")
@@ -353,15 +382,15 @@ def build_parser() -> argparse.ArgumentParser:
     mdata = mapping.add_parser("dataset", help="detector boxes of randomly placed objects beside their true XY")
     mdata.add_argument("--detector", required=True, metavar="RUN")
     mdata.add_argument("--samples", type=_positive_int, default=4000, help="detected boxes to record")
-    mdata.add_argument("--out", required=True, metavar="FILE", help=".npz to write (never overwritten)")
-    mdata.add_argument("--seed", type=int, default=0)
+    mdata.add_argument("--out", type=_output_file, required=True, metavar="FILE", help=".npz to write (never overwritten)")
+    mdata.add_argument("--seed", type=_seed, default=0)
     mdata.add_argument("--workers", type=_positive_int, default=1, help="processes (the samples equal the serial run's)")
     mdata.set_defaults(func=_mapping_dataset)
     mtrain = mapping.add_parser("train", help="fit the 4-6-10-2 MLP; report errors beside the geometric baseline")
     mtrain.add_argument("--data", required=True, metavar="FILE")
-    mtrain.add_argument("--out", required=True, metavar="RUN")
+    mtrain.add_argument("--out", type=_output_dir, required=True, metavar="RUN")
     mtrain.add_argument("--hidden", type=_positive_int, nargs="+", default=[6, 10], help="hidden layer sizes")
-    mtrain.add_argument("--seed", type=int, default=0)
+    mtrain.add_argument("--seed", type=_seed, default=0)
     mtrain.add_argument("--restarts", type=_positive_int, default=5, help="seeds fitted; the best on validation is kept")
     mtrain.add_argument("--shared", action="store_true", help="one MLP for all classes instead of one per class")
     mtrain.set_defaults(func=_mapping_train)
@@ -369,8 +398,8 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline = groups.add_parser("pipeline", help="from nothing: dataset, detector, mapping, then a DQN's pick "
                                                   "success with them in the loop")
     pipeline.add_argument("--preset", choices=("quick", "full"), default="quick")
-    pipeline.add_argument("--workdir", default="runs/pipeline", metavar="DIR", help="finished stages here are reused")
-    pipeline.add_argument("--json", metavar="PATH", help="also write the evaluation report here")
+    pipeline.add_argument("--workdir", type=_output_dir, default="runs/pipeline", metavar="DIR", help="finished stages here are reused")
+    pipeline.add_argument("--json", type=_output_file, metavar="PATH", help="also write the evaluation report here")
     pipeline.add_argument("--dqn", metavar="ZIP",
                           help="the policy to evaluate (default: the shipped models/dqn_default.zip)")
     pipeline.set_defaults(func=_pipeline)
@@ -380,7 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--root", default=".", metavar="DIR", help="repository root (default: here)")
     report.add_argument("--record-machine", action="store_true", help="write docs/results/machine.json for this machine")
     report.add_argument("--summarise-run", metavar="RUN", help="write what a run folder's files tell as JSON (--json)")
-    report.add_argument("--json", metavar="PATH")
+    report.add_argument("--json", type=_output_file, metavar="PATH")
     report.set_defaults(func=_report)
 
     from kukapick.sanet.cli import add_sanet_commands
@@ -428,7 +457,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         with sigterm_interrupts():
             return args.func(args)
-    except (ValueError, FileNotFoundError, FileExistsError) as error:
+    except (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError,
+            PermissionError) as error:  # each names its path or value
         print(f"kukapick: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

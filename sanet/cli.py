@@ -6,7 +6,7 @@ import argparse
 import re
 from pathlib import Path
 
-from kukapick.cli import _positive_int
+from kukapick.cli import _output_dir, _output_file, _positive_int, _seed
 from kukapick.io import read_json, write_json_atomic
 
 
@@ -232,9 +232,9 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
         dest="command", required=True, metavar="COMMAND")
 
     dataset = sanet.add_parser("dataset", help="record observer-camera episodes with simulator labels (NPZ shards)")
-    dataset.add_argument("--out", required=True, metavar="DIR")
+    dataset.add_argument("--out", type=_output_dir, required=True, metavar="DIR")
     dataset.add_argument("--episodes", type=int, required=True)
-    dataset.add_argument("--seed", type=int, default=0)
+    dataset.add_argument("--seed", type=_seed, default=0)
     dataset.add_argument("--frames", type=int, default=40, help="frames per episode (the quick set: 6000 episodes of 12)")
     dataset.add_argument("--condition", choices=CONDITIONS, default="normal",
                          help="robustness sets: a look-alike distractor, ~50%% occlusion, light halved")
@@ -247,7 +247,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
 
     train = sanet.add_parser("train", help="stratified k-fold training with early stopping")
     train.add_argument("--data", required=True, metavar="DIR")
-    train.add_argument("--out", required=True, metavar="RUN", help="a finished or half-finished run here resumes")
+    train.add_argument("--out", type=_output_dir, required=True, metavar="RUN", help="a finished or half-finished run here resumes")
     train.add_argument("--folds", type=int, default=5)
     train.add_argument("--only-folds", type=int, metavar="K", help="train only the first K folds (ablations)")
     train.add_argument("--preset", choices=sorted(PRESETS), default="quick")
@@ -257,7 +257,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
                        help="train on this share of samples with the gripper half-occluded (override the preset's)")
     train.add_argument("--lr", type=float, help="override the preset's learning rate (Adam)")
     train.add_argument("--frame-size", metavar="WxH", help="override the preset's masked frame size (the bottom stream's input)")
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--seed", type=_seed, default=0)
     train.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
     train.add_argument("--threads", type=_positive_int, help="torch CPU threads; 1 is much faster when another job holds a core "
                                                                 "(default: torch's own, a thread per core)")
@@ -278,14 +278,14 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     baseline.add_argument("--data", required=True, metavar="DIR",
                           help="training data: the baseline is calibrated on its first episodes")
     baseline.add_argument("--test-data", required=True, nargs="+", metavar="DIR", help="the sets to score")
-    baseline.add_argument("--seed", type=int, default=0, help="a run's --seed: which frame triples are scored")
-    baseline.add_argument("--json", metavar="PATH")
+    baseline.add_argument("--seed", type=_seed, default=0, help="a run's --seed: which frame triples are scored")
+    baseline.add_argument("--json", type=_output_file, metavar="PATH")
     baseline.set_defaults(func=_baseline)
     evaluate = sanet.add_parser("eval", help="accuracy tables per fold, ablations, robustness, confusion PNGs")
     evaluate.add_argument("--run", required=True, nargs="+", metavar="RUN", help="one run, or several for the ablation table")
     evaluate.add_argument("--test-data", nargs="*", metavar="DIR", help="robustness sets (with the centroid baseline)")
-    evaluate.add_argument("--confusion-dir", metavar="DIR", help="write sanet_confusion_<head>.png here")
-    evaluate.add_argument("--json", metavar="PATH")
+    evaluate.add_argument("--confusion-dir", type=_output_dir, metavar="DIR", help="write sanet_confusion_<head>.png here")
+    evaluate.add_argument("--json", type=_output_file, metavar="PATH")
     evaluate.add_argument("--merge", action="store_true",
                           help="keep the runs (and robustness scores) already in --json that this call does not replace")
     evaluate.add_argument("--keep-main", action="store_true",
@@ -297,14 +297,14 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
 
     observe = sanet.add_parser("observe", help="estimated (state, action) per step of an episode beside the truth, as CSV")
     observe.add_argument("--model", required=True, metavar="PT", help="a fold's model.pt")
-    observe.add_argument("--out", required=True, metavar="CSV")
+    observe.add_argument("--out", type=_output_file, required=True, metavar="CSV")
     observe.add_argument("--shard", nargs="+", metavar="NPZ",
                          help="episode shards of one dataset; by default a new episode is recorded")
-    observe.add_argument("--seed", type=int, default=1_000_000,
-                         help="episode seed; datasets use seed * 100003 + index, so the default is none of theirs")
+    observe.add_argument("--seed", type=_seed, default=1_000_000,
+                         help="episode seed; datasets use seed * 100003 + index, so this one is none of theirs")
     observe.add_argument("--frames", type=int, default=40)
     observe.add_argument("--gap", type=int, default=2,
                          help="frames t-2g, t-g, t (2-6); the estimate lags an action change by up to 2g steps")
-    observe.add_argument("--json", metavar="PATH")
+    observe.add_argument("--json", type=_output_file, metavar="PATH")
     observe.add_argument("--device", default="cpu")
     observe.set_defaults(func=_observe)

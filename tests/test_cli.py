@@ -115,3 +115,28 @@ def test_every_option_s_help_shows_its_default(capsys, command, shown):
     with pytest.raises(SystemExit):
         main([*command, "--help"])
     assert shown in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["env", "demo", "--seed", "-1"], "argument --seed: must be a non-negative integer, got -1"),
+    (["sanet", "observe", "--model", "m.pt", "--out", "o.csv", "--seed", "-2"], "argument --seed: must be a non-negative"),
+    (["evaluate", "--model", "m.zip", "--json", "{file}/sub/report.json"], "argument --json: {file} is a file, not a folder"),
+    (["detector", "dataset", "--out", "{file}"], "argument --out: {file} is a file, not a folder"),
+    (["sanet", "observe", "--model", "m.pt", "--out", "{folder}"], "argument --out: {folder} is a folder, not a file"),
+])
+def test_a_bad_seed_or_output_path_is_named_before_any_work(tmp_path, capsys, arguments, message):
+    (tmp_path / "a_file").write_text("")
+    paths = {"file": str(tmp_path / "a_file"), "folder": str(tmp_path)}
+    with pytest.raises(SystemExit) as exit_info:
+        main([argument.format(**paths) for argument in arguments])
+    assert exit_info.value.code == 2 and message.format(**paths) in capsys.readouterr().err
+
+
+def test_an_os_error_naming_its_path_is_a_clean_error(monkeypatch, tmp_path, capsys):
+    import kukapick.cli as cli
+
+    def fails(args):
+        raise NotADirectoryError(20, "Not a directory", str(tmp_path / "x"))
+    monkeypatch.setattr(cli, "_env_demo", fails)
+    assert main(["env", "demo"]) == 2
+    assert f"kukapick: error: [Errno 20] Not a directory: '{tmp_path / 'x'}'" in capsys.readouterr().err
