@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
+import struct
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -67,3 +69,15 @@ def settings_changes(saved: dict, wanted: dict, prefix: str = "") -> list[str]:
         elif old != new:
             changes.append(f"{prefix}{key}: {old!r} -> {new!r}")
     return changes
+
+
+def load_torch_file(path: Path, what: str, map_location: str = "cpu") -> Any:
+    """``torch.load(path, weights_only=True)``: only tensors and plain containers unpickle, so a file
+    cannot run code; a truncated, foreign or hostile file is a ValueError naming ``path`` as not ``what``
+    (a raw PytorchStreamReader error names neither)."""
+    import torch  # here: the CLI's parser imports no torch
+
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except (RuntimeError, EOFError, ValueError, pickle.UnpicklingError, struct.error) as error:
+        raise ValueError(f"{path} is not {what}: {error}") from error

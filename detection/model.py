@@ -36,7 +36,7 @@ from torchvision.models.detection.backbone_utils import mobilenet_backbone, resn
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
 from torchvision.ops.misc import FrozenBatchNorm2d
 
-from kukapick.io import read_json, write_json_atomic
+from kukapick.io import load_torch_file, read_json, write_json_atomic
 
 BACKBONES = ("resnet50", "mobilenet_v3", "tiny")
 #: torchvision's file names in the hub cache, by (backbone, weights).
@@ -149,10 +149,7 @@ def load_state_dict_file(path: Path) -> dict[str, torch.Tensor]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"weights file not found: {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:
-        raise ValueError(f"{path} is not a torch weights file: {error}") from error
+    state = load_torch_file(path, "a torch weights file")
     if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
         state = state["model"]
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):

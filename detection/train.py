@@ -27,7 +27,7 @@ from tqdm import tqdm
 from kukapick.detection.dataset import Sample, collect_classes, load_samples, read_rgb
 from kukapick.detection.evaluate import compute_map
 from kukapick.detection.model import Detector, DetectorConfig, build_model, initial_model, save_model
-from kukapick.io import settings_changes, write_json_atomic
+from kukapick.io import load_torch_file, settings_changes, write_json_atomic
 
 
 @dataclass
@@ -116,7 +116,7 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
         raise FileExistsError(f"{out} already holds a detector; pass --resume or choose another --out")
     torch.manual_seed(settings.seed)
     # On the CPU: the random generators' states must be CPU tensors; the weights move with load_state_dict.
-    state = torch.load(last, map_location="cpu", weights_only=True) if settings.resume else None
+    state = load_torch_file(last, "a detector training checkpoint") if settings.resume else None
     saved_config = state.get("config") if state is not None else None  # None in a last.pth of before
 
     # 1. Data: the train and val folders, validated (a bad file stops the run unless --skip-bad). The

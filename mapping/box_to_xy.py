@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import io
 import os
-import pickle
-import struct
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -28,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from kukapick.io import save_figure_atomic, write_bytes_atomic
+from kukapick.io import load_torch_file, save_figure_atomic, write_bytes_atomic
 
 #: Height (m) of each class's centre above the tray floor at scale 1, for the geometric baseline.
 NOMINAL_CENTRE_HEIGHT_M = {"duck": 0.045, "ball": 0.03}
@@ -109,7 +107,7 @@ def record_dataset(detector_path: Path, samples: int, out_file: Path, seed: int 
             for name, count in part_missed.items():
                 missed[name] = missed.get(name, 0) + count
         if not any(part_rows for part_rows, _ in parts):
-            raise RuntimeError(f"the detector found no object in {needed} scenes; is {detector_path} trained?")
+            raise ValueError(f"the detector found no object in {needed} scenes; is {detector_path} trained?")
     rows = rows[:samples]
     buffer = io.BytesIO()
     np.savez_compressed(buffer, boxes_xyxy=np.array([r[0] for r in rows], dtype=np.float32),
@@ -441,10 +439,7 @@ def _read_checkpoint(path: Path) -> dict:
     """A mapping checkpoint (one model's ``hidden`` and ``state``, or per-class ``models``); ValueError
     naming the file when it is none (a detector's ``model.pth``, say)."""
     path = _checkpoint_path(path)
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, ValueError, pickle.UnpicklingError, struct.error) as error:
-        raise ValueError(f"{path} is not a mapping model: {error}") from error
+    checkpoint = load_torch_file(path, "a mapping model")
     if not isinstance(checkpoint, dict) or not ("models" in checkpoint or {"hidden", "state"} <= checkpoint.keys()):
         raise ValueError(f"{path} is not a mapping model: it holds neither 'models' nor 'hidden' and 'state'")
     return checkpoint

@@ -21,7 +21,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import pickle
 import time
 import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -35,7 +34,7 @@ from sklearn.model_selection import StratifiedGroupKFold
 from torch import nn
 from tqdm import tqdm
 
-from kukapick.io import read_json, settings_changes, write_bytes_atomic, write_json_atomic
+from kukapick.io import load_torch_file, read_json, settings_changes, write_bytes_atomic, write_json_atomic
 from kukapick import machine
 from kukapick.sanet.inputs import CachedStream, InputCache, Sample, index_samples, labels_by_head
 from kukapick.sanet.labels import HEAD_NAMES, accuracy_by_head
@@ -175,8 +174,8 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"SA-Net checkpoint not found: {path}")
+    checkpoint = load_torch_file(path, "an SA-Net checkpoint", device)
     try:
-        checkpoint = torch.load(path, map_location=device, weights_only=True)
         # Checkpoints saved before the vote branch (its heading context) existed lack the switch: they
         # were without it; those saved before the starting sharpness and the vote branch's width and
         # dilations were settings started at 4 and had 32 channels, dilated 2 and 4. Those saved while
@@ -189,7 +188,7 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
         config = SANetConfig(**lists_as_tuples(saved))
         model = SANet(config).to(device)
         model.load_state_dict(checkpoint["state_dict"])
-    except (KeyError, TypeError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as error:
+    except (KeyError, TypeError, RuntimeError, ValueError) as error:
         raise ValueError(f"{path} is not an SA-Net checkpoint: {error}") from error
     model.eval()
     return model, checkpoint
@@ -472,7 +471,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         state = {"epoch": 0, "best_loss": float("inf"), "best_epoch": -1, "history": [], "seconds": 0.0, "split": split}
         checkpoint_path = fold_dir / "checkpoint.pt"
         if checkpoint_path.exists():
-            checkpoint = torch.load(checkpoint_path, map_location=device, weights_only=True)
+            checkpoint = load_torch_file(checkpoint_path, "an SA-Net fold checkpoint (delete it to train the fold"
+                                         " afresh)", device)
             _check_split(checkpoint_path, checkpoint["state"].get("split", {}), split, data)
             model.load_state_dict(checkpoint["state_dict"])
             optimiser.load_state_dict(checkpoint["optimiser"])

@@ -199,8 +199,20 @@ def test_height_model_is_fitted_when_the_dataset_has_heights(tmp_path):
 def test_mapping_cli_flags_reach_the_settings():
     from kukapick.cli import build_parser
 
-    args = build_parser().parse_args(["mapping", "train", "--data", "d.npz", "--out", "run", "--shared", "--restarts", "2"])
+    args = build_parser().parse_args(["mapping", "train", "--data", "d.npz", "--out", "runs/no_such_run", "--shared", "--restarts", "2"])
     assert args.shared and args.restarts == 2 and args.hidden == [6, 10]
-    defaults = build_parser().parse_args(["mapping", "train", "--data", "d.npz", "--out", "run"])
+    defaults = build_parser().parse_args(["mapping", "train", "--data", "d.npz", "--out", "runs/no_such_run"])
     assert not defaults.shared and defaults.restarts == MappingTrainSettings(None, None).restarts
     assert build_parser().parse_args(["mapping", "dataset", "--detector", "r", "--out", "o.npz", "--workers", "2"]).workers == 2
+
+
+def test_a_detector_that_finds_nothing_is_a_named_error_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    import kukapick.mapping.box_to_xy as box_to_xy
+    from kukapick.cli import main
+
+    monkeypatch.setattr(box_to_xy, "_record_scenes", lambda *args: ([], {"duck": 1, "ball": 1}))
+    (tmp_path / "det").mkdir()
+    out = tmp_path / "map.npz"
+    assert main(["mapping", "dataset", "--detector", str(tmp_path / "det"), "--samples", "4", "--out", str(out)]) == 2
+    assert f"the detector found no object in 2 scenes; is {tmp_path / 'det'} trained?" in capsys.readouterr().err
+    assert not out.exists()

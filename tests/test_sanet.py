@@ -883,6 +883,13 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     (resumed / "report.json").unlink()
     assert main(["sanet", "train", "--data", str(root), "--out", str(resumed), *train_args]) == 2
     assert "fold_0/result.json was trained on another split" in capsys.readouterr().err
+    # a fold's checkpoint cut short (the disk filled, say) is named, not a PytorchStreamReader traceback
+    truncated = tmp_path / "truncated"
+    shutil.copytree(run, truncated, ignore=shutil.ignore_patterns("report.json", "result.json", "model.pt"))
+    checkpoint = truncated / "fold_0" / "checkpoint.pt"
+    checkpoint.write_bytes((run / "fold_0" / "model.pt").read_bytes()[:1000])
+    assert main(["sanet", "train", "--data", str(root), "--out", str(truncated), *train_args]) == 2
+    assert f"{checkpoint} is not an SA-Net fold checkpoint (delete it to train the fold afresh)" in capsys.readouterr().err
     assert report["folds_run"] == 2 and set(report["mean_accuracy_percent"]) == {"x", "y", "z", "theta", "action"}
     # the finished run trained again with --only-folds 1 keeps its second fold, and both folds' time
     assert main(["sanet", "train", "--data", str(root), "--out", str(run), *train_args, "--only-folds", "1"]) == 0
