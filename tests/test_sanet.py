@@ -821,6 +821,10 @@ def test_sanet_baseline_scores_the_centroid_alone_on_each_set(tiny_dataset, tmp_
     assert written["seed"] == 0
     scored = written["robustness"]["data"]
     assert scored["samples"] == len(index_samples(list_shards(root), 0)) and set(scored["centroid"]) == set(HEAD_NAMES)
+    other = tmp_path / "elsewhere" / "data"  # the same folder name as the first set
+    other.mkdir(parents=True)
+    assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(root), str(other)]) == 2
+    assert f"test sets share a folder name (data: {root}, {other})" in capsys.readouterr().err
 
 
 def test_a_confusion_row_without_samples_is_nan_not_zeros():
