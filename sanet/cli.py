@@ -84,8 +84,9 @@ def _eval(args: argparse.Namespace) -> int:
     from kukapick.sanet.recording import dataset_settings
     from kukapick.sanet.train import RUN_METADATA_KEYS, read_report
 
+    earlier = _earlier_eval(args)  # both checked before minutes of scoring
     if args.keep_main:
-        _check_keep_main(args)  # before minutes of scoring
+        _check_keep_main(args, earlier)
     reports = {run: read_report(Path(run)) for run in args.run}
     first = args.run[0]
     print(fold_table(reports[first]))
@@ -140,12 +141,9 @@ def _eval(args: argparse.Namespace) -> int:
         print()
         print(format_table(rows, f"robustness: accuracy (%) of {first}'s fold models and the centroid baseline"))
     if args.json:
-        if args.merge and Path(args.json).is_file():
+        if earlier is not None:
             # Runs evaluated earlier whose folders are gone keep their rows (and the robustness sets their
             # scores, unless scored again); these runs' rows replace theirs.
-            earlier = read_json(args.json)
-            if not isinstance(earlier.get("runs"), dict):
-                raise ValueError(f"{args.json} holds no 'runs' of an earlier sanet eval: --merge adds to such a file")
             payload["runs"] |= {run: result for run, result in earlier["runs"].items() if run not in payload["runs"]}
             if "robustness" not in payload:
                 payload |= {key: earlier[key] for key in ("robustness", "robustness_run") if key in earlier}
@@ -162,18 +160,27 @@ def _xyz_text(scores: dict) -> str:
     return f"X / Y / Z {scores['x']:.1f} / {scores['y']:.1f} / {scores['z']:.1f}%"
 
 
-def _check_keep_main(args: argparse.Namespace) -> None:
-    """``sanet eval --keep-main``: the ``--json`` it merges into must name a main run among its runs; the
-    main run's confusion matrices are not written from this call's first run (its robustness scores,
-    with ``--test-data``, are that run's own)."""
+def _earlier_eval(args: argparse.Namespace) -> dict | None:
+    """``sanet eval --json PATH --merge``: the earlier eval in PATH it adds to, or None when there is none
+    (no ``--merge``, or no file yet); a file that is not one is refused."""
+    if not (args.merge and args.json and Path(args.json).is_file()):
+        return None
+    earlier = read_json(Path(args.json))
+    if not isinstance(earlier.get("runs"), dict):
+        raise ValueError(f"{args.json} holds no 'runs' of an earlier sanet eval: --merge adds to such a file")
+    return earlier
+
+
+def _check_keep_main(args: argparse.Namespace, earlier: dict | None) -> None:
+    """``sanet eval --keep-main``: the ``--json`` it merges into (``earlier``) must name a main run among
+    its runs; the main run's confusion matrices are not written from this call's first run (its
+    robustness scores, with ``--test-data``, are that run's own)."""
     if not args.merge or not args.json:
         raise ValueError("--keep-main keeps the main run of the --json file it merges into: give --json PATH --merge")
     if args.confusion_dir:
         raise ValueError("--keep-main adds later runs: the main run's confusion matrices (--confusion-dir) stay as they are")
-    path = Path(args.json)
-    earlier = read_json(path) if path.is_file() else {}
-    if earlier.get("main_run") not in earlier.get("runs", {}):
-        raise ValueError(f"{path} names no main run among its runs ('main_run'): nothing to keep")
+    if (earlier or {}).get("main_run") not in (earlier or {}).get("runs", {}):
+        raise ValueError(f"{args.json} names no main run among its runs ('main_run'): nothing to keep")
 
 
 def _record_episode(frames: int, seed: int, camera) -> dict:

@@ -949,7 +949,8 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     # --merge keeps the rows of runs evaluated earlier (their folders may be gone) and replaces re-evaluated ones
     (tmp_path / "observe.json").write_text(json.dumps({"agreement": {}}))  # not an eval's JSON: nothing to merge into
     assert main(["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "observe.json"), "--merge"]) == 2
-    assert "observe.json holds no 'runs' of an earlier sanet eval" in capsys.readouterr().err
+    refused = capsys.readouterr()
+    assert "observe.json holds no 'runs' of an earlier sanet eval" in refused.err and not refused.out  # before scoring
     earlier = {"runs": {"gone/run": {"folds_run": 1}, str(run): {"folds_run": 0}}}
     (tmp_path / "ablations.json").write_text(json.dumps(earlier))
     assert main(["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "ablations.json"), "--merge"]) == 0
