@@ -141,6 +141,15 @@ def make_env(obs_mode: str, perception: str = "oracle", perception_options: dict
     return PerceivedTargetWrapper(env, make_perception(perception, perception_options))
 
 
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM stopped :func:`train` after it saved the model (``model_path``, at ``steps``)
+    and a checkpoint that ``--resume`` goes on from."""
+
+    def __init__(self, model_path: Path, steps: int) -> None:
+        super().__init__(f"interrupted at step {steps}; {model_path} holds the model")
+        self.model_path, self.steps = model_path, steps
+
+
 class AtomicCheckpoint(BaseCallback):
     """Every ``every_steps``: the model and its replay buffer, written to temp files then renamed."""
 
@@ -175,7 +184,8 @@ def save_run_state(model: DQN, folder: Path) -> None:
 
 
 def train(settings: TrainSettings) -> Path:
-    """Train (or resume) a run in ``settings.out_dir``; returns the path of the final model."""
+    """Train (or resume) a run in ``settings.out_dir``; returns the path of the final model. Ctrl-C or
+    SIGTERM saves the model and a checkpoint, then raises :class:`TrainingInterrupted`."""
     out = Path(settings.out_dir)
     checkpoints = out / "checkpoints"
     if settings.policy not in ("default", "seed"):
@@ -251,18 +261,22 @@ def train(settings: TrainSettings) -> Path:
         if config != saved:
             write_bytes_atomic(out / "config.yml", yaml.safe_dump(config, sort_keys=False).encode())
         remaining = total_steps - model.num_timesteps
+        interrupted_at = None
         try:
             if remaining > 0:
                 model.learn(remaining, callback=CallbackList([evaluation, checkpoint]), progress_bar=settings.progress,
                             reset_num_timesteps=not settings.resume, tb_log_name="dqn")
         except KeyboardInterrupt:
-            print(f"interrupted at step {model.num_timesteps}: saving the model and a checkpoint")
+            interrupted_at = model.num_timesteps
+            print(f"interrupted at step {interrupted_at}: saving the model and a checkpoint")
         finally:
             save_run_state(model, checkpoints)
             final = out / "model.zip"
             model.save(out / ".model.tmp.zip")  # SB3 keeps a path that already ends in .zip as it is
             os.replace(out / ".model.tmp.zip", final)
     plot_learning_curve(out / "evaluations.npz", out / "learning_curve.png")
+    if interrupted_at is not None:  # saved, but cut short: a caller (a script, the CLI's exit code) must know
+        raise TrainingInterrupted(final, interrupted_at)
     return final
 
 

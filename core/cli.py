@@ -86,14 +86,18 @@ def _env_check(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from kukapick.agents.train_dqn import TrainSettings, train
+    from kukapick.agents.train_dqn import TrainingInterrupted, TrainSettings, train
 
-    final = train(TrainSettings(
-        out_dir=Path(args.out), policy=args.policy, n_envs=args.n_envs, seed=args.seed, timesteps=args.timesteps,
-        resume=args.resume, hyperparams_file=Path(args.conf), overrides=tuple(args.hp),
-        eval_every_steps=args.eval_every, eval_episodes=args.eval_episodes,
-        checkpoint_every_steps=args.checkpoint_every, device=args.device, progress=not args.no_progress,
-    ))
+    try:
+        final = train(TrainSettings(
+            out_dir=Path(args.out), policy=args.policy, n_envs=args.n_envs, seed=args.seed, timesteps=args.timesteps,
+            resume=args.resume, hyperparams_file=Path(args.conf), overrides=tuple(args.hp),
+            eval_every_steps=args.eval_every, eval_episodes=args.eval_episodes,
+            checkpoint_every_steps=args.checkpoint_every, device=args.device, progress=not args.no_progress,
+        ))
+    except TrainingInterrupted as stopped:
+        print(f"model written to {stopped.model_path} at step {stopped.steps}; --resume goes on")
+        raise  # main() exits 130, as every interrupted command does
     print(f"model written to {final}")
     return 0
 

@@ -351,12 +351,29 @@ def test_ctrl_c_keeps_a_usable_model_and_checkpoint(tmp_path, monkeypatch):
         return True
 
     monkeypatch.setattr(train_dqn.AtomicCheckpoint, "_on_step", interrupt)
-    final = train(TrainSettings(out_dir=tmp_path / "run", timesteps=10_000, overrides=TINY, eval_every_steps=1000,
-                                progress=False, device="cpu"))
-    model, _ = load_policy(final)
+    with pytest.raises(train_dqn.TrainingInterrupted, match="interrupted at step 80") as stopped:
+        train(TrainSettings(out_dir=tmp_path / "run", timesteps=10_000, overrides=TINY, eval_every_steps=1000,
+                            progress=False, device="cpu"))
+    model, _ = load_policy(stopped.value.model_path)
     assert model.num_timesteps == 80
     assert DQN.load(tmp_path / "run" / "checkpoints" / "last.zip").num_timesteps == 80
 
+
+
+def test_an_interrupted_cli_training_saves_and_exits_130(tmp_path, monkeypatch, capsys):
+    from kukapick.cli import main
+
+    def interrupt(self):
+        if self.num_timesteps >= 30:
+            raise KeyboardInterrupt
+        return True
+
+    monkeypatch.setattr(train_dqn.AtomicCheckpoint, "_on_step", interrupt)
+    assert main(["train", "--out", str(tmp_path / "run"), "--timesteps", "1000", "--no-progress", "--device", "cpu",
+                 "--hp", *TINY]) == 130
+    printed = capsys.readouterr()
+    assert f"model written to {tmp_path / 'run' / 'model.zip'} at step 30; --resume goes on" in printed.out
+    assert "kukapick: interrupted" in printed.err
 
 
 def test_ctrl_c_with_worker_processes_closes_every_env_and_draws_the_curve(tmp_path, monkeypatch):
@@ -375,9 +392,10 @@ def test_ctrl_c_with_worker_processes_closes_every_env_and_draws_the_curve(tmp_p
     monkeypatch.setattr(train_dqn, "SubprocVecEnv", EndedWorkers)
     monkeypatch.setattr(train_dqn.AtomicCheckpoint, "_on_step", interrupt)
     made = track_envs(monkeypatch)
-    final = train(TrainSettings(out_dir=tmp_path / "run", n_envs=2, timesteps=10_000, overrides=TINY,
-                                eval_every_steps=20, eval_episodes=1, progress=False, device="cpu"))
-    assert load_policy(final)[0].num_timesteps == 40
+    with pytest.raises(train_dqn.TrainingInterrupted) as stopped:
+        train(TrainSettings(out_dir=tmp_path / "run", n_envs=2, timesteps=10_000, overrides=TINY,
+                            eval_every_steps=20, eval_episodes=1, progress=False, device="cpu"))
+    assert load_policy(stopped.value.model_path)[0].num_timesteps == 40
     assert [type(env) for _, env in made] == [EndedWorkers, DummyVecEnv]
     assert all(env.was_closed for _, env in made)
     assert (tmp_path / "run" / "learning_curve.png").is_file()
