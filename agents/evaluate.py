@@ -54,12 +54,16 @@ def load_policy(model_path: Path):
 
 
 def run_episodes(model_path: str, seeds: list[int], perception: str, perception_options: dict | None = None,
-                 video_dir: str | None = None, video_episodes: int = 0) -> list[dict[str, Any]]:
+                 video_dir: str | None = None, video_episodes: int = 0, progress: str | None = None
+                 ) -> list[dict[str, Any]]:
     """One row per seeded episode: outcome, its cause, target, steps and per-stage wall-clock times.
 
     With ``video_dir``, the first ``video_episodes`` seeds are also saved as ``seed_<seed>.gif``
-    (observer camera); rendering the video is left out of the timings.
+    (observer camera); rendering the video is left out of the timings. With ``progress``, a progress
+    bar of that name counts the episodes.
     """
+    from tqdm import tqdm
+
     from kukapick.agents.train_dqn import make_env
 
     model, obs_mode = load_policy(Path(model_path))
@@ -67,7 +71,7 @@ def run_episodes(model_path: str, seeds: list[int], perception: str, perception_
     try:
         seer = env.perception
         rows = []
-        for index, seed in enumerate(seeds):
+        for index, seed in enumerate(tqdm(seeds, desc=progress, unit="episode", disable=progress is None)):
             stages_before = dict(getattr(seer, "stage_seconds", {}))
             physics_before = env.physics_seconds
             obs, info = env.reset(seed=seed)
@@ -135,9 +139,10 @@ def save_gif(path: Path, frames: list[np.ndarray], fps: int = 12) -> None:
 
 def evaluate(model_path: Path, episodes: int = 100, perception: str = "oracle",
              first_seed: int = EVAL_FIRST_SEED, workers: int = 1, video_dir: Path | None = None,
-             video_episodes: int = 3, perception_options: dict | None = None,
+             video_episodes: int = 3, perception_options: dict | None = None, progress: bool = False,
              ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """Run the episodes and summarise them; returns (report, per-episode rows)."""
+    """Run the episodes and summarise them; returns (report, per-episode rows). With ``progress``, a
+    progress bar counts the episodes (with ``workers``, the first worker's share of them)."""
     if episodes <= 0:
         raise ValueError(f"episodes must be positive, got {episodes}")
     if workers <= 0:
@@ -146,7 +151,8 @@ def evaluate(model_path: Path, episodes: int = 100, perception: str = "oracle",
     seeds = list(range(first_seed, first_seed + episodes))
     video = str(video_dir) if video_dir else None
     if workers == 1:
-        rows = run_episodes(str(model_path), seeds, perception, perception_options, video, video_episodes)
+        rows = run_episodes(str(model_path), seeds, perception, perception_options, video, video_episodes,
+                            "evaluating" if progress else None)
     else:
         # Round-robin chunks: the first video_episodes seeds open the chunks, so each worker records
         # as many of its first episodes as it holds of them.
@@ -154,8 +160,9 @@ def evaluate(model_path: Path, episodes: int = 100, perception: str = "oracle",
         episodes_to_record = [len(range(i, video_episodes, workers)) for i in range(workers)]
         videos = [video if count else None for count in episodes_to_record]
         with ProcessPoolExecutor(workers) as pool:
+            bars = [f"evaluating (worker 1 of {workers}: {len(chunks[0])} episodes)" if progress else None]
             parts = pool.map(run_episodes, [str(model_path)] * workers, chunks, [perception] * workers,
-                             [perception_options] * workers, videos, episodes_to_record)
+                             [perception_options] * workers, videos, episodes_to_record, bars + [None] * (workers - 1))
         rows = sorted((row for part in parts for row in part), key=lambda row: row["seed"])
     return summarise(rows, model_path, perception), rows
 

@@ -117,7 +117,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     report, rows = evaluate(Path(args.model), episodes=args.episodes, perception=args.perception,
                             first_seed=args.seed, workers=args.workers,
                             video_dir=Path(args.video) if args.video else None, video_episodes=args.video_episodes,
-                            perception_options=_perception_options(args))
+                            perception_options=_perception_options(args), progress=True)
     low, high = report["ci95"]
     classes = ", ".join(f"{name} {c['successes']}/{c['episodes']}" for name, c in report["per_class"].items())
     print(f"picked {report['successes']}/{report['episodes']} (95% CI {100 * low:.1f}-{100 * high:.1f}%; {classes}); "

@@ -109,9 +109,9 @@ def run_pipeline(preset: str, workdir: Path, json_path: Path | None = None, dqn:
     print(f"[6/6] evaluating {plan['episodes']} episodes with the vision pipeline, then with the oracle")
     clock = time.perf_counter()
     report, _ = evaluate(dqn, episodes=plan["episodes"], perception="detector",
-                         perception_options={"detector": str(detector), "mapping": str(mapping)})
+                         perception_options={"detector": str(detector), "mapping": str(mapping)}, progress=True)
     finished("evaluate_detector")
-    oracle, _ = evaluate(dqn, episodes=plan["episodes"], perception="oracle")
+    oracle, _ = evaluate(dqn, episodes=plan["episodes"], perception="oracle", progress=True)
     finished("evaluate_oracle")
     report["oracle_successes_same_seeds"] = oracle["successes"]
     report["preset"] = preset

@@ -215,9 +215,12 @@ def test_seed_policy_uses_the_original_net(tmp_path):
     assert any(isinstance(m, torch.nn.Tanh) for m in model.q_net.q_net)
 
 
-def test_evaluation_is_deterministic_and_parallel_equals_serial(tiny_run):
+def test_evaluation_is_deterministic_and_parallel_equals_serial(tiny_run, capsys):
     serial, serial_rows = evaluate(tiny_run / "model.zip", episodes=4)
-    again, again_rows = evaluate(tiny_run / "model.zip", episodes=4)
+    assert "evaluating" not in capsys.readouterr().err
+    again, again_rows = evaluate(tiny_run / "model.zip", episodes=4, progress=True)
+    bar = capsys.readouterr().err
+    assert "evaluating: 100%" in bar and "4/4" in bar
     parallel, parallel_rows = evaluate(tiny_run / "model.zip", episodes=4, workers=2)
     strip = lambda rows: [{k: v for k, v in r.items() if not k.endswith("_ms")} for r in rows]  # noqa: E731
     assert strip(serial_rows) == strip(again_rows) == strip(parallel_rows)
