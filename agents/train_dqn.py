@@ -49,6 +49,14 @@ _ZOO_ONLY_KEYS = ("n_timesteps", "policy", "env_wrapper", "normalize", "frame_st
 #: passes itself (from its own options: a second value would be a TypeError), plus the zoo-only keys.
 _HYPERPARAM_KEYS = frozenset(inspect.signature(DQN.__init__).parameters) - {
     "self", "policy", "env", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model"} | set(_ZOO_ONLY_KEYS)
+#: The keys whose value must be a number (DQN's numeric arguments, and the zoo's step count), and of those
+#: the counts, which must be whole: a string would pass through to SB3 and fail there, thousands of steps
+#: in for some (``gamma`` at the first gradient step).
+_NUMBER_KEYS = frozenset(name for name, parameter in inspect.signature(DQN.__init__).parameters.items()
+                         if isinstance(parameter.default, (int, float)) and not isinstance(parameter.default, bool)
+                         ) | {"learning_rate", "n_timesteps"}
+_COUNT_KEYS = frozenset({"n_timesteps", "buffer_size", "learning_starts", "batch_size", "train_freq", "gradient_steps", "n_steps",
+                         "target_update_interval", "stats_window_size"})
 #: The activation classes ``policy_kwargs`` may name, as the zoo writes them (the only names it may hold).
 _ACTIVATIONS = ("nn.Tanh", "nn.ReLU", "th.nn.Tanh", "th.nn.ReLU")
 
@@ -79,24 +87,31 @@ def load_hyperparams(path: Path, overrides: tuple[str, ...] = ()) -> dict[str, A
     if ENV_ID not in document:
         raise ValueError(f"{path} has no block for {ENV_ID} (found {sorted(document)})")
     params = dict(document[ENV_ID])
-    for key in params:
-        _check_hyperparam_key(key, str(path))
+    for key, value in params.items():
+        _check_hyperparam(key, value, str(path))
     for override in overrides:
         key, sep, value = override.partition("=")
         if not sep or not key:
             raise ValueError(f"override must look like key=value, got {override!r}")
-        _check_hyperparam_key(key, f"override {override!r}")
         params[key] = _parse_override_value(value)
+        _check_hyperparam(key, params[key], f"override {override!r}")
     if isinstance(params.get("policy_kwargs"), str):
         params["policy_kwargs"] = _parse_policy_kwargs(params["policy_kwargs"])
     return params
 
 
-def _check_hyperparam_key(key: str, source: str) -> None:
-    """Refuse a key DQN does not take (a typo would otherwise fail deep inside SB3, or be ignored)."""
+def _check_hyperparam(key: str, value: Any, source: str) -> None:
+    """Refuse a key DQN does not take (a typo would otherwise fail deep inside SB3, or be ignored) and a
+    value of the wrong kind for a numeric one (``train_freq`` may also be SB3's ``[4, "step"]``)."""
     if key not in _HYPERPARAM_KEYS:
         raise ValueError(f"{source}: {key!r} is not a DQN hyperparameter "
                          f"(known: {', '.join(sorted(_HYPERPARAM_KEYS))})")
+    if key not in _NUMBER_KEYS or (key == "train_freq" and isinstance(value, (list, tuple))):
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{source}: {key} must be a number, got {value!r}")
+    if key in _COUNT_KEYS and not float(value).is_integer():
+        raise ValueError(f"{source}: {key} must be a whole number, got {value!r}")
 
 
 def _parse_override_value(text: str) -> Any:

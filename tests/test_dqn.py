@@ -297,6 +297,24 @@ def test_unknown_hyperparameters_are_named_with_their_source(tmp_path):
         load_hyperparams(conf)
 
 
+@pytest.mark.parametrize(("override", "message"), [
+    ("learning_rate=abc", "learning_rate must be a number, got 'abc'"),
+    ("gamma=2x", "gamma must be a number, got '2x'"),
+    ("gamma=true", "gamma must be a number, got True"),
+    ("exploration_fraction=nan", "exploration_fraction must be a number, got 'nan'"),
+    ("learning_starts=10.5", "learning_starts must be a whole number, got 10.5"),
+])
+def test_a_hyperparameter_of_the_wrong_kind_is_named_before_any_step(tmp_path, override, message):
+    with pytest.raises(ValueError, match=re.escape(f"override {override!r}: {message}")):
+        train(TrainSettings(out_dir=tmp_path / "run", timesteps=100, overrides=(override,), progress=False))
+    assert not (tmp_path / "run").exists()
+    conf = tmp_path / "typed.yml"
+    conf.write_text("KukaPick-v0:\n  n_timesteps: 100\n  batch_size: many\n")
+    with pytest.raises(ValueError, match=re.escape(str(conf)) + ": batch_size must be a number, got 'many'"):
+        load_hyperparams(conf)
+    assert load_hyperparams(DEFAULT_HYPERPARAMS, ("train_freq=[4, step]",))["train_freq"] == [4, "step"]
+
+
 def test_policy_kwargs_name_only_the_known_activations():
     for activation in ("nn.GELU", "foo.bar", "print()"):
         named = rf"policy_kwargs\.activation_fn .*nn\.Tanh, nn\.ReLU.*{re.escape(activation)}"
