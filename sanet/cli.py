@@ -19,11 +19,12 @@ def _width_height(text: str, flag: str, example: str) -> tuple[int, int]:
 
 
 def _dataset(args: argparse.Namespace) -> int:
+    from kukapick.mapping.run_pipeline import SHIPPED_DQN
     from kukapick.sanet.recording import SANET_CAMERA, RecordingConfig, record_dataset
 
     camera = SANET_CAMERA.resized(*_width_height(args.image_size, "--image-size", "480x360"))
     config = RecordingConfig(frames_per_episode=args.frames, dqn_fraction=args.dqn_fraction, condition=args.condition)
-    dqn = None if args.dqn_fraction == 0 else Path(args.dqn)
+    dqn = None if args.dqn_fraction == 0 else Path(args.dqn) if args.dqn else SHIPPED_DQN
     manifest = record_dataset(Path(args.out), args.episodes, args.seed, config, dqn, camera, args.workers)
     print(f"{args.out}: {manifest['episodes']} episodes, {manifest['frames']} frames; frames per action "
           f"{manifest['frames_per_action']}, per heading {manifest['frames_per_theta']}")
@@ -245,7 +246,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     dataset.add_argument("--frames", type=int, default=40, help="frames per episode (the quick set: 6000 episodes of 12)")
     dataset.add_argument("--condition", choices=CONDITIONS, default="normal",
                          help="robustness sets: a look-alike distractor, ~50%% occlusion, light halved")
-    dataset.add_argument("--dqn", default="models/dqn_default.zip", metavar="ZIP", help="DQN driving some episodes")
+    dataset.add_argument("--dqn", metavar="ZIP",
+                         help="DQN driving some episodes (default: the shipped models/dqn_default.zip, from any folder)")
     dataset.add_argument("--dqn-fraction", type=float, default=0.2, help="share of episodes the DQN drives")
     dataset.add_argument("--image-size", default="320x240", metavar="WxH",
                          help="the observer camera's frame size (default: %(default)s)")

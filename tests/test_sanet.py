@@ -1062,3 +1062,14 @@ def test_dataset_command_records_at_the_image_size_asked(tmp_path, capsys):
     assert "--image-size must be WIDTHxHEIGHT in pixels, each at least 16, e.g. 480x360; got '480'" in capsys.readouterr().err
     assert main(["sanet", "train", "--data", str(tmp_path / "bad"), "--out", str(tmp_path / "run"), "--frame-size", "80"]) == 2
     assert "--frame-size must be WIDTHxHEIGHT in pixels, each at least 16, e.g. 80x60; got '80'" in capsys.readouterr().err
+
+
+def test_the_dataset_command_finds_the_shipped_dqn_from_any_folder(tmp_path, monkeypatch):
+    from kukapick.cli import main
+    from kukapick.mapping.run_pipeline import SHIPPED_DQN
+
+    monkeypatch.chdir(tmp_path)  # where no models/ folder is
+    assert main(["sanet", "dataset", "--out", "driven", "--episodes", "1", "--frames", "3", "--dqn-fraction", "1",
+                 "--image-size", "80x60"]) == 0
+    settings = json.loads((tmp_path / "driven" / "dataset.json").read_text())["settings"]
+    assert settings["dqn_sha256"] == hashlib.sha256(SHIPPED_DQN.read_bytes()).hexdigest()
