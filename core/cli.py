@@ -104,6 +104,10 @@ def _train(args: argparse.Namespace) -> int:
 
 def _perception_options(args: argparse.Namespace) -> dict | None:
     if args.perception == "oracle":
+        given = [option for option, value in (("--detector", args.detector), ("--mapping", args.mapping)) if value]
+        if given:  # they would be ignored
+            raise ValueError(f"{' and '.join(given)} {'takes' if len(given) == 1 else 'take'} effect only with"
+                             " --perception detector: the oracle reads the simulator")
         return None
     options = {"redetect_every": args.redetect_every}
     options.update({k: v for k, v in (("detector", args.detector), ("mapping", args.mapping)) if v})

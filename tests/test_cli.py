@@ -140,3 +140,8 @@ def test_an_os_error_naming_its_path_is_a_clean_error(monkeypatch, tmp_path, cap
     monkeypatch.setattr(cli, "_env_demo", fails)
     assert main(["env", "demo"]) == 2
     assert f"kukapick: error: [Errno 20] Not a directory: '{tmp_path / 'x'}'" in capsys.readouterr().err
+
+
+def test_a_detector_given_to_an_oracle_evaluation_is_refused_not_ignored(capsys):
+    assert main(["evaluate", "--model", "models/dqn_default.zip", "--episodes", "1", "--detector", "runs/det"]) == 2
+    assert "--detector takes effect only with --perception detector: the oracle reads" in capsys.readouterr().err
