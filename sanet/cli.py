@@ -202,6 +202,9 @@ def _observe(args: argparse.Namespace) -> int:
 
     # the camera that rendered the frames: the shards' dataset's, or else the model's training data's,
     # with which the episode is recorded
+    for shard in args.shard or ():
+        if not Path(shard).is_file():  # before its folder's dataset.json is read (a folder's parent's, say)
+            raise FileNotFoundError(f"--shard {shard}: no such episode file (give DIR/episode_*.npz)")
     folders = {Path(shard).parent for shard in args.shard or ()}
     if len(folders) > 1:
         raise ValueError(f"--shard takes episodes of one dataset folder, got {len(folders)}: "

@@ -145,3 +145,9 @@ def test_an_os_error_naming_its_path_is_a_clean_error(monkeypatch, tmp_path, cap
 def test_a_detector_given_to_an_oracle_evaluation_is_refused_not_ignored(capsys):
     assert main(["evaluate", "--model", "models/dqn_default.zip", "--episodes", "1", "--detector", "runs/det"]) == 2
     assert "--detector takes effect only with --perception detector: the oracle reads" in capsys.readouterr().err
+
+
+def test_observe_names_a_shard_that_is_a_folder_or_missing(tmp_path, capsys):
+    for shard in (tmp_path, tmp_path / "episode_00000.npz"):
+        assert main(["sanet", "observe", "--model", "m.pt", "--out", str(tmp_path / "o.csv"), "--shard", str(shard)]) == 2
+        assert f"--shard {shard}: no such episode file (give DIR/episode_*.npz)" in capsys.readouterr().err
