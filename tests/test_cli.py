@@ -17,9 +17,10 @@ def test_building_the_parser_imports_neither_torch_nor_pybullet():
 def test_env_demo_prints_success_count_and_writes_json(tmp_path, capsys):
     report = tmp_path / "demo.json"
     assert main(["env", "demo", "--episodes", "2", "--json", str(report)]) == 0
-    assert "scripted oracle picked" in capsys.readouterr().out
+    printed = capsys.readouterr().out
     summary = json.loads(report.read_text())
-    assert summary["episodes"] == 2 and 0 <= summary["successes"] <= 2
+    assert f"scripted oracle picked {summary['successes']}/2" in printed
+    assert summary["episodes"] == 2 and summary["successes"] == sum(c["successes"] for c in summary["per_class"].values())
     assert sum(c["episodes"] for c in summary["per_class"].values()) == 2
 
 
