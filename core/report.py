@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from kukapick.io import read_json
+from kukapick.io import load_torch_file, read_json
 from kukapick.machine import cpu_model
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -1634,9 +1634,7 @@ def summarise_run(run_dir: Path) -> dict[str, Any]:
         summary["kind"] = "detector"
         summary["config"] = read_json(run_dir / "model.json")
         if (run_dir / "last.pth").is_file():
-            import torch
-
-            state = torch.load(run_dir / "last.pth", map_location="cpu", weights_only=True)
+            state = load_torch_file(run_dir / "last.pth", "a detector training checkpoint")
             summary["history"] = state.get("history", [])
     stages = ("detector_data", "detector", "mapping_data.npz", "mapping", "pipeline_report.json")
     if (run_dir / "pipeline_report.json").is_file():
