@@ -87,31 +87,33 @@ def load_hyperparams(path: Path, overrides: tuple[str, ...] = ()) -> dict[str, A
     if ENV_ID not in document:
         raise ValueError(f"{path} has no block for {ENV_ID} (found {sorted(document)})")
     params = dict(document[ENV_ID])
-    for key, value in params.items():
-        _check_hyperparam(key, value, str(path))
+    params = {key: _checked_hyperparam(key, value, str(path)) for key, value in params.items()}
     for override in overrides:
         key, sep, value = override.partition("=")
         if not sep or not key:
             raise ValueError(f"override must look like key=value, got {override!r}")
-        params[key] = _parse_override_value(value)
-        _check_hyperparam(key, params[key], f"override {override!r}")
+        params[key] = _checked_hyperparam(key, _parse_override_value(value), f"override {override!r}")
     if isinstance(params.get("policy_kwargs"), str):
         params["policy_kwargs"] = _parse_policy_kwargs(params["policy_kwargs"])
     return params
 
 
-def _check_hyperparam(key: str, value: Any, source: str) -> None:
-    """Refuse a key DQN does not take (a typo would otherwise fail deep inside SB3, or be ignored) and a
-    value of the wrong kind for a numeric one (``train_freq`` may also be SB3's ``[4, "step"]``)."""
+def _checked_hyperparam(key: str, value: Any, source: str) -> Any:
+    """``value``, a count as an int (``batch_size: 128.0`` or ``!!float 2.5e5``: SB3 needs ints there);
+    refused where DQN does not take the key (a typo would otherwise fail deep inside SB3, or be ignored) or
+    a numeric key's value is of the wrong kind (``train_freq`` may also be SB3's ``[4, "step"]``)."""
     if key not in _HYPERPARAM_KEYS:
         raise ValueError(f"{source}: {key!r} is not a DQN hyperparameter "
                          f"(known: {', '.join(sorted(_HYPERPARAM_KEYS))})")
     if key not in _NUMBER_KEYS or (key == "train_freq" and isinstance(value, (list, tuple))):
-        return
+        return value
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ValueError(f"{source}: {key} must be a number, got {value!r}")
-    if key in _COUNT_KEYS and not float(value).is_integer():
-        raise ValueError(f"{source}: {key} must be a whole number, got {value!r}")
+    if key in _COUNT_KEYS:
+        if not float(value).is_integer():
+            raise ValueError(f"{source}: {key} must be a whole number, got {value!r}")
+        return int(value)
+    return value
 
 
 def _parse_override_value(text: str) -> Any:

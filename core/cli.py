@@ -14,31 +14,39 @@ from pathlib import Path
 from kukapick.io import write_json_atomic
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+def _integer_at_least(text: str, lowest: int, kind: str) -> int:
+    """``text`` as an integer of at least ``lowest``; argparse prints the message with the option's name."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or value < lowest:
+        raise argparse.ArgumentTypeError(f"must be a {kind} integer, got {text}")
     return value
+
+
+def _positive_int(text: str) -> int:
+    return _integer_at_least(text, 1, "positive")
 
 
 def _seed(text: str) -> int:
-    value = int(text)
-    if value < 0:  # gymnasium and numpy take none
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text}")
-    return value
+    return _integer_at_least(text, 0, "non-negative")  # gymnasium and numpy take no negative seed
 
 
 def _output(text: str, folder: bool) -> str:
     """An output path checked before any work: an existing file where a folder must be (the path itself
     for an output folder, or a parent) would otherwise fail only when the long job writes its result."""
     path = Path(text)
-    ancestor = next((parent for parent in path.parents if parent.exists()), None)
-    if ancestor is not None and not ancestor.is_dir():
-        raise argparse.ArgumentTypeError(f"{ancestor} is a file, not a folder")
-    if folder and path.exists() and not path.is_dir():
-        raise argparse.ArgumentTypeError(f"{path} is a file, not a folder")
-    if not folder and path.is_dir():
-        raise argparse.ArgumentTypeError(f"{path} is a folder, not a file")
+    try:
+        ancestor = next((parent for parent in path.parents if parent.exists()), None)
+        if ancestor is not None and not ancestor.is_dir():
+            raise argparse.ArgumentTypeError(f"{ancestor} is a file, not a folder")
+        if folder and path.exists() and not path.is_dir():
+            raise argparse.ArgumentTypeError(f"{path} is a file, not a folder")
+        if not folder and path.is_dir():
+            raise argparse.ArgumentTypeError(f"{path} is a folder, not a file")
+    except PermissionError as error:  # a folder on the way that this user may not search
+        raise argparse.ArgumentTypeError(f"cannot look at {path}: {error}") from error
     return text
 
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import pickle
-import struct
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -73,11 +72,20 @@ def settings_changes(saved: dict, wanted: dict, prefix: str = "") -> list[str]:
 
 def load_torch_file(path: Path, what: str, map_location: str = "cpu") -> Any:
     """``torch.load(path, weights_only=True)``: only tensors and plain containers unpickle, so a file
-    cannot run code; a truncated, foreign or hostile file is a ValueError naming ``path`` as not ``what``
-    (a raw PytorchStreamReader error names neither)."""
+    cannot run code; a truncated, foreign or hostile file (or a folder) is a ValueError naming ``path``
+    as not ``what`` (a raw PytorchStreamReader error names neither)."""
     import torch  # here: the CLI's parser imports no torch
 
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
-    except (RuntimeError, EOFError, ValueError, pickle.UnpicklingError, struct.error) as error:
-        raise ValueError(f"{path} is not {what}: {error}") from error
+    except Exception as error:  # noqa: BLE001 - a foreign file raises anything: KeyError (text), IndexError (noise), ...
+        raise ValueError(f"{path} is not {what} ({_load_failure(error)})") from error
+
+
+def _load_failure(error: Exception) -> str:
+    """What ``torch.load`` said, short: for a refused object only the unpickler's reason (torch's own text
+    goes on to suggest ``weights_only=False``, which would run the file's code)."""
+    if isinstance(error, pickle.UnpicklingError):
+        reason = str(error).partition("WeightsUnpickler error:")[2].strip().split("\n")[0].split(". ")[0]
+        return f"UnpicklingError: weights_only=True refuses what it holds: {reason or 'not tensors'}"
+    return f"{type(error).__name__}: {error}" if str(error) else f"{type(error).__name__}: empty or cut short"

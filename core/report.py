@@ -1043,7 +1043,9 @@ def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_ro
     return ("\n\nIts fold models on the robustness sets (`--test-data`; the sets of the Robustness section below,"
             " mean ± SD over the folds), beside the main run's on the set of the same name"
             + (" (each set's sample count and the centroid baseline's scores in this run's `sanet eval` were those"
-               " of the main run's, to the digit: the same frames, as far as the baseline tells)" if same_sets else "")
+               " of the main run's, to the digit: the same frames, as far as the baseline tells"
+               + ("; the centroid rows are `kukapick sanet baseline`'s, as in the Robustness section, which says"
+                  " which sets it recorded again" if baseline else "") + ")" if same_sets else "")
             + ":\n\n"
             + table(["", *SANET_HEADS], rows))
 

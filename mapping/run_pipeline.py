@@ -34,9 +34,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 def render_stage(data: Path, images: int) -> bool:
     """Stage 1: render the detector dataset into ``data``, unless a finished render is there (its
-    ``render.json``, written last); returns whether it rendered. A folder without ``render.json`` holds
-    an interrupted render, which :func:`~kukapick.detection.dataset.render_dataset` would refuse to
-    write into: rendering is seeded, so it is rendered again from the start."""
+    ``render.json``, written last); returns whether it rendered. A folder without ``render.json`` that
+    holds only a render's files is an interrupted render, which
+    :func:`~kukapick.detection.dataset.render_dataset` would refuse to write into: rendering is seeded,
+    so it is rendered again from the start. A folder holding anything else is refused, not deleted."""
     from kukapick.detection.dataset import render_dataset
 
     marker = data / "render.json"
@@ -61,6 +62,8 @@ def _rendered_here(data: Path, path: Path) -> bool:
     from kukapick.detection.dataset import SPLITS
 
     parts = path.relative_to(data).parts
+    if len(parts) == 1 and re.fullmatch(r"\.render\.json\..+\.tmp", parts[0]):
+        return True  # the marker's own temporary file, left by a kill while it was written
     if parts[0] not in SPLITS or len(parts) > 2:
         return False
     return len(parts) == 1 or bool(re.fullmatch(r"\.?\d{6}\.(png|xml)(\..+\.tmp)?", parts[1]))

@@ -80,12 +80,15 @@ def _baseline(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from kukapick.sanet.evaluate import (THESIS, errors_by_heading, fold_table, format_table, hidden_gripper_errors,
-                                         plot_confusions, robustness, run_model_config, state_errors)
+    from kukapick.sanet.evaluate import (THESIS, check_test_set_names, errors_by_heading, fold_table, format_table,
+                                         hidden_gripper_errors, plot_confusions, robustness, run_model_config,
+                                         state_errors)
     from kukapick.sanet.recording import dataset_settings
     from kukapick.sanet.train import RUN_METADATA_KEYS, read_report
 
-    earlier = _earlier_eval(args)  # both checked before minutes of scoring
+    # checked before minutes of scoring: the test sets' names, the --merge file, --keep-main
+    check_test_set_names([Path(test_set) for test_set in args.test_data or ()])
+    earlier = _earlier_eval(args)
     if args.keep_main:
         _check_keep_main(args, earlier)
     reports = {run: read_report(Path(run)) for run in args.run}

@@ -263,16 +263,22 @@ def centroid_robustness(train_data: Path, test_sets: Sequence[Path], seed: int =
     return _centroid_scores(train_data, _prepared_test_sets(train_data, test_sets, seed), calibration_episodes)
 
 
+def check_test_set_names(test_sets: Sequence[Path]) -> None:
+    """Refuse test sets that share a folder name: their scores are keyed by it, as the report's tables are,
+    and would overwrite each other."""
+    names = [Path(test_set).name for test_set in test_sets]
+    twice = sorted({name for name in names if names.count(name) > 1})
+    if twice:
+        raise ValueError(f"test sets share a folder name ({', '.join(twice)}: "
+                         + ", ".join(str(t) for t in test_sets if Path(t).name in twice)
+                         + "): their scores would overwrite each other; give each its own name")
+
+
 def _prepared_test_sets(train_data: Path, test_sets: Sequence[Path], seed: int
                         ) -> dict[str, tuple[Path, list[Path], list[Sample], Camera]]:
     """Each test set's folder, shards, samples (drawn with ``seed``) and camera, by its folder's name; a set with
     no usable sample, or recorded at another size than ``train_data``, is refused before any scoring."""
-    names = [Path(test_set).name for test_set in test_sets]
-    twice = sorted({name for name in names if names.count(name) > 1})
-    if twice:  # the scores are keyed by the folder's name, as the report's tables are
-        raise ValueError(f"test sets share a folder name ({', '.join(twice)}: "
-                         + ", ".join(str(t) for t in test_sets if Path(t).name in twice)
-                         + "): their scores would overwrite each other; give each its own name")
+    check_test_set_names(test_sets)
     trained_on = dataset_camera(train_data)
     prepared = {}
     for test_set in test_sets:

@@ -471,8 +471,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         state = {"epoch": 0, "best_loss": float("inf"), "best_epoch": -1, "history": [], "seconds": 0.0, "split": split}
         checkpoint_path = fold_dir / "checkpoint.pt"
         if checkpoint_path.exists():
-            checkpoint = load_torch_file(checkpoint_path, "an SA-Net fold checkpoint (delete it to train the fold"
-                                         " afresh)", device)
+            checkpoint = load_torch_file(checkpoint_path, "an SA-Net fold checkpoint; delete it to train the fold"
+                                         " afresh", device)
             _check_split(checkpoint_path, checkpoint["state"].get("split", {}), split, data)
             model.load_state_dict(checkpoint["state_dict"])
             optimiser.load_state_dict(checkpoint["optimiser"])

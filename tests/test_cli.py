@@ -19,7 +19,9 @@ def test_env_demo_prints_success_count_and_writes_json(tmp_path, capsys):
     assert main(["env", "demo", "--episodes", "2", "--json", str(report)]) == 0
     printed = capsys.readouterr().out
     summary = json.loads(report.read_text())
-    assert f"scripted oracle picked {summary['successes']}/2" in printed
+    classes = summary["per_class"]
+    assert (f"scripted oracle picked {summary['successes']}/2 (duck {classes['duck']['successes']}/"
+            f"{classes['duck']['episodes']}, ball {classes['ball']['successes']}/{classes['ball']['episodes']})") in printed
     assert summary["episodes"] == 2 and summary["successes"] == sum(c["successes"] for c in summary["per_class"].values())
     assert sum(c["episodes"] for c in summary["per_class"].values()) == 2
 
@@ -120,6 +122,8 @@ def test_every_option_s_help_shows_its_default(capsys, command, shown):
 
 @pytest.mark.parametrize("arguments, message", [
     (["env", "demo", "--seed", "-1"], "argument --seed: must be a non-negative integer, got -1"),
+    (["env", "demo", "--seed", "abc"], "argument --seed: must be a non-negative integer, got abc"),
+    (["env", "demo", "--episodes", "2.5"], "argument --episodes: must be a positive integer, got 2.5"),
     (["sanet", "observe", "--model", "m.pt", "--out", "o.csv", "--seed", "-2"], "argument --seed: must be a non-negative"),
     (["evaluate", "--model", "m.zip", "--json", "{file}/sub/report.json"], "argument --json: {file} is a file, not a folder"),
     (["detector", "dataset", "--out", "{file}"], "argument --out: {file} is a file, not a folder"),

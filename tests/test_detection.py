@@ -167,7 +167,7 @@ def test_a_few_iterations_lower_the_loss_and_the_model_saves_loads_predicts(tmp_
     assert [e["epoch"] for e in resumed["history"]] == [1, 2, 3, 4, 5]
     last = tmp_path / "run" / "last.pth"
     last.write_bytes(last.read_bytes()[:1000])  # cut short
-    with pytest.raises(ValueError, match=r"last.pth is not a detector training checkpoint: "):
+    with pytest.raises(ValueError, match=r"last.pth is not a detector training checkpoint \("):
         train_detector(DetectorTrainSettings(data_dir=tmp_path / "data", out_dir=tmp_path / "run", epochs=6,
                                              resume=True, progress=False))
 

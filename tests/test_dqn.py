@@ -313,6 +313,8 @@ def test_a_hyperparameter_of_the_wrong_kind_is_named_before_any_step(tmp_path, o
     with pytest.raises(ValueError, match=re.escape(str(conf)) + ": batch_size must be a number, got 'many'"):
         load_hyperparams(conf)
     assert load_hyperparams(DEFAULT_HYPERPARAMS, ("train_freq=[4, step]",))["train_freq"] == [4, "step"]
+    whole = load_hyperparams(DEFAULT_HYPERPARAMS, ("batch_size=128.0",))  # SB3 samples with it: an int
+    assert type(whole["batch_size"]) is int and type(whole["n_timesteps"]) is int  # the YAML's !!float 2.5e5
 
 
 def test_policy_kwargs_name_only_the_known_activations():

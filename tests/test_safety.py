@@ -1,5 +1,5 @@
-"""Checkpoints are unpickled with ``torch.load(..., weights_only=True)`` and LabelImg XML is parsed with
-defusedxml: a file that would run code or expand entities is refused with an error naming it."""
+"""Our PyTorch checkpoints are unpickled with ``torch.load(..., weights_only=True)`` and LabelImg XML is
+parsed with defusedxml: a file that would run code or expand entities is refused with an error naming it."""
 
 from pathlib import Path
 
@@ -33,9 +33,21 @@ def test_a_checkpoint_that_would_run_code_is_refused_unrun(tmp_path: Path, load,
     path = tmp_path / "hostile.pth"
     torch.save({"model": _RunsCode(), "models": _RunsCode(), "config": _RunsCode(), "state_dict": _RunsCode()}, path)
     UNPICKLED.clear()
-    with pytest.raises(ValueError, match=f"hostile.pth {message}: .*Weights only load failed"):
+    with pytest.raises(ValueError, match=f"hostile.pth {message} \\(UnpicklingError: weights_only=True refuses what it"
+                                         " holds: Unsupported global: GLOBAL test_safety._run_on_unpickling was not an"
+                                         " allowed global by default\\)"):
         load(path)
     assert not UNPICKLED
+
+
+@pytest.mark.parametrize("load", [load_state_dict_file, MappingSet.load, load_model])
+@pytest.mark.parametrize(("content", "error"), [(b"hello world", "KeyError"), (bytes(range(256)) * 4, "UnpicklingError"),
+                                                (b"", "EOFError: empty or cut short")])
+def test_a_file_that_is_no_checkpoint_is_named_by_every_loader(tmp_path: Path, load, content, error):
+    path = tmp_path / "foreign.pt"
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=f"foreign.pt is not .* \\({error}"):
+        load(path)
 
 
 def test_xml_with_entities_is_refused_naming_the_file(tmp_path: Path):

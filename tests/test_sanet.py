@@ -893,7 +893,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     checkpoint = truncated / "fold_0" / "checkpoint.pt"
     checkpoint.write_bytes((run / "fold_0" / "model.pt").read_bytes()[:1000])
     assert main(["sanet", "train", "--data", str(root), "--out", str(truncated), *train_args]) == 2
-    assert f"{checkpoint} is not an SA-Net fold checkpoint (delete it to train the fold afresh)" in capsys.readouterr().err
+    assert f"{checkpoint} is not an SA-Net fold checkpoint; delete it to train the fold afresh (" in capsys.readouterr().err
     assert report["folds_run"] == 2 and set(report["mean_accuracy_percent"]) == {"x", "y", "z", "theta", "action"}
     # the finished run trained again with --only-folds 1 keeps its second fold, and both folds' time
     assert main(["sanet", "train", "--data", str(root), "--out", str(run), *train_args, "--only-folds", "1"]) == 0
@@ -951,6 +951,9 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     assert main(["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "observe.json"), "--merge"]) == 2
     refused = capsys.readouterr()
     assert "observe.json holds no 'runs' of an earlier sanet eval" in refused.err and not refused.out  # before scoring
+    assert main(["sanet", "eval", "--run", str(run), "--test-data", str(root), str(tmp_path / "b" / root.name)]) == 2
+    refused = capsys.readouterr()
+    assert f"test sets share a folder name ({root.name}:" in refused.err and not refused.out
     earlier = {"runs": {"gone/run": {"folds_run": 1}, str(run): {"folds_run": 0}}}
     (tmp_path / "ablations.json").write_text(json.dumps(earlier))
     assert main(["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "ablations.json"), "--merge"]) == 0
@@ -1044,6 +1047,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
                  *map(str, list_shards(root)[:2]), "--out", str(tmp_path / "two.csv"), "--json", str(tmp_path / "two.json")]) == 0
     assert json.loads((tmp_path / "two.json").read_text())["episodes"] == 2
     (tmp_path / "elsewhere").mkdir()
+    shutil.copy(list_shards(root)[0], tmp_path / "elsewhere" / "episode_00000.npz")
     assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--shard", str(list_shards(root)[0]),
                  str(tmp_path / "elsewhere" / "episode_00000.npz"), "--out", str(tmp_path / "mixed.csv")]) == 2
     assert "--shard takes episodes of one dataset folder, got 2" in capsys.readouterr().err
