@@ -57,3 +57,42 @@ def test_xml_with_entities_is_refused_naming_the_file(tmp_path: Path):
                     "<depth>3</depth></size></annotation>\n")
     with pytest.raises(AnnotationError, match=r"bomb\.xml: refused, it declares entities or external references \(EntitiesForbidden"):
         read_xml(path)
+
+
+def _with_data(source: Path, target: Path, edit) -> Path:
+    """A copy of the DQN zip ``source`` whose ``data`` JSON ``edit`` changed."""
+    import json
+    import zipfile
+
+    with zipfile.ZipFile(source) as original, zipfile.ZipFile(target, "w") as copy:
+        for name in original.namelist():
+            content = original.read(name)
+            if name == "data":
+                data = json.loads(content)
+                edit(data)
+                content = json.dumps(data).encode()
+            copy.writestr(name, content)
+    return target
+
+
+def test_a_dqn_zip_loads_without_unpickling_its_data(tmp_path: Path):
+    import base64
+    import pickle
+
+    from kukapick.agents.evaluate import load_policy
+    from kukapick.mapping.run_pipeline import SHIPPED_DQN
+
+    payload = base64.b64encode(pickle.dumps(_RunsCode())).decode()
+
+    def hostile_schedule(data):  # a part SB3 would unpickle, in place of the learning-rate schedule
+        data["lr_schedule"][":serialized:"] = payload
+    UNPICKLED.clear()
+    model, obs_mode = load_policy(_with_data(SHIPPED_DQN, tmp_path / "schedule.zip", hostile_schedule))
+    assert obs_mode == "state" and model.action_space.n == 7 and not UNPICKLED
+
+    def extra_part(data):
+        data["extra"] = {":type:": "<class 'object'>", ":serialized:": payload}
+    with pytest.raises(ValueError, match=r"extra.zip: its 'extra' is a pickled object \(<class 'object'>\); kukapick"
+                                         " does not unpickle model files"):
+        load_policy(_with_data(SHIPPED_DQN, tmp_path / "extra.zip", extra_part))
+    assert not UNPICKLED
