@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from kukapick.agents.policy_file import LoadedPolicy, read_dqn_policy
+
 EVAL_FIRST_SEED = 1_000_000
 SIZE_BINS = (0.8, 0.9, 1.0, 1.1, 1.2, 1.3)
 OBS_MODE_BY_SHAPE = {(10,): "state", (3,): "seed"}
@@ -33,96 +35,19 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
     return max(0.0, centre - half_width), min(1.0, centre + half_width)
 
 
-def load_policy(model_path: Path):
-    """Load a DQN zip without unpickling anything and find the observation mode it was trained on;
+def load_policy(model_path: Path) -> tuple[LoadedPolicy, str]:
+    """A DQN zip's Q-network, read without SB3's loader and without unpickling
+    (:func:`~kukapick.agents.policy_file.read_dqn_policy`), and the observation mode it was trained on;
     clear errors otherwise."""
-    from stable_baselines3 import DQN
-
     model_path = Path(model_path)
-    if not model_path.is_file():
-        raise FileNotFoundError(f"model not found: {model_path}")
-    replacements = unpickled_parts(model_path)
-    try:
-        model = DQN.load(model_path, device="cpu", custom_objects=replacements)
-    except Exception as error:  # SB3 raises a variety of zip errors
-        raise ValueError(f"{model_path} is not a stable-baselines3 DQN model: {error}") from error
+    model = read_dqn_policy(model_path)
     shape = tuple(model.observation_space.shape or ())
     if shape not in OBS_MODE_BY_SHAPE or model.action_space.n != 7:
         raise ValueError(
-            f"{model_path} expects observations of shape {shape} and {getattr(model.action_space, 'n', '?')} actions; "
+            f"{model_path} expects observations of shape {shape} and {model.action_space.n} actions; "
             f"KukaPick-v0 offers 'state' (10,) or 'seed' (3,) observations and 7 actions"
         )
     return model, OBS_MODE_BY_SHAPE[shape]
-
-
-#: The parts of an SB3 model's ``data`` that SB3 would unpickle but a policy to evaluate does not need:
-#: ``DQN.load`` rebuilds the schedules, and the rest serve only training.
-_UNNEEDED_PICKLES = ("lr_schedule", "exploration_schedule", "_last_obs", "_last_episode_starts", "_last_original_obs",
-                     "ep_info_buffer", "ep_success_buffer", "action_noise")
-_ACTIVATION_NAMES = {"<class 'torch.nn.modules.activation.Tanh'>": "Tanh", "<class 'torch.nn.modules.activation.ReLU'>": "ReLU"}
-
-
-def unpickled_parts(model_path: Path) -> dict[str, Any]:
-    """``custom_objects`` for ``DQN.load`` that stand for every pickled (cloudpickle) part of the zip's
-    ``data``, rebuilt from the readable fields SB3 writes beside each: with them ``DQN.load`` unpickles
-    nothing, so a model file cannot run code (its ``.pth`` tensors SB3 reads with ``weights_only=True``).
-    A pickled part that cannot be rebuilt so is refused by name."""
-    import ast
-    import json
-    import zipfile
-
-    import gymnasium as gym
-    import torch
-    from stable_baselines3.common.buffers import ReplayBuffer
-    from stable_baselines3.dqn.policies import DQNPolicy
-
-    try:
-        with zipfile.ZipFile(model_path) as archive:
-            data = json.loads(archive.read("data"))
-    except (zipfile.BadZipFile, KeyError, ValueError, OSError) as error:
-        raise ValueError(f"{model_path} is not a stable-baselines3 DQN model: {error}") from error
-
-    def refused(key: str, why: str) -> ValueError:
-        return ValueError(f"{model_path}: its {key!r} is a pickled object ({why}); kukapick does not unpickle"
-                          " model files, which could run code, and cannot rebuild this one")
-
-    def array(item: dict, field: str, size: int) -> np.ndarray:
-        values = np.array(str(item.get(field, "")).replace("[", " ").replace("]", " ").split(), dtype=np.float64)
-        if values.size != size:
-            raise refused("observation_space", f"its {field} does not read as {size} numbers")
-        return values
-
-    replacements: dict[str, Any] = {}
-    for key, item in data.items():
-        if not (isinstance(item, dict) and ":serialized:" in item):
-            continue
-        kind = item.get(":type:", "")
-        if key in _UNNEEDED_PICKLES:
-            replacements[key] = None
-        elif key == "policy_class":
-            if item.get("__module__") != "stable_baselines3.dqn.policies":
-                raise refused(key, f"a policy from {item.get('__module__')!r}, not SB3's DQN MlpPolicy")
-            replacements[key] = DQNPolicy
-        elif key == "replay_buffer_class":
-            replacements[key] = ReplayBuffer
-        elif key == "train_freq":  # used by training only; the readable fields do not hold it
-            replacements[key] = 4
-        elif key == "observation_space" and "gymnasium.spaces.box.Box" in kind:
-            shape, dtype = tuple(int(n) for n in item["_shape"]), np.dtype(str(item["dtype"]))
-            low, high = (array(item, bound, int(np.prod(shape))).reshape(shape).astype(dtype) for bound in ("low", "high"))
-            replacements[key] = gym.spaces.Box(low, high, dtype=dtype)
-        elif key == "action_space" and "gymnasium.spaces.discrete.Discrete" in kind:
-            replacements[key] = gym.spaces.Discrete(int(item["n"]), start=int(item.get("start", 0)))
-        elif key == "policy_kwargs" and set(item) <= {":type:", ":serialized:", "net_arch", "activation_fn"}:
-            if item.get("activation_fn") not in _ACTIVATION_NAMES:
-                raise refused(key, f"activation {item.get('activation_fn')!r}")
-            kwargs: dict[str, Any] = {"activation_fn": getattr(torch.nn, _ACTIVATION_NAMES[item["activation_fn"]])}
-            if "net_arch" in item:
-                kwargs["net_arch"] = ast.literal_eval(str(item["net_arch"]))
-            replacements[key] = kwargs
-        else:
-            raise refused(key, kind or "of no stated type")
-    return replacements
 
 
 def run_episodes(model_path: str, seeds: list[int], perception: str, perception_options: dict | None = None,

@@ -3,6 +3,7 @@ parsed with defusedxml: a file that would run code or expand entities is refused
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -75,24 +76,44 @@ def _with_data(source: Path, target: Path, edit) -> Path:
     return target
 
 
-def test_a_dqn_zip_loads_without_unpickling_its_data(tmp_path: Path):
+def test_a_dqn_zip_is_read_without_unpickling_or_importing_anything(tmp_path: Path):
     import base64
     import pickle
+    import sys
 
     from kukapick.agents.evaluate import load_policy
+    from kukapick.agents.policy_file import PolicyFileError
     from kukapick.mapping.run_pipeline import SHIPPED_DQN
 
     payload = base64.b64encode(pickle.dumps(_RunsCode())).decode()
+    (tmp_path / "planted_module.py").write_text("import sys\nsys.modules[__name__].RAN = True\n")
+    sys.path.insert(0, str(tmp_path))
+    try:
+        def hostile(data):  # pickles SB3's loader would unpickle, and an env id gym.make would import
+            data["lr_schedule"][":serialized:"] = payload
+            data["extra"] = {":type:": "<class 'object'>", ":serialized:": payload}
+            data["env"] = "planted_module:Planted-v0"
+        UNPICKLED.clear()
+        model, obs_mode = load_policy(_with_data(SHIPPED_DQN, tmp_path / "hostile.zip", hostile))
+        assert obs_mode == "state" and model.action_space.n == 7
+        assert not UNPICKLED and "planted_module" not in sys.modules
+    finally:
+        sys.path.remove(str(tmp_path))
+    shipped, _ = load_policy(SHIPPED_DQN)
+    observation = np.linspace(-0.2, 0.6, 10, dtype=np.float32)
+    assert model.predict(observation)[0] == shipped.predict(observation)[0]
 
-    def hostile_schedule(data):  # a part SB3 would unpickle, in place of the learning-rate schedule
-        data["lr_schedule"][":serialized:"] = payload
-    UNPICKLED.clear()
-    model, obs_mode = load_policy(_with_data(SHIPPED_DQN, tmp_path / "schedule.zip", hostile_schedule))
-    assert obs_mode == "state" and model.action_space.n == 7 and not UNPICKLED
+    def huge_dtype(data):  # a subarray dtype would allocate its square
+        data["observation_space"]["dtype"] = "(20000,20000)f8"
+    with pytest.raises(PolicyFileError, match=r"dtype '\(20000,20000\)f8' is not float32 or float64"):
+        load_policy(_with_data(SHIPPED_DQN, tmp_path / "dtype.zip", huge_dtype))
 
-    def extra_part(data):
-        data["extra"] = {":type:": "<class 'object'>", ":serialized:": payload}
-    with pytest.raises(ValueError, match=r"extra.zip: its 'extra' is a pickled object \(<class 'object'>\); kukapick"
-                                         " does not unpickle model files"):
-        load_policy(_with_data(SHIPPED_DQN, tmp_path / "extra.zip", extra_part))
-    assert not UNPICKLED
+    def other_kwargs(data):
+        data["policy_kwargs"] = {"net_arch": [64, 64], "features_extractor_class": "Evil"}
+    with pytest.raises(PolicyFileError, match=r"policy_kwargs \['features_extractor_class'\] would need SB3's unpickling"):
+        load_policy(_with_data(SHIPPED_DQN, tmp_path / "kwargs.zip", other_kwargs))
+
+    def wider(data):  # the weights are of a 64 x 64 network
+        data["policy_kwargs"] = {"net_arch": [32]}
+    with pytest.raises(PolicyFileError, match="its policy.pth does not fit a DQN MLP policy of these sizes"):
+        load_policy(_with_data(SHIPPED_DQN, tmp_path / "wider.zip", wider))
