@@ -5,14 +5,16 @@
 code. This reader takes from ``data`` only the readable fields that fix the Q-network (the spaces' shape
 and size, ``policy_kwargs``' ``net_arch`` and activation, the step count and exploration rate) and reads
 the weights, ``policy.pth``, with ``torch.load(weights_only=True)``. The network is built afresh from
-those fields; a state dict that does not fit it (a CNN policy, another width) is refused by
-``load_state_dict``. Acting needs nothing else: greedy actions are the Q-network's argmax.
+those fields once the weights' count matches theirs (a hostile ``net_arch`` could ask for billions), and
+a state dict of other shapes (a CNN policy, other widths) is refused by ``load_state_dict``. Acting needs
+nothing else: greedy actions are the Q-network's argmax.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import math
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,14 +22,21 @@ from typing import Any
 
 import numpy as np
 
+#: SB3's DQN MLP when ``policy_kwargs`` give no ``net_arch``.
+DEFAULT_NET_ARCH = (64, 64)
 #: The activations ``policy_kwargs`` may name, as SB3 writes a class beside its pickle.
 ACTIVATIONS = {f"<class 'torch.nn.modules.activation.{name}'>": name
                for name in ("ReLU", "Tanh", "ELU", "LeakyReLU", "GELU", "SiLU", "Sigmoid")}
 #: ``policy_kwargs`` keys that shape only training (the optimiser), never the greedy action.
 TRAINING_ONLY_KWARGS = ("optimizer_class", "optimizer_kwargs")
-#: Sizes beyond which a file is refused before anything is built (a hostile file could ask for any size).
-MAX_FILE_BYTES, MAX_DATA_BYTES, MAX_OBS_SIZE, MAX_ACTIONS, MAX_LAYER_WIDTH, MAX_LAYERS = (
-    256 << 20, 16 << 20, 100_000, 10_000, 8192, 16)
+#: Sizes beyond which a file is refused before anything is built (a hostile file could ask for any size;
+#: a zip member's declared size can lie, so members are read only up to their cap).
+MAX_FILE_BYTES, MAX_DATA_BYTES, MAX_WEIGHTS_BYTES = 256 << 20, 16 << 20, 128 << 20
+MAX_OBS_SIZE, MAX_ACTIONS, MAX_LAYER_WIDTH, MAX_LAYERS = 100_000, 10_000, 8192, 16
+#: What a malformed or hostile file can make the readers raise (beyond ValueError): a JSON nested past
+#: the recursion limit, an infinite number, an encrypted member or an unknown compression method.
+_MALFORMED = (zipfile.BadZipFile, KeyError, ValueError, OSError, OverflowError, RecursionError, RuntimeError,
+              NotImplementedError, TypeError, EOFError)
 
 
 @dataclass
@@ -75,26 +84,53 @@ def read_dqn_policy(path: Path) -> LoadedPolicy:
     raw = path.read_bytes()  # read once: what is checked is what is loaded
     try:
         with zipfile.ZipFile(io.BytesIO(raw)) as archive:
-            if archive.getinfo("data").file_size > MAX_DATA_BYTES:
-                raise PolicyFileError(f"{path}: its data member unpacks to more than {MAX_DATA_BYTES >> 20} MiB")
-            data = json.loads(archive.read("data"))
-            weights = archive.read("policy.pth")
-    except (zipfile.BadZipFile, KeyError, ValueError, OSError) as error:
-        if isinstance(error, PolicyFileError):
-            raise
-        raise PolicyFileError(f"{path} is not a stable-baselines3 DQN model: {error}") from error
-    if not isinstance(data, dict):
-        raise PolicyFileError(f"{path}: its data is not a JSON object")
-    observation_space, action_space = _observation_space(path, data), _action_space(path, data)
-    policy = DQNPolicy(observation_space, action_space, lr_schedule=lambda _: 0.0, **_policy_kwargs(path, data))
+            data = json.loads(_member(path, archive, "data", MAX_DATA_BYTES))
+            weights = _member(path, archive, "policy.pth", MAX_WEIGHTS_BYTES)
+        if not isinstance(data, dict):
+            raise PolicyFileError(f"{path}: its data is not a JSON object")
+        observation_space, action_space = _observation_space(path, data), _action_space(path, data)
+        kwargs = _policy_kwargs(path, data)
+        num_timesteps, exploration_rate = (_number(path, data, "num_timesteps", int, 0),
+                                           _number(path, data, "exploration_rate", float, 0.0))
+    except PolicyFileError:
+        raise
+    except _MALFORMED as error:
+        raise PolicyFileError(f"{path} is not a stable-baselines3 DQN model ({type(error).__name__}: "
+                              f"{_short(str(error))})") from error
     try:
         state = torch.load(io.BytesIO(weights), map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - refused objects, cut-short files
+        raise PolicyFileError(f"{path}: its policy.pth is not a state dict of tensors ({type(error).__name__})") from error
+    # Checked before the network is built: a hostile net_arch could ask for billions of parameters.
+    layers = [math.prod(observation_space.shape), *kwargs.get("net_arch", DEFAULT_NET_ARCH), int(action_space.n)]
+    needed = 2 * sum((fan_in + 1) * fan_out for fan_in, fan_out in zip(layers, layers[1:]))  # q_net and its target
+    held = sum(value.numel() for value in state.values()) if isinstance(state, dict) and all(
+        isinstance(value, torch.Tensor) for value in state.values()) else None
+    if held != needed:
+        raise PolicyFileError(f"{path}: its policy.pth holds {held if held is not None else 'no'} weights; a DQN MLP"
+                              f" policy of layers {_short(str(layers))} holds {needed} (q-network and target)")
+    policy = DQNPolicy(observation_space, action_space, lr_schedule=lambda _: 0.0, **kwargs)
+    try:
         policy.load_state_dict(state)
-    except Exception as error:  # noqa: BLE001 - refused objects, cut-short files, a network of another shape
-        raise PolicyFileError(f"{path}: its policy.pth does not fit a DQN MLP policy of these sizes "
-                              f"({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})") from error
+    except RuntimeError as error:  # the same count, other shapes or names
+        raise PolicyFileError(f"{path}: its policy.pth does not fit a DQN MLP policy of layers {layers}: "
+                              f"{_short(' '.join(str(error).split()), 300)}") from error
     policy.set_training_mode(False)
-    return LoadedPolicy(policy, _number(path, data, "num_timesteps", int, 0), _number(path, data, "exploration_rate", float, 0.0))
+    return LoadedPolicy(policy, num_timesteps, exploration_rate)
+
+
+def _member(path: Path, archive: zipfile.ZipFile, name: str, limit: int) -> bytes:
+    """The zip member ``name``, read up to ``limit`` bytes whatever size it declares."""
+    with archive.open(name) as member:
+        content = member.read(limit + 1)
+    if len(content) > limit:
+        raise PolicyFileError(f"{path}: its {name} unpacks to more than {limit:,} bytes")
+    return content
+
+
+def _short(text: str, limit: int = 80) -> str:
+    """``text`` cut to ``limit`` characters: a hostile field can be megabytes long."""
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def _field(item: dict, name: str) -> Any:
@@ -111,12 +147,12 @@ def _observation_space(path: Path, data: dict):
         raise PolicyFileError(f"{path}: observation_space is not a gymnasium Box")
     try:
         shape = tuple(int(n) for n in _field(item, "_shape"))
-    except (TypeError, ValueError) as error:
-        raise PolicyFileError(f"{path}: observation_space's _shape {item.get('_shape')!r} is not a shape") from error
-    if not shape or min(shape) < 1 or int(np.prod(shape)) > MAX_OBS_SIZE:
-        raise PolicyFileError(f"{path}: observation_space's shape {shape} is not a vector observation's")
+    except _MALFORMED as error:
+        raise PolicyFileError(f"{path}: observation_space's _shape {_short(repr(item.get('_shape')))} is not a shape") from error
+    if not shape or min(shape) < 1 or math.prod(shape) > MAX_OBS_SIZE:
+        raise PolicyFileError(f"{path}: observation_space's shape {_short(str(shape))} is not a vector observation's")
     if item.get("dtype") not in ("float32", "float64"):
-        raise PolicyFileError(f"{path}: observation_space's dtype {item.get('dtype')!r} is not float32 or float64")
+        raise PolicyFileError(f"{path}: observation_space's dtype {_short(repr(item.get('dtype')))} is not float32 or float64")
     # The bounds shape nothing a greedy action depends on (SB3 scales only image spaces).
     return gym.spaces.Box(-np.inf, np.inf, shape=shape, dtype=np.dtype(item["dtype"]))
 
@@ -129,10 +165,11 @@ def _action_space(path: Path, data: dict):
         raise PolicyFileError(f"{path}: action_space is not a gymnasium Discrete")
     try:
         n, start = int(_field(item, "n")), int(_field(item, "start") or 0)
-    except (TypeError, ValueError) as error:
-        raise PolicyFileError(f"{path}: action_space's n {item.get('n')!r} is not a count") from error
+    except _MALFORMED as error:
+        raise PolicyFileError(f"{path}: action_space's n {_short(repr(item.get('n')))} is not a count") from error
     if not 1 <= n <= MAX_ACTIONS or start != 0:
-        raise PolicyFileError(f"{path}: action_space Discrete({n}, start={start}) is not one a DQN here acts in")
+        raise PolicyFileError(f"{path}: action_space Discrete({_short(str(n))}, start={_short(str(start))}) is not one"
+                              " a DQN here acts in")
     return gym.spaces.Discrete(n)
 
 
@@ -145,28 +182,31 @@ def _policy_kwargs(path: Path, data: dict) -> dict[str, Any]:
     if not isinstance(item, dict):
         raise PolicyFileError(f"{path}: policy_kwargs is not a dict")
     fields = {key: value for key, value in item.items() if key not in (":type:", ":serialized:")}
-    unknown = set(fields) - {"net_arch", "activation_fn", "normalize_images", *TRAINING_ONLY_KWARGS}
+    known = ("net_arch", "activation_fn", "normalize_images", *TRAINING_ONLY_KWARGS)
+    unknown = set(fields) - set(known)
     if unknown:
-        raise PolicyFileError(f"{path}: policy_kwargs {sorted(unknown)} would need SB3's unpickling, which kukapick"
-                              " does not do (it knows net_arch, activation_fn, normalize_images)")
+        raise PolicyFileError(f"{path}: policy_kwargs {_short(str(sorted(unknown)))} would need SB3's unpickling, which"
+                              f" kukapick does not do (it reads {', '.join(known)})")
     kwargs: dict[str, Any] = {}
-    if "net_arch" in fields:
+    if fields.get("net_arch") is not None:  # None: SB3's default, as when it is absent
         net_arch = _field(fields, "net_arch")
-        if not (isinstance(net_arch, list) and len(net_arch) <= MAX_LAYERS
-                and all(isinstance(width, int) and 1 <= width <= MAX_LAYER_WIDTH for width in net_arch)):
-            raise PolicyFileError(f"{path}: policy_kwargs' net_arch {fields['net_arch']!r} is not a list of layer widths")
+        if not (isinstance(net_arch, list) and len(net_arch) <= MAX_LAYERS and all(
+                isinstance(width, int) and not isinstance(width, bool) and 1 <= width <= MAX_LAYER_WIDTH
+                for width in net_arch)):
+            raise PolicyFileError(f"{path}: policy_kwargs' net_arch {_short(repr(fields['net_arch']))} is not a list of"
+                                  f" at most {MAX_LAYERS} layer widths of 1 to {MAX_LAYER_WIDTH}")
         kwargs["net_arch"] = net_arch
     if "activation_fn" in fields:
         name = ACTIVATIONS.get(str(fields["activation_fn"]))
         if name is None:
-            raise PolicyFileError(f"{path}: policy_kwargs' activation_fn {fields['activation_fn']!r} is none of "
-                                  f"{', '.join(ACTIVATIONS.values())}")
+            raise PolicyFileError(f"{path}: policy_kwargs' activation_fn {_short(repr(fields['activation_fn']))} is none"
+                                  f" of {', '.join(ACTIVATIONS.values())}")
         kwargs["activation_fn"] = getattr(torch.nn, name)
     return kwargs
 
 
 def _number(path: Path, data: dict, key: str, kind: type, default: Any) -> Any:
     value = data.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise PolicyFileError(f"{path}: {key} {value!r} is not a number")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise PolicyFileError(f"{path}: {key} {_short(repr(value))} is not a finite number")
     return kind(value)

@@ -1,6 +1,7 @@
 """Our PyTorch checkpoints are unpickled with ``torch.load(..., weights_only=True)`` and LabelImg XML is
 parsed with defusedxml: a file that would run code or expand entities is refused with an error naming it."""
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -113,7 +114,37 @@ def test_a_dqn_zip_is_read_without_unpickling_or_importing_anything(tmp_path: Pa
     with pytest.raises(PolicyFileError, match=r"policy_kwargs \['features_extractor_class'\] would need SB3's unpickling"):
         load_policy(_with_data(SHIPPED_DQN, tmp_path / "kwargs.zip", other_kwargs))
 
-    def wider(data):  # the weights are of a 64 x 64 network
+    def narrower(data):  # the weights are of a 64 x 64 network
         data["policy_kwargs"] = {"net_arch": [32]}
-    with pytest.raises(PolicyFileError, match="its policy.pth does not fit a DQN MLP policy of these sizes"):
-        load_policy(_with_data(SHIPPED_DQN, tmp_path / "wider.zip", wider))
+    with pytest.raises(PolicyFileError, match=r"its policy.pth holds 10638 weights; a DQN MLP policy of layers"
+                                              r" \[10, 32, 7\] holds 1166"):
+        load_policy(_with_data(SHIPPED_DQN, tmp_path / "narrower.zip", narrower))
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda data: data["policy_kwargs"].update(net_arch=[8192] * 16), "holds 10638 weights; a DQN MLP policy of layers"),
+    (lambda data: data["action_space"].update(n="1e999"), "action_space's n '1e999' is not a count"),
+    (lambda data: data["observation_space"].update(_shape="[" * 100_000), "observation_space's _shape '[[[["),
+    (lambda data: data.update(num_timesteps=float("inf")), "num_timesteps inf is not a finite number"),
+    (lambda data: data["policy_kwargs"].update(net_arch=None), None),  # SB3's default, 64 x 64: it loads
+])
+def test_a_crafted_dqn_zip_is_refused_by_name_before_anything_large_is_built(tmp_path: Path, edit, message):
+    from kukapick.agents.evaluate import load_policy
+    from kukapick.agents.policy_file import PolicyFileError
+    from kukapick.mapping.run_pipeline import SHIPPED_DQN
+
+    crafted = _with_data(SHIPPED_DQN, tmp_path / "crafted.zip", edit)
+    if message is None:
+        assert load_policy(crafted)[0].action_space.n == 7
+        return
+    with pytest.raises(PolicyFileError, match=re.escape(message)):
+        load_policy(crafted)
+
+
+def test_a_dqn_zip_member_is_read_only_up_to_its_cap(tmp_path: Path, monkeypatch):
+    import kukapick.agents.policy_file as policy_file
+    from kukapick.mapping.run_pipeline import SHIPPED_DQN
+
+    monkeypatch.setattr(policy_file, "MAX_WEIGHTS_BYTES", 1024)  # the shipped weights are larger
+    with pytest.raises(policy_file.PolicyFileError, match="its policy.pth unpacks to more than"):
+        policy_file.read_dqn_policy(SHIPPED_DQN)
