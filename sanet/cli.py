@@ -27,7 +27,8 @@ def _dataset(args: argparse.Namespace) -> int:
     dqn = None if args.dqn_fraction == 0 else Path(args.dqn) if args.dqn else SHIPPED_DQN
     manifest = record_dataset(Path(args.out), args.episodes, args.seed, config, dqn, camera, args.workers)
     print(f"{args.out}: {manifest['episodes']} episodes, {manifest['frames']} frames; frames per action "
-          f"{manifest['frames_per_action']}, per heading {manifest['frames_per_theta']}")
+          f"{manifest['frames_per_action']}, per heading {manifest['frames_per_theta']}; "
+          f"{manifest['frames_outside_grid']} with the TCP outside the grid (labelled with its edge cell)")
     return 0
 
 

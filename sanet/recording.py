@@ -435,16 +435,20 @@ def _is_valid_shard(path: Path) -> bool:
 
 
 def summarise_shards(paths: list[Path]) -> dict:
-    """Frame and label counts over shards."""
-    totals = {"frames": 0, "action": np.zeros(NUM_CLASSES["action"], int), "theta": np.zeros(NUM_CLASSES["theta"], int)}
+    """Frame and label counts over shards, and how many frames' TCP lies outside :data:`GRID` (their cell
+    labels are the nearest edge cell's: the DQN driver can leave the grid, the random one does not)."""
+    totals = {"frames": 0, "action": np.zeros(NUM_CLASSES["action"], int), "theta": np.zeros(NUM_CLASSES["theta"], int),
+              "outside": 0}
     for path in paths:
         arrays = load_shard(path, LABEL_FIELDS)
         totals["frames"] += len(arrays["action"])
         valid = arrays["action"] >= 0
         totals["action"] += np.bincount(arrays["action"][valid], minlength=NUM_CLASSES["action"])
         totals["theta"] += np.bincount(arrays["theta"], minlength=NUM_CLASSES["theta"])
+        tcp = arrays["tcp_m"]
+        totals["outside"] += int(np.sum(np.any((tcp < GRID.low_m) | (tcp > GRID.high_m), axis=1)))
     return {"frames": totals["frames"], "frames_per_action": totals["action"].tolist(),
-            "frames_per_theta": totals["theta"].tolist()}
+            "frames_per_theta": totals["theta"].tolist(), "frames_outside_grid": totals["outside"]}
 
 
 def list_shards(root: Path) -> list[Path]:

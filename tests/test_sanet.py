@@ -338,6 +338,7 @@ def test_dataset_shards_and_manifest(tiny_dataset, tmp_path):
     root, manifest = tiny_dataset
     shards = list_shards(root)
     assert len(shards) == 4 and manifest["frames"] == 64 and manifest["complete"]
+    assert manifest["frames_outside_grid"] == 0  # the random driver stays inside
     arrays = load_shard(shards[0])
     assert arrays["rgb"].shape == (16, 240, 320, 3) and arrays["depth_mm"].dtype == np.uint16
     assert arrays["gripper_mask"].any(axis=(1, 2)).all()            # the gripper is in view
@@ -1077,3 +1078,19 @@ def test_the_dataset_command_finds_the_shipped_dqn_from_any_folder(tmp_path, mon
                  "--image-size", "80x60"]) == 0
     settings = json.loads((tmp_path / "driven" / "dataset.json").read_text())["settings"]
     assert settings["dqn_sha256"] == hashlib.sha256(SHIPPED_DQN.read_bytes()).hexdigest()
+
+
+def test_the_manifest_counts_frames_whose_tcp_left_the_grid(tmp_path):
+    from kukapick.sanet.recording import summarise_shards
+
+    inside, outside = GRID.cell_centre_m((2, 4, 3)), np.array(GRID.high_m) + [0.0, 0.0, 0.05]  # above the grid
+    arrays = {"action": np.array([-1, 0, 0], np.int8), "cell_xyz": np.array([(2, 4, 3), (2, 4, 3), (4, 8, 6)], np.int8),
+              "theta": np.zeros(3, np.int8), "relative_xyz_m": np.zeros((3, 3), np.float32),
+              "approach_axis": np.zeros((3, 3), np.float32),
+              "tcp_m": np.array([inside, inside, outside], np.float32), "rgb": np.zeros((3, 4, 4, 3), np.uint8),
+              "depth_mm": np.zeros((3, 4, 4), np.uint16), "gripper_mask": np.zeros((3, 4, 4), bool),
+              "gripper_box_xyxy": np.zeros((3, 4), np.float32)}
+    np.savez_compressed(tmp_path / "episode_00000.npz", **arrays)
+    summary = summarise_shards([tmp_path / "episode_00000.npz"])
+    assert summary["frames"] == 3 and summary["frames_outside_grid"] == 1
+    assert GRID.cell(outside) == (4, 8, 6)  # what the label of such a frame is: the nearest edge cell
