@@ -90,8 +90,10 @@ def run_episodes(model_path: str, seeds: list[int], perception: str, perception_
                     render_started = time.perf_counter()
                     frames.append(env.render())
                     video_seconds += time.perf_counter() - render_started
-            if recording:
+            if recording:  # encoding the GIF is video time too, left out of the episode's
+                render_started = time.perf_counter()
                 save_gif(Path(video_dir) / f"seed_{seed}.gif", frames)
+                video_seconds += time.perf_counter() - render_started
             stage_ms = {name: 1000 * (value - stages_before.get(name, 0.0))
                         for name, value in getattr(seer, "stage_seconds", {}).items()}
             stage_ms.update(policy=1000 * policy_seconds, physics=1000 * (env.physics_seconds - physics_before))

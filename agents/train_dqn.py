@@ -84,6 +84,9 @@ def load_hyperparams(path: Path, overrides: tuple[str, ...] = ()) -> dict[str, A
     if not path.is_file():
         raise FileNotFoundError(f"hyperparameter file not found: {path}")
     document = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(document, dict):
+        raise ValueError(f"{path} is not a zoo hyperparameter file: its YAML is a {type(document).__name__}, not a"
+                         f" mapping with a {ENV_ID} block")
     if ENV_ID not in document:
         raise ValueError(f"{path} has no block for {ENV_ID} (found {sorted(document)})")
     params = dict(document[ENV_ID])

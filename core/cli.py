@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import os
+import re
 import signal
 import sys
 from collections.abc import Iterator, Sequence
@@ -31,6 +32,29 @@ def _positive_int(text: str) -> int:
 
 def _seed(text: str) -> int:
     return _integer_at_least(text, 0, "non-negative")  # gymnasium and numpy take no negative seed
+
+
+def _score(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = None
+    if value is None or not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a detection score from 0 to 1, got {text}")
+    return value
+
+
+def _device(text: str) -> str:
+    """A torch device name as the commands take it: checked here, where a typo would otherwise fail deep
+    inside torch (whether a GPU is there is the command's to find)."""
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", text):
+        raise argparse.ArgumentTypeError(f"must be cpu, cuda or cuda:N, got {text!r}")
+    return text
+
+
+def _device_or_auto(text: str) -> str:
+    """:func:`_device`, or ``auto`` (SB3's choice: a GPU where there is one)."""
+    return text if text == "auto" else _device(text)
 
 
 def _output(text: str, folder: bool) -> str:
@@ -300,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="seed: the original 3 x 10 tanh net on the 3-d observation")
     train.add_argument("--n-envs", type=_positive_int, default=1, help="training envs (SubprocVecEnv when > 1)")
     train.add_argument("--seed", type=_seed, default=0, help="seeds the envs, the network and the exploration")
-    train.add_argument("--timesteps", type=_positive_int, default=None, help="default: n_timesteps of the YAML")
+    train.add_argument("--timesteps", type=_positive_int, default=None, help="default: n_timesteps of the YAML; on --resume, the run's own total")
     train.add_argument("--resume", action="store_true", help="continue from RUN/checkpoints/last.zip")
     train.add_argument("--conf", default=str(DEFAULT_HYPERPARAMS), help="zoo-format hyperparameter YAML")
     train.add_argument("--hp", nargs="*", default=[], metavar="KEY=VALUE", help="override hyperparameters")
@@ -309,7 +333,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--eval-episodes", type=_positive_int, default=20, help="episodes per periodic evaluation")
     train.add_argument("--checkpoint-every", type=_positive_int, default=10_000, metavar="STEPS",
                        help="checkpoint for --resume every STEPS steps")
-    train.add_argument("--device", default="auto", help="torch device (cpu, cuda, auto)")
+    train.add_argument("--device", type=_device_or_auto, default="auto", help="torch device (cpu, cuda, auto)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(func=_train)
 
@@ -372,7 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
     dtrain.add_argument("--skip-bad", action="store_true", help="leave bad files out (each is listed)")
     dtrain.add_argument("--resume", action="store_true", help="continue from RUN/last.pth")
     dtrain.add_argument("--seed", type=_seed, default=0)
-    dtrain.add_argument("--device", default="cpu")
+    dtrain.add_argument("--device", type=_device, default="cpu")
     dtrain.set_defaults(func=_detector_train)
     deval = detector.add_parser("eval", help="mAP, AP at IoU 0.5/0.8/0.85/0.9 per class, PR plot, speed")
     deval.add_argument("--model", required=True, metavar="RUN", help="run folder, model.pth or a detecto .pth")
@@ -382,15 +406,15 @@ def build_parser() -> argparse.ArgumentParser:
     deval.add_argument("--skip-bad", action="store_true")
     deval.add_argument("--json", type=_output_file, metavar="PATH")
     deval.add_argument("--pr-png", type=_output_file, metavar="PATH", help="precision-recall plot")
-    deval.add_argument("--device", default="cpu")
+    deval.add_argument("--device", type=_device, default="cpu")
     deval.set_defaults(func=_detector_eval)
     predict = detector.add_parser("predict", help="draw boxes on images and print them as JSON")
     predict.add_argument("images", nargs="+", metavar="IMAGE")
     predict.add_argument("--model", required=True, metavar="RUN")
     predict.add_argument("--out", type=_output_dir, default="predictions", metavar="DIR", help="where the drawn images go")
-    predict.add_argument("--score", type=float, default=0.5, help="minimum score")
+    predict.add_argument("--score", type=_score, default=0.5, help="minimum score, 0 to 1")
     predict.add_argument("--classes", nargs="+", help="needed for a bare detecto file")
-    predict.add_argument("--device", default="cpu")
+    predict.add_argument("--device", type=_device, default="cpu")
     predict.set_defaults(func=_detector_predict)
 
     mapping = groups.add_parser("mapping", help="box-to-table-XY model").add_subparsers(

@@ -130,7 +130,8 @@ def load_dataset(path: Path) -> dict[str, np.ndarray]:
         with loaded as data:
             arrays = {k: data[k] for k in data.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
-        raise ValueError(f"{path} is not a mapping dataset (.npz): {error}") from error
+        reason = "it holds pickled objects, which kukapick never loads" if "allow_pickle" in str(error) else error
+        raise ValueError(f"{path} is not a mapping dataset (.npz): {reason}") from error
     missing = {"boxes_xyxy", "xy_m", "classes"} - set(arrays)
     if missing:
         raise ValueError(f"{path} lacks the field(s) {sorted(missing)}")

@@ -70,7 +70,7 @@ def _rendered_here(data: Path, path: Path) -> bool:
 
 
 def run_pipeline(preset: str, workdir: Path, json_path: Path | None = None, dqn: Path = SHIPPED_DQN) -> dict[str, Any]:
-    from kukapick.agents.evaluate import evaluate
+    from kukapick.agents.evaluate import evaluate, load_policy
     from kukapick.detection.presets import PRESETS as DETECTOR_PRESETS
     from kukapick.detection.train import DetectorTrainSettings, train_detector
     from kukapick.mapping.box_to_xy import MappingTrainSettings, record_dataset, train_mapping
@@ -81,8 +81,7 @@ def run_pipeline(preset: str, workdir: Path, json_path: Path | None = None, dqn:
     workdir = Path(workdir)
     data, detector, mapping_file, mapping = (workdir / "detector_data", workdir / "detector",
                                              workdir / "mapping_data.npz", workdir / "mapping")
-    if not Path(dqn).is_file():
-        raise FileNotFoundError(f"DQN model not found: {dqn}")
+    load_policy(Path(dqn))  # a file that is no KukaPick DQN fails now, not after half an hour of stages
     stage_seconds: dict[str, float] = {}
     clock = time.perf_counter()
 

@@ -6,7 +6,7 @@ import argparse
 import re
 from pathlib import Path
 
-from kukapick.cli import _output_dir, _output_file, _positive_int, _seed
+from kukapick.cli import _device, _output_dir, _output_file, _positive_int, _seed
 from kukapick.io import read_json, write_json_atomic
 
 
@@ -168,6 +168,8 @@ def _xyz_text(scores: dict) -> str:
 def _earlier_eval(args: argparse.Namespace) -> dict | None:
     """``sanet eval --json PATH --merge``: the earlier eval in PATH it adds to, or None when there is none
     (no ``--merge``, or no file yet); a file that is not one is refused."""
+    if args.merge and not args.json:
+        raise ValueError("--merge adds to the --json file of an earlier sanet eval: give --json PATH")
     if not (args.merge and args.json and Path(args.json).is_file()):
         return None
     earlier = read_json(Path(args.json))
@@ -274,7 +276,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--lr", type=float, help="override the preset's learning rate (Adam)")
     train.add_argument("--frame-size", metavar="WxH", help="override the preset's masked frame size (the bottom stream's input)")
     train.add_argument("--seed", type=_seed, default=0)
-    train.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
+    train.add_argument("--device", type=_device, default="cpu", help="torch device, e.g. cuda")
     train.add_argument("--threads", type=_positive_int, help="torch CPU threads; 1 is much faster when another job holds a core "
                                                                 "(default: torch's own, a thread per core)")
     train.add_argument("--precision", choices=PRECISIONS, default="auto",
@@ -286,7 +288,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
 
     calibrate = sanet.add_parser("calibrate", help="choose the vote sharpness of runs trained before training did it")
     calibrate.add_argument("--run", required=True, nargs="+", metavar="RUN")
-    calibrate.add_argument("--device", default="cpu")
+    calibrate.add_argument("--device", type=_device, default="cpu")
     calibrate.add_argument("--threads", type=_positive_int, help="torch CPU threads")
     calibrate.set_defaults(func=_calibrate)
 
@@ -308,7 +310,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
                           help="with --merge: --json's main run stays its main run (its table, state errors, confusion "
                                "matrices and robustness scores); these runs join it as later runs (with --test-data, "
                                "the first one's robustness scores are its own)")
-    evaluate.add_argument("--device", default="cpu")
+    evaluate.add_argument("--device", type=_device, default="cpu")
     evaluate.set_defaults(func=_eval)
 
     observe = sanet.add_parser("observe", help="estimated (state, action) per step of an episode beside the truth, as CSV")
@@ -322,5 +324,5 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     observe.add_argument("--gap", type=int, default=2,
                          help="frames t-2g, t-g, t (2-6); the estimate lags an action change by up to 2g steps")
     observe.add_argument("--json", type=_output_file, metavar="PATH")
-    observe.add_argument("--device", default="cpu")
+    observe.add_argument("--device", type=_device, default="cpu")
     observe.set_defaults(func=_observe)

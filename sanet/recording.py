@@ -475,6 +475,9 @@ def list_shards(root: Path) -> list[Path]:
 def dataset_settings(root: Path) -> dict:
     """How a dataset folder was recorded (its ``dataset.json``): ``seed``, ``config`` (a
     :class:`RecordingConfig` as a dict) and ``camera``."""
+    if not Path(root).is_dir():
+        raise SANetDataError(f"{root}: no such dataset folder ({'a file' if Path(root).exists() else 'missing'}); "
+                             "give the folder `kukapick sanet dataset --out` wrote")
     manifest_path = Path(root) / "dataset.json"
     hint = "record the folder with `kukapick sanet dataset`"
     try:

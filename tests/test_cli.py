@@ -109,7 +109,7 @@ def test_pipeline_evaluates_the_dqn_it_is_given_and_names_a_missing_one(tmp_path
     assert given["dqn"] == run_pipeline_module.SHIPPED_DQN
     monkeypatch.undo()
     assert main(["pipeline", "--workdir", str(tmp_path / "work"), "--dqn", str(tmp_path / "none.zip")]) == 2
-    assert "DQN model not found" in capsys.readouterr().err and not (tmp_path / "work").exists()
+    assert "model not found" in capsys.readouterr().err and not (tmp_path / "work").exists()
 
 
 @pytest.mark.parametrize("command, shown", [(["evaluate"], "(default: 100)"), (["sanet", "train"], "--seed SEED           default: 0"),
@@ -156,3 +156,28 @@ def test_observe_names_a_shard_that_is_a_folder_or_missing(tmp_path, capsys):
     for shard in (tmp_path, tmp_path / "episode_00000.npz"):
         assert main(["sanet", "observe", "--model", "m.pt", "--out", str(tmp_path / "o.csv"), "--shard", str(shard)]) == 2
         assert f"--shard {shard}: no such episode file (give DIR/episode_*.npz)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["detector", "eval", "--model", "m", "--data", "d", "--device", "tpu"], "argument --device: must be cpu, cuda or cuda:N"),
+    (["train", "--out", "r", "--device", "gpu"], "argument --device: must be cpu, cuda or cuda:N, got 'gpu'"),
+    (["detector", "predict", "a.png", "--model", "m", "--score", "1.5"], "argument --score: must be a detection score"),
+])
+def test_a_bad_device_or_score_is_named_before_any_work(capsys, arguments, message):
+    with pytest.raises(SystemExit) as exit_info:
+        main(arguments)
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_more_mistakes_are_named_before_any_work(tmp_path, capsys):
+    (tmp_path / "junk.zip").write_bytes(b"not a zip")
+    assert main(["pipeline", "--workdir", str(tmp_path / "work"), "--dqn", str(tmp_path / "junk.zip")]) == 2
+    assert "junk.zip is not a stable-baselines3 DQN model" in capsys.readouterr().err
+    assert not (tmp_path / "work").exists()  # refused before the first stage
+    (tmp_path / "conf.csv").write_text("a,b\n1,2\n")
+    assert main(["train", "--out", str(tmp_path / "run"), "--conf", str(tmp_path / "conf.csv")]) == 2
+    assert "conf.csv is not a zoo hyperparameter file: its YAML is a str" in capsys.readouterr().err
+    assert main(["sanet", "eval", "--run", str(tmp_path / "run"), "--merge"]) == 2
+    assert "--merge adds to the --json file of an earlier sanet eval: give --json PATH" in capsys.readouterr().err
+    assert main(["sanet", "baseline", "--data", str(tmp_path / "junk.zip"), "--test-data", str(tmp_path)]) == 2
+    assert f"{tmp_path / 'junk.zip'}: no such dataset folder (a file)" in capsys.readouterr().err

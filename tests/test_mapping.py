@@ -216,3 +216,11 @@ def test_a_detector_that_finds_nothing_is_a_named_error_and_writes_nothing(tmp_p
     assert main(["mapping", "dataset", "--detector", str(tmp_path / "det"), "--samples", "4", "--out", str(out)]) == 2
     assert f"the detector found no object in 2 scenes; is {tmp_path / 'det'} trained?" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_dataset_holding_pickled_objects_is_named_without_numpy_s_unsafe_hint(tmp_path):
+    np.savez(tmp_path / "objects.npz", boxes_xyxy=np.array([{"a": 1}], dtype=object))
+    with pytest.raises(ValueError, match=r"objects.npz is not a mapping dataset \(.npz\): it holds pickled objects,"
+                                         " which kukapick never loads") as refused:
+        load_dataset(tmp_path / "objects.npz")
+    assert "allow_pickle" not in str(refused.value)
