@@ -172,6 +172,9 @@ def save_checkpoint(path: Path, model: SANet, extra: dict) -> None:
 def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
     """A saved SA-Net and its checkpoint dict (``torch.load(weights_only=True)``)."""
     path = Path(path)
+    if path.is_dir():
+        raise FileNotFoundError(f"{path} is a folder, not an SA-Net checkpoint: give a fold's model, e.g. "
+                                f"{path / 'fold_0' / 'model.pt'}")
     if not path.is_file():
         raise FileNotFoundError(f"SA-Net checkpoint not found: {path}")
     checkpoint = load_torch_file(path, "an SA-Net checkpoint", device)

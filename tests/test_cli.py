@@ -181,3 +181,9 @@ def test_more_mistakes_are_named_before_any_work(tmp_path, capsys):
     assert "--merge adds to the --json file of an earlier sanet eval: give --json PATH" in capsys.readouterr().err
     assert main(["sanet", "baseline", "--data", str(tmp_path / "junk.zip"), "--test-data", str(tmp_path)]) == 2
     assert f"{tmp_path / 'junk.zip'}: no such dataset folder (a file)" in capsys.readouterr().err
+
+
+def test_observe_given_a_run_folder_names_the_model_file_to_give(tmp_path, capsys):
+    assert main(["sanet", "observe", "--model", str(tmp_path), "--out", str(tmp_path / "o.csv")]) == 2
+    assert f"{tmp_path} is a folder, not an SA-Net checkpoint: give a fold's model, e.g. {tmp_path / 'fold_0' / 'model.pt'}" \
+        in capsys.readouterr().err
