@@ -9,39 +9,35 @@ import os
 import re
 import signal
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 from kukapick.io import write_json_atomic
 
 
-def _integer_at_least(text: str, lowest: int, kind: str) -> int:
-    """``text`` as an integer of at least ``lowest``; argparse prints the message with the option's name."""
+def _number(text: str, convert: Callable[[str], Any], accepted: Callable[[Any], bool], expected: str) -> Any:
+    """``text`` converted, if it converts to a value ``accepted`` takes; argparse prints the message
+    ("must be ``expected``") with the option's name."""
     try:
-        value = int(text)
+        value = convert(text)
     except ValueError:
         value = None
-    if value is None or value < lowest:
-        raise argparse.ArgumentTypeError(f"must be a {kind} integer, got {text}")
+    if value is None or not accepted(value):
+        raise argparse.ArgumentTypeError(f"must be {expected}, got {text}")
     return value
 
 
 def _positive_int(text: str) -> int:
-    return _integer_at_least(text, 1, "positive")
+    return _number(text, int, lambda value: value >= 1, "a positive integer")
 
 
 def _seed(text: str) -> int:
-    return _integer_at_least(text, 0, "non-negative")  # gymnasium and numpy take no negative seed
+    return _number(text, int, lambda value: value >= 0, "a non-negative integer")  # gymnasium and numpy take none
 
 
 def _score(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = None
-    if value is None or not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be a detection score from 0 to 1, got {text}")
-    return value
+    return _number(text, float, lambda value: 0.0 <= value <= 1.0, "a detection score from 0 to 1")
 
 
 def _device(text: str) -> str:
