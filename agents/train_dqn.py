@@ -45,14 +45,15 @@ from kukapick.agents.hyperparams import DEFAULT_HYPERPARAMS  # noqa: E402
 SEED_POLICY = {"obs_mode": "seed", "policy_kwargs": {"net_arch": [10, 10, 10], "activation_fn": torch.nn.Tanh}}
 #: Keys of the zoo format that are not DQN constructor arguments.
 _ZOO_ONLY_KEYS = ("n_timesteps", "policy", "env_wrapper", "normalize", "frame_stack", "callback", "n_envs")
+_DQN_PARAMETERS = inspect.signature(DQN.__init__).parameters
 #: The keys a hyperparameter file or override may set: DQN's constructor arguments, less those that ``train``
 #: passes itself (from its own options: a second value would be a TypeError), plus the zoo-only keys.
-_HYPERPARAM_KEYS = frozenset(inspect.signature(DQN.__init__).parameters) - {
+_HYPERPARAM_KEYS = frozenset(_DQN_PARAMETERS) - {
     "self", "policy", "env", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model"} | set(_ZOO_ONLY_KEYS)
 #: The keys whose value must be a number (DQN's numeric arguments, and the zoo's step count), and of those
 #: the counts, which must be whole: a string would pass through to SB3 and fail there, thousands of steps
 #: in for some (``gamma`` at the first gradient step).
-_NUMBER_KEYS = frozenset(name for name, parameter in inspect.signature(DQN.__init__).parameters.items()
+_NUMBER_KEYS = frozenset(name for name, parameter in _DQN_PARAMETERS.items()
                          if isinstance(parameter.default, (int, float)) and not isinstance(parameter.default, bool)
                          ) | {"learning_rate", "n_timesteps"}
 _COUNT_KEYS = frozenset({"n_timesteps", "buffer_size", "learning_starts", "batch_size", "train_freq", "gradient_steps", "n_steps",
