@@ -41,10 +41,20 @@ def _score(text: str) -> float:
 
 
 def _device(text: str) -> str:
-    """A torch device name as the commands take it: checked here, where a typo would otherwise fail deep
-    inside torch (whether a GPU is there is the command's to find)."""
-    if not re.fullmatch(r"cpu|cuda(:\d+)?", text):
+    """A torch device name as the commands take it, and for ``cuda`` a GPU that is there: checked here,
+    where a typo or a missing driver would otherwise fail deep inside torch with its traceback."""
+    match = re.fullmatch(r"cpu|cuda(?::(\d+))?", text)
+    if not match:
         raise argparse.ArgumentTypeError(f"must be cpu, cuda or cuda:N, got {text!r}")
+    if text != "cpu":
+        import torch  # only when a GPU is named: torch takes a second or two to import
+
+        gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        index = int(match.group(1) or 0)
+        if index >= gpus:
+            raise argparse.ArgumentTypeError(
+                f"{text}: torch finds {gpus} GPU(s) here, cuda:0 to cuda:{gpus - 1}" if gpus
+                else f"{text}: torch finds no GPU on this machine (give --device cpu)")
     return text
 
 
@@ -131,15 +141,18 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _perception_options(args: argparse.Namespace) -> dict | None:
-    if args.perception == "oracle":
-        given = [option for option, value in (("--detector", args.detector), ("--mapping", args.mapping)) if value]
-        if given:  # they would be ignored
-            raise ValueError(f"{' and '.join(given)} {'takes' if len(given) == 1 else 'take'} effect only with"
-                             " --perception detector: the oracle reads the simulator")
-        return None
-    options = {"redetect_every": args.redetect_every}
-    options.update({k: v for k, v in (("detector", args.detector), ("mapping", args.mapping)) if v})
-    return options
+    """The detector perception's options the user gave (the rest take VisionPerception's defaults), or
+    None for the oracle, which refuses them: it reads the simulator and would ignore them."""
+    given = {key: value for key, value in (("detector", args.detector), ("mapping", args.mapping),
+                                           ("redetect_every", args.redetect_every)) if value}
+    if args.perception == "detector":
+        return given
+    if given:
+        flags = ["--" + key.replace("_", "-") for key in given]
+        listed = ", ".join(flags[:-1]) + " and " + flags[-1] if len(flags) > 1 else flags[0]
+        raise ValueError(f"{listed} {'takes' if len(flags) == 1 else 'take'} effect only with"
+                         " --perception detector: the oracle reads the simulator")
+    return None
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -340,8 +353,9 @@ def build_parser() -> argparse.ArgumentParser:
                           help="oracle: true positions; detector: camera -> detector -> box-to-XY MLP")
     evaluate.add_argument("--detector", metavar="RUN", help="detector run folder (with --perception detector)")
     evaluate.add_argument("--mapping", metavar="RUN", help="mapping run folder (with --perception detector)")
-    evaluate.add_argument("--redetect-every", type=_positive_int, default=10, metavar="STEPS",
-                          help="run camera -> detector -> MLP again every STEPS steps")
+    evaluate.add_argument("--redetect-every", type=_positive_int, metavar="STEPS",  # no default: see _perception_options
+                          help="run camera -> detector -> MLP again every STEPS steps"
+                               " (with --perception detector; default 10)")
     evaluate.add_argument("--seed", type=_seed, default=EVAL_FIRST_SEED, help="seed of the first episode")
     evaluate.add_argument("--workers", type=_positive_int, default=1, help="parallel processes")
     evaluate.add_argument("--json", type=_output_file, metavar="PATH", help="write the report as JSON")

@@ -150,6 +150,34 @@ def test_an_os_error_naming_its_path_is_a_clean_error(monkeypatch, tmp_path, cap
 def test_a_detector_given_to_an_oracle_evaluation_is_refused_not_ignored(capsys):
     assert main(["evaluate", "--model", "models/dqn_default.zip", "--episodes", "1", "--detector", "runs/det"]) == 2
     assert "--detector takes effect only with --perception detector: the oracle reads" in capsys.readouterr().err
+    assert main(["evaluate", "--model", "models/dqn_default.zip", "--episodes", "1", "--redetect-every", "5",
+                 "--mapping", "runs/map", "--detector", "runs/det"]) == 2
+    assert ("--detector, --mapping and --redetect-every take effect only with --perception detector"
+            in capsys.readouterr().err)
+
+
+def test_detector_perception_passes_only_the_options_given(monkeypatch):
+    import kukapick.cli as cli
+
+    parser = cli.build_parser()
+    args = parser.parse_args(["evaluate", "--model", "m.zip", "--perception", "detector", "--detector", "d", "--mapping", "m"])
+    assert cli._perception_options(args) == {"detector": "d", "mapping": "m"}  # VisionPerception's own default
+    args = parser.parse_args(["evaluate", "--model", "m.zip", "--perception", "detector", "--redetect-every", "3"])
+    assert cli._perception_options(args) == {"redetect_every": 3}
+
+
+@pytest.mark.parametrize("gpus, device, message", [
+    (0, "cuda", "argument --device: cuda: torch finds no GPU on this machine (give --device cpu)"),
+    (1, "cuda:1", "argument --device: cuda:1: torch finds 1 GPU(s) here, cuda:0 to cuda:0"),
+])
+def test_a_gpu_that_is_not_there_is_named_before_any_work(monkeypatch, capsys, gpus, device, message):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: gpus > 0)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: gpus)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["sanet", "train", "--data", "d", "--out", "r", "--device", device])
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_observe_names_a_shard_that_is_a_folder_or_missing(tmp_path, capsys):
