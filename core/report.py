@@ -183,9 +183,30 @@ Machine: {machine_text(results, report)}.
 the mean tracking error is {mm(default['mean_error_m'], 2)} mm at 0.001 m; error per unit of step is flat at
 {min(flat):.2f}-{max(flat):.2f} from 0.0005 m to 0.002 m and grows past 0.004 m ({coarse['relative_error']:.1f} at 0.01 m).
 0.001 m is the default because it sits in that flat, lowest-relative-error band (the seed's criterion),
-and with 20 sub-steps per {report['action_step_m']} m action it keeps the gripper within {mm(ours['mean_error_m'], 2)} mm
-(our one-IK-per-action scheme) of a straight-line path. That scheme costs {ours['compute_ms_per_m']:.0f} ms of compute
-per metre travelled against {default['compute_ms_per_m']:.0f} ms for IK at every increment."""
+and with 20 sub-steps per {report['action_step_m']} m action our one-IK-per-action scheme's mean tracking error
+is {mm(ours['mean_error_m'], 2)} mm (a mean, not a bound: see below). That scheme costs {ours['compute_ms_per_m']:.0f} ms of compute
+per metre travelled against {default['compute_ms_per_m']:.0f} ms for IK at every increment.
+
+{_tcp_tracking(results)}"""
+
+
+def _tcp_tracking(results: Results) -> str:
+    report = results.need("tcp_tracking.json")
+    env, converged = report["env"], report["converged_ik"]
+    forward, forward_converged = env["forward_run_mm"], converged["forward_run_mm"]
+    policy, policy_converged = env["random_policy"], converged["random_policy"]
+    reach = env["reach_mm"]
+    return f"""TCP tracking (`python benchmarks/tcp_tracking.py --json docs/results/tcp_tracking.json`): the env's IK
+solve (PyBullet's default iterations) is not converged, so along a straight run the TCP falls behind
+its commanded target: after 1, 6 and 12 "forward" actions from `reset(seed=0)` it is {forward[0]:.1f}, {forward[5]:.1f} and
+{forward[11]:.1f} mm away, against {forward_converged[0]:.1f}, {forward_converged[5]:.1f} and {forward_converged[11]:.1f} mm with the solver iterated to convergence.
+Under {report['episodes']} episodes of random actions the error after an action has median {policy['median_mm']:.2f} mm, 95th
+percentile {policy['p95_mm']:.2f} and maximum {policy['max_mm']:.1f} (converged: {policy_converged['median_mm']:.2f}, {policy_converged['p95_mm']:.2f}, {policy_converged['max_mm']:.1f}). The
+workspace's far x edge (0.82 m) is partly out of the arm's reach whatever the solver: settled there
+the TCP stays {reach['(0.82, 0.075, 0.05)']:.0f} mm off at y = 0.075 m and {reach['(0.82, 0.3, 0.05)']:.0f} mm at y = 0.30 m, 5 cm above the floor ({reach['(0.78, 0.075, 0.05)']:.1f} and
+{reach['(0.78, 0.3, 0.05)']:.0f} mm at x = 0.78 m), and there the commanded target runs ahead of the arm. Both are left for
+a future issue: converging the solver or shrinking the workspace changes the dynamics the shipped DQN
+learnt, and with them the published pick figures."""
 
 
 def _oracle(results: Results) -> str:

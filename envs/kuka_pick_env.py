@@ -19,6 +19,7 @@ terminates, a success if the target's centre is at least ``TaskConfig.lift_succe
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -83,7 +84,8 @@ class KukaPickEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         _check_target(target, "target")
-        if not (0 < ik_step_m <= action_step_m):
+        image_size, render_size = _check_size(image_size, "image_size"), _check_size(render_size, "render_size")
+        if not (math.isfinite(action_step_m) and 0 < ik_step_m <= action_step_m):
             raise ValueError(f"need 0 < ik_step_m <= action_step_m, got {ik_step_m} and {action_step_m}")
         n_substeps = action_step_m / ik_step_m
         if abs(n_substeps - round(n_substeps)) > 1e-6:
@@ -115,7 +117,9 @@ class KukaPickEnv(gym.Env):
 
     # --- spaces ------------------------------------------------------------------------------
     def _make_observation_space(self, image_size: tuple[int, int]) -> spaces.Space:
-        margin = 0.05  # the TCP lags or overshoots its commanded, clamped target by millimetres
+        # The TCP lags or overshoots its commanded, clamped target: by millimetres mostly, by centimetres
+        # at the far x edge, which is partly out of reach (benchmarks/tcp_tracking.py).
+        margin = 0.05
         tcp_low = self.workspace_low_m + self._floor - margin
         tcp_high = self.workspace_high_m + self._floor + np.array([margin, margin, self.lift_m])
         # Target: anywhere over the tray's outline, from its floor to lifted above the workspace.
@@ -153,6 +157,8 @@ class KukaPickEnv(gym.Env):
         return self._observation(), self._info(is_success=False)
 
     def step(self, action):
+        if not self.task.body_ids:  # gym.make's OrderEnforcing says so too, but not for an env built directly
+            raise gym.error.ResetNeeded("call reset() before step()")
         action = self._check_action(action)
         grasp = self.starts_grasp(action)
         previous_distance = self._distance_m
@@ -236,6 +242,14 @@ class KukaPickEnv(gym.Env):
             "target_class": self.task.target_class,
             "target_scale": self.task.target_scale,
         }
+
+
+def _check_size(size: tuple[int, int], name: str) -> tuple[int, int]:
+    """``size`` as (height, width) pixels, each a positive integer, or a ValueError naming ``name``."""
+    values = tuple(size) if isinstance(size, (tuple, list)) else ()
+    if len(values) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in values):
+        raise ValueError(f"{name} must be (height, width) in pixels, two positive integers, got {size!r}")
+    return int(values[0]), int(values[1])
 
 
 def _check_target(target: str | None, name: str) -> None:

@@ -10,7 +10,9 @@ handed to the motors advance linearly in joint space over ``n_substeps`` physics
 target advances ``ik_step_m = action_step_m / n_substeps`` per sub-step. Over a 2 cm move the Jacobian
 barely changes, so this is what solving IK at every increment would give to first order, at one IK
 call per action instead of twenty; ``benchmarks/ik_step_error.py`` measures the tracking error
-against the step size.
+against the step size. The one solve runs with PyBullet's default iterations and is not converged:
+along a straight run the TCP falls behind, by 23 mm after twelve "forward" actions
+(``benchmarks/tcp_tracking.py``). It is kept because the shipped DQN learnt these dynamics.
 """
 
 from __future__ import annotations
@@ -45,7 +47,8 @@ class ArmConfig:
     tcp_in_flange_m: tuple[float, float, float] = (0.0, 0.0217, 0.245)
     arm_force_n: float = 200.0
     #: Position gain of PyBullet's joint motors. Its default, 0.1, trails a moving target by about nine
-    #: sub-steps (9 mm at the default IK step); 0.6 trails by under 1 mm and still holds still at rest.
+    #: sub-steps (9 mm at the default IK step); 0.6 trails the joint targets by under 1 mm of TCP travel
+    #: and still holds still at rest.
     position_gain: float = 0.6
     #: Finger joint angle when open (rad); 0 is closed. The fingertips are then about 0.12 m apart.
     finger_open_rad: float = 0.3

@@ -8,6 +8,9 @@ client id explicitly instead of going through ``pybullet_utils.bullet_client``, 
 
 from __future__ import annotations
 
+import os
+import sys
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,10 +44,16 @@ class Simulation:
     """
 
     def __init__(self, gui: bool = False, layout: SceneLayout = SceneLayout()) -> None:
+        if gui and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            # PyBullet's GUI client calls exit(1) when it finds no X server: no exception, no finally blocks.
+            raise RuntimeError("the GUI (render_mode='human') needs a display and DISPLAY is unset;"
+                               " render headless with render_mode='rgb_array'")
         self.layout = layout
         self.client_id = p.connect(p.GUI if gui else p.DIRECT)
         if self.client_id < 0:
             raise RuntimeError("could not start a PyBullet client (is another GUI client open?)")
+        # An env dropped without close() would keep its server and its meshes (about 50 MB) until exit.
+        self._disconnect_when_collected = weakref.finalize(self, _disconnect, self.client_id)
         cid = self.client_id
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
         p.setGravity(0.0, 0.0, -9.81, physicsClientId=cid)
@@ -109,10 +118,13 @@ class Simulation:
             p.resetJointState(body_id, joint, 0.0, 0.0, physicsClientId=cid)
 
     def close(self) -> None:
-        """Disconnect the client; safe to call twice."""
-        if self.client_id >= 0:
-            try:
-                p.disconnect(physicsClientId=self.client_id)
-            except p.error:
-                pass
-            self.client_id = -1
+        """Disconnect the client; safe to call twice (also done when the simulation is garbage-collected)."""
+        self._disconnect_when_collected()
+        self.client_id = -1
+
+
+def _disconnect(client_id: int) -> None:
+    try:
+        p.disconnect(physicsClientId=client_id)
+    except p.error:  # the server is already gone (at interpreter exit, say)
+        pass

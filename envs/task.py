@@ -68,9 +68,17 @@ class PickTask:
     """Places the duck and the ball, names the target, and scores the arm's progress towards it."""
 
     def __init__(self, sim: Simulation, config: TaskConfig = TaskConfig()) -> None:
-        low, high = config.scale_range
-        if not 0.0 < low <= high:
-            raise ValueError(f"scale_range must satisfy 0 < low <= high, got {config.scale_range}")
+        scale_range = tuple(config.scale_range)
+        if len(scale_range) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in scale_range) \
+                or not 0.0 < scale_range[0] <= scale_range[1]:
+            raise ValueError(f"scale_range must be (low, high) with 0 < low <= high, finite, got {config.scale_range}")
+        # Placement draws pairs until one is far enough apart: up to the region's short side 8% or more of
+        # the draws are (0.22 m here); past it they grow rare and a reset would fail at random mid-training.
+        region_side_m = min(config.placement_x_m[1] - config.placement_x_m[0],
+                            config.placement_y_m[1] - config.placement_y_m[0])
+        if _min_gap_m(config, {name: scale_range[1] for name in OBJECT_CLASSES}) > region_side_m:
+            raise ValueError(f"scale_range {config.scale_range}: objects scaled by {scale_range[1]} cannot be placed"
+                             f" {config.clearance_m} m apart in the {region_side_m:.2f} m placement region")
         self.sim = sim
         self.config = config
         self.body_ids: dict[str, int] = {}
@@ -119,7 +127,7 @@ class PickTask:
         cfg = self.config
         low = np.array([cfg.placement_x_m[0], cfg.placement_y_m[0]])
         high = np.array([cfg.placement_x_m[1], cfg.placement_y_m[1]])
-        min_gap = sum(OBJECT_SPECS[n].radius_m * scales[n] for n in OBJECT_CLASSES) + cfg.clearance_m
+        min_gap = _min_gap_m(cfg, scales)
         for _ in range(1000):
             positions = {name: rng.uniform(low, high) for name in OBJECT_CLASSES}
             if np.linalg.norm(positions["duck"] - positions["ball"]) >= min_gap:
@@ -140,3 +148,8 @@ class PickTask:
         if distance_m < previous_distance_m - 1e-4:
             return cfg.closer_bonus + cfg.closeness_gain * math.exp(-distance_m / cfg.closeness_scale_m)
         return cfg.away_penalty
+
+
+def _min_gap_m(config: TaskConfig, scales: dict[str, float]) -> float:
+    """Distance (m) the two objects' centres must keep: their scaled radii plus the clearance."""
+    return sum(OBJECT_SPECS[name].radius_m * scales[name] for name in OBJECT_CLASSES) + config.clearance_m

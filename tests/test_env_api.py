@@ -69,11 +69,44 @@ def test_numpy_integer_actions_are_accepted(make_env):
 @pytest.mark.parametrize(
     "kwargs, field",
     [({"obs_mode": "pixels"}, "obs_mode"), ({"target": "cat"}, "target"), ({"render_mode": "x"}, "render_mode"),
-     ({"scale_range": (1.2, 0.8)}, "scale_range"), ({"ik_step_m": 0.003}, "ik_step_m")],
+     ({"scale_range": (1.2, 0.8)}, "scale_range"), ({"scale_range": (0.8,)}, "scale_range"),
+     ({"scale_range": (1.0, float("inf"))}, "scale_range"), ({"ik_step_m": 0.003}, "ik_step_m"),
+     ({"action_step_m": float("inf")}, "action_step_m"), ({"image_size": (84,)}, "image_size"),
+     ({"render_size": (0, 10)}, r"render_size must be \(height, width\).*got \(0, 10\)")],
 )
 def test_bad_constructor_option_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
         KukaPickEnv(**kwargs)
+
+
+def test_objects_too_large_to_place_are_refused_at_construction_not_at_a_random_reset():
+    with pytest.raises(ValueError, match=r"scale_range \(0.8, 4.5\): objects scaled by 4.5 cannot be placed"):
+        KukaPickEnv(scale_range=(0.8, 4.5))
+    env = KukaPickEnv(scale_range=(2.2, 2.2))  # the largest accepted: every seeded reset places both
+    try:
+        for seed in range(20):
+            env.reset(seed=seed)
+    finally:
+        env.close()
+
+
+def test_step_before_reset_asks_for_reset():
+    env = KukaPickEnv()  # built directly: no OrderEnforcing wrapper
+    try:
+        with pytest.raises(gym.error.ResetNeeded, match="reset"):
+            env.step(0)
+    finally:
+        env.close()
+
+
+def test_the_gui_without_a_display_is_an_exception_not_an_exit(monkeypatch):
+    import sys
+
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(RuntimeError, match="needs a display and DISPLAY is unset"):
+        KukaPickEnv(render_mode="human")
 
 
 def test_bad_reset_option_names_it(make_env):
@@ -109,8 +142,20 @@ def test_close_frees_the_client():
     env.close()  # twice is harmless
 
 
-@pytest.mark.parametrize(("options", "message"), [({"image_size": (0, 0)}, "camera size must be positive"),
-                                                  ({"scale_range": (0, 1)}, "scale_range must satisfy")])
+def test_an_env_dropped_without_close_frees_its_client():
+    import gc
+
+    import pybullet as p
+
+    env = gym.make("KukaPick-v0")
+    client = env.unwrapped.sim.client_id
+    del env
+    gc.collect()
+    assert not p.isConnected(client)
+
+
+@pytest.mark.parametrize(("options", "message"), [({"scale_range": (0.8, 3.0)}, "cannot be placed"),
+                                                  ({"scale_range": (0, 1)}, "scale_range must be")])
 def test_a_rejected_argument_leaves_no_client_connected(options, message):
     import pybullet as p
 
