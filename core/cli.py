@@ -275,7 +275,8 @@ def _mapping_train(args: argparse.Namespace) -> int:
 def _pipeline(args: argparse.Namespace) -> int:
     from kukapick.mapping.run_pipeline import SHIPPED_DQN, run_pipeline
 
-    report = run_pipeline(args.preset, Path(args.workdir), json_path=Path(args.json) if args.json else None,
+    workdir = Path(args.workdir or f"runs/pipeline_{args.preset}")  # one per preset: see check_reusable
+    report = run_pipeline(args.preset, workdir, json_path=Path(args.json) if args.json else None,
                           dqn=Path(args.dqn) if args.dqn else SHIPPED_DQN)
     print(f"pipeline ({args.preset}): picked {report['successes']}/{report['episodes']} with the detector and "
           f"mapping in the loop; failures {report['failures']}")
@@ -448,7 +449,8 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline = groups.add_parser("pipeline", help="from nothing: dataset, detector, mapping, then a DQN's pick "
                                                   "success with them in the loop")
     pipeline.add_argument("--preset", choices=("quick", "full"), default="quick")
-    pipeline.add_argument("--workdir", type=_output_dir, default="runs/pipeline", metavar="DIR", help="finished stages here are reused")
+    pipeline.add_argument("--workdir", type=_output_dir, metavar="DIR",
+                          help="finished stages here are reused (default runs/pipeline_PRESET)")
     pipeline.add_argument("--json", type=_output_file, metavar="PATH", help="also write the evaluation report here")
     pipeline.add_argument("--dqn", metavar="ZIP",
                           help="the policy to evaluate (default: the shipped models/dqn_default.zip)")

@@ -235,6 +235,13 @@ class MappingSet:
     def per_class(self) -> bool:
         return self.SHARED not in self.models
 
+    @property
+    def classes(self) -> list[str]:
+        """The classes it places: its per-class models', or all of ``OBJECT_CLASSES`` for a shared model."""
+        from kukapick.envs.task import OBJECT_CLASSES
+
+        return sorted(self.models) if self.per_class else list(OBJECT_CLASSES)
+
     def model_for(self, class_name: str) -> BoxToXY:
         model = self.models.get(class_name, self.models.get(self.SHARED))
         if model is None:

@@ -18,6 +18,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from kukapick.envs.task import OBJECT_CLASSES
 from kukapick.mapping.box_to_xy import NOMINAL_CENTRE_HEIGHT_M, MappingSet
 
 
@@ -42,6 +43,14 @@ class VisionPerception:
             raise ValueError(f"redetect_every must be positive, got {redetect_every}")
         self.detector = Detector.load(Path(detector_path))
         self.mapping = MappingSet.load(Path(mapping_path))
+        # The env targets either class: one the detector cannot find or the mapping cannot place would
+        # fail, or miss every detection, only in the episodes that target it, deep into an evaluation.
+        for run, known, path in (("detector", self.detector.config.classes, detector_path),
+                                 ("mapping", self.mapping.classes, mapping_path)):
+            missing = [name for name in OBJECT_CLASSES if name not in known]
+            if missing:
+                raise ValueError(f"{path}: the {run} has no {' or '.join(missing)} class (it has {sorted(known)}),"
+                                 f" and the env targets each of {list(OBJECT_CLASSES)}")
         self.redetect_every = redetect_every
         self.score_threshold = score_threshold
         self.stage_seconds = {"render": 0.0, "detect": 0.0, "map": 0.0}

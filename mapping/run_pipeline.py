@@ -69,6 +69,25 @@ def _rendered_here(data: Path, path: Path) -> bool:
     return len(parts) == 1 or bool(re.fullmatch(r"\.?\d{6}\.(png|xml)(\..+\.tmp)?", parts[1]))
 
 
+def check_reusable(workdir: Path, preset: str) -> None:
+    """Refuse a work folder whose finished stages another preset made: they would be reused as they are
+    and the report labelled with ``preset``. Read from what the stages wrote (the render's image count,
+    the detector's backbone), so folders from before this check are checked too."""
+    from kukapick.detection.presets import PRESETS as DETECTOR_PRESETS
+
+    plan = PRESETS[preset]
+    render_marker, detector_config = workdir / "detector_data" / "render.json", workdir / "detector" / "model.json"
+    found = []
+    if render_marker.is_file() and read_json(render_marker).get("images") != plan["images"]:
+        found.append(f"{render_marker} holds {read_json(render_marker).get('images')} images, not {plan['images']}")
+    backbone = DETECTOR_PRESETS[plan["detector_preset"]]["backbone"]
+    if detector_config.is_file() and read_json(detector_config).get("backbone") != backbone:
+        found.append(f"{detector_config} is a {read_json(detector_config).get('backbone')} detector, not {backbone}")
+    if found:
+        raise ValueError(f"{workdir} holds another preset's stages, which --preset {preset} would reuse: "
+                         f"{'; '.join(found)}. Choose another --workdir")
+
+
 def run_pipeline(preset: str, workdir: Path, json_path: Path | None = None, dqn: Path = SHIPPED_DQN) -> dict[str, Any]:
     from kukapick.agents.evaluate import evaluate, load_policy
     from kukapick.detection.presets import PRESETS as DETECTOR_PRESETS
@@ -82,6 +101,7 @@ def run_pipeline(preset: str, workdir: Path, json_path: Path | None = None, dqn:
     data, detector, mapping_file, mapping = (workdir / "detector_data", workdir / "detector",
                                              workdir / "mapping_data.npz", workdir / "mapping")
     load_policy(Path(dqn))  # a file that is no KukaPick DQN fails now, not after half an hour of stages
+    check_reusable(workdir, preset)
     stage_seconds: dict[str, float] = {}
     clock = time.perf_counter()
 

@@ -50,6 +50,19 @@ def test_detector_perception_needs_its_models(tiny_models):
                  perception_options={"detector": str(tiny_models / "detector")})
 
 
+def test_a_detector_or_mapping_without_a_class_the_env_targets_is_refused_before_any_episode(tiny_models, tmp_path):
+    from kukapick.mapping.box_to_xy import MappingSet
+    from kukapick.mapping.pipeline import VisionPerception
+
+    MappingSet({"duck": BoxToXY()}).save(tmp_path / "duck_mapping" / "mapping.pth")
+    with pytest.raises(ValueError, match=r"duck_mapping: the mapping has no ball class \(it has \['duck'\]\)"):
+        VisionPerception(tiny_models / "detector", tmp_path / "duck_mapping")
+    config = DetectorConfig(classes=["duck"], backbone="tiny", min_size=64, max_size=96)
+    save_model(build_model(config), config, tmp_path / "duck_detector" / "model.pth")
+    with pytest.raises(ValueError, match="duck_detector: the detector has no ball class"):
+        VisionPerception(tmp_path / "duck_detector", tiny_models / "mapping")
+
+
 def test_the_render_stage_renders_an_interrupted_render_again_and_reuses_a_finished_one(tmp_path):
     from kukapick.mapping.run_pipeline import render_stage
 
@@ -75,3 +88,18 @@ def test_the_render_stage_deletes_no_folder_it_did_not_render(tmp_path):
     with pytest.raises(FileExistsError, match=r"detector_data has no render.json and holds .*NOTES.txt, which no render"):
         render_stage(data, 3)
     assert (data / "NOTES.txt").read_text() == "mine" and (data / "train" / "000000.xml").is_file()
+
+
+def test_a_work_folder_of_another_preset_is_refused_not_reused(tmp_path):
+    import json
+
+    from kukapick.mapping.run_pipeline import check_reusable
+
+    (tmp_path / "detector_data").mkdir()
+    (tmp_path / "detector_data" / "render.json").write_text(json.dumps({"images": 1000}))
+    (tmp_path / "detector").mkdir()
+    (tmp_path / "detector" / "model.json").write_text(json.dumps({"backbone": "tiny"}))
+    check_reusable(tmp_path, "quick")  # its own preset's stages
+    with pytest.raises(ValueError, match=r"holds another preset's stages, which --preset full would reuse: .*"
+                                         r"1000 images, not 2000; .*a tiny detector, not resnet50"):
+        check_reusable(tmp_path, "full")
