@@ -22,6 +22,7 @@ import numpy as np
 
 from kukapick.io import load_torch_file, read_json
 from kukapick.machine import cpu_model
+from kukapick.sanet.settings import GAP_RANGE
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RESULTS_MD = Path("docs/RESULTS.md")
@@ -646,6 +647,12 @@ def _ablation_groups(runs: dict[str, Any], main_run: dict[str, Any]) -> list[tup
     return groups or [(runs, None)]
 
 
+def _box_fed_from_depth(run: dict[str, Any]) -> bool:
+    """Whether an RGB-only run's box branch still read the numbers that come from the depth (runs from
+    before its ``depth_free_box`` switch)."""
+    return run["settings"]["ablation"] == "rgb_only" and not run.get("model", {}).get("depth_free_box", False)
+
+
 def _design_note(report: dict[str, Any], reference: dict[str, Any], ignore: tuple[str, ...] = ()) -> str:
     """How a run's network differs from the ``reference``'s other than by its ablation (the vote branch,
     its heading context and its dense loss came later, and the dense loss went again; runs trained before
@@ -654,6 +661,8 @@ def _design_note(report: dict[str, Any], reference: dict[str, Any], ignore: tupl
     def switch(run: dict[str, Any], name: str, before: Any = False) -> Any:
         return run.get("model", {}).get(name, before)
     ablation = report["settings"]["ablation"]
+    if _box_fed_from_depth(report):
+        return ", box branch fed from the depth (see above)"
     if ablation in ("no_point_votes", "rgb_only"):
         return ""
     votes, reference_votes = switch(report, "point_votes"), switch(reference, "point_votes")
@@ -1174,10 +1183,9 @@ Machine: {machine_text(results, main)}.
     kukapick sanet eval --run {run_name} --confusion-dir docs --json docs/results/sanet_quick.json \\
         --test-data {_data_args(test_sets)}
 
-{run['samples']} samples (frame triples with gaps of 2-6 inside one action) from {_sanet_data_text(run)};
-{settings['folds']} folds stratified by action and grouped by episode, early stopping with patience
-{settings['train']['patience']}. Held-out accuracy (%), the shape of the thesis's Table 4.3 (± the folds' sample
-standard deviation):
+{run['samples']} samples ({_sanet_gap_text(run)}) from {_sanet_data_text(run)};
+{settings['folds']} folds stratified by action and grouped by episode, {_sanet_stopping_text(settings['train'])}.
+Held-out accuracy (%), the shape of the thesis's Table 4.3 (± the folds' sample standard deviation):
 
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
@@ -1235,7 +1243,12 @@ standard deviation):
                   " fold 1 is another split): what more data is worth. A row \"trained before ...\" is an earlier"
                   " design, kept beside the current one. All rows are the networks as trained, before the vote"
                   " sharpness is chosen on validation (runs without the vote branch have none to choose, and most"
-                  " runs here predate the step)."]
+                  " runs here predate the step)."
+                  + (" A row \"box branch fed from the depth\" is an RGB-only run from before `--ablation rgb_only` dropped"
+                     " the box numbers that come from the depth (11 of 15: the depth percentiles in the box and the"
+                     " gripper surface's world extent): it measures depth's worth in the frames and crops and the vote"
+                     " branch, not all of it; the corrected ablation has not been run again yet."
+                     if any(map(_box_fed_from_depth, ablations["runs"].values())) else "")]
         for runs, reference in groups:
             same_split = []
             if reference:
@@ -1287,6 +1300,25 @@ standard deviation):
                                                           if value is not None) + "."]
     lines += _sanet_observer_gaps(results)
     return "\n".join(lines)
+
+
+def _sanet_gap_text(run: dict[str, Any]) -> str:
+    """The samples' frame gaps as the run's episodes allow them (a triple t-2g, t-g, t needs 2g + 1 frames)."""
+    frames = _sanet_data(run)[1]
+    low, high = GAP_RANGE
+    fitting = min(high, (frames - 1) // 2) if frames else high
+    limit = f": in episodes of {frames} frames at most {fitting}" if fitting < high else ""
+    return (f"frame triples t-2g, t-g, t, the gap g drawn from {low}-{high} among those inside the episode and"
+            f" one action{limit}")
+
+
+def _sanet_stopping_text(train: dict[str, Any]) -> str:
+    """Early stopping as it could act: a patience of P epochs ends a run after epoch P + 1 at the earliest."""
+    patience, epochs = train["patience"], train["max_epochs"]
+    if epochs > patience + 1:
+        return f"early stopping with patience {patience} (at most {epochs} epochs)"
+    return (f"each fold's best validation epoch of {epochs} kept (early stopping's patience of {patience} cannot"
+            f" end a run of {epochs} epochs early)")
 
 
 def _sanet_main_first(report: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:

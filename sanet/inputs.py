@@ -40,10 +40,10 @@ from kukapick.envs.camera import Camera
 from kukapick.io import read_json
 from kukapick.sanet.labels import HEAD_NAMES
 from kukapick.sanet.recording import LABEL_FIELDS, dataset_camera, dataset_settings, load_shard, occlude_gripper
+from kukapick.sanet.settings import GAP_RANGE
 
 CROP_MIN_PX = 10.0
 CROP_FACTOR = 0.1
-GAP_RANGE = (2, 6)
 #: Depth is fed in units of this many metres (the observer sees the arm 1-2.5 m away).
 DEPTH_SCALE_M = 3.0
 #: Depth percentiles inside the box given to the state heads: the gripper is the nearest thing in
@@ -51,7 +51,9 @@ DEPTH_SCALE_M = 3.0
 BOX_DEPTH_PERCENTILES = (10, 50)
 #: The box's pixels at most this depth percentile are taken for the gripper's surface.
 GRIPPER_SURFACE_PERCENTILE = 50
-BOX_GEOMETRY_SIZE = 4 + len(BOX_DEPTH_PERCENTILES) + 9
+#: The first numbers of :func:`box_geometry`, the box's centre and size: the only ones that need no depth.
+BOX_PLACE_SIZE = 4
+BOX_GEOMETRY_SIZE = BOX_PLACE_SIZE + len(BOX_DEPTH_PERCENTILES) + 9
 
 
 @dataclass(frozen=True)

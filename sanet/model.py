@@ -33,7 +33,8 @@ offset) and adds the X, Y, Z logits of the voted TCP's cell to the state heads'.
 from a pixel depends on the whole gripper's pose, which a pixel's neighbourhood does not show, so the
 branch is conditioned on the top stream's heading features of frame t (``vote_heading``) and its
 dilated convolutions let every pixel see about the whole crop (``vote_dilations``). The ``no_point_votes``
-ablation drops the branch; so does ``rgb_only`` (the points are the depth); ``no_vote_heading`` keeps
+ablation drops the branch; so does ``rgb_only`` (the points are the depth), which also keeps only the
+box's centre and size of the box branch's numbers (``depth_free_box``); ``no_vote_heading`` keeps
 it without the heading features.
 
 Where the sizes differ from the thesis, and why: the thesis's frame is 640 x 480 and every layer
@@ -55,7 +56,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from kukapick.sanet.inputs import BOX_GEOMETRY_SIZE
+from kukapick.sanet.inputs import BOX_GEOMETRY_SIZE, BOX_PLACE_SIZE
 from kukapick.sanet.labels import GRID, NUM_CLASSES
 from kukapick.sanet.settings import ABLATIONS, PRESETS
 
@@ -77,6 +78,9 @@ class SANetConfig:
     relative_xy_branch: bool = True
     temporal_theta: bool = True
     box_geometry: bool = True
+    #: Without depth, the box branch reads only the box's centre and size (:data:`BOX_PLACE_SIZE`); the
+    #: other numbers come from the depth. Runs saved before this switch fed it them all, depth or not.
+    depth_free_box: bool = True
     point_votes: bool = True
     #: The vote branch sees the top stream's heading features of frame t (:class:`PointVotes`).
     vote_heading: bool = True
@@ -91,10 +95,15 @@ class SANetConfig:
     def in_channels(self) -> int:
         return 4 if self.use_depth else 3
 
+    @property
+    def box_geometry_size(self) -> int:
+        """How many of :func:`~kukapick.sanet.inputs.box_geometry`'s numbers the box branch reads."""
+        return BOX_GEOMETRY_SIZE if self.use_depth or not self.depth_free_box else BOX_PLACE_SIZE
+
     @classmethod
     def for_ablation(cls, ablation: str, **sizes) -> SANetConfig:
         """The configuration of one of :data:`ABLATIONS` (``rgb_only`` also drops the vote branch, whose
-        points come from the depth)."""
+        points come from the depth, and the box numbers that come from the depth)."""
         if ablation not in ABLATIONS:
             raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
         return cls(**sizes, use_depth=ablation != "rgb_only", detection=ablation != "no_detection",
@@ -273,7 +282,7 @@ class SANet(nn.Module):
         state_width = 32 + 32  # fc_b_3 and the top stream's heading features of frame t (shared)
         box_width = 0
         if config.box_geometry:
-            self.box_branch = nn.Sequential(nn.Linear(BOX_GEOMETRY_SIZE, 32), nn.ReLU(inplace=True),
+            self.box_branch = nn.Sequential(nn.Linear(config.box_geometry_size, 32), nn.ReLU(inplace=True),
                                             nn.Linear(32, 32), nn.ReLU(inplace=True))
             box_width = 32
             state_width += box_width
@@ -317,7 +326,7 @@ class SANet(nn.Module):
         state_features = [shared]
         out: dict[str, torch.Tensor] = {}
         if self.config.box_geometry:
-            box_features = self.box_branch(box_geometry)
+            box_features = self.box_branch(box_geometry[:, :self.config.box_geometry_size])
             state_features.append(box_features)
             features = torch.cat([features, box_features], dim=1)
         if self.config.relative_xy_branch:

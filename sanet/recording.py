@@ -331,12 +331,14 @@ def load_shard(path: Path, fields: Sequence[str] | None = None) -> dict[str, np.
     unknown = sorted(set(names) - set(SHARD_FIELDS))
     if unknown:
         raise ValueError(f"fields must be among {sorted(SHARD_FIELDS)}, got {unknown}")
+    if not path.is_file():
+        raise SANetDataError(f"{path}: shard not found")
+    if not zipfile.is_zipfile(path):  # np.load would return a .npy's array, or try a text file as a pickle
+        raise SANetDataError(f"{path}: truncated or not an NPZ shard (no zip archive)")
     try:
-        with np.load(path) as archive:
+        with np.load(path, allow_pickle=False) as archive:
             missing = sorted(set(SHARD_FIELDS) - set(archive.files))
             arrays = {name: archive[name] for name in names if name in archive.files}
-    except FileNotFoundError:
-        raise SANetDataError(f"{path}: shard not found") from None
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as error:
         raise SANetDataError(f"{path}: truncated or not an NPZ shard ({error})") from None
     if missing:

@@ -184,9 +184,10 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
         # dilations were settings started at 4 and had 32 channels, dilated 2 and 4. Those saved while
         # the dense vote loss existed name it: a training-only switch, no weights of its own. Those saved
         # before ``detection`` was recorded read as with it: a ``no_detection`` run's settings.json says
-        # otherwise, and the commands that score runs take it from there.
+        # otherwise, and the commands that score runs take it from there. Those saved before
+        # ``depth_free_box`` fed the box branch every number, RGB only or not.
         saved = {"detection": True, "point_votes": False, "vote_heading": False, "vote_sharpness": 4.0,
-                 "vote_channels": 32, "vote_dilations": (2, 4), **checkpoint["config"]}
+                 "vote_channels": 32, "vote_dilations": (2, 4), "depth_free_box": False, **checkpoint["config"]}
         saved.pop("dense_votes", None)
         config = SANetConfig(**lists_as_tuples(saved))
         model = SANet(config).to(device)

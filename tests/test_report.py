@@ -91,7 +91,13 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     assert "for at most 10 epochs on this CPU, with Adam at a learning rate of 0.008." in page
     assert "inputs are 80 x 60 (frame) and 50 x 75 (crops) in the quick preset" in page
     assert "kukapick sanet dataset --out runs/sanet10 --episodes 10 --frames 12 --image-size 480x360 --seed 0" in page
-    assert "100 samples (frame triples with gaps of 2-6 inside one action) from 10 episodes of 12 frames at 480 x 360;" in page
+    assert ("100 samples (frame triples t-2g, t-g, t, the gap g drawn from 2-6 among those inside the episode and one"
+            " action: in episodes of 12 frames at most 5) from 10 episodes of 12 frames at 480 x 360;") in page
+    assert "grouped by episode, early stopping with patience 5 (at most 10 epochs)." in page
+    run["settings"]["train"]["max_epochs"] = 6  # the quick preset's: patience 5 cannot stop it early
+    (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
+    assert ("each fold's best validation epoch of 6 kept (early stopping's patience of 5 cannot end a run of 6 epochs"
+            " early)") in report.results_markdown(root)
     assert "y 10.0% wrong, 97% of those the neighbouring cell" in page and "20%, 20%, 20% of the held-out samples" in page
     assert "TCP is off by 18.4, 18.4, 18.4 mm on average (median 13.0, 13.0, 13.0)" in page and "88.2 / 88.2 / 88.2%" in page
     run["compiled_step"] = True
@@ -424,10 +430,12 @@ def test_sanet_rows_name_the_ablation_and_a_longer_run():
         return {"settings": {"ablation": ablation, "train": {"max_epochs": epochs}}, "folds_run": 1, "episodes": episodes,
                 "mean_accuracy_percent": {name: 50.0 for name in heads}, "sd_accuracy_percent": {name: 0.0 for name in heads}}
 
-    rows = report._sanet_rows({"a": run("rgb_only", 10), "b": run("none", 20), "c": run("none", 10, 600)},
+    corrected = {**run("rgb_only", 10), "model": {"depth_free_box": True}}
+    rows = report._sanet_rows({"a": run("rgb_only", 10), "b": run("none", 20), "c": run("none", 10, 600), "d": corrected},
                               reference=run("none", 10))
-    assert [row[0] for row in rows] == ["without depth (RGB only) (1 fold)", "SA-Net, up to 20 epochs (1 fold)",
-                                        "SA-Net, 600 episodes (1 fold)"]
+    assert [row[0] for row in rows] == ["without depth (RGB only), box branch fed from the depth (see above) (1 fold)",
+                                        "SA-Net, up to 20 epochs (1 fold)", "SA-Net, 600 episodes (1 fold)",
+                                        "without depth (RGB only) (1 fold)"]
     assert rows[0][1:] == ["50.0"] * 5
 
 
@@ -450,7 +458,8 @@ def test_sanet_ablations_are_tabled_per_dataset_against_the_full_model_on_it():
     assert set(first) == {"d", "f"} and first_reference is main_run
     assert set(second) == {"a", "b", "c", "e"} and second_reference is runs["b"]  # the ablations' data, most folds
     rows = report._sanet_rows(second, second_reference)
-    assert [row[0] for row in rows] == ["without depth (RGB only) (1 fold)", "SA-Net (5 folds)", "SA-Net (1 fold)",
+    assert [row[0] for row in rows] == ["without depth (RGB only), box branch fed from the depth (see above) (1 fold)",
+                                        "SA-Net (5 folds)", "SA-Net (1 fold)",
                                         "SA-Net, 1200 episodes of 40 frames (1 fold)"]
     assert report._ablation_groups({"e": runs["e"]}, main_run) == [({"e": runs["e"]}, None)]
     # after the main run's data, the larger datasets first; earlier designs' other sizes join the last table
@@ -510,7 +519,7 @@ def test_sanet_rows_say_which_runs_predate_the_vote_branch():
     assert [row[0] for row in rows] == [
         "without the box branch (phase I's box geometry), trained before the vote branch existed (1 fold)",
         "without the vote branch (the TCP voted from frame t's world points) (1 fold)",
-        "without depth (RGB only) (1 fold)", "without the relative-XY branch (1 fold)",
+        "without depth (RGB only), box branch fed from the depth (see above) (1 fold)", "without the relative-XY branch (1 fold)",
         "SA-Net, trained before the vote branch existed (1 fold)"]
     with_heading = {**run("none", True), "model": {"point_votes": True, "vote_heading": True}}
     rows = report._sanet_rows({"f": run("none", True), "g": {**run("no_vote_heading", True)}, "h": run("none", False)},

@@ -90,6 +90,34 @@ def test_shapes_through_the_network(ablation):
     assert (votes is not None and votes.film is not None) == (ablation not in ("no_point_votes", "rgb_only", "no_vote_heading"))
 
 
+def test_rgb_only_reads_no_number_that_comes_from_the_depth(tmp_path):
+    from kukapick.sanet.inputs import BOX_PLACE_SIZE
+
+    torch.manual_seed(0)
+    config = SANetConfig.for_ablation("rgb_only", **TINY)
+    model = SANet(config).eval()
+    frame, crops = torch.rand(2, config.in_channels + 2, *TINY["frame_hw"]), torch.rand(2, 3, 3, *TINY["crop_hw"])
+    geometry, points = torch.rand(2, BOX_GEOMETRY_SIZE), torch.rand(2, 3, *TINY["crop_hw"])
+    other_depth = geometry.clone()
+    other_depth[:, BOX_PLACE_SIZE:] += 1.0  # the depth percentiles and the surface's world extent
+    other_place = geometry.clone()
+    other_place[:, :BOX_PLACE_SIZE] += 1.0
+    with torch.no_grad():
+        outputs = [model(frame, crops, g, points) for g in (geometry, other_depth, other_place)]
+    assert all(torch.equal(outputs[0][head], outputs[1][head]) for head in ("x", "y", "z"))
+    assert not torch.allclose(outputs[0]["x"], outputs[2]["x"])  # the box's place still counts
+    # a run saved before the switch fed the box branch all the numbers, and loads so
+    from kukapick.sanet.train import load_model, save_checkpoint
+
+    older = SANet(SANetConfig.for_ablation("rgb_only", **TINY, depth_free_box=False))
+    save_checkpoint(tmp_path / "older.pt", older, {})
+    saved = torch.load(tmp_path / "older.pt", weights_only=True)
+    del saved["config"]["depth_free_box"]
+    torch.save(saved, tmp_path / "older.pt")
+    loaded = load_model(tmp_path / "older.pt")[0]
+    assert loaded.box_branch[0].in_features == BOX_GEOMETRY_SIZE and not loaded.config.depth_free_box
+
+
 @pytest.mark.parametrize("preset", sorted(PRESETS))
 def test_each_preset_builds_a_net_for_its_input_sizes(preset):
     sizes = PRESETS[preset].model_sizes()
@@ -457,6 +485,14 @@ def test_bad_shards_are_named(tmp_path):
     truncated.write_bytes(b"PK\x03\x04 not really a zip")
     with pytest.raises(SANetDataError, match="episode_00000.npz: truncated"):
         load_shard(truncated)
+    npy = io.BytesIO()
+    np.save(npy, np.zeros(3))
+    for name, content in (("episode_00010.npz", npy.getvalue()), ("episode_00011.npz", b"rgb,depth\n")):
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(SANetDataError, match=f"{name}: truncated or not an NPZ shard \\(no zip archive\\)"):
+            load_shard(tmp_path / name)
+    with pytest.raises(SANetDataError, match="episode_00012.npz: shard not found"):
+        load_shard(tmp_path / "episode_00012.npz")
     missing = tmp_path / "episode_00001.npz"
     np.savez_compressed(missing, rgb=np.zeros((2, 4, 4, 3), np.uint8))
     with pytest.raises(SANetDataError, match=r"episode_00001.npz: missing array"):
