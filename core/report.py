@@ -1162,7 +1162,8 @@ def _sanet(results: Results) -> str:
     time_goal = run.get("wall_seconds", run["train_seconds"])
     # folds whose command left no time make the sum a lower bound: it can show the goal missed, not met
     time_goal_text = ("not known (some folds' time is not recorded)"
-                      if run.get("untimed_folds") and time_goal <= 45 * 60 else met(time_goal <= 45 * 60))
+                      if (run.get("untimed_folds") or run.get("untimed_commands")) and time_goal <= 45 * 60
+                      else met(time_goal <= 45 * 60))
     commands = _sanet_commands_text(run)
     whole = f"{commands}, each whole" if commands else ", the whole `sanet train` command"
     time_text = (f"Training time {minutes(time_goal)} for the {run['folds_run']} folds"
@@ -1462,9 +1463,12 @@ def _sanet_commands_text(run: dict[str, Any]) -> str:
     for command in run.get("commands", ()):
         parts.append(f"{folds(first, command['folds_trained'])} in {minutes(command['wall_seconds'])}")
         first += command["folds_trained"]
-    if len(parts) < 2:
-        return ""
-    return f" in {len(parts)} `sanet train` commands ({', '.join(parts)})"
+    text = f" in {len(parts)} `sanet train` commands ({', '.join(parts)})" if len(parts) > 1 else ""
+    stopped = run.get("untimed_commands", 0)  # killed or failed before their report: their wall clock is lost
+    if stopped:
+        text += (f"{',' if text else ''} not counting {stopped} `sanet train` command{'s' if stopped > 1 else ''}"
+                 f" stopped before {'their' if stopped > 1 else 'its'} report")
+    return text
 
 
 def _sanet_pose_errors(run: dict[str, Any]) -> str:

@@ -302,8 +302,8 @@ def score_fold(fold_dir: Path, validation: Iterable, test: Iterable, device: str
 
 #: What ``sanet train`` records in ``report.json`` about its own commands beside the folds' summary
 #: (:func:`train_sanet`); :func:`calibrate_run` keeps them.
-RUN_METADATA_KEYS = ("wall_seconds", "commands", "untimed_folds", "torch_threads", "cpu", "compiled_step",
-                     "kept_freed_memory", "fold_seeds")
+RUN_METADATA_KEYS = ("wall_seconds", "commands", "untimed_folds", "untimed_commands", "torch_threads", "cpu",
+                     "compiled_step", "kept_freed_memory", "fold_seeds")
 
 
 def read_report(run: Path) -> dict:
@@ -434,6 +434,11 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     write_json_atomic(settings_path, run_settings)
     report_path = out / "report.json"  # a resumed run's earlier commands, read before this one rewrites it
     earlier_report = read_json(report_path) if report_path.is_file() else None
+    # A command stopped before its report (killed, or failed) leaves this marker, and its wall clock is
+    # lost: the next command counts it, so that the run's wall_seconds is known to be a lower bound.
+    running_path = out / "command_running.json"
+    stopped_commands = read_json(running_path)["stopped_before"] + 1 if running_path.is_file() else 0
+    write_json_atomic(running_path, {"stopped_before": stopped_commands})
     build_cache = partial(InputCache.build, data, shards, samples, settings.frame_hw, settings.crop_hw,
                           detection=config.detection)
     cache = build_cache()
@@ -530,12 +535,16 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     # trained the folds (a resumed run's earlier ones from the report they left).
     report |= _commands_timed(earlier_report, resumed_folds, len(fold_results) - resumed_folds,
                               time.perf_counter() - started_run)
+    untimed_commands = (earlier_report or {}).get("untimed_commands", 0) + stopped_commands
+    if untimed_commands:
+        report["untimed_commands"] = untimed_commands
     report["torch_threads"] = torch.get_num_threads()
     report["cpu"] = machine.cpu_model()  # the times above are this CPU's (kukapick.machine)
     report["fold_seeds"] = [fold_seed(seed, fold) for fold in range(len(fold_results))]  # each fold's initial weights
     report["compiled_step"] = compile_step
     report["kept_freed_memory"] = kept_freed_memory
     write_json_atomic(report_path, report)
+    running_path.unlink()
     return report
 
 

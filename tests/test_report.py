@@ -120,6 +120,13 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     page = report.results_markdown(root)
     assert "(fold 1 by a command that left no time, fold 2 in 4 min 20 s)" in page
     assert "goal under 45 minutes for the quick preset: not known (some folds' time is not recorded)" in page
+    run |= {"commands": [{"folds_trained": 2, "wall_seconds": 260.0}], "untimed_commands": 1}  # killed mid-fold
+    del run["untimed_folds"]
+    (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
+    page = report.results_markdown(root)
+    assert ("Training time 4 min 20 s for the 2 folds not counting 1 `sanet train` command stopped before its report,"
+            " each whole") in page
+    assert "goal under 45 minutes for the quick preset: not known (some folds' time is not recorded)" in page
 
 
 def test_a_later_run_of_the_main_json_is_the_main_command_with_its_overrides(root: Path):

@@ -911,11 +911,14 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     assert report["kept_freed_memory"] is sys.platform.startswith("linux")  # glibc keeps the steps' freed memory
     assert report["cpu"] == cpu_model() and report["fold_seeds"] == [0, 1]  # the CPU of the times; the folds' seeds
     # a resumed run's fold starts from the draw an uninterrupted run gave it, and trains to the same weights
+    assert not (run / "command_running.json").exists() and "untimed_commands" not in report  # it ran to its end
     resumed = tmp_path / "resumed"
     shutil.copytree(run, resumed, ignore=shutil.ignore_patterns("fold_1", "report.json"))
+    (resumed / "command_running.json").write_text(json.dumps({"stopped_before": 0}))  # what a kill leaves
     assert main(["sanet", "train", "--data", str(root), "--out", str(resumed), *train_args]) == 0
     resumed_report = json.loads((resumed / "report.json").read_text())  # fold 1 came with no report: untimed
     assert resumed_report["untimed_folds"] == 1 and [command["folds_trained"] for command in resumed_report["commands"]] == [1]
+    assert resumed_report["untimed_commands"] == 1 and not (resumed / "command_running.json").exists()
     weights = [torch.load(folder / "fold_1" / "model.pt", weights_only=True)["state_dict"] for folder in (run, resumed)]
     assert all(torch.equal(weights[0][name], weights[1][name]) for name in weights[0])
     # a finished fold of another split (the dataset grew since) is not mixed into the report
