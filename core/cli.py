@@ -191,6 +191,15 @@ def _detector_check(args: argparse.Namespace) -> int:
           f"{report['images_without_objects']} without objects")
     for name, stats in report["box_side_px"].items():
         print(f"  {name}: box side {stats['min']:.0f}-{stats['max']:.0f} px (median {stats['median']:.0f})")
+    shown = 5  # of each list below: the JSON report holds them all
+    for found in report["images_not_as_named"][:shown]:
+        print(f"  {found['file']}: <filename> {found['filename']!r} not found, used {found['image']}")
+    if len(report["images_not_as_named"]) > shown:
+        print(f"  ... and {len(report['images_not_as_named']) - shown} more XML files whose image is not the one "
+              f"<filename> names (see --json)")
+    if unannotated := report["images_without_xml"]:
+        print(f"{len(unannotated)} image(s) without XML, left out: {', '.join(unannotated[:shown])}"
+              + (", ..." if len(unannotated) > shown else ""))
     for bad in report["bad_files"]:
         print(f"BAD {bad['reason']}")
     if args.json:
@@ -219,21 +228,23 @@ def _detector_train(args: argparse.Namespace) -> int:
 
 def _detector_eval(args: argparse.Namespace) -> int:
     from kukapick.detection.dataset import load_samples
-    from kukapick.detection.evaluate import evaluate_detector, plot_pr_curves
+    from kukapick.detection.evaluate import evaluate_detector, format_ap, plot_pr_curves
     from kukapick.detection.model import Detector
 
     detector = Detector.load(Path(args.model), classes=args.classes, device=args.device)
-    samples, _ = load_samples(Path(args.data), detector.config.classes,
-                              Path(args.annotations) if args.annotations else None, args.skip_bad)
+    samples, skipped = load_samples(Path(args.data), detector.config.classes,
+                                    Path(args.annotations) if args.annotations else None, args.skip_bad)
+    for problem in skipped:
+        print(f"skipped: {problem}")
     if not samples:
         raise ValueError(f"no usable images in {args.data} to evaluate")
-    report = evaluate_detector(detector, samples)
-    print(f"{report['images']} images: mAP@[.5:.95] {report['map']:.3f}, "
-          + ", ".join(f"AP@{iou} {ap:.3f}" for iou, ap in report["ap"].items())
+    report = {**evaluate_detector(detector, samples), "skipped_files": skipped}
+    print(f"{report['images']} images: mAP@[.5:.95] {format_ap(report['map'])}, "
+          + ", ".join(f"AP@{iou} {format_ap(ap)}" for iou, ap in report["ap"].items())
           + f"; {report['mean_inference_ms']:.0f} ms per image")
     for name, row in report["per_class"].items():
         counts = report["counts_score_0.95_iou_0.8"][name]
-        print(f"  {name}: AP@0.8 {row['ap_0.8']:.3f}, TP {counts['tp']} FN {counts['fn']} FP {counts['fp']}"
+        print(f"  {name}: AP@0.8 {format_ap(row['ap_0.8'])}, TP {counts['tp']} FN {counts['fn']} FP {counts['fp']}"
               " (score > 0.95, IoU > 0.8)")
     if args.pr_png:
         plot_pr_curves(report, Path(args.pr_png))
@@ -390,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     dtrain.add_argument("--preset", choices=sorted(PRESETS), default="full",
                         help="quick: a small CNN trained from scratch on a CPU; full: ResNet-50 FPN (default)")
     dtrain.add_argument("--backbone", choices=("resnet50", "mobilenet_v3", "tiny"), help="overrides the preset")
-    dtrain.add_argument("--weights", default="none", help="none, coco, imagenet (local torch hub cache) or a .pth")
+    dtrain.add_argument("--weights", default="none", help="none, coco, imagenet (local torch hub cache), a .pth or a run folder")
     dtrain.add_argument("--epochs", type=_positive_int, help="default: the preset's")
     dtrain.add_argument("--batch-size", type=_positive_int, help="default: the preset's")
     dtrain.add_argument("--learning-rate", type=float,

@@ -3,9 +3,11 @@
 Reading works on any LabelImg folder, rendered or annotated by a person: XML files beside the images
 or in a folder of their own, ``.jpg``/``.jpeg``/``.png`` images, float coordinates, ``difficult``
 objects. The XML is the index: each file names its image (``filename``), looked up in the image
-folder. Files are always taken in sorted order. Box coordinates are pixel coordinates as LabelImg
-stores them (the drawn corners' canvas positions, truncated; xmin and ymin at least 1), used as they
-are, on the image's pixels as stored (EXIF orientation ignored, as LabelImg ignores it).
+folder (failing that, the image named after the XML or ``filename``'s stem, see ``_image_of``); an
+image no XML belongs to is left out, and counted. Files are always taken in sorted order. Box
+coordinates are pixel coordinates as LabelImg stores them (the drawn corners' canvas positions,
+truncated; xmin and ymin at least 1), used as they are, on the image's pixels as stored (EXIF
+orientation ignored, as LabelImg ignores it).
 """
 
 from __future__ import annotations
@@ -41,10 +43,13 @@ class Sample:
 
 
 # --- finding and validating ---------------------------------------------------------------------
-def find_samples(data_dir: Path, annotations_dir: Path | None = None) -> tuple[list[Sample], list[tuple[str, str]]]:
-    """All usable samples of a LabelImg folder, and ``(file, reason)`` for every file that is not.
+def find_samples(data_dir: Path, annotations_dir: Path | None = None
+                 ) -> tuple[list[Sample], list[tuple[str, str]], list[Path]]:
+    """All usable samples of a LabelImg folder, ``(file, reason)`` for every file that is not, and the
+    images no XML belongs to (LabelImg writes none for an image never saved), all sorted.
 
-    ``annotations_dir`` defaults to ``data_dir``: XML beside the images.
+    ``annotations_dir`` defaults to ``data_dir``: XML beside the images. An XML's image is the file its
+    ``<filename>`` names, else (see :func:`_image_of`) one named after the XML or ``<filename>`` itself.
     """
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
@@ -53,19 +58,41 @@ def find_samples(data_dir: Path, annotations_dir: Path | None = None) -> tuple[l
     xml_files = sorted(xml_dir.glob("*.xml"))
     if not xml_files:
         raise FileNotFoundError(f"no LabelImg .xml files in {xml_dir}")
+    images = sorted(path for path in data_dir.iterdir() if path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES)
+    by_name: dict[str, Path] = {}  # lower-cased: cameras write .JPG, and LabelImg lists those as images too
+    for path in images:
+        by_name.setdefault(path.name.lower(), path)
     samples, bad = [], []
     for xml_path in xml_files:
         try:
             annotation = read_xml(xml_path)
+            samples.append(Sample(xml_path, _image_of(xml_path, annotation.filename, data_dir, by_name), annotation))
         except AnnotationError as error:
             bad.append((str(xml_path), str(error)))
-            continue
-        image_path = data_dir / Path(annotation.filename).name
-        if image_path.suffix.lower() not in IMAGE_SUFFIXES:
-            bad.append((str(xml_path), f"{xml_path}: filename {annotation.filename!r} is not a .jpg/.jpeg/.png"))
-            continue
-        samples.append(Sample(xml_path, image_path, annotation))
-    return samples, bad
+    # An image is annotated when an XML uses it or bears its name (one too broken to say which image it means).
+    claimed = {s.image_path for s in samples}
+    stems = {path.stem for path in xml_files}
+    return samples, bad, [path for path in images if path not in claimed and path.stem not in stems]
+
+
+def _image_of(xml_path: Path, filename: str, data_dir: Path, by_name: dict[str, Path]) -> Path:
+    """The image of an XML: ``<filename>`` in ``data_dir`` if it is there and an image; else, as older
+    LabelImg wrote the stem alone and a renamed image leaves ``<filename>`` stale, ``<xml stem>`` and
+    then ``<filename stem>`` with each image suffix, in any case (``by_name``: the folder's images by
+    lower-cased name). None of them there is an :class:`AnnotationError` saying what was tried."""
+    named = data_dir / Path(filename).name
+    if named.is_file() and named.suffix.lower() in IMAGE_SUFFIXES:
+        return named
+    stems = list(dict.fromkeys((xml_path.stem, Path(filename).stem)))
+    for stem in stems:
+        for suffix in IMAGE_SUFFIXES:
+            if (found := by_name.get(f"{stem}{suffix}".lower())) is not None:
+                return found
+    tried = " or ".join(f"{stem}{'/'.join(IMAGE_SUFFIXES)}" for stem in stems) + " (any case)"
+    if named.is_file():
+        raise AnnotationError(f"{xml_path}: <filename> {filename!r} is not a {'/'.join(IMAGE_SUFFIXES)} image, "
+                              f"and there is no {tried} in {data_dir}")
+    raise AnnotationError(f"{xml_path}: image {named} is missing, and there is no {tried} in {data_dir} either")
 
 
 def validate(sample: Sample, classes: list[str] | None) -> list[str]:
@@ -96,7 +123,7 @@ def validate(sample: Sample, classes: list[str] | None) -> list[str]:
 def check_dataset(data_dir: Path, classes: list[str] | None = None,
                   annotations_dir: Path | None = None) -> dict[str, Any]:
     """The report of ``kukapick detector check``: counts, box statistics and every bad file."""
-    samples, bad = find_samples(data_dir, annotations_dir)
+    samples, bad, unannotated = find_samples(data_dir, annotations_dir)
     good = []
     for sample in samples:
         problems = validate(sample, classes)
@@ -117,13 +144,24 @@ def check_dataset(data_dir: Path, classes: list[str] | None = None,
         "box_side_px": {name: {"min": float(np.min(v)), "median": float(np.median(v)), "max": float(np.max(v))}
                         for name, v in sorted(sides.items())},
         "bad_files": [{"file": file, "reason": reason} for file, reason in bad],
+        # The XML's image when it is not the file <filename> names (found by its stem, see _image_of).
+        "images_not_as_named": [{"file": str(s.xml_path), "filename": s.annotation.filename,
+                                 "image": str(s.image_path)}
+                                for s in good if s.image_path.name != Path(s.annotation.filename).name],
+        "images_without_xml": [str(path) for path in unannotated],
     }
 
 
 def load_samples(data_dir: Path, classes: list[str] | None, annotations_dir: Path | None = None,
                  skip_bad: bool = False) -> tuple[list[Sample], list[str]]:
-    """Valid samples; a bad one raises :class:`AnnotationError` unless ``skip_bad`` (then it is listed)."""
-    samples, bad = find_samples(data_dir, annotations_dir)
+    """Valid samples; a bad one raises :class:`AnnotationError` unless ``skip_bad`` (then it is listed).
+
+    Prints how many images have no XML: they are left out, and LabelImg's way of saying "not annotated"
+    is writing nothing."""
+    samples, bad, unannotated = find_samples(data_dir, annotations_dir)
+    if unannotated:
+        print(f"note: {len(unannotated)} image(s) in {data_dir} have no XML and are left out "
+              f"(`kukapick detector check` names them)")
     problems = [reason for _, reason in bad]
     usable = []
     for sample in samples:

@@ -3,7 +3,11 @@
 AP figures come from torchmetrics' ``MeanAveragePrecision`` (COCO protocol, 101-point interpolation,
 ``faster_coco_eval`` backend): mAP@[.5:.95] and AP50 from its summary; AP at 0.8/0.85/0.9, per class,
 as the mean over recall of its precision array (``extended_summary=True``), which is how COCO turns
-that array into AP. ``difficult`` objects are passed as COCO's ``iscrowd``: neither hits nor misses.
+that array into AP. ``difficult`` objects are passed as COCO's ``iscrowd``: such an object is never a
+miss, and a detection is ignored (neither hit nor false positive) when it hits no other object and at
+least the IoU threshold of *its own* area lies inside the difficult box. An undefined figure (the AP
+of a class with no scored object in the data, torchmetrics' -1) is None: ``null`` in the JSON report,
+"n/a" when printed.
 """
 
 from __future__ import annotations
@@ -58,20 +62,30 @@ def average_precision(predictions: list[dict], targets: list[dict], classes: lis
     precision = extended["precision"].numpy()  # (IoU, recall 101, class, area, max detections)
     label_ids = [int(i) for i in extended["classes"]] if extended["classes"].ndim else [int(extended["classes"])]
 
-    def ap(curve: np.ndarray) -> float:
-        valid = curve[curve > -1]
-        return float(valid.mean()) if valid.size else float("nan")
+    def ap(curve: np.ndarray) -> float | None:
+        valid = curve[curve > -1]  # all -1 for a class with no scored object
+        return float(valid.mean()) if valid.size else None
 
     ap_at = {f"{iou:g}": ap(precision[t, :, :, 0, -1]) for t, iou in enumerate(REPORT_IOUS)}
     per_class = {}
     for k, label_id in enumerate(label_ids):
         name = classes[label_id - 1]
         per_class[name] = {f"ap_{iou:g}": ap(precision[t, :, k, 0, -1]) for t, iou in enumerate(REPORT_IOUS)}
-        per_class[name]["map"] = float(overall["map_per_class"].reshape(-1)[k])
+        per_class[name]["map"] = _defined(overall["map_per_class"].reshape(-1)[k])
     curves = {f"{iou:g}": {classes[label_id - 1]: precision[t, :, k, 0, -1].tolist()
                            for k, label_id in enumerate(label_ids)} for t, iou in enumerate(REPORT_IOUS)}
-    return {"map": float(overall["map"]), "map_50": float(overall["map_50"]), "ap": ap_at,
+    return {"map": _defined(overall["map"]), "map_50": _defined(overall["map_50"]), "ap": ap_at,
             "per_class": per_class, "pr_curves": curves}
+
+
+def _defined(value: torch.Tensor) -> float | None:
+    """A torchmetrics summary figure, None for its -1 ("nothing to score")."""
+    return None if float(value) == -1 else float(value)
+
+
+def format_ap(value: float | None) -> str:
+    """An AP figure for printing: three decimals, or "n/a" when undefined (see the module docstring)."""
+    return "n/a" if value is None else f"{value:.3f}"
 
 
 def compute_map(detector: Detector, samples: list[Sample], classes: list[str]) -> dict[str, Any]:
@@ -84,8 +98,12 @@ def count_matches(predictions: list[dict], targets: list[dict], classes: list[st
                   score_threshold: float = 0.95, iou_threshold: float = 0.8) -> dict[str, dict[str, int]]:
     """TP / FN / FP per class: greedy one-to-one matching, best score first, as the seed's table.
 
-    As in the AP, a difficult object (``iscrowd``) is neither a hit nor a miss, and a detection of it
-    that matches no other object is not a false positive."""
+    Detections scoring above ``score_threshold`` count; a hit has IoU above ``iou_threshold`` with a
+    not yet matched, not difficult object of its class. A difficult object (``iscrowd``) is never a
+    miss, and a detection that hits no other object is not a false positive when its *IoU* with a
+    difficult object exceeds ``iou_threshold``. The AP's rule differs: COCO ignores such a detection
+    when the share of the *detection's own area* inside the difficult box reaches the threshold, so a
+    small detection within a large difficult box is ignored by the AP but a false positive here."""
     counts = {name: {"tp": 0, "fn": 0, "fp": 0} for name in classes}
     for prediction, target in zip(predictions, targets):
         difficult = target["iscrowd"].bool()
@@ -139,7 +157,8 @@ def plot_pr_curves(report: dict[str, Any], png: Path) -> None:
         for name, precision in curves.items():
             precision = np.array(precision)
             axis.plot(recall[precision > -1], precision[precision > -1], label=name)
-        axis.set(title=f"IoU {iou}: AP {report['ap'][iou]:.3f}", xlabel="recall", xlim=(0, 1.01), ylim=(0, 1.02))
+        axis.set(title=f"IoU {iou}: AP {format_ap(report['ap'][iou])}", xlabel="recall", xlim=(0, 1.01),
+                 ylim=(0, 1.02))
         axis.grid(alpha=0.3)
     axes[0].set_ylabel("precision")
     axes[0].legend()

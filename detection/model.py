@@ -15,14 +15,15 @@ detecto's double normalisation, which we reproduce for it alone.
 
 Weights never come from the network: ``none`` trains from scratch; ``coco`` / ``imagenet`` load
 torchvision's own files from the local torch hub cache (``torch.hub.get_dir()/checkpoints``), with an
-error naming the expected file when it is absent; a path loads a checkpoint of ours, a detecto file or
+error naming the expected file when it is absent; a path loads a checkpoint of ours (``model.pth`` or
+its run folder; the box predictor's rows go by class name, see ``_predictor_for``), a detecto file or
 a torchvision state dict. Every file is read with ``torch.load(..., weights_only=True)``.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,8 @@ HUB_FILES = {
 }
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+#: State-dict prefix of the box predictor, the only class-specific part of the model.
+PREDICTOR = "roi_heads.box_predictor."
 
 
 @dataclass
@@ -81,6 +84,32 @@ class DetectorConfig:
             raise ValueError("a detector needs at least one class")
         if len(set(self.classes)) != len(self.classes) or "__background__" in self.classes:
             raise ValueError(f"classes must be distinct names other than __background__, got {self.classes}")
+
+
+def read_config(path: Path) -> DetectorConfig:
+    """A ``model.json``; a missing or unknown key, or a bad value, is a ValueError naming the file."""
+    data = read_json(path)
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object of detector settings, got {type(data).__name__}")
+    known = {f.name for f in fields(DetectorConfig)}
+    required = {f.name for f in fields(DetectorConfig) if f.default is MISSING and f.default_factory is MISSING}
+    problems = []
+    if missing := sorted(required - data.keys()):
+        problems.append(f"missing key(s) {missing}")
+    if unknown := sorted(data.keys() - known):
+        problems.append(f"unknown key(s) {unknown} (known: {sorted(known)})")
+    if problems:
+        raise ValueError(f"{path} is not a detector config: {'; '.join(problems)}")
+    try:
+        return DetectorConfig(**data)
+    except ValueError as error:
+        raise ValueError(f"{path}: {error}") from error
+
+
+def weights_file(path: Path) -> Path:
+    """``path`` itself, or ``path/model.pth`` for a run folder."""
+    path = Path(path)
+    return path / "model.pth" if path.is_dir() else path
 
 
 def build_model(config: DetectorConfig, num_classes: int | None = None) -> FasterRCNN:
@@ -158,7 +187,7 @@ def load_state_dict_file(path: Path) -> dict[str, torch.Tensor]:
 
 
 def initial_model(config: DetectorConfig, weights: str) -> FasterRCNN:
-    """The model training starts from: ``none``, ``coco``, ``imagenet`` or a weights file path."""
+    """The model training starts from: ``none``, ``coco``, ``imagenet``, or a weights file or run folder."""
     if weights == "none":
         return build_model(config)
     if weights == "coco":
@@ -179,15 +208,18 @@ def initial_model(config: DetectorConfig, weights: str) -> FasterRCNN:
         if missing:
             raise ValueError(f"ImageNet weights do not fit the {config.backbone} backbone: missing {missing[:5]}")
         return model
-    state = load_state_dict_file(Path(weights))
-    meta = Path(weights).with_suffix(".json")
-    if meta.is_file():  # one of our model.pth files: its model.json says how its norm layers were built
-        source = DetectorConfig(**read_json(meta))
+    path = weights_file(Path(weights))
+    state = load_state_dict_file(path)
+    meta = path.with_suffix(".json")
+    source_classes = None
+    if meta.is_file():  # one of our model.pth files: its model.json says its classes and how its norm was built
+        source = read_config(meta)
         config.norm, config.frozen_norm_eps = source.norm, source.frozen_norm_eps
+        source_classes = source.classes
     else:  # save_model leaves BatchNorm's step counters out, so only a bare file can be judged by them
         config.norm = "batch" if any(k.endswith("num_batches_tracked") for k in state) else "frozen"
     model = build_model(config)
-    _load_matching(model, state, Path(weights))
+    _load_matching(model, state, path, config.classes, source_classes)
     return model
 
 
@@ -199,19 +231,65 @@ def load_weights(model: nn.Module, state: dict[str, torch.Tensor], source: Path)
         raise ValueError(f"{source} does not fit this detector: missing {missing[:3]}, unexpected {unexpected[:3]}")
 
 
-def _load_matching(model: nn.Module, state: dict[str, torch.Tensor], source: Path) -> None:
-    """Load ``state``; a box predictor for other classes is left at its fresh initialisation."""
+def _load_matching(model: nn.Module, state: dict[str, torch.Tensor], source: Path, classes: list[str],
+                   source_classes: list[str] | None) -> None:
+    """Load ``state`` into ``model`` (built for ``classes``), its box predictor as :func:`_predictor_for` gives it."""
     own = model.state_dict()
-    head = ("roi_heads.box_predictor.",)
-    usable = {k: v for k, v in state.items() if k in own and (own[k].shape == v.shape or not k.startswith(head))}
-    skipped_head = [k for k in state if k.startswith(head) and k in own and own[k].shape != state[k].shape]
-    missing = [k for k in own if k not in usable and not k.startswith(head) and not k.endswith("num_batches_tracked")]
+    body = {k: v for k, v in state.items() if k in own and not k.startswith(PREDICTOR)}
+    missing = [k for k in own if k not in body and not k.startswith(PREDICTOR)
+               and not k.endswith("num_batches_tracked")]
     if missing:
         raise ValueError(f"{source} does not fit a {model.__class__.__name__} of this backbone: "
                          f"missing {missing[:5]}{' ...' if len(missing) > 5 else ''}")
-    model.load_state_dict({**own, **usable})
-    if skipped_head:
+    model.load_state_dict({**own, **body, **_predictor_for(own, state, source, classes, source_classes)})
+
+
+def _predictor_for(own: dict[str, torch.Tensor], state: dict[str, torch.Tensor], source: Path,
+                   classes: list[str], source_classes: list[str] | None) -> dict[str, torch.Tensor]:
+    """The box predictor's tensors of ``state`` for ``classes``, by class name when ``source_classes`` is known.
+
+    ``cls_score`` has one row per label and ``bbox_pred`` a block of 4 (0 is the background, then the
+    classes in order): a class both runs know takes its row(s) from the source, whatever its position;
+    a class the source lacks keeps ``own``'s fresh initialisation. A bare file's class order is unknown:
+    its predictor is taken as it is when its shapes fit, else left out. Each change is printed as a note.
+    """
+    keys = [k for k in own if k.startswith(PREDICTOR)]
+    if source_classes is None:
+        if all(k in state and state[k].shape == own[k].shape for k in keys):
+            return {k: state[k] for k in keys}
         print(f"note: {source} predicts other classes; its box predictor was not loaded")
+        return {}
+    labels, source_labels = len(classes) + 1, len(source_classes) + 1
+    for k in keys:
+        expected = (source_labels * (own[k].shape[0] // labels), *own[k].shape[1:])
+        if k not in state or tuple(state[k].shape) != expected:
+            found = f"has shape {tuple(state[k].shape)}" if k in state else "is absent"
+            raise ValueError(f"{source}: {k} {found}, but the classes {source_classes} of "
+                             f"{source.with_suffix('.json').name} need {expected}")
+    shared = [name for name in classes if name in source_classes]
+    if not shared:
+        print(f"note: {source} was trained for {source_classes}, no class of {classes}; its box predictor was not "
+              f"loaded")
+        return {}
+    fresh = [name for name in classes if name not in shared]
+    unused = [name for name in source_classes if name not in shared]
+    if fresh or unused:
+        print(f"note: {source} was trained for {source_classes}: its box predictor keeps {shared}"
+              + (f", {fresh} start from a fresh initialisation" if fresh else "")
+              + (f", {unused} are dropped" if unused else ""))
+    elif classes != source_classes:
+        print(f"note: {source} was trained for {source_classes}; its box predictor was reordered for {classes}")
+    # Our label -> the source's label for the same name; the background (0) is the background.
+    rows = {0: 0, **{i + 1: source_classes.index(name) + 1 for i, name in enumerate(classes) if name in shared}}
+    predictor = {}
+    for k in keys:
+        width = own[k].shape[0] // labels  # 1 row per label in cls_score, 4 in bbox_pred
+        mine = own[k].clone().reshape(labels, width, *own[k].shape[1:])
+        theirs = state[k].reshape(source_labels, width, *own[k].shape[1:])
+        for ours, their in rows.items():
+            mine[ours] = theirs[their]
+        predictor[k] = mine.reshape(own[k].shape)
+    return predictor
 
 
 @dataclass(frozen=True)
@@ -249,12 +327,11 @@ class Detector:
         A bare file has no ``model.json``: pass ``classes`` (in detecto's order); it is taken to be
         detecto's ResNet-50 with its double input normalisation.
         """
-        path = Path(path)
-        weights = path / "model.pth" if path.is_dir() else path
+        weights = weights_file(path)
         meta = weights.with_suffix(".json")
         state = load_state_dict_file(weights)
         if meta.is_file():
-            config = DetectorConfig(**read_json(meta))
+            config = read_config(meta)
             if classes and classes != config.classes:
                 raise ValueError(f"{weights} was trained for {config.classes}, not {classes}")
         elif classes:

@@ -452,3 +452,167 @@ def test_evaluating_no_sample_from_python_is_a_named_error():
     config = DetectorConfig(classes=["duck", "ball"], backbone="tiny", min_size=64, max_size=64)
     with pytest.raises(ValueError, match="evaluate_detector: no samples to evaluate"):
         evaluate_detector(Detector(build_model(config), config), [])
+
+
+def test_fine_tuning_from_our_own_run_takes_each_class_s_predictor_rows_by_name(tmp_path, capsys):
+    source = DetectorConfig(classes=["duck", "ball"], backbone="tiny", min_size=64, max_size=64)
+    save_model(build_model(source), source, tmp_path / "run" / "model.pth")
+    state = torch.load(tmp_path / "run" / "model.pth", weights_only=True)
+    score, boxes = (state[f"roi_heads.box_predictor.{k}"] for k in ("cls_score.weight", "bbox_pred.weight"))
+    # The classes a fine-tune collects from the data come sorted: the same two in the other order.
+    swapped = DetectorConfig(classes=["ball", "duck"], backbone="tiny", min_size=64, max_size=64)
+    predictor = initial_model(swapped, str(tmp_path / "run" / "model.pth")).roi_heads.box_predictor
+    assert torch.equal(predictor.cls_score.weight, score[[0, 2, 1]])  # the background row stays first
+    assert torch.equal(predictor.bbox_pred.weight.view(3, 4, -1), boxes.view(3, 4, -1)[[0, 2, 1]])
+    assert "was trained for ['duck', 'ball']; its box predictor was reordered for ['ball', 'duck']" in (
+        capsys.readouterr().out)
+    rgb = cv2.cvtColor(np.full((48, 64, 3), 90, np.uint8), cv2.COLOR_BGR2RGB)
+    before = Detector.load(tmp_path / "run").predict(rgb, 0.0)
+    after = Detector(initial_model(swapped, str(tmp_path / "run" / "model.pth")), swapped).predict(rgb, 0.0)
+    assert after.labels == before.labels and np.allclose(after.scores, before.scores)
+    other = DetectorConfig(classes=["duck", "cube"], backbone="tiny", min_size=64, max_size=64)
+    torch.manual_seed(0)
+    fresh = build_model(other).roi_heads.box_predictor.cls_score.weight
+    torch.manual_seed(0)
+    predictor = initial_model(other, str(tmp_path / "run" / "model.pth")).roi_heads.box_predictor
+    assert torch.equal(predictor.cls_score.weight[:2], score[:2])  # background and duck
+    assert torch.equal(predictor.cls_score.weight[2], fresh[2])  # cube: as built
+    assert ("its box predictor keeps ['duck'], ['cube'] start from a fresh initialisation, ['ball'] are dropped"
+            in capsys.readouterr().out)
+    unrelated = DetectorConfig(classes=["cube"], backbone="tiny", min_size=64, max_size=64)
+    torch.manual_seed(0)
+    fresh = build_model(unrelated).roi_heads.box_predictor.cls_score.weight
+    torch.manual_seed(0)
+    assert torch.equal(initial_model(unrelated, str(tmp_path / "run")).roi_heads.box_predictor.cls_score.weight, fresh)
+    assert "no class of ['cube']; its box predictor was not loaded" in capsys.readouterr().out
+    meta = tmp_path / "run" / "model.json"
+    meta.write_text(json.dumps({**json.loads(meta.read_text()), "classes": ["duck", "ball", "cube"]}))
+    with pytest.raises(ValueError, match=r"cls_score\.weight has shape \(3, 256\), but the classes \['duck', 'ball', "
+                                         r"'cube'\] of model\.json need \(4, 256\)"):
+        initial_model(other, str(tmp_path / "run"))
+
+
+def test_a_model_json_with_a_missing_or_unknown_key_names_the_file_and_keys(tmp_path):
+    config = DetectorConfig(classes=["duck", "ball"], backbone="tiny", min_size=64, max_size=64)
+    save_model(build_model(config), config, tmp_path / "run" / "model.pth")
+    meta = tmp_path / "run" / "model.json"
+    saved = json.loads(meta.read_text())
+    meta.write_text(json.dumps({**{k: v for k, v in saved.items() if k != "classes"}, "colour": "red"}))
+    with pytest.raises(ValueError, match=r"run/model\.json is not a detector config: missing key\(s\) \['classes'\]; "
+                                         r"unknown key\(s\) \['colour'\]"):
+        Detector.load(tmp_path / "run")
+    with pytest.raises(ValueError, match=r"run/model\.json is not a detector config"):
+        initial_model(DetectorConfig(classes=["duck", "ball"], backbone="tiny"), str(tmp_path / "run" / "model.pth"))
+    meta.write_text(json.dumps({**saved, "backbone": "vgg"}))
+    with pytest.raises(ValueError, match=r"run/model\.json: backbone must be one of"):
+        Detector.load(tmp_path / "run")
+
+
+def test_a_run_folder_is_accepted_as_weights_like_as_a_model(tmp_path):
+    from kukapick.cli import main
+
+    config = DetectorConfig(classes=["duck", "ball"], backbone="tiny", min_size=64, max_size=64)
+    source = build_model(config)
+    save_model(source, config, tmp_path / "run" / "model.pth")
+    model = initial_model(DetectorConfig(classes=["duck", "ball"], backbone="tiny"), str(tmp_path / "run"))
+    assert all(torch.equal(value, source.state_dict()[key]) for key, value in model.state_dict().items()
+               if not key.endswith("num_batches_tracked"))
+    tiny_dataset(tmp_path / "data" / "train", 2, seed=0)
+    tiny_dataset(tmp_path / "data" / "val", 1, seed=1)
+    assert main(["detector", "train", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "tuned"),
+                 "--weights", str(tmp_path / "run"), "--preset", "quick", "--epochs", "1", "--min-size", "64",
+                 "--max-size", "64"]) == 0
+
+
+def test_an_xml_naming_its_image_by_stem_or_a_stale_name_finds_the_image_beside_it(tmp_path, capsys):
+    from kukapick.cli import main
+
+    tiny_dataset(tmp_path, 7, seed=0)
+
+    def set_filename(xml: str, filename: str) -> None:
+        path = tmp_path / xml
+        path.write_text(re.sub("<filename>[^<]*", f"<filename>{filename}", path.read_text()))
+
+    set_filename("000.xml", "000")  # older LabelImg wrote the stem alone
+    (tmp_path / "001.png").rename(tmp_path / "001.PNG")  # <filename> 001.png, the camera's suffix in capitals
+    set_filename("002.xml", "IMG_0002.jpg")  # the image renamed to the XML's name after annotating
+    (tmp_path / "003.png").rename(tmp_path / "photo.png")
+    set_filename("003.xml", "photo.jpg")  # found by <filename>'s stem
+    for xml in ("004.xml", "005.xml", "006.xml"):
+        set_filename(xml, xml.removesuffix(".xml"))
+    samples, problems = load_samples(tmp_path, ["duck", "ball"])
+    assert problems == [] and [s.image_path.name for s in samples][:4] == ["000.png", "001.PNG", "002.png", "photo.png"]
+    assert main(["detector", "check", "--data", str(tmp_path), "--json", str(tmp_path / "r.json")]) == 0
+    out = capsys.readouterr().out
+    assert f"000.xml: <filename> '000' not found, used {tmp_path / '000.png'}" in out
+    assert "002.xml: <filename> 'IMG_0002.jpg' not found, used" in out and "photo.png" in out
+    assert "... and 2 more XML files whose image is not the one <filename> names" in out  # the first 5 are shown
+    assert len(json.loads((tmp_path / "r.json").read_text())["images_not_as_named"]) == 7
+    (tmp_path / "002.png").unlink()
+    with pytest.raises(AnnotationError, match=r"002\.xml: image .*IMG_0002\.jpg is missing, and there is no "
+                                              r"002\.jpg/\.jpeg/\.png or IMG_0002\.jpg/\.jpeg/\.png \(any case\)"):
+        load_samples(tmp_path, ["duck", "ball"])
+
+
+def test_images_without_xml_are_named_by_check_and_counted_by_train_and_eval(tmp_path, capsys):
+    from kukapick.cli import main
+
+    tiny_dataset(tmp_path, 2, seed=0)
+    names = [f"never_saved_{i}.png" for i in range(5)] + ["never_saved_5.JPG"]
+    for name in names:  # LabelImg writes no XML for an image never saved
+        cv2.imwrite(str(tmp_path / name), np.zeros((48, 64, 3), np.uint8))
+    report = check_dataset(tmp_path)
+    assert report["images"] == 2 and [Path(p).name for p in report["images_without_xml"]] == names
+    assert main(["detector", "check", "--data", str(tmp_path)]) == 0
+    shown = ", ".join(str(tmp_path / name) for name in names[:5])
+    assert f"6 image(s) without XML, left out: {shown}, ...\n" in capsys.readouterr().out
+    assert len(load_samples(tmp_path, ["duck", "ball"])[0]) == 2  # what train and eval call
+    assert f"note: 6 image(s) in {tmp_path} have no XML and are left out" in capsys.readouterr().out
+
+
+def test_eval_skip_bad_lists_each_skipped_file_and_records_it_in_the_report(tmp_path, capsys):
+    from kukapick.cli import main
+
+    config = DetectorConfig(classes=["duck", "ball"], backbone="tiny", min_size=64, max_size=64)
+    save_model(build_model(config), config, tmp_path / "run" / "model.pth")
+    tiny_dataset(tmp_path / "data", 1, seed=0)
+    write_sample(tmp_path / "data", "bad", [BoxAnnotation("duck", 10, 10, 10, 20)])
+    assert main(["detector", "eval", "--model", str(tmp_path / "run"), "--data", str(tmp_path / "data"),
+                 "--skip-bad", "--json", str(tmp_path / "eval.json")]) == 0
+    assert re.search(r"skipped: .*bad\.xml: object 1 \(duck\): box \(10, 10, 10, 20\) has zero area",
+                     capsys.readouterr().out)
+    skipped = json.loads((tmp_path / "eval.json").read_text())["skipped_files"]
+    assert len(skipped) == 1 and "bad.xml: object 1 (duck)" in skipped[0]
+
+
+def test_a_class_without_ground_truth_is_null_in_the_eval_json_and_n_a_when_printed(tmp_path, monkeypatch, capsys):
+    import kukapick.detection.evaluate as evaluate
+    from kukapick.cli import main
+
+    config = DetectorConfig(classes=["duck", "ball"], backbone="tiny", min_size=64, max_size=64)
+    save_model(build_model(config), config, tmp_path / "run" / "model.pth")
+    write_sample(tmp_path / "data", "duck_only", [BoxAnnotation("duck", 10, 10, 26, 26)])
+    found = {"boxes": torch.tensor([[10.0, 10, 26, 26], [30, 20, 44, 34]]), "scores": torch.tensor([0.99, 0.98]),
+             "labels": torch.tensor([1, 2])}  # a ball detected where the data has none
+    monkeypatch.setattr(evaluate, "predictions_of", lambda detector, image: found)
+    assert main(["detector", "eval", "--model", str(tmp_path / "run"), "--data", str(tmp_path / "data"),
+                 "--json", str(tmp_path / "eval.json")]) == 0
+    assert "ball: AP@0.8 n/a, TP 0 FN 0 FP 1" in capsys.readouterr().out
+
+    def refuse(constant: str) -> None:
+        raise AssertionError(f"{constant} in the JSON report")  # what a strict parser refuses
+
+    data = json.loads((tmp_path / "eval.json").read_text(), parse_constant=refuse)
+    assert data["per_class"]["ball"] == {"ap_0.5": None, "ap_0.8": None, "ap_0.85": None, "ap_0.9": None, "map": None}
+    assert data["per_class"]["duck"]["ap_0.8"] == pytest.approx(1.0)
+
+
+def test_a_small_detection_inside_a_difficult_box_is_ignored_by_the_ap_but_a_false_positive_in_the_counts():
+    # As count_matches documents: the AP's crowd rule measures the detection's own area inside the
+    # difficult box (here all of it), the counts the IoU with it (0.06).
+    targets = [{"boxes": torch.tensor([[100.0, 100, 120, 120], [0, 0, 40, 40]]), "labels": torch.tensor([1, 1]),
+                "iscrowd": torch.tensor([0, 1])}]
+    predictions = [{"boxes": torch.tensor([[0.0, 0, 10, 10], [100, 100, 120, 120]]),
+                    "scores": torch.tensor([0.99, 0.98]), "labels": torch.tensor([1, 1])}]
+    assert average_precision(predictions, targets, ["duck"])["ap"]["0.9"] == pytest.approx(1.0)
+    assert count_matches(predictions, targets, ["duck"], 0.5, 0.8) == {"duck": {"tp": 1, "fn": 0, "fp": 1}}
