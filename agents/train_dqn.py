@@ -34,6 +34,7 @@ import yaml
 from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 import kukapick  # noqa: F401  (registers KukaPick-v0)
@@ -116,6 +117,11 @@ def _checked_hyperparam(key: str, value: Any, source: str) -> Any:
     if key in _COUNT_KEYS:
         if not float(value).is_integer():
             raise ValueError(f"{source}: {key} must be a whole number, got {value!r}")
+        # SB3 fails on a zero only once training runs (train_freq), or trains nothing (batch_size)
+        lowest = 0 if key == "learning_starts" else 1
+        if value < lowest and not (key == "gradient_steps" and value == -1):
+            allowed = "-1 (as many as steps collected) or at least 1" if key == "gradient_steps" else f"at least {lowest}"
+            raise ValueError(f"{source}: {key} must be {allowed}, got {value!r}")
         return int(value)
     return value
 
@@ -227,6 +233,9 @@ def train(settings: TrainSettings) -> Path:
     total_steps = int(settings.timesteps or (saved or {}).get("total_timesteps") or params["n_timesteps"])
     obs_mode = "state"
     if settings.policy == "seed":
+        if any(override.partition("=")[0] == "policy_kwargs" for override in settings.overrides):
+            raise ValueError("--hp policy_kwargs=... would be ignored: --policy seed brings its own network "
+                             f"({_describe(SEED_POLICY['policy_kwargs'])})")
         obs_mode = SEED_POLICY["obs_mode"]
         params["policy_kwargs"] = SEED_POLICY["policy_kwargs"]
     dqn_kwargs = {k: v for k, v in params.items() if k not in _ZOO_ONLY_KEYS}
@@ -248,6 +257,8 @@ def train(settings: TrainSettings) -> Path:
         model = DQN.load(checkpoints / "last.zip", device=settings.device,
                          tensorboard_log=str(out / "tensorboard")) if settings.resume else None
         steps_done = 0 if model is None else model.num_timesteps
+        if model is not None:
+            keep_exploration_steps(model, total_steps)
 
         # 3. Environments: N training envs, one evaluation env on seeds of its own. A resumed run's seeds move on
         # by the steps done, so that it does not replay the episodes it began with.
@@ -277,7 +288,7 @@ def train(settings: TrainSettings) -> Path:
                                   log_path=str(out), eval_freq=max(settings.eval_every_steps // settings.n_envs, 1),
                                   deterministic=True, verbose=0)
         if settings.resume:
-            restore_evaluations(evaluation, out / "evaluations.npz")
+            restore_evaluations(evaluation, out / "evaluations.npz", settings.eval_episodes, steps_done)
         # Written once the model is built: settings it cannot be built with leave no run to refuse a rerun.
         if config != saved:
             write_bytes_atomic(out / "config.yml", yaml.safe_dump(config, sort_keys=False).encode())
@@ -308,22 +319,44 @@ def _close_env(env: VecEnv) -> None:
         env.close()
 
 
-def restore_evaluations(evaluation: EvalCallback, evaluations: Path) -> None:
-    """Give a resumed run's ``EvalCallback`` the evaluations logged before it stopped. SB3 starts the
-    callback afresh: its first evaluation would replace a better ``best_model.zip`` and rewrite
-    ``evaluations.npz`` without the earlier rows."""
+def keep_exploration_steps(model: DQN, total_steps: int) -> None:
+    """Keep a resumed model's epsilon decay over the same number of steps when the run's total changes.
+    SB3 schedules it over a fraction of the total; ``learn`` on a longer total would raise epsilon back
+    up (from 0.02 to 0.65 resuming 10 600 steps of 10 600 towards 100 000), a shorter one cut it."""
+    planned = model._total_timesteps  # the total the checkpoint's schedule ran against
+    if planned and planned != total_steps:
+        model.exploration_fraction *= planned / total_steps  # saved with the model: the next resume goes on from it
+        model.exploration_schedule = LinearSchedule(model.exploration_initial_eps, model.exploration_final_eps,
+                                                   model.exploration_fraction)
+
+
+def restore_evaluations(evaluation: EvalCallback, evaluations: Path, episodes: int, steps_done: int) -> None:
+    """Give a resumed run's ``EvalCallback`` the evaluations logged before it stopped, up to the checkpoint's
+    ``steps_done`` (a run killed between a checkpoint and its end logged evaluations of steps it then lost).
+    SB3 starts the callback afresh: its first evaluation would replace a better ``best_model.zip`` and
+    rewrite ``evaluations.npz`` without the earlier rows. Rows of another number of ``episodes`` are
+    refused: SB3 could not save them beside the new ones, and would leave the file broken."""
     if not Path(evaluations).is_file():
         return
     try:
         with np.load(evaluations) as data:
-            evaluation.evaluations_timesteps = data["timesteps"].tolist()
-            evaluation.evaluations_results = data["results"].tolist()
-            evaluation.evaluations_length = data["ep_lengths"].tolist()
-            if "successes" in data:
-                evaluation.evaluations_successes = data["successes"].tolist()
+            timesteps, results, lengths = data["timesteps"], data["results"], data["ep_lengths"]
+            successes = data["successes"] if "successes" in data else None
     except (zipfile.BadZipFile, zlib.error, EOFError, KeyError, ValueError) as error:  # truncated, junk, a field gone
         raise ValueError(f"{evaluations} is not a readable evaluations file "
                          f"({type(error).__name__}: {error})") from None
+    if len(results) and results.shape[1] != episodes:
+        raise ValueError(f"{evaluations} holds evaluations of {results.shape[1]} episodes each: resume with "
+                         f"--eval-episodes {results.shape[1]}, not {episodes}")
+    kept = timesteps <= steps_done
+    if not kept.all():
+        print(f"note: {evaluations}: {int((~kept).sum())} evaluation(s) after the checkpoint's step {steps_done} "
+              "left out (the run was stopped after them, before its next checkpoint)")
+    evaluation.evaluations_timesteps = timesteps[kept].tolist()
+    evaluation.evaluations_results = results[kept].tolist()
+    evaluation.evaluations_length = lengths[kept].tolist()
+    if successes is not None:
+        evaluation.evaluations_successes = successes[kept].tolist()
     if evaluation.evaluations_results:
         evaluation.best_mean_reward = float(max(np.mean(results) for results in evaluation.evaluations_results))
 

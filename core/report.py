@@ -498,7 +498,8 @@ def _pipeline(results: Results) -> str:
     stages = dict(sorted(report["stage_ms_per_step"].items(), key=lambda item: (
         order.index(item[0]) if item[0] in order else len(order), item[0])))
     speed = results.get("env_speed.json")
-    stage_text = ("- Per-stage time per env step, averaged over the evaluation: "
+    stage_text = ("- Per-stage time per env step, averaged over the evaluation (each episode's detection at reset"
+                  " included, which the mean step leaves out, so the stages add up to more): "
                   + ", ".join(f"{name} {value:.{2 if value < 1 else 1}f} ms" for name, value in stages.items())
                   + f"; mean step {report['mean_step_ms']:.1f} ms, {report['mean_episode_ms']:.0f} ms per episode. "
                   f"The original work reported {original['step_ms']} ms per step; our physics-only step is "

@@ -188,10 +188,37 @@ def test_a_corrupt_evaluations_file_is_named(tiny_run, tmp_path):
     for content, problem in ((written[:len(written) // 2], "BadZipFile"), (b"", "EOFError")):
         broken.write_bytes(content)
         with pytest.raises(ValueError, match=re.escape(str(broken)) + f".*{problem}"):
-            restore_evaluations(evaluation, broken)
+            restore_evaluations(evaluation, broken, 1, 200)
     np.savez(broken, timesteps=np.arange(2))  # no results
     with pytest.raises(ValueError, match=re.escape(str(broken)) + ".*results"):
-        restore_evaluations(evaluation, broken)
+        restore_evaluations(evaluation, broken, 1, 200)
+
+
+def test_resume_keeps_only_evaluations_up_to_its_checkpoint_and_of_its_episode_count(tiny_run, tmp_path, capsys):
+    evaluation = EvalCallback(DummyVecEnv([lambda: gym.make("CartPole-v1")]))
+    evaluations = tmp_path / "evaluations.npz"
+    np.savez(evaluations, timesteps=np.array([100, 200, 300]), results=np.array([[1.0], [2.0], [9.0]]),
+             ep_lengths=np.array([[5], [5], [5]]))
+    restore_evaluations(evaluation, evaluations, 1, 200)  # killed after the evaluation at 300, checkpointed at 200
+    assert evaluation.evaluations_timesteps == [100, 200] and evaluation.best_mean_reward == 2.0
+    assert "1 evaluation(s) after the checkpoint's step 200 left out" in capsys.readouterr().out
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    written = (run / "evaluations.npz").read_bytes()
+    with pytest.raises(ValueError, match=r"evaluations of 1 episodes each: resume with --eval-episodes 1, not 3"):
+        resume(run, last_checkpoint_steps(run) + 100, eval_every_steps=50, eval_episodes=3)
+    assert (run / "evaluations.npz").read_bytes() == written  # SB3 used to leave it holding timesteps only
+
+
+def test_a_resume_to_another_total_keeps_epsilon_s_decay_in_steps(tiny_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    model = DQN.load(run / "checkpoints" / "last.zip")
+    planned, decay_steps = model._total_timesteps, model.exploration_fraction * model._total_timesteps
+    train_dqn.keep_exploration_steps(model, 10 * planned)
+    assert model.exploration_fraction * 10 * planned == pytest.approx(decay_steps)
+    progress_remaining = 1 - planned / (10 * planned)  # at the step the checkpoint was written, of the new total
+    assert model.exploration_schedule(progress_remaining) == pytest.approx(model.exploration_final_eps)
 
 
 def test_a_model_that_cannot_be_built_leaves_no_run_and_no_open_envs(tmp_path, monkeypatch):
@@ -203,6 +230,13 @@ def test_a_model_that_cannot_be_built_leaves_no_run_and_no_open_envs(tmp_path, m
     assert made and all(env.was_closed for _, env in made)
     train(TrainSettings(overrides=TINY, **settings))  # the same folder takes the corrected run
     assert (tmp_path / "run" / "model.zip").is_file()
+
+
+def test_seed_policy_refuses_a_policy_kwargs_override_it_would_ignore(tmp_path):
+    with pytest.raises(ValueError, match=r"--hp policy_kwargs=\.\.\. would be ignored: --policy seed brings its own"):
+        train(TrainSettings(out_dir=tmp_path / "seed", policy="seed", timesteps=60,
+                            overrides=TINY + ("policy_kwargs=dict(net_arch=[32, 32])",), progress=False))
+    assert not (tmp_path / "seed").exists()
 
 
 def test_seed_policy_uses_the_original_net(tmp_path):
@@ -303,6 +337,10 @@ def test_unknown_hyperparameters_are_named_with_their_source(tmp_path):
     ("gamma=true", "gamma must be a number, got True"),
     ("exploration_fraction=nan", "exploration_fraction must be a number, got 'nan'"),
     ("learning_starts=10.5", "learning_starts must be a whole number, got 10.5"),
+    ("train_freq=0", "train_freq must be at least 1, got 0"),
+    ("batch_size=0", "batch_size must be at least 1, got 0"),
+    ("learning_starts=-1", "learning_starts must be at least 0, got -1"),
+    ("gradient_steps=0", "gradient_steps must be -1 (as many as steps collected) or at least 1, got 0"),
 ])
 def test_a_hyperparameter_of_the_wrong_kind_is_named_before_any_step(tmp_path, override, message):
     with pytest.raises(ValueError, match=re.escape(f"override {override!r}: {message}")):
