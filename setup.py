@@ -27,7 +27,7 @@ setup(
         "numpy>=1.26,<3",
         "pybullet>=3.2.6,<3.3",
         "gymnasium>=1.0,<1.3",
-        "stable-baselines3>=2.4,<3",
+        "stable-baselines3>=2.7,<3",  # LinearSchedule (train_dqn.keep_exploration_steps)
         "torch>=2.4,<=2.14.1",
         "torchvision>=0.19,<=0.29.1",
         "opencv-python-headless>=4.8,<5",

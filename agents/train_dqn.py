@@ -110,7 +110,11 @@ def _checked_hyperparam(key: str, value: Any, source: str) -> Any:
     if key not in _HYPERPARAM_KEYS:
         raise ValueError(f"{source}: {key!r} is not a DQN hyperparameter "
                          f"(known: {', '.join(sorted(_HYPERPARAM_KEYS))})")
-    if key not in _NUMBER_KEYS or (key == "train_freq" and isinstance(value, (list, tuple))):
+    if key == "train_freq" and isinstance(value, (list, tuple)):  # SB3's (frequency, "step" or "episode")
+        if not value or isinstance(value[0], bool) or not isinstance(value[0], int) or value[0] < 1:
+            raise ValueError(f"{source}: train_freq's frequency must be a whole number of at least 1, got {value!r}")
+        return value
+    if key not in _NUMBER_KEYS:
         return value
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ValueError(f"{source}: {key} must be a number, got {value!r}")
@@ -325,7 +329,9 @@ def keep_exploration_steps(model: DQN, total_steps: int) -> None:
     up (from 0.02 to 0.65 resuming 10 600 steps of 10 600 towards 100 000), a shorter one cut it."""
     planned = model._total_timesteps  # the total the checkpoint's schedule ran against
     if planned and planned != total_steps:
-        model.exploration_fraction *= planned / total_steps  # saved with the model: the next resume goes on from it
+        model.exploration_fraction *= planned / total_steps
+        # saved with the fraction, also when nothing is left to learn: the next resume scales from this pair
+        model._total_timesteps = total_steps
         model.exploration_schedule = LinearSchedule(model.exploration_initial_eps, model.exploration_final_eps,
                                                    model.exploration_fraction)
 

@@ -59,9 +59,9 @@ def find_samples(data_dir: Path, annotations_dir: Path | None = None
     if not xml_files:
         raise FileNotFoundError(f"no LabelImg .xml files in {xml_dir}")
     images = sorted(path for path in data_dir.iterdir() if path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES)
-    by_name: dict[str, Path] = {}  # lower-cased: cameras write .JPG, and LabelImg lists those as images too
+    by_name: dict[str, list[Path]] = {}  # lower-cased: cameras write .JPG, and LabelImg lists those as images too
     for path in images:
-        by_name.setdefault(path.name.lower(), path)
+        by_name.setdefault(path.name.lower(), []).append(path)
     samples, bad = [], []
     for xml_path in xml_files:
         try:
@@ -69,25 +69,29 @@ def find_samples(data_dir: Path, annotations_dir: Path | None = None
             samples.append(Sample(xml_path, _image_of(xml_path, annotation.filename, data_dir, by_name), annotation))
         except AnnotationError as error:
             bad.append((str(xml_path), str(error)))
-    # An image is annotated when an XML uses it or bears its name (one too broken to say which image it means).
+    # An image is annotated when an XML uses it, or when a broken XML (which cannot say what it means) bears its name.
     claimed = {s.image_path for s in samples}
-    stems = {path.stem for path in xml_files}
-    return samples, bad, [path for path in images if path not in claimed and path.stem not in stems]
+    broken_stems = {Path(xml).stem for xml, _ in bad}
+    return samples, bad, [path for path in images if path not in claimed and path.stem not in broken_stems]
 
 
-def _image_of(xml_path: Path, filename: str, data_dir: Path, by_name: dict[str, Path]) -> Path:
+def _image_of(xml_path: Path, filename: str, data_dir: Path, by_name: dict[str, list[Path]]) -> Path:
     """The image of an XML: ``<filename>`` in ``data_dir`` if it is there and an image; else, as older
-    LabelImg wrote the stem alone and a renamed image leaves ``<filename>`` stale, ``<xml stem>`` and
-    then ``<filename stem>`` with each image suffix, in any case (``by_name``: the folder's images by
-    lower-cased name). None of them there is an :class:`AnnotationError` saying what was tried."""
+    LabelImg wrote the stem alone and a renamed image leaves ``<filename>`` stale, the one image named
+    ``<xml stem>``, or else ``<filename stem>``, with an image suffix in any case (``by_name``: the
+    folder's images by lower-cased name). None, or more than one for a stem (``a.jpg`` beside
+    ``a.png``), is an :class:`AnnotationError` saying what was tried or found."""
     named = data_dir / Path(filename).name
     if named.is_file() and named.suffix.lower() in IMAGE_SUFFIXES:
         return named
     stems = list(dict.fromkeys((xml_path.stem, Path(filename).stem)))
     for stem in stems:
-        for suffix in IMAGE_SUFFIXES:
-            if (found := by_name.get(f"{stem}{suffix}".lower())) is not None:
-                return found
+        found = [path for suffix in IMAGE_SUFFIXES for path in by_name.get(f"{stem}{suffix}".lower(), [])]
+        if len(found) > 1:
+            raise AnnotationError(f"{xml_path}: <filename> {filename!r} names no image here, and "
+                                  f"{', '.join(path.name for path in found)} could each be it: fix <filename>")
+        if found:
+            return found[0]
     tried = " or ".join(f"{stem}{'/'.join(IMAGE_SUFFIXES)}" for stem in stems) + " (any case)"
     if named.is_file():
         raise AnnotationError(f"{xml_path}: <filename> {filename!r} is not a {'/'.join(IMAGE_SUFFIXES)} image, "

@@ -175,15 +175,27 @@ def hub_weights_path(backbone: str, weights: str) -> Path:
 
 def load_state_dict_file(path: Path) -> dict[str, torch.Tensor]:
     """A state dict from a .pth file, unpickled safely; our resume checkpoints hold it under 'model'."""
+    return _read_weights(path)[0]
+
+
+def _read_weights(path: Path) -> tuple[dict[str, torch.Tensor], DetectorConfig | None]:
+    """:func:`load_state_dict_file`'s state dict, and the config a training checkpoint of ours (a run's
+    ``last.pth``) holds beside it (None for any other file)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"weights file not found: {path}")
     state = load_torch_file(path, "a torch weights file")
+    saved = None
     if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
-        state = state["model"]
+        saved, state = state.get("config"), state["model"]
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ValueError(f"{path} does not hold a state dict of tensors")
-    return state
+    if not isinstance(saved, dict):
+        return state, None
+    try:
+        return state, DetectorConfig(**saved)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{path}: its saved config is not a detector config ({error})") from None
 
 
 def initial_model(config: DetectorConfig, weights: str) -> FasterRCNN:
@@ -209,11 +221,11 @@ def initial_model(config: DetectorConfig, weights: str) -> FasterRCNN:
             raise ValueError(f"ImageNet weights do not fit the {config.backbone} backbone: missing {missing[:5]}")
         return model
     path = weights_file(Path(weights))
-    state = load_state_dict_file(path)
+    state, checkpoint_config = _read_weights(path)
     meta = path.with_suffix(".json")
+    source = read_config(meta) if meta.is_file() else checkpoint_config
     source_classes = None
-    if meta.is_file():  # one of our model.pth files: its model.json says its classes and how its norm was built
-        source = read_config(meta)
+    if source is not None:  # one of our files: it says its classes and how its norm layers were built
         config.norm, config.frozen_norm_eps = source.norm, source.frozen_norm_eps
         source_classes = source.classes
     else:  # save_model leaves BatchNorm's step counters out, so only a bare file can be judged by them

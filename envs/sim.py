@@ -68,6 +68,10 @@ class Simulation:
         self.table_id = self.load_urdf("table/table.urdf", layout.table_position_m, fixed=True)
         self.tray_id = self.load_urdf("tray/traybox.urdf", layout.tray_position_m, fixed=True)
 
+    def __reduce__(self):
+        # A copy would share the client, and the finalizer of whichever went first would disconnect it.
+        raise TypeError("a Simulation owns a PyBullet client and cannot be copied or pickled; make another")
+
     def load_urdf(
         self,
         file_name: str,

@@ -186,16 +186,37 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
         # before ``detection`` was recorded read as with it: a ``no_detection`` run's settings.json says
         # otherwise, and the commands that score runs take it from there. Those saved before
         # ``depth_free_box`` fed the box branch every number, RGB only or not.
-        saved = {"detection": True, "point_votes": False, "vote_heading": False, "vote_sharpness": 4.0,
-                 "vote_channels": 32, "vote_dilations": (2, 4), "depth_free_box": False, **checkpoint["config"]}
-        saved.pop("dense_votes", None)
-        config = SANetConfig(**lists_as_tuples(saved))
+        config = saved_config(checkpoint["config"])
         model = SANet(config).to(device)
         model.load_state_dict(checkpoint["state_dict"])
     except (KeyError, TypeError, RuntimeError, ValueError) as error:
         raise ValueError(f"{path} is not an SA-Net checkpoint: {error}") from error
     model.eval()
     return model, checkpoint
+
+
+def saved_config(saved: dict) -> SANetConfig:
+    """The :class:`SANetConfig` a checkpoint's ``config`` dict describes, those of older designs included
+    (the defaults :func:`load_model` documents)."""
+    fields = {"detection": True, "point_votes": False, "vote_heading": False, "vote_sharpness": 4.0,
+              "vote_channels": 32, "vote_dilations": (2, 4), "depth_free_box": False, **saved}
+    fields.pop("dense_votes", None)
+    return SANetConfig(**lists_as_tuples(fields))
+
+
+def _check_design(path: Path, checkpoint: dict, config: SANetConfig) -> None:
+    """Refuse a fold file of another network than ``config``'s (a run begun before a design change, e.g.
+    ``--ablation rgb_only``'s depth-free box branch): it would not load, or mix two designs in one report."""
+    try:
+        saved = saved_config(checkpoint["config"])
+    except (KeyError, TypeError, ValueError) as error:
+        raise ValueError(f"{path} is not an SA-Net checkpoint: {error}") from None
+    # depth_free_box counts only where it changes the box branch (RGB only): older runs' files lack it
+    names = [name for name in config.to_dict() if name != "depth_free_box"] + ["box_geometry_size"]
+    changes = [f"{name}: {getattr(saved, name)!r} -> {getattr(config, name)!r}" for name in names
+               if getattr(saved, name) != getattr(config, name)]
+    if changes:
+        raise ValueError(f"{path} was trained with another network ({'; '.join(changes)}): choose another --out")
 
 
 def lists_as_tuples(fields: dict) -> dict:
@@ -454,6 +475,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
         if result_path.exists():
             result = read_json(result_path)
             _check_split(result_path, {key: result[key] for key in split if key in result}, split, data)
+            _check_design(fold_dir / "model.pt", load_torch_file(fold_dir / "model.pt", "an SA-Net checkpoint"), config)
             fold_results.append(result)
             resumed_folds += 1
             continue
@@ -483,6 +505,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             checkpoint = load_torch_file(checkpoint_path, "an SA-Net fold checkpoint; delete it to train the fold"
                                          " afresh", device)
             _check_split(checkpoint_path, checkpoint["state"].get("split", {}), split, data)
+            _check_design(checkpoint_path, checkpoint, config)
             model.load_state_dict(checkpoint["state_dict"])
             optimiser.load_state_dict(checkpoint["optimiser"])
             scheduler.load_state_dict(checkpoint["scheduler"])

@@ -485,6 +485,12 @@ def test_fine_tuning_from_our_own_run_takes_each_class_s_predictor_rows_by_name(
     torch.manual_seed(0)
     assert torch.equal(initial_model(unrelated, str(tmp_path / "run")).roi_heads.box_predictor.cls_score.weight, fresh)
     assert "no class of ['cube']; its box predictor was not loaded" in capsys.readouterr().out
+    # a training checkpoint (a run's last.pth: no model.json beside it) names its classes in its config
+    from dataclasses import asdict
+
+    torch.save({"model": state, "config": asdict(source), "epoch": 1}, tmp_path / "last.pth")
+    predictor = initial_model(swapped, str(tmp_path / "last.pth")).roi_heads.box_predictor
+    assert torch.equal(predictor.cls_score.weight, score[[0, 2, 1]])
     meta = tmp_path / "run" / "model.json"
     meta.write_text(json.dumps({**json.loads(meta.read_text()), "classes": ["duck", "ball", "cube"]}))
     with pytest.raises(ValueError, match=r"cls_score\.weight has shape \(3, 256\), but the classes \['duck', 'ball', "
@@ -548,6 +554,15 @@ def test_an_xml_naming_its_image_by_stem_or_a_stale_name_finds_the_image_beside_
     assert "002.xml: <filename> 'IMG_0002.jpg' not found, used" in out and "photo.png" in out
     assert "... and 2 more XML files whose image is not the one <filename> names" in out  # the first 5 are shown
     assert len(json.loads((tmp_path / "r.json").read_text())["images_not_as_named"]) == 7
+    cv2.imwrite(str(tmp_path / "000.jpg"), np.zeros((48, 64, 3), np.uint8))  # a second image for the stem '000'
+    with pytest.raises(AnnotationError, match=r"000\.xml: <filename> '000' names no image here, and 000\.jpg, "
+                                              r"000\.png could each be it: fix <filename>"):
+        load_samples(tmp_path, ["duck", "ball"])
+    (tmp_path / "000.jpg").unlink()
+    cv2.imwrite(str(tmp_path / "004.jpg"), np.zeros((48, 64, 3), np.uint8))
+    set_filename("004.xml", "004.png")  # names its image: the .jpg beside it is an image without XML
+    assert [Path(p).name for p in check_dataset(tmp_path)["images_without_xml"]] == ["004.jpg"]
+    (tmp_path / "004.jpg").unlink()
     (tmp_path / "002.png").unlink()
     with pytest.raises(AnnotationError, match=r"002\.xml: image .*IMG_0002\.jpg is missing, and there is no "
                                               r"002\.jpg/\.jpeg/\.png or IMG_0002\.jpg/\.jpeg/\.png \(any case\)"):

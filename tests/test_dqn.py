@@ -219,6 +219,10 @@ def test_a_resume_to_another_total_keeps_epsilon_s_decay_in_steps(tiny_run, tmp_
     assert model.exploration_fraction * 10 * planned == pytest.approx(decay_steps)
     progress_remaining = 1 - planned / (10 * planned)  # at the step the checkpoint was written, of the new total
     assert model.exploration_schedule(progress_remaining) == pytest.approx(model.exploration_final_eps)
+    # a resume to a shorter total learns nothing but saves the model: the next resume must not scale twice
+    train_dqn.keep_exploration_steps(model, planned // 2)
+    train_dqn.keep_exploration_steps(model, 4 * planned)
+    assert model.exploration_fraction * 4 * planned == pytest.approx(decay_steps)
 
 
 def test_a_model_that_cannot_be_built_leaves_no_run_and_no_open_envs(tmp_path, monkeypatch):
@@ -341,6 +345,7 @@ def test_unknown_hyperparameters_are_named_with_their_source(tmp_path):
     ("batch_size=0", "batch_size must be at least 1, got 0"),
     ("learning_starts=-1", "learning_starts must be at least 0, got -1"),
     ("gradient_steps=0", "gradient_steps must be -1 (as many as steps collected) or at least 1, got 0"),
+    ("train_freq=[0, step]", "train_freq's frequency must be a whole number of at least 1, got [0, 'step']"),
 ])
 def test_a_hyperparameter_of_the_wrong_kind_is_named_before_any_step(tmp_path, override, message):
     with pytest.raises(ValueError, match=re.escape(f"override {override!r}: {message}")):

@@ -154,6 +154,20 @@ def test_an_env_dropped_without_close_frees_its_client():
     assert not p.isConnected(client)
 
 
+def test_an_env_cannot_be_copied_into_a_second_owner_of_its_client():
+    import copy
+
+    env = KukaPickEnv()
+    try:
+        for duplicate in (copy.copy, copy.deepcopy):
+            with pytest.raises(TypeError, match="owns a PyBullet client and cannot be copied"):
+                duplicate(env.sim)
+        with pytest.raises(TypeError, match="owns a PyBullet client"):
+            copy.deepcopy(env)
+    finally:
+        env.close()
+
+
 @pytest.mark.parametrize(("options", "message"), [({"scale_range": (0.8, 3.0)}, "cannot be placed"),
                                                   ({"scale_range": (0, 1)}, "scale_range must be")])
 def test_a_rejected_argument_leaves_no_client_connected(options, message):

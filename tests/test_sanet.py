@@ -116,6 +116,14 @@ def test_rgb_only_reads_no_number_that_comes_from_the_depth(tmp_path):
     torch.save(saved, tmp_path / "older.pt")
     loaded = load_model(tmp_path / "older.pt")[0]
     assert loaded.box_branch[0].in_features == BOX_GEOMETRY_SIZE and not loaded.config.depth_free_box
+    # and a fold of it is not resumed, nor reused, by an RGB-only run of the current design
+    from kukapick.sanet.train import _check_design
+
+    with pytest.raises(ValueError, match=r"older\.pt was trained with another network \(box_geometry_size: 15 -> 4\)"):
+        _check_design(tmp_path / "older.pt", saved, config)
+    _check_design(tmp_path / "older.pt", saved, SANetConfig.for_ablation("rgb_only", **TINY, depth_free_box=False))
+    full = SANetConfig.for_ablation("none", **TINY)  # with depth the switch changes nothing: older runs resume
+    _check_design(tmp_path / "older.pt", {"config": {**full.to_dict(), "depth_free_box": False}}, full)
 
 
 @pytest.mark.parametrize("preset", sorted(PRESETS))
