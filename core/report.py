@@ -654,6 +654,22 @@ def _box_fed_from_depth(run: dict[str, Any]) -> bool:
     return run["settings"]["ablation"] == "rgb_only" and not run.get("model", {}).get("depth_free_box", False)
 
 
+def _rgb_only_note(runs: dict[str, dict[str, Any]]) -> str:
+    """What the ablations' RGB-only rows measure, where some are from before the box branch went depth-free."""
+    if not any(map(_box_fed_from_depth, runs.values())):
+        return ""
+    corrected = [(name, run) for name, run in runs.items()
+                 if run["settings"]["ablation"] == "rgb_only" and not _box_fed_from_depth(run)]
+    note = (" A row \"box branch fed from the depth\" is an RGB-only run from before `--ablation rgb_only` dropped"
+            " the box numbers that come from the depth (11 of 15: the depth percentiles in the box and the"
+            " gripper surface's world extent): it measures depth's worth in the frames, the crops and the vote"
+            " branch, not all of it; ")
+    if not corrected:
+        return note + "the corrected ablation has not been run again yet."
+    names = ", ".join(f"`{name}`" for name, _ in corrected)
+    return note + f"an RGB-only row without that label is the corrected ablation ({names})."
+
+
 def _design_note(report: dict[str, Any], reference: dict[str, Any], ignore: tuple[str, ...] = ()) -> str:
     """How a run's network differs from the ``reference``'s other than by its ablation (the vote branch,
     its heading context and its dense loss came later, and the dense loss went again; runs trained before
@@ -1246,11 +1262,7 @@ Held-out accuracy (%), the shape of the thesis's Table 4.3 (± the folds' sample
                   " design, kept beside the current one. All rows are the networks as trained, before the vote"
                   " sharpness is chosen on validation (runs without the vote branch have none to choose, and most"
                   " runs here predate the step)."
-                  + (" A row \"box branch fed from the depth\" is an RGB-only run from before `--ablation rgb_only` dropped"
-                     " the box numbers that come from the depth (11 of 15: the depth percentiles in the box and the"
-                     " gripper surface's world extent): it measures depth's worth in the frames and crops and the vote"
-                     " branch, not all of it; the corrected ablation has not been run again yet."
-                     if any(map(_box_fed_from_depth, ablations["runs"].values())) else "")]
+                  + _rgb_only_note(ablations["runs"])]
         for runs, reference in groups:
             same_split = []
             if reference:

@@ -780,3 +780,13 @@ def test_the_observer_s_peak_memory_is_in_mb_and_an_older_report_s_mib_converted
     _edit(root, "sanet_observe.json", observed(peak_memory_bytes=750_000_000))
     page = report.results_markdown(root)
     assert "| 750 MB | 742 MB |" in page and "peak memory under 742 MB **not met**" in page
+
+
+def test_the_rgb_only_note_says_whether_the_corrected_ablation_was_run():
+    def run(depth_free: bool | None) -> dict:
+        return {"settings": {"ablation": "rgb_only"}, **({} if depth_free is None else {"model": {"depth_free_box": depth_free}})}
+
+    assert report._rgb_only_note({"a": run(True)}) == ""  # no row fed from the depth: nothing to explain
+    assert report._rgb_only_note({"old": run(None)}).endswith("the corrected ablation has not been run again yet.")
+    assert report._rgb_only_note({"old": run(None), "new": run(True)}).endswith(
+        "an RGB-only row without that label is the corrected ablation (`new`).")
