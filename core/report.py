@@ -658,7 +658,7 @@ def _rgb_only_note(runs: dict[str, dict[str, Any]]) -> str:
     """What the ablations' RGB-only rows measure, where some are from before the box branch went depth-free."""
     if not any(map(_box_fed_from_depth, runs.values())):
         return ""
-    corrected = [(name, run) for name, run in runs.items()
+    corrected = [name for name, run in runs.items()
                  if run["settings"]["ablation"] == "rgb_only" and not _box_fed_from_depth(run)]
     note = (" A row \"box branch fed from the depth\" is an RGB-only run from before `--ablation rgb_only` dropped"
             " the box numbers that come from the depth (11 of 15: the depth percentiles in the box and the"
@@ -666,7 +666,7 @@ def _rgb_only_note(runs: dict[str, dict[str, Any]]) -> str:
             " branch, not all of it; ")
     if not corrected:
         return note + "the corrected ablation has not been run again yet."
-    names = ", ".join(f"`{name}`" for name, _ in corrected)
+    names = ", ".join(f"`{name}`" for name in corrected)
     return note + f"an RGB-only row without that label is the corrected ablation ({names})."
 
 

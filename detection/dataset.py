@@ -49,7 +49,7 @@ def find_samples(data_dir: Path, annotations_dir: Path | None = None
     images no XML belongs to (LabelImg writes none for an image never saved), all sorted.
 
     ``annotations_dir`` defaults to ``data_dir``: XML beside the images. An XML's image is the file its
-    ``<filename>`` names, else (see :func:`_image_of`) one named after the XML or ``<filename>`` itself.
+    ``<filename>`` names, else (see :func:`_image_of`) the one image with the XML's or ``<filename>``'s stem.
     """
     data_dir = Path(data_dir)
     if not data_dir.is_dir():

@@ -78,11 +78,13 @@ def check_reusable(workdir: Path, preset: str) -> None:
     plan = PRESETS[preset]
     render_marker, detector_config = workdir / "detector_data" / "render.json", workdir / "detector" / "model.json"
     found = []
-    if render_marker.is_file() and read_json(render_marker).get("images") != plan["images"]:
-        found.append(f"{render_marker} holds {read_json(render_marker).get('images')} images, not {plan['images']}")
+    images = read_json(render_marker).get("images") if render_marker.is_file() else plan["images"]
+    if images != plan["images"]:
+        found.append(f"{render_marker} holds {images} images, not {plan['images']}")
     backbone = DETECTOR_PRESETS[plan["detector_preset"]]["backbone"]
-    if detector_config.is_file() and read_json(detector_config).get("backbone") != backbone:
-        found.append(f"{detector_config} is a {read_json(detector_config).get('backbone')} detector, not {backbone}")
+    built = read_json(detector_config).get("backbone") if detector_config.is_file() else backbone
+    if built != backbone:
+        found.append(f"{detector_config} is a {built} detector, not {backbone}")
     if found:
         raise ValueError(f"{workdir} holds another preset's stages, which --preset {preset} would reuse: "
                          f"{'; '.join(found)}. Choose another --workdir")

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-#: ``kukapick sanet train --ablation``: the thesis's four (Tables 4.7-4.10) and one per addition to it
-#: (:class:`kukapick.sanet.model.SANetConfig.for_ablation`).
 #: The frame gaps g of a sample's triple t-2g, t-g, t (frames), as in the thesis.
 GAP_RANGE = (2, 6)
+#: ``kukapick sanet train --ablation``: the thesis's four (Tables 4.7-4.10) and one per addition to it
+#: (:class:`kukapick.sanet.model.SANetConfig.for_ablation`).
 ABLATIONS = ("none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_detection", "no_box_geometry",
              "no_point_votes", "no_vote_heading")
 #: ``kukapick sanet dataset --condition``: the robustness sets of the thesis's Tables 4.5 and 4.6.

@@ -179,13 +179,6 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
         raise FileNotFoundError(f"SA-Net checkpoint not found: {path}")
     checkpoint = load_torch_file(path, "an SA-Net checkpoint", device)
     try:
-        # Checkpoints saved before the vote branch (its heading context) existed lack the switch: they
-        # were without it; those saved before the starting sharpness and the vote branch's width and
-        # dilations were settings started at 4 and had 32 channels, dilated 2 and 4. Those saved while
-        # the dense vote loss existed name it: a training-only switch, no weights of its own. Those saved
-        # before ``detection`` was recorded read as with it: a ``no_detection`` run's settings.json says
-        # otherwise, and the commands that score runs take it from there. Those saved before
-        # ``depth_free_box`` fed the box branch every number, RGB only or not.
         config = saved_config(checkpoint["config"])
         model = SANet(config).to(device)
         model.load_state_dict(checkpoint["state_dict"])
@@ -196,8 +189,14 @@ def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
 
 
 def saved_config(saved: dict) -> SANetConfig:
-    """The :class:`SANetConfig` a checkpoint's ``config`` dict describes, those of older designs included
-    (the defaults :func:`load_model` documents)."""
+    """The :class:`SANetConfig` a checkpoint's ``config`` dict describes, those of older designs included."""
+    # Checkpoints saved before the vote branch (its heading context) existed lack the switch: they
+    # were without it; those saved before the starting sharpness and the vote branch's width and
+    # dilations were settings started at 4 and had 32 channels, dilated 2 and 4. Those saved while
+    # the dense vote loss existed name it: a training-only switch, no weights of its own. Those saved
+    # before ``detection`` was recorded read as with it: a ``no_detection`` run's settings.json says
+    # otherwise, and the commands that score runs take it from there. Those saved before
+    # ``depth_free_box`` fed the box branch every number, RGB only or not.
     fields = {"detection": True, "point_votes": False, "vote_heading": False, "vote_sharpness": 4.0,
               "vote_channels": 32, "vote_dilations": (2, 4), "depth_free_box": False, **saved}
     fields.pop("dense_votes", None)
