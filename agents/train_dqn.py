@@ -44,8 +44,13 @@ from kukapick.io import save_figure_atomic, settings_changes, write_bytes_atomic
 ENV_ID = "KukaPick-v0"
 from kukapick.agents.hyperparams import DEFAULT_HYPERPARAMS  # noqa: E402
 SEED_POLICY = {"obs_mode": "seed", "policy_kwargs": {"net_arch": [10, 10, 10], "activation_fn": torch.nn.Tanh}}
-#: Keys of the zoo format that are not DQN constructor arguments.
-_ZOO_ONLY_KEYS = ("n_timesteps", "policy", "env_wrapper", "normalize", "frame_stack", "callback", "n_envs")
+#: Keys of the zoo format that are not DQN constructor arguments, and that ``train`` applies itself.
+_ZOO_ONLY_KEYS = ("n_timesteps", "policy")
+#: Keys of the zoo format that ``train`` does not apply: refused, since dropping them would train otherwise
+#: than ``config.yml`` (and rl_zoo3, on the same file) says.
+_ZOO_UNAPPLIED_KEYS = {"n_envs": "pass --n-envs instead", "normalize": "kukapick train does not wrap VecNormalize",
+                       "frame_stack": "kukapick train stacks no frames", "env_wrapper": "kukapick train adds no wrappers",
+                       "callback": "kukapick train adds no callbacks"}
 _DQN_PARAMETERS = inspect.signature(DQN.__init__).parameters
 #: The keys a hyperparameter file or override may set: DQN's constructor arguments, less those that ``train``
 #: passes itself (from its own options: a second value would be a TypeError), plus the zoo-only keys.
@@ -85,7 +90,7 @@ def load_hyperparams(path: Path, overrides: tuple[str, ...] = ()) -> dict[str, A
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"hyperparameter file not found: {path}")
-    document = yaml.safe_load(path.read_text()) or {}
+    document = _read_yaml(path) or {}
     if not isinstance(document, dict):
         raise ValueError(f"{path} is not a zoo hyperparameter file: its YAML is a {type(document).__name__}, not a"
                          f" mapping with a {ENV_ID} block")
@@ -103,10 +108,20 @@ def load_hyperparams(path: Path, overrides: tuple[str, ...] = ()) -> dict[str, A
     return params
 
 
+def _read_yaml(path: Path) -> Any:
+    """``path``'s YAML document; a file that is not YAML (or not text) is a ValueError naming it."""
+    try:
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path} is not a YAML file: {error}") from None
+
+
 def _checked_hyperparam(key: str, value: Any, source: str) -> Any:
     """``value``, a count as an int (``batch_size: 128.0`` or ``!!float 2.5e5``: SB3 needs ints there);
     refused where DQN does not take the key (a typo would otherwise fail deep inside SB3, or be ignored) or
     a numeric key's value is of the wrong kind (``train_freq`` may also be SB3's ``[4, "step"]``)."""
+    if key in _ZOO_UNAPPLIED_KEYS:
+        raise ValueError(f"{source}: the zoo's {key!r} is not applied here ({_ZOO_UNAPPLIED_KEYS[key]})")
     if key not in _HYPERPARAM_KEYS:
         raise ValueError(f"{source}: {key!r} is not a DQN hyperparameter "
                          f"(known: {', '.join(sorted(_HYPERPARAM_KEYS))})")
@@ -232,7 +247,7 @@ def train(settings: TrainSettings) -> Path:
 
     # 1. Settings: zoo hyperparameters, then the seed policy's net and observation if asked. A resumed run
     # without --timesteps goes on to its own total, not the file's.
-    saved = (yaml.safe_load((out / "config.yml").read_text()) or {}) if settings.resume else None
+    saved = (_read_yaml(out / "config.yml") or {}) if settings.resume else None
     params = load_hyperparams(settings.hyperparams_file, settings.overrides)
     total_steps = int(settings.timesteps or (saved or {}).get("total_timesteps") or params["n_timesteps"])
     obs_mode = "state"

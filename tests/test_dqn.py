@@ -335,6 +335,21 @@ def test_unknown_hyperparameters_are_named_with_their_source(tmp_path):
         load_hyperparams(conf)
 
 
+@pytest.mark.parametrize(("key", "hint"), [("n_envs", "pass --n-envs"), ("normalize", "VecNormalize"),
+                                           ("frame_stack", "stacks no frames")])
+def test_zoo_settings_train_does_not_apply_are_refused(key, hint):
+    with pytest.raises(ValueError, match=f"override '{key}=2': the zoo's '{key}' is not applied here .*{hint}"):
+        load_hyperparams(DEFAULT_HYPERPARAMS, (f"{key}=2",))
+
+
+def test_a_hyperparameter_file_that_is_not_yaml_is_named(tmp_path):
+    for name, content in (("broken.yml", b"KukaPick-v0: [1\n"), ("image.png", b"\x89PNG\r\n")):
+        conf = tmp_path / name
+        conf.write_bytes(content)
+        with pytest.raises(ValueError, match=re.escape(f"{conf} is not a YAML file")):
+            load_hyperparams(conf)
+
+
 @pytest.mark.parametrize(("override", "message"), [
     ("learning_rate=abc", "learning_rate must be a number, got 'abc'"),
     ("gamma=2x", "gamma must be a number, got '2x'"),
