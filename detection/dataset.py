@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -209,6 +210,17 @@ def boxes_from_segmentation(segmentation: np.ndarray, body_ids: dict[str, int],
     return boxes
 
 
+def split_counts(n_images: int, fractions: Sequence[float]) -> list[int]:
+    """Images per split (train, val, test), summing to ``n_images``: each fraction's share rounded down, the
+    images left over to the largest remainders (rounding each share alone can give more than ``n_images``)."""
+    shares = [fraction * n_images for fraction in fractions]
+    counts = [math.floor(share) for share in shares]
+    by_remainder = sorted(range(len(shares)), key=lambda split: shares[split] - counts[split], reverse=True)
+    for split in by_remainder[:n_images - sum(counts)]:
+        counts[split] += 1
+    return counts
+
+
 def render_dataset(out_dir: Path, n_images: int, seed: int = 0, distractors: bool = True,
                    split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1), progress: bool = True) -> dict:
     """Render ``n_images`` detector-camera scenes into ``out_dir/{train,val,test}`` with LabelImg XML.
@@ -230,8 +242,7 @@ def render_dataset(out_dir: Path, n_images: int, seed: int = 0, distractors: boo
         raise ValueError(f"split fractions must be three non-negative numbers summing to 1, got {split_fractions}")
     if any(next((out_dir / split).glob("*.xml"), None) for split in SPLITS):
         raise FileExistsError(f"{out_dir} already holds a dataset; choose another --out")
-    counts = [int(round(f * n_images)) for f in split_fractions[1:]]
-    split_of = ["train"] * (n_images - sum(counts)) + ["val"] * counts[0] + ["test"] * counts[1]
+    split_of = [split for split, count in zip(SPLITS, split_counts(n_images, split_fractions)) for _ in range(count)]
     rng = np.random.default_rng(seed)
     env = gym.make("KukaPick-v0")
     base = env.unwrapped

@@ -49,7 +49,7 @@ from kukapick.envs.camera import Camera, Lighting
 from kukapick.envs.kuka_pick_env import ACTION_DIRECTIONS, KukaPickEnv
 from kukapick.envs.robot import GRIPPER_YAW_JOINT, RIGHT_TIP_JOINT
 from kukapick.sanet.labels import GRID, HEADING_DIRECTIONS, NUM_CLASSES, heading_label
-from kukapick.sanet.settings import CONDITIONS
+from kukapick.sanet.settings import CONDITIONS, GAP_RANGE
 
 #: The observer's 45-degree view (yaw 45, pitch -45, as the env's ``OBSERVER_CAMERA``), aimed at the
 #: SA-Net's workspace grid, so that all of it is in view; the gripper's box spans about 40 x 50 px of its
@@ -77,6 +77,8 @@ SHARD_FIELDS = {
 #: The per-frame labels and targets: all that indexing samples and counting labels needs.
 LABEL_FIELDS = ("action", "cell_xyz", "theta", "relative_xyz_m", "approach_axis", "tcp_m")
 OCCLUDER_RGB = (176, 136, 92)
+#: The fewest frames an episode can hold a sample in: frames t-2g, t-g, t with the smallest gap g.
+MIN_FRAMES_PER_EPISODE = 2 * GAP_RANGE[0] + 1
 
 
 @dataclass(frozen=True)
@@ -95,8 +97,10 @@ class RecordingConfig:
             raise ValueError(f"condition must be one of {CONDITIONS}, got {self.condition!r}")
         if not 0.0 <= self.dqn_fraction <= 1.0:
             raise ValueError(f"dqn_fraction must be in [0, 1], got {self.dqn_fraction}")
-        if self.frames_per_episode < 3:
-            raise ValueError(f"frames_per_episode must be at least 3, got {self.frames_per_episode}")
+        if self.frames_per_episode < MIN_FRAMES_PER_EPISODE:
+            raise ValueError(f"frames_per_episode (--frames) must be at least {MIN_FRAMES_PER_EPISODE}, the frames "
+                             f"t-{2 * GAP_RANGE[0]}, t-{GAP_RANGE[0]}, t of a sample with the smallest gap; got "
+                             f"{self.frames_per_episode}")
 
 
 class SANetDataError(ValueError):

@@ -438,8 +438,10 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     samples = index_samples(shards, seed)
     episodes = len({sample.shard for sample in samples})
     if episodes < folds + 1:  # each fold holds out whole episodes and validates on another
+        remedy = "more with `kukapick sanet dataset --episodes N`" if samples else \
+            "longer episodes (`--frames`): a sample is three frames inside one action"
         raise ValueError(f"{data}: {episodes} episode(s) with usable samples, too few for {folds} folds (at least "
-                         f"{folds + 1}): record more with `kukapick sanet dataset --episodes N`")
+                         f"{folds + 1}): record {remedy}")
     try:
         splits = list(fold_splits(samples, folds, seed, settings.validation_fraction))
     except ValueError as error:

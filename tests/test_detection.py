@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from kukapick.detection.dataset import boxes_from_segmentation, check_dataset, load_samples
+from kukapick.detection.dataset import boxes_from_segmentation, check_dataset, load_samples, split_counts
 from kukapick.detection.evaluate import average_precision, count_matches, evaluate_detector
 from kukapick.detection.labelimg import AnnotationError, BoxAnnotation, ImageAnnotation, read_xml, to_xml
 from kukapick.detection.model import Detector, DetectorConfig, build_model, initial_model, save_model
@@ -61,6 +61,16 @@ def tiny_dataset(root: Path, n: int, seed: int) -> None:
         x, y = int(rng.integers(2, 20)), int(rng.integers(2, 14))
         boxes = [BoxAnnotation("duck", x, y, x + 16, y + 16), BoxAnnotation("ball", x + 24, y + 18, x + 38, y + 32)]
         write_sample(root, f"{i:03d}", boxes)
+
+
+@pytest.mark.parametrize(("images", "fractions", "counts"), [
+    (3, (0, 0.5, 0.5), [0, 2, 1]),  # each share rounded alone gave 2 + 2 of 3 images
+    (1, (0, 0.5, 0.5), [0, 1, 0]),  # and the train split, asked for none, an image
+    (1000, (0.8, 0.1, 0.1), [800, 100, 100]),
+    (10, (0.7, 0.2, 0.1), [7, 2, 1]),
+])
+def test_a_split_s_image_counts_add_up_to_the_images_rendered(images, fractions, counts):
+    assert split_counts(images, fractions) == counts
 
 
 def test_generated_xml_round_trips(tmp_path):

@@ -460,7 +460,7 @@ def test_episodes_are_reproducible_from_their_seed():
 
 
 def test_a_distractor_episode_does_not_depend_on_the_episodes_recorded_before_it():
-    config = RecordingConfig(frames_per_episode=3, dqn_fraction=0.0, condition="distractor")
+    config = RecordingConfig(frames_per_episode=5, dqn_fraction=0.0, condition="distractor")
     camera = replace(SANET_CAMERA, width=80, height=60)
     used, fresh = EpisodeRecorder(config, camera=camera), EpisodeRecorder(config, camera=camera)
     for seed in range(100, 106):  # each leaves the loose gripper's fingers where its physics put them
@@ -524,6 +524,16 @@ def test_training_refuses_fewer_episodes_than_folds_and_one_to_validate_on(tiny_
     with pytest.raises(ValueError, match=r"4 episode\(s\) with usable samples, too few for 4 folds \(at least 5\)"):
         train_sanet(tiny_dataset[0], tmp_path / "run", folds=4)
     assert not (tmp_path / "run").exists()
+
+
+def test_training_on_episodes_without_a_sample_asks_for_longer_ones(tmp_path):
+    from kukapick.sanet.train import train_sanet
+
+    data = tmp_path / "data"  # a new action every step: no frame triple lies inside one action
+    record_dataset(data, 3, seed=0, config=RecordingConfig(frames_per_episode=5, segment_steps=(1, 1), dqn_fraction=0.0),
+                   camera=SANET_CAMERA.resized(80, 60))
+    with pytest.raises(ValueError, match=r"0 episode\(s\) with usable samples, .*record longer episodes \(`--frames`\)"):
+        train_sanet(data, tmp_path / "run", folds=2)
 
 
 def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_path):
@@ -682,7 +692,7 @@ def test_the_input_cache_is_rebuilt_for_a_folder_recorded_again_in_another_condi
 
 
 def test_a_bad_dqn_fails_before_any_worker_starts_or_anything_is_written(tmp_path):
-    config = RecordingConfig(frames_per_episode=4, dqn_fraction=0.5)
+    config = RecordingConfig(frames_per_episode=5, dqn_fraction=0.5)
     with pytest.raises(FileNotFoundError, match="model not found: .*missing.zip"):  # a pool would respawn its workers forever
         record_dataset(tmp_path / "data", 2, seed=0, config=config, dqn_model_path=tmp_path / "missing.zip", workers=2)
     assert not (tmp_path / "data").exists()
@@ -696,7 +706,7 @@ def test_a_dataset_driven_by_one_dqn_is_not_resumed_with_another(tmp_path):
     shutil.copy(ours, other)
     with zipfile.ZipFile(other, "a") as archive:  # the same policy, another file: SB3 ignores the extra member
         archive.writestr("note.txt", "a retrained driver")
-    config = RecordingConfig(frames_per_episode=3, dqn_fraction=1.0)
+    config = RecordingConfig(frames_per_episode=5, dqn_fraction=1.0)
     camera = replace(SANET_CAMERA, width=80, height=60)
     manifest = record_dataset(tmp_path / "data", 1, seed=0, config=config, dqn_model_path=ours, camera=camera)
     assert manifest["settings"]["dqn_sha256"] == hashlib.sha256(ours.read_bytes()).hexdigest()
@@ -1064,8 +1074,8 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     for check in (hidden_gripper_errors, state_errors):  # a row fewer, as when the data grew since training
         with pytest.raises(ValueError, match="do not match the folds cut from its data now"):
             check(shuffled)
-    short = tmp_path / "short"  # a test set with no frame triple inside one action
-    record_dataset(short, 1, seed=0, config=RecordingConfig(frames_per_episode=3, dqn_fraction=0.0),
+    short = tmp_path / "short"  # a test set with no frame triple inside one action: a new action every step
+    record_dataset(short, 1, seed=0, config=RecordingConfig(frames_per_episode=5, segment_steps=(1, 1), dqn_fraction=0.0),
                    camera=SANET_CAMERA.resized(80, 60))
     with pytest.raises(ValueError, match="short: no usable samples"):
         score_test_sets(run, [short])
@@ -1106,10 +1116,12 @@ def test_dataset_command_records_at_the_image_size_asked(tmp_path, capsys):
     from kukapick.cli import main
 
     out = tmp_path / "small"
-    assert main(["sanet", "dataset", "--out", str(out), "--episodes", "1", "--frames", "3", "--dqn-fraction", "0",
+    assert main(["sanet", "dataset", "--out", str(out), "--episodes", "1", "--frames", "5", "--dqn-fraction", "0",
                  "--image-size", "80x60"]) == 0
     assert dataset_camera(out) == SANET_CAMERA.resized(80, 60)
-    assert load_shard(list_shards(out)[0])["rgb"].shape == (3, 60, 80, 3)
+    assert load_shard(list_shards(out)[0])["rgb"].shape == (5, 60, 80, 3)
+    assert main(["sanet", "dataset", "--out", str(tmp_path / "four"), "--episodes", "1", "--frames", "4"]) == 2
+    assert "--frames) must be at least 5, the frames t-4, t-2, t of a sample with the smallest gap; got 4" in capsys.readouterr().err
     assert main(["sanet", "dataset", "--out", str(tmp_path / "bad"), "--episodes", "1", "--image-size", "480"]) == 2
     assert "--image-size must be WIDTHxHEIGHT in pixels, each at least 16, e.g. 480x360; got '480'" in capsys.readouterr().err
     assert main(["sanet", "train", "--data", str(tmp_path / "bad"), "--out", str(tmp_path / "run"), "--frame-size", "80"]) == 2
@@ -1121,7 +1133,7 @@ def test_the_dataset_command_finds_the_shipped_dqn_from_any_folder(tmp_path, mon
     from kukapick.mapping.run_pipeline import SHIPPED_DQN
 
     monkeypatch.chdir(tmp_path)  # where no models/ folder is
-    assert main(["sanet", "dataset", "--out", "driven", "--episodes", "1", "--frames", "3", "--dqn-fraction", "1",
+    assert main(["sanet", "dataset", "--out", "driven", "--episodes", "1", "--frames", "5", "--dqn-fraction", "1",
                  "--image-size", "80x60"]) == 0
     settings = json.loads((tmp_path / "driven" / "dataset.json").read_text())["settings"]
     assert settings["dqn_sha256"] == hashlib.sha256(SHIPPED_DQN.read_bytes()).hexdigest()
