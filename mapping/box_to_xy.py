@@ -123,11 +123,10 @@ def load_dataset(path: Path) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"mapping dataset not found: {path}")
+    if not zipfile.is_zipfile(path):  # np.load would read a .npy's one array, or any other file as a pickle
+        raise ValueError(f"{path} is not a mapping dataset (.npz): not a zip archive of named arrays")
     try:
-        loaded = np.load(path, allow_pickle=False)
-        if not isinstance(loaded, np.lib.npyio.NpzFile):  # a .npy: one bare array
-            raise ValueError("one array, not an archive of named fields")
-        with loaded as data:
+        with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
         reason = "it holds pickled objects, which kukapick never loads" if "allow_pickle" in str(error) else error

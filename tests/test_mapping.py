@@ -224,3 +224,10 @@ def test_a_dataset_holding_pickled_objects_is_named_without_numpy_s_unsafe_hint(
                                          " which kukapick never loads") as refused:
         load_dataset(tmp_path / "objects.npz")
     assert "allow_pickle" not in str(refused.value)
+
+
+@pytest.mark.parametrize("content", [b"\x89PNG\r\n\x1a\n", b"x,y\n1,2\n"])
+def test_a_file_that_is_no_npz_archive_is_named_as_such(tmp_path, content):
+    (tmp_path / "boxes.npz").write_bytes(content)
+    with pytest.raises(ValueError, match=r"boxes.npz is not a mapping dataset \(.npz\): not a zip archive"):
+        load_dataset(tmp_path / "boxes.npz")
