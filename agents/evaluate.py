@@ -22,6 +22,8 @@ from kukapick.agents.policy_file import LoadedPolicy, read_dqn_policy
 EVAL_FIRST_SEED = 1_000_000
 SIZE_BINS = (0.8, 0.9, 1.0, 1.1, 1.2, 1.3)
 OBS_MODE_BY_SHAPE = {(10,): "state", (3,): "seed"}
+#: How many of an evaluation's first episodes ``video_dir`` gets as GIFs, unless told.
+VIDEO_EPISODES = 3
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
@@ -138,7 +140,7 @@ def save_gif(path: Path, frames: list[np.ndarray], fps: int = 12) -> None:
 
 def evaluate(model_path: Path, episodes: int = 100, perception: str = "oracle",
              first_seed: int = EVAL_FIRST_SEED, workers: int = 1, video_dir: Path | None = None,
-             video_episodes: int = 3, perception_options: dict | None = None, progress: bool = False,
+             video_episodes: int = VIDEO_EPISODES, perception_options: dict | None = None, progress: bool = False,
              ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Run the episodes and summarise them; returns (report, per-episode rows). With ``progress``, a
     progress bar counts the episodes (with ``workers``, the first worker's share of them)."""

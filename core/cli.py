@@ -156,12 +156,15 @@ def _perception_options(args: argparse.Namespace) -> dict | None:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from kukapick.agents.evaluate import evaluate, rows_to_csv
+    from kukapick.agents.evaluate import VIDEO_EPISODES, evaluate, rows_to_csv
     from kukapick.io import write_bytes_atomic
 
+    if args.video_episodes and not args.video:
+        raise ValueError("--video-episodes takes effect only with --video DIR")
     report, rows = evaluate(Path(args.model), episodes=args.episodes, perception=args.perception,
                             first_seed=args.seed, workers=args.workers,
-                            video_dir=Path(args.video) if args.video else None, video_episodes=args.video_episodes,
+                            video_dir=Path(args.video) if args.video else None,
+                            video_episodes=args.video_episodes or VIDEO_EPISODES,
                             perception_options=_perception_options(args), progress=True)
     low, high = report["ci95"]
     classes = ", ".join(f"{name} {c['successes']}/{c['episodes']}" for name, c in report["per_class"].items())
@@ -336,7 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     check = env.add_parser("check", help="run the gymnasium and stable-baselines3 environment checkers")
     check.set_defaults(func=_env_check)
 
-    from kukapick.agents.evaluate import EVAL_FIRST_SEED
+    from kukapick.agents.evaluate import EVAL_FIRST_SEED, VIDEO_EPISODES
     from kukapick.agents.hyperparams import DEFAULT_HYPERPARAMS
 
     train = groups.add_parser("train", help="train a DQN reacher on KukaPick-v0")
@@ -373,7 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--json", type=_output_file, metavar="PATH", help="write the report as JSON")
     evaluate.add_argument("--csv", type=_output_file, metavar="PATH", help="write one row per episode as CSV")
     evaluate.add_argument("--video", type=_output_dir, metavar="DIR", help="save the first episodes as GIFs (observer camera)")
-    evaluate.add_argument("--video-episodes", type=_positive_int, default=3, help="how many GIFs --video saves")
+    evaluate.add_argument("--video-episodes", type=_positive_int, metavar="N",  # no default: refused without --video
+                          help=f"how many GIFs --video saves (default {VIDEO_EPISODES})")
     evaluate.set_defaults(func=_evaluate)
 
     from kukapick.detection.presets import PRESETS

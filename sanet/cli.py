@@ -1,4 +1,4 @@
-"""``kukapick sanet dataset|train|calibrate|eval|observe``: registered on the main parser by :func:`add_sanet_commands`."""
+"""``kukapick sanet dataset|train|calibrate|baseline|eval|observe``: registered on the main parser by :func:`add_sanet_commands`."""
 
 from __future__ import annotations
 
@@ -8,6 +8,9 @@ from pathlib import Path
 
 from kukapick.cli import _device, _output_dir, _output_file, _positive_int, _seed
 from kukapick.io import read_json, write_json_atomic
+
+#: ``sanet observe``'s new episode without --shard: its seed and frames.
+OBSERVE_SEED, OBSERVE_FRAMES = 1_000_000, 40
 
 
 def _width_height(text: str, flag: str, example: str) -> tuple[int, int]:
@@ -206,6 +209,9 @@ def _observe(args: argparse.Namespace) -> int:
     from kukapick.sanet.observer import SANetObserver, rows_to_csv
     from kukapick.sanet.recording import dataset_camera, load_shard
 
+    if args.shard and (args.seed is not None or args.frames is not None):
+        raise ValueError("--seed and --frames describe the episode recorded without --shard; the shards are recorded already")
+    seed = OBSERVE_SEED if args.seed is None else args.seed
     # the camera that rendered the frames: the shards' dataset's, or else the model's training data's,
     # with which the episode is recorded
     for shard in args.shard or ():
@@ -224,9 +230,10 @@ def _observe(args: argparse.Namespace) -> int:
         # Recorded in a child process, so that the observing process holds SA-Net and the frames, not
         # PyBullet and its renderer: its peak memory is then the observer's own (the thesis's Table 4.13).
         with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            episodes = [(f"seed {args.seed}", pool.submit(_record_episode, args.frames, args.seed, observer.camera).result())]
+            frames = OBSERVE_FRAMES if args.frames is None else args.frames
+            episodes = [(f"seed {seed}", pool.submit(_record_episode, frames, seed, observer.camera).result())]
     rows, summary = observer.observe_episodes(episodes)
-    summary["seed"] = None if args.shard else args.seed
+    summary["seed"] = None if args.shard else seed
     summary["data"] = None if folder is None else str(folder)
     summary["model"] = args.model
     rows_to_csv(rows, Path(args.out))
@@ -318,9 +325,10 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     observe.add_argument("--out", type=_output_file, required=True, metavar="CSV")
     observe.add_argument("--shard", nargs="+", metavar="NPZ",
                          help="episode shards of one dataset; by default a new episode is recorded")
-    observe.add_argument("--seed", type=_seed, default=1_000_000,
-                         help="episode seed; datasets use seed * 100003 + index, so this one is none of theirs")
-    observe.add_argument("--frames", type=int, default=40)
+    # no defaults here: both are refused with --shard (see _observe)
+    observe.add_argument("--seed", type=_seed, help=f"the new episode's seed (default {OBSERVE_SEED}); datasets use"
+                         " seed * 100003 + index, so the default is none of theirs")
+    observe.add_argument("--frames", type=int, help=f"the new episode's frames (default {OBSERVE_FRAMES})")
     observe.add_argument("--gap", type=int, default=2,
                          help="frames t-2g, t-g, t (2-6); the estimate lags an action change by up to 2g steps")
     observe.add_argument("--json", type=_output_file, metavar="PATH")

@@ -156,6 +156,24 @@ def test_a_detector_given_to_an_oracle_evaluation_is_refused_not_ignored(capsys)
             in capsys.readouterr().err)
 
 
+def test_video_episodes_without_video_are_refused_and_video_alone_saves_the_default_count(monkeypatch, capsys, tmp_path):
+    import kukapick.agents.evaluate as evaluate_module
+
+    assert main(["evaluate", "--model", "models/dqn_default.zip", "--episodes", "1", "--video-episodes", "2"]) == 2
+    assert "--video-episodes takes effect only with --video DIR" in capsys.readouterr().err
+    asked = {}
+
+    def evaluate(model_path, **options):
+        asked.update(options)
+        raise RuntimeError("stop here")
+    monkeypatch.setattr(evaluate_module, "evaluate", evaluate)
+    gifs = str(tmp_path / "gifs")
+    for flags, count in ((["--video", gifs], evaluate_module.VIDEO_EPISODES), (["--video", gifs, "--video-episodes", "5"], 5)):
+        with pytest.raises(RuntimeError, match="stop here"):
+            main(["evaluate", "--model", "models/dqn_default.zip", "--episodes", "1", *flags])
+        assert asked["video_episodes"] == count
+
+
 def test_detector_perception_passes_only_the_options_given(monkeypatch):
     import kukapick.cli as cli
 

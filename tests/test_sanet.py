@@ -1112,6 +1112,15 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
 
 
 
+def test_observe_refuses_a_seed_or_frames_beside_recorded_shards(tmp_path, capsys):
+    from kukapick.cli import main
+
+    for flags in (["--seed", "5"], ["--frames", "30"]):
+        assert main(["sanet", "observe", "--model", "model.pt", "--shard", "episode_00000.npz", *flags,
+                     "--out", str(tmp_path / "obs.csv")]) == 2
+        assert "--seed and --frames describe the episode recorded without --shard" in capsys.readouterr().err
+
+
 def test_dataset_command_records_at_the_image_size_asked(tmp_path, capsys):
     from kukapick.cli import main
 
