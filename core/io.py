@@ -3,6 +3,7 @@ and the comparison of the settings a run or a dataset was made with against a co
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import pickle
@@ -27,14 +28,12 @@ def write_bytes_atomic(path: Path, data: bytes) -> None:
 
 
 def save_figure_atomic(figure: Any, path: Path, dpi: int = 100) -> None:
-    """Save a matplotlib figure as PNG through a temporary file, then close it."""
+    """Save a matplotlib figure as PNG, atomically, then close it."""
     import matplotlib.pyplot as plt
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.tmp.png")
-    figure.savefig(temporary, dpi=dpi)
-    os.replace(temporary, path)
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=dpi)
+    write_bytes_atomic(path, buffer.getvalue())
     plt.close(figure)
 
 

@@ -309,10 +309,11 @@ def test_hyperparams_file_and_overrides():
 
 
 def test_policy_kwargs_are_parsed_not_executed(tmp_path):
-    conf = tmp_path / "bad.yml"
-    conf.write_text("KukaPick-v0:\n  policy_kwargs: \"__import__('os').getcwd()\"\n")
+    conf, ran = tmp_path / "bad.yml", tmp_path / "ran"  # the payload's side effect shows whether it ran
+    conf.write_text(f"KukaPick-v0:\n  policy_kwargs: \"dict(net_arch=[__import__('pathlib').Path(r'{ran}').touch()])\"\n")
     with pytest.raises(ValueError, match="policy_kwargs"):
         load_hyperparams(conf)
+    assert not ran.exists()
 
 
 def test_overrides_read_exponents_without_a_dot_as_numbers():

@@ -177,6 +177,8 @@ def test_a_rejected_argument_leaves_no_client_connected(options, message):
         return {client for client in range(64) if p.isConnected(client)}
 
     before = connected()
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match=message) as refused:
         KukaPickEnv(**options)
-    assert connected() == before
+    # The traceback holds the half-built env: while it lives, its finalizer has not run, so only the
+    # constructor's own clean-up can have disconnected the client.
+    assert connected() == before and refused.tb is not None

@@ -1162,3 +1162,43 @@ def test_the_manifest_counts_frames_whose_tcp_left_the_grid(tmp_path):
     summary = summarise_shards([tmp_path / "episode_00000.npz"])
     assert summary["frames"] == 3 and summary["frames_outside_grid"] == 1
     assert GRID.cell(outside) == (4, 8, 6)  # what the label of such a frame is: the nearest edge cell
+
+
+def test_accuracy_by_heading_and_by_hidden_gripper_is_scored_on_each_subset_alone(monkeypatch):
+    from kukapick.sanet import evaluate as evaluate_module
+    from kukapick.sanet.inputs import Sample
+
+    # eight held-out samples: which of x, y, z the model got right, the true heading, and whether the
+    # gripper is hidden in frame t; every subset's accuracy differs from the whole's on every axis
+    right = np.array([(1, 1, 1), (1, 0, 0), (1, 1, 0), (1, 1, 1), (1, 1, 1), (0, 1, 1), (0, 1, 0), (0, 1, 0)], bool)
+    headings = np.array([0, 0, 2, 2, 2, 2, 2, 2])  # north, north, then east
+    hidden = np.array([0, 1, 1, 0, 0, 0, 0, 0], bool)
+    truth = np.column_stack([np.full((8, 3), 2), headings, np.zeros(8, int)])
+    predicted = truth.copy()
+    predicted[:, :3] += ~right
+    true_tcp = np.zeros((8, 3))
+    tcp = true_tcp + np.where(headings[:, None] == 0, [0.002, 0, 0], [0, 0.004, 0])  # north 2 mm off in x, east 4 in y
+    arrays = {"predicted": predicted, "truth": truth, "tcp_m": tcp, "true_tcp_m": true_tcp}
+    # two shards of four samples; frame t's mask shows 19 px (hidden) or 20 (visible: the limit is < 20),
+    # and frame t-2g the opposite, so only frame t's mask decides
+    samples, masks = [], {Path("a.npz"): np.zeros((8, 5, 5), bool), Path("b.npz"): np.zeros((8, 5, 5), bool)}
+    for row in range(8):
+        shard, first = row // 4, 2 * (row % 4)
+        masks[Path("ab"[shard] + ".npz")][first].flat[:20 if hidden[row] else 19] = True
+        masks[Path("ab"[shard] + ".npz")][first + 1].flat[:19 if hidden[row] else 20] = True
+        samples.append(Sample(shard, (first, first, first + 1), tuple(truth[row]), (0, 0, 0), (0, 0, 1), (0, 0, 0)))
+    monkeypatch.setattr(evaluate_module, "held_out_arrays", lambda run: arrays)
+    monkeypatch.setattr(evaluate_module, "held_out_samples", lambda run: (samples, [Path("a.npz"), Path("b.npz")]))
+    monkeypatch.setattr(evaluate_module, "load_shard", lambda path, fields: {"gripper_mask": masks[path]})
+
+    rows = evaluate_module.errors_by_heading(Path("run"))
+    assert [row["heading"] for row in rows] == list(HEADING_NAMES)
+    north, east = ({key: value for key, value in rows[i].items() if key != "tcp_error_mm_mean"} for i in (0, 2))
+    assert north == pytest.approx({"heading": "north", "percent_of_samples": 25, "x": 100, "y": 50, "z": 50})
+    assert east == pytest.approx({"heading": "east", "percent_of_samples": 75, "x": 50, "y": 100, "z": 50})
+    assert rows[0]["tcp_error_mm_mean"] == pytest.approx([2, 0, 0]) and rows[2]["tcp_error_mm_mean"] == pytest.approx([0, 4, 0])
+    assert rows[1] == {"heading": "south", "percent_of_samples": 0, "x": None, "y": None, "z": None}  # no sample
+    by_gripper = evaluate_module.hidden_gripper_errors(Path("run"))
+    assert by_gripper["hidden"] == pytest.approx({"percent_of_samples": 25, "x": 100, "y": 50, "z": 0})
+    assert by_gripper["visible"] == pytest.approx({"percent_of_samples": 75, "x": 50, "y": 100, "z": 100 * 4 / 6})
+    assert by_gripper["hidden_headings_percent"] == {"north": 50, "south": 0, "east": 50, "west": 0, "up": 0, "down": 0}

@@ -1,0 +1,44 @@
+"""Every file kukapick writes goes through a temporary file and a rename (``kukapick.io``)."""
+
+import os
+import stat
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import pytest  # noqa: E402
+
+import kukapick.io as kio  # noqa: E402
+
+
+def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path, monkeypatch):
+    target = tmp_path / "report.json"
+    target.write_text("old")
+
+    def fails(source, destination):
+        raise OSError("disk full")
+    monkeypatch.setattr(kio.os, "replace", fails)
+    with pytest.raises(OSError, match="disk full"):
+        kio.write_json_atomic(target, {"new": 1})
+    assert target.read_text() == "old" and sorted(tmp_path.iterdir()) == [target]
+
+
+def test_an_atomic_write_replaces_the_file_with_the_usual_permissions(tmp_path):
+    target = tmp_path / "nested" / "model.bin"
+    kio.write_bytes_atomic(target, b"first")
+    kio.write_bytes_atomic(target, b"second")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert target.read_bytes() == b"second" and sorted(target.parent.iterdir()) == [target]
+    assert stat.S_IMODE(target.stat().st_mode) == 0o666 & ~mask  # not mkstemp's 0600
+
+
+def test_a_figure_is_saved_through_a_temporary_file_and_closed(tmp_path, monkeypatch):
+    renamed = []
+    monkeypatch.setattr(kio.os, "replace", lambda source, destination: renamed.append(destination) or os.rename(source, destination))
+    figure = plt.figure()
+    kio.save_figure_atomic(figure, tmp_path / "curve.png")
+    assert renamed == [tmp_path / "curve.png"]
+    assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not plt.fignum_exists(figure.number)
