@@ -110,14 +110,28 @@ def test_a_class_too_rare_to_split_is_named_with_its_rows(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_restarts_keep_the_seed_with_the_lowest_validation_loss(tmp_path):
+def test_restarts_keep_the_seed_with_the_lowest_validation_loss(tmp_path, monkeypatch):
+    import kukapick.mapping.box_to_xy as box_to_xy
+
+    fitted = []  # each restart's weights, in the order fitted: the classes' restarts one after the other
+
+    def recording_fit(*args):
+        fit = real_fit(*args)
+        fitted.append({name: value.clone() for name, value in fit[0].state_dict().items()})
+        return fit
+    real_fit = box_to_xy.fit_mlp
+    monkeypatch.setattr(box_to_xy, "fit_mlp", recording_fit)
     synthetic_dataset(tmp_path / "data.npz")
     report = train_mapping(MappingTrainSettings(tmp_path / "data.npz", tmp_path / "run", max_epochs=60, patience=20,
                                                 restarts=3, seed=7))
-    for fit in report["fits"].values():
+    saved = MappingSet.load(tmp_path / "run")
+    for first, (name, fit) in zip(range(0, len(fitted), 3), report["fits"].items()):
         losses = fit["val_loss_per_seed"]
-        assert len(losses) == 3 and fit["best_val_loss"] == min(losses)
+        assert len(losses) == 3 and fit["best_val_loss"] == min(losses) and len(set(losses)) == 3
         assert fit["best_seed"] == 7 + losses.index(min(losses))
+        saved_weights = saved.models[name].state_dict()
+        best = fitted[first + losses.index(min(losses))]
+        assert all(torch.equal(saved_weights[key], value) for key, value in best.items())
     with pytest.raises(ValueError, match="restarts"):
         train_mapping(MappingTrainSettings(tmp_path / "data.npz", tmp_path / "other", restarts=0))
 

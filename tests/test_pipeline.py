@@ -103,3 +103,94 @@ def test_a_work_folder_of_another_preset_is_refused_not_reused(tmp_path):
     with pytest.raises(ValueError, match=r"holds another preset's stages, which --preset full would reuse: .*"
                                          r"1000 images, not 2000; .*a tiny detector, not resnet50"):
         check_reusable(tmp_path, "full")
+
+
+@pytest.fixture
+def fake_stages(monkeypatch):
+    """run_pipeline's stage functions replaced by recorders that write only what a later stage or a
+    re-run looks for; returns the calls, in order."""
+    import json
+
+    import kukapick.agents.evaluate as agents_evaluate
+    import kukapick.detection.dataset as detection_dataset
+    import kukapick.detection.train as detection_train
+    import kukapick.mapping.box_to_xy as box_to_xy
+
+    calls = []
+
+    def render_dataset(data, images):
+        calls.append(("render_dataset", images))
+        data.mkdir(parents=True)
+        return {"images": images}  # render_stage writes it as render.json, which check_reusable reads
+
+    def train_detector(settings):
+        calls.append(("train_detector", settings.resume))
+        settings.out_dir.mkdir(parents=True, exist_ok=True)
+        (settings.out_dir / "model.json").write_text(json.dumps({"backbone": settings.backbone}))  # check_reusable reads it
+        (settings.out_dir / "train_summary.json").write_text("{}")
+
+    def record_dataset(detector, samples, out_file, workers):
+        calls.append(("record_mapping_dataset", samples))
+        out_file.write_bytes(b"")
+
+    def train_mapping(settings):
+        calls.append(("train_mapping",))
+        settings.out_dir.mkdir(parents=True)
+        (settings.out_dir / "mapping.pth").write_bytes(b"")
+
+    def evaluate(dqn, episodes, perception, perception_options=None, progress=False):
+        calls.append(("evaluate", perception))
+        return {"successes": 9 if perception == "detector" else 10}, []
+
+    monkeypatch.setattr(agents_evaluate, "load_policy", lambda path: None)
+    monkeypatch.setattr(agents_evaluate, "evaluate", evaluate)
+    monkeypatch.setattr(detection_dataset, "render_dataset", render_dataset)
+    monkeypatch.setattr(detection_train, "train_detector", train_detector)
+    monkeypatch.setattr(box_to_xy, "record_dataset", record_dataset)
+    monkeypatch.setattr(box_to_xy, "train_mapping", train_mapping)
+    return calls
+
+
+EVALUATIONS = [("evaluate", "detector"), ("evaluate", "oracle")]
+
+
+def test_the_pipeline_runs_its_stages_in_order_and_a_rerun_reuses_every_finished_one(fake_stages, tmp_path):
+    import json
+
+    from kukapick.mapping.run_pipeline import run_pipeline
+
+    report = run_pipeline("quick", tmp_path / "work", json_path=tmp_path / "copy.json")
+    assert fake_stages == [("render_dataset", 1000), ("train_detector", False), ("record_mapping_dataset", 4000),
+                           ("train_mapping",), *EVALUATIONS]
+    assert list(report["stage_seconds"]) == ["render_dataset", "train_detector", "record_mapping_dataset",
+                                             "train_mapping", "evaluate_detector", "evaluate_oracle"]
+    assert (report["preset"], report["successes"], report["oracle_successes_same_seeds"]) == ("quick", 9, 10)
+    assert json.loads((tmp_path / "work" / "pipeline_report.json").read_text()) == report
+    assert json.loads((tmp_path / "copy.json").read_text()) == report
+    fake_stages.clear()
+    again = run_pipeline("quick", tmp_path / "work")
+    assert fake_stages == EVALUATIONS  # only the evaluations run again; reused stages are not timed
+    assert list(again["stage_seconds"]) == ["evaluate_detector", "evaluate_oracle"]
+    assert json.loads((tmp_path / "work" / "pipeline_report.json").read_text()) == again
+
+
+def test_an_interrupted_detector_training_resumes_from_its_last_checkpoint(fake_stages, tmp_path):
+    from kukapick.mapping.run_pipeline import run_pipeline
+
+    (tmp_path / "detector").mkdir()
+    (tmp_path / "detector" / "last.pth").write_bytes(b"")  # what a killed training leaves, with no train_summary.json
+    run_pipeline("quick", tmp_path)
+    assert ("train_detector", True) in fake_stages
+
+
+def test_a_work_folder_of_another_preset_is_refused_before_any_stage_runs(fake_stages, tmp_path):
+    import json
+
+    from kukapick.mapping.run_pipeline import run_pipeline
+
+    run_pipeline("quick", tmp_path)
+    fake_stages.clear()
+    with pytest.raises(ValueError, match="holds another preset's stages, which --preset full would reuse"):
+        run_pipeline("full", tmp_path)
+    assert fake_stages == []
+    assert json.loads((tmp_path / "pipeline_report.json").read_text())["preset"] == "quick"  # the report stays

@@ -1176,6 +1176,7 @@ def test_accuracy_by_heading_and_by_hidden_gripper_is_scored_on_each_subset_alon
     truth = np.column_stack([np.full((8, 3), 2), headings, np.zeros(8, int)])
     predicted = truth.copy()
     predicted[:, :3] += ~right
+    predicted[1, 3] = 2  # a north sample taken for east: the rows go by the true heading
     true_tcp = np.zeros((8, 3))
     tcp = true_tcp + np.where(headings[:, None] == 0, [0.002, 0, 0], [0, 0.004, 0])  # north 2 mm off in x, east 4 in y
     arrays = {"predicted": predicted, "truth": truth, "tcp_m": tcp, "true_tcp_m": true_tcp}
