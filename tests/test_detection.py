@@ -305,7 +305,7 @@ def test_a_pretrained_run_resumes_with_its_frozen_norm_and_refuses_other_model_s
     assert Detector.load(tmp_path / "run").config.norm == "frozen"
 
 
-def test_a_last_pth_without_a_saved_config_still_resumes_from_the_options(tmp_path):
+def test_a_last_pth_without_a_saved_config_still_resumes_from_the_options(tmp_path, capsys):
     tiny_dataset(tmp_path / "data" / "train", 2, seed=0)
     tiny_dataset(tmp_path / "data" / "val", 1, seed=1)
     options = {"data_dir": tmp_path / "data", "out_dir": tmp_path / "run", "backbone": "tiny", "batch_size": 2,
@@ -314,7 +314,10 @@ def test_a_last_pth_without_a_saved_config_still_resumes_from_the_options(tmp_pa
     state = torch.load(tmp_path / "run" / "last.pth", weights_only=True)
     del state["config"], state["weights"]  # as written before the config was saved
     torch.save(state, tmp_path / "run" / "last.pth")
+    capsys.readouterr()
     resumed = train_detector(DetectorTrainSettings(epochs=2, resume=True, **options))
+    trained = capsys.readouterr().out
+    assert "epoch 2:" in trained and "epoch 1:" not in trained  # resumed, not started over
     assert [e["epoch"] for e in resumed["history"]] == [1, 2]
     assert "config" in torch.load(tmp_path / "run" / "last.pth", weights_only=True)
 
@@ -374,7 +377,7 @@ def test_validation_xml_in_a_folder_of_its_own_is_read_for_the_validation_images
     assert json.loads((tmp_path / "run" / "train_summary.json").read_text())["val_images"] == 1
 
 
-def test_a_resumed_run_trains_as_the_uninterrupted_one_and_keeps_its_learning_rate_unless_given(tmp_path, monkeypatch):
+def test_a_resumed_run_trains_as_the_uninterrupted_one_and_keeps_its_learning_rate_unless_given(tmp_path, monkeypatch, capsys):
     import kukapick.detection.train as train_module
 
     tiny_dataset(tmp_path / "data" / "train", 6, seed=0)
@@ -395,7 +398,10 @@ def test_a_resumed_run_trains_as_the_uninterrupted_one_and_keeps_its_learning_ra
     with pytest.raises(KeyboardInterrupt):
         train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", **options))
     monkeypatch.setattr(train_module, "compute_map", scored)
+    capsys.readouterr()
     train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", resume=True, **options))
+    trained = capsys.readouterr().out
+    assert "epoch 2:" in trained and "epoch 1:" not in trained  # the same weights by resuming, not by starting over
     whole, parts = (torch.load(tmp_path / run / "last.pth", weights_only=True)["model"] for run in ("whole", "parts"))
     assert all(torch.equal(whole[key], parts[key]) for key in whole)
     train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", resume=True,

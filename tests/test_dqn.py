@@ -81,11 +81,19 @@ def test_tiny_training_writes_model_checkpoint_config_that_load_and_act(tiny_run
     env.close()
 
 
-def test_resume_continues_the_step_count(tiny_run, tmp_path):
+def test_resume_continues_the_step_count(tiny_run, tmp_path, monkeypatch):
     run = tmp_path / "run"  # a copy: the module's run stays as the other tests expect it
     shutil.copytree(tiny_run, run)
+    learnt = []  # (the model's step count, steps asked) at each learn(): a fresh model would start at 0
+    real_learn = DQN.learn
+
+    def learn(model, total_timesteps, **options):
+        learnt.append((model.num_timesteps, total_timesteps))
+        return real_learn(model, total_timesteps, **options)
+    monkeypatch.setattr(DQN, "learn", learn)
     train(TrainSettings(out_dir=run, timesteps=300, overrides=TINY, resume=True, eval_every_steps=1000,
                         eval_episodes=1, progress=False, device="cpu"))
+    assert learnt == [(200, 100)]
     assert DQN.load(run / "model.zip").num_timesteps == 300
 
 
