@@ -77,6 +77,8 @@ def read_dqn_policy(path: Path) -> LoadedPolicy:
     from stable_baselines3.dqn.policies import DQNPolicy
 
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder, not a DQN zip (a run's is RUN/model.zip)")
     if not path.is_file():
         raise FileNotFoundError(f"model not found: {path}")
     if path.stat().st_size > MAX_FILE_BYTES:

@@ -1680,6 +1680,8 @@ def summarise_run(run_dir: Path) -> dict[str, Any]:
     a DQN run's periodic evaluations; ``history`` and ``config``: a detector run's per-epoch validation.
     """
     run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"{run_dir}: no such run folder")
     files = [path for path in run_dir.rglob("*") if path.is_file() and not path.name.startswith(".")]
     if not files:
         raise FileNotFoundError(f"{run_dir} holds no files")

@@ -297,6 +297,8 @@ def test_wilson_interval_matches_hand_computation():
 def test_bad_inputs_get_clear_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="model not found"):
         load_policy(tmp_path / "missing.zip")
+    with pytest.raises(IsADirectoryError, match="is a folder, not a DQN zip"):
+        load_policy(tmp_path)
     (tmp_path / "junk.zip").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="junk.zip"):
         load_policy(tmp_path / "junk.zip")

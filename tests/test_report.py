@@ -265,7 +265,7 @@ def test_readme_without_markers_is_an_error(root: Path):
         report.generated(root)
 
 
-def test_summarise_dqn_run_reads_times_and_evaluations(tmp_path: Path):
+def test_summarise_dqn_run_reads_times_and_evaluations(tmp_path: Path, capsys):
     run = tmp_path / "dqn"
     run.mkdir()
     (run / "config.yml").write_text("seed: 0\n")
@@ -281,6 +281,8 @@ def test_summarise_dqn_run_reads_times_and_evaluations(tmp_path: Path):
     assert summary["kind"] == "dqn" and summary["span_s"] == pytest.approx(125)
     assert summary["evaluations"]["success_rate"] == [0.5, 1.0] and summary["evaluations"]["every_steps"] == 100
     assert report.minutes(summary["span_s"]) == "2 min 5 s"
+    assert main(["report", "--summarise-run", str(tmp_path / "nowhere")]) == 2
+    assert f"{tmp_path / 'nowhere'}: no such run folder" in capsys.readouterr().err
 
 
 def test_from_scratch_time_comes_from_the_pipelines_own_stage_timer(root: Path):
