@@ -1419,8 +1419,9 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
     machine, main_machine = (("", "") if _sanet_same_machine(run, main_run)
                              else (_sanet_trained_on(run), _sanet_trained_on(main_run)))
     # How it differs from the main run, e.g. "on 12000 episodes of 12 frames with `--max-epochs 10`"
+    # "again" alone would head two sections alike where the command ran again on two CPUs
     label = " ".join(([f"on {_sanet_data_text(run, main_run)}"] if other_data else [])
-                     + ([f"with `{flags}`"] if flags else [])) or "again"
+                     + ([f"with `{flags}`"] if flags else [])) or f"again{',' + machine if machine else ''}"
     test_sets = sorted(run.get("robustness", ()), key=_condition_order)
     test_data = " \\\n        --test-data " + _data_args(test_sets) if test_sets else ""
     if other_data:

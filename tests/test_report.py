@@ -203,7 +203,8 @@ def test_a_later_run_at_another_frame_size_and_cpu_shows_its_flag_and_where_each
         again["settings"]["train"]["frame_hw"] = again["model"]["frame_hw"] = main_run["model"]["frame_hw"]
         data["runs"]["runs/again"] = again
     _edit(root, "sanet_quick.json", rerun)
-    assert "### The main run's command again\n" in report.results_markdown(root)
+    # where it ran in the heading: the same command on two CPUs would head two sections alike
+    assert "### The main run's command again, on Intel(R) Xeon(R) Processor @ 2.00GHz, in float32\n" in report.results_markdown(root)
     assert ("| SA-Net held-out accuracy x / y / z / theta / action (%), the same command again on Intel(R) Xeon(R)"
             " Processor @ 2.00GHz, in float32 |") in report.readme_table(root)
 
