@@ -19,7 +19,7 @@ import torch
 
 from kukapick.machine import cpu_has_bf16, cpu_model
 from kukapick.sanet.inputs import (BOX_GEOMETRY_SIZE, CachedStream, InputCache, ShardStream, brighten, buffered_box,
-                                   index_samples, make_inputs, occluded_frames, samples_of_shard)
+                                   Sample, index_samples, make_inputs, occluded_frames, samples_of_shard)
 from kukapick.sanet.labels import GRID, HEAD_NAMES, HEADING_NAMES, heading_label
 from kukapick.sanet.model import ConvLSTM, ConvLSTMCell, PointVotes, SANet, SANetConfig
 from kukapick.sanet.recording import (
@@ -283,6 +283,8 @@ def test_grid_cell_and_heading_of_a_known_gripper_pose():
 def test_grid_edges_and_headings():
     assert GRID.cell(GRID.low_m) == (0, 0, 0)
     assert GRID.cell(np.array(GRID.high_m) + 1.0) == (4, 8, 6)  # outside: the nearest edge cell
+    for k in range(1, 5):  # a point on a face belongs to the cell above it
+        assert GRID.cell(np.array(GRID.low_m) + k * np.array(GRID.cell_size_m)) == (k, k, k)
     size = GRID.cell_size_m
     point = GRID.cell_centre_m((1, 2, 3)) + np.array([0.5 * size[0] - 0.004, 0.0, -0.5 * size[2] + 0.007])
     assert np.allclose(GRID.distance_to_face_m(point[None]), [[0.004, 0.5 * size[1], 0.007]])
@@ -360,6 +362,16 @@ def test_triples_stay_inside_one_action():
         assert middle - first == t - middle and 2 <= t - middle <= 6
         assert np.all(actions[first + 1: t + 1] == sample.labels[4])
     assert {sample.labels[4] for sample in samples} == {4, 2}   # the 3-frame stop run is too short
+
+
+def test_no_triple_spans_frames_without_a_usable_action():
+    actions = np.array([-1] + [4] * 3 + [-1] * 8 + [2] * 8, np.int8)  # -1: frames no action label fits
+    n = len(actions)
+    arrays = {"action": actions, "cell_xyz": np.zeros((n, 3), np.int8), "theta": np.zeros(n, np.int8),
+              "relative_xyz_m": np.zeros((n, 3), np.float32), "approach_axis": np.zeros((n, 3), np.float32),
+              "tcp_m": np.zeros((n, 3), np.float32)}
+    samples = samples_of_shard(arrays, 0, np.random.default_rng(0))
+    assert samples and {sample.labels[4] for sample in samples} == {2}
 
 
 @pytest.fixture(scope="module")
@@ -610,6 +622,42 @@ def test_training_lowers_the_loss_and_the_model_round_trips(tiny_dataset, tmp_pa
     (tmp_path / "bad.pt").write_bytes(b"nonsense")
     with pytest.raises(ValueError, match="bad.pt is not an SA-Net checkpoint"):
         load_model(tmp_path / "bad.pt")
+
+
+def test_a_fold_s_vote_sharpness_is_calibrated_on_its_validation_slice_not_its_test_fold(tiny_dataset, tmp_path,
+                                                                                        monkeypatch):
+    import kukapick.sanet.train as train_module
+
+    root, _ = tiny_dataset
+    shards = list_shards(root)
+    samples = index_samples(shards)
+    validation, test = (list(ShardStream(shards, part, 8, camera=dataset_camera(root), shuffle=False, **TINY))
+                        for part in (samples[:8], samples[8:16]))
+    torch.manual_seed(0)
+    train_module.save_checkpoint(tmp_path / "model.pt", SANet(SANetConfig(**TINY)), {})
+    calibrated_on = []
+    calibrate = train_module.calibrate_vote_sharpness
+    monkeypatch.setattr(train_module, "calibrate_vote_sharpness",
+                        lambda model, batches, device: calibrated_on.append(batches) or calibrate(model, batches, device))
+    train_module.score_fold(tmp_path, validation, test, "cpu")
+    assert len(calibrated_on) == 1 and calibrated_on[0] is validation
+
+
+def test_fold_splits_keep_each_episode_in_one_part_and_test_it_once():
+    from kukapick.sanet.train import fold_splits
+
+    rng = np.random.default_rng(0)
+    samples = [Sample(episode, (0, 2, 4), (0, 0, 0, 0, int(rng.integers(7))), (0.0,) * 3, (0.0,) * 3, (0.0,) * 3)
+               for episode in range(15) for _ in range(4)]
+    episode_of = np.array([sample.shard for sample in samples])
+    tested = []
+    for fit, validation, test in fold_splits(samples, 3, seed=0, validation_fraction=0.2):
+        assert len(fit) and len(validation) and len(test)
+        assert sorted(np.concatenate([fit, validation, test])) == list(range(len(samples)))  # every row, once
+        parts = [set(episode_of[rows]) for rows in (fit, validation, test)]
+        assert not (parts[0] & parts[1] or parts[0] & parts[2] or parts[1] & parts[2])
+        tested += sorted(parts[2])
+    assert sorted(tested) == list(range(15))  # each episode held out by exactly one fold
 
 
 def test_the_vote_sharpness_chosen_on_validation_scores_best_there(tiny_dataset):
