@@ -334,6 +334,9 @@ def test_masking_and_crops_on_a_synthetic_frame():
     assert np.allclose(points[:, 12, 10], expected, atol=1e-5)
     assert frame[4, 25, 35] > 0 and frame[4, 52, 2] == 0 and np.isclose(frame[4, 25, 79 - 1], 0)  # coordinates in the box
     assert frame[:3, 52, 2].max() == 0 and frame[3, 52, 2] == 0  # masked out, the depth too
+    # the mask is the buffered box, not the bare one: its ring (columns 19-50, rows 9-40) keeps the 2 m depth
+    assert (left, top, right, bottom) == (19, 9, 51, 41)
+    assert np.isclose(frame[3, 12, 22], 2 / 3) and frame[3, 8, 18] == 0 and frame[3, 41, 51] == 0
     assert np.isclose(frame[1, 25, 35], 200 / 255)            # kept
     assert np.isclose(frame[3, 25, 37], 2.0 / 3.0)            # depth in units of 3 m
     assert crops[0, 0].mean() < crops[2, 0].mean()            # the crops are of their own frames
@@ -524,6 +527,20 @@ def test_bad_shards_are_named(tmp_path):
     (tmp_path / "episode_00002.npz").write_bytes(bytes(corrupt))
     with pytest.raises(SANetDataError, match="episode_00002.npz: truncated or not an NPZ shard"):
         load_shard(tmp_path / "episode_00002.npz", LABEL_FIELDS)
+    def shard_of(frames: int, height: int = 4, width: int = 4) -> dict[str, np.ndarray]:  # zeros of every field
+        sizes = {"H": height, "W": width}
+        return {name: np.zeros((frames, *[sizes.get(dim, dim) for dim in shape]), dtype)
+                for name, (dtype, shape) in SHARD_FIELDS.items()}
+    for name, arrays, message in (
+            ("episode_00004.npz", shard_of(2) | {"depth_mm": np.zeros((2, 4, 4), np.float32)},
+             r"array 'depth_mm' is float32\(2, 4, 4\), expected uint16\(2, 4, 4\)"),
+            # the frame count is the action's: the other arrays are a frame too long
+            ("episode_00005.npz", shard_of(2) | {"action": np.zeros(1, np.int8)},
+             r"array 'rgb' is uint8\(2, 4, 4, 3\), expected uint8\(1, 4, 4, 3\)")):
+        np.savez_compressed(tmp_path / name, **arrays)
+        with pytest.raises(SANetDataError, match=f"{name}: {message}"):
+            load_shard(tmp_path / name)
+    load_shard(tmp_path / "episode_00004.npz", ["rgb", "action"])  # the fields asked for are checked, and these are fine
     scalar = tmp_path / "episode_00003.npz"
     np.savez_compressed(scalar, **{name: np.int8(0) for name in SHARD_FIELDS})
     with pytest.raises(SANetDataError, match="episode_00003.npz: array 'action' is a scalar"):
