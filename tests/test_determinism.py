@@ -104,3 +104,17 @@ def test_camera_observations_repeat_with_the_seed_and_each_env_renders_its_own_s
         assert np.array_equal(together_a[key], alone_a[key]), key
         assert np.array_equal(together_b[key], alone_b[key]), key
     assert not np.array_equal(alone_a["rgb"], alone_b["rgb"])  # two scenes, not one rendered twice
+
+
+def test_a_reset_after_a_grasp_lets_the_object_go(make_env):
+    from kukapick.agents.scripted import oracle_action
+
+    env = make_env(scale_range=(1.0, 1.0))
+    _, info = env.reset(seed=0)
+    terminated = truncated = False
+    while not (terminated or truncated):  # the scripted oracle picks it up: the object hangs in the gripper
+        _, _, terminated, truncated, info = env.step(oracle_action(info))
+    assert info["is_success"]
+    after_grasp, _ = rollout(env, seed=7, n_steps=4)
+    fresh, _ = rollout(make_env(scale_range=(1.0, 1.0)), seed=7, n_steps=4)
+    assert np.array_equal(after_grasp, fresh)
