@@ -743,6 +743,25 @@ def test_the_input_cache_matches_the_shard_stream_and_is_reused(tiny_dataset):
     assert len(fewer) == len(samples) - 1 and meta.stat().st_mtime_ns != built_ns    # samples changed: rebuilt
 
 
+def test_the_input_cache_tells_other_frame_triples_and_whole_frames_apart(tiny_dataset, tmp_path):
+    data = _copy_dataset(tiny_dataset[0], tmp_path / "data")
+    shards = list_shards(data)
+    samples, regapped = index_samples(shards, 0), index_samples(shards, 1)
+    assert len(samples) == len(regapped) and samples != regapped  # as many triples, other gaps
+    boxed = InputCache.build(data, shards, samples, **TINY, progress=False)
+    key = json.loads((boxed.folder / "meta.json").read_text())["key"]
+    again = InputCache.build(data, shards, regapped, **TINY, progress=False)
+    assert json.loads((again.folder / "meta.json").read_text())["key"] != key  # rebuilt for the other triples
+    rows = np.arange(len(regapped))
+    for detection, cache in ((True, again), (False, InputCache.build(data, shards, regapped, **TINY, detection=False,
+                                                                    progress=False))):
+        direct = next(iter(ShardStream(shards, regapped, 64, camera=dataset_camera(data), detection=detection,
+                                       shuffle=False, **TINY)))
+        cached = next(iter(CachedStream(cache, rows, 64, shuffle=False)))
+        assert all(torch.allclose(expected.float(), got.float(), atol=2e-3) for expected, got in zip(direct, cached))
+    assert cache.folder != again.folder  # whole frames are not the masked ones
+
+
 def test_the_input_cache_is_rebuilt_for_a_folder_recorded_again_in_another_condition(tiny_dataset, tmp_path):
     data = _copy_dataset(tiny_dataset[0], tmp_path / "data")
     shards = list_shards(data)
