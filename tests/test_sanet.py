@@ -385,6 +385,19 @@ def tiny_dataset(tmp_path_factory):
     return root, manifest
 
 
+def test_a_resumed_recording_records_a_truncated_shard_again_and_keeps_the_others(tmp_path):
+    config, camera = RecordingConfig(frames_per_episode=5, dqn_fraction=0.0), SANET_CAMERA.resized(80, 60)
+    record_dataset(tmp_path, 3, seed=0, config=config, camera=camera)
+    shards = list_shards(tmp_path)
+    whole = load_shard(shards[1])
+    kept = [(shards[index].stat().st_ino, shards[index].stat().st_mtime_ns) for index in (0, 2)]
+    shards[1].write_bytes(shards[1].read_bytes()[:200])  # an interrupted write's
+    record_dataset(tmp_path, 3, seed=0, config=config, camera=camera)
+    again = load_shard(shards[1])
+    assert all(np.array_equal(whole[name], again[name]) for name in whole)
+    assert [(shards[index].stat().st_ino, shards[index].stat().st_mtime_ns) for index in (0, 2)] == kept
+
+
 def test_dataset_shards_and_manifest(tiny_dataset, tmp_path):
     root, manifest = tiny_dataset
     shards = list_shards(root)
