@@ -1006,6 +1006,7 @@ def test_the_observer_feeds_a_no_detection_model_whole_frames(tiny_dataset, tmp_
                             lambda *args, **kwargs: calls.append(args) or make_inputs(*args, **kwargs))
         observer.estimate(arrays["rgb"], arrays["depth_mm"], arrays["gripper_box_xyxy"], step=6)
         assert calls[0][-1] is detection  # phase I's crop and mask, as the model was trained
+        assert calls[0][2] == (2, 4, 6) and np.array_equal(calls[0][3], arrays["gripper_box_xyxy"][6])  # frame t's box
 
 
 def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
