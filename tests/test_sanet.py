@@ -303,6 +303,9 @@ def test_visible_action_labels():
 def test_buffered_crop_follows_the_thesis_formula():
     # X = 40 px wide, 20 px high: C_r = 0.1 * 40 + 10 = 14 px left/right, 0.1 * 20 + 10 = 12 px top/bottom
     assert buffered_box(np.array([100, 50, 140, 70]), 320, 240) == (86, 38, 154, 82)
+    # a box in fractional pixels: the buffered one holds it whole (left and top down, right and bottom up);
+    # C_r = 0.1 * 39.8 + 10 = 13.98 px and 0.1 * 19.7 + 10 = 11.97 px
+    assert buffered_box(np.array([100.4, 50.6, 140.2, 70.3]), 320, 240) == (86, 38, 155, 83)
     assert buffered_box(np.array([2, 3, 30, 40]), 320, 240)[:2] == (0, 0)           # clipped to the frame
     assert buffered_box(np.array([300, 200, 319, 239]), 320, 240)[2:] == (320, 240)
 
