@@ -772,11 +772,15 @@ def _sanet_preset_comparisons(runs: dict[str, Any]) -> list[str]:
 
 
 def _sanet_network(run: dict[str, Any], *ignored: str) -> dict[str, Any] | None:
-    """A run's network as ``sanet eval`` recorded it (``model``), less the fields ``ignored`` and
-    ``detection``: runs evaluated before it was a field of the network's configuration lack it, and it
-    follows from the run's ablation."""
+    """A run's network as ``sanet eval`` recorded it (``model``), less the fields ``ignored``, ``detection``
+    (runs evaluated before it was a field of the network's configuration lack it, and it follows from the
+    run's ablation) and, for a network that reads the depth, ``depth_free_box`` (it acts only without the
+    depth, and runs from before it lack it)."""
     model = run.get("model")
-    return None if model is None else {key: value for key, value in model.items() if key not in ("detection", *ignored)}
+    if model is None:
+        return None
+    ignored = ("detection", *ignored) + (("depth_free_box",) if model.get("use_depth", True) else ())
+    return {key: value for key, value in model.items() if key not in ignored}
 
 
 def _sanet_more_data(runs: dict[str, Any], main_runs: dict[str, Any]) -> list[str]:

@@ -201,6 +201,7 @@ def test_a_later_run_at_another_frame_size_and_cpu_shows_its_flag_and_where_each
     def rerun(data):  # the main command again on another CPU: its README row says so
         again = json.loads(json.dumps(smaller))
         again["settings"]["train"]["frame_hw"] = again["model"]["frame_hw"] = main_run["model"]["frame_hw"]
+        again["model"]["depth_free_box"] = True  # recorded since; without depth only, so the same network
         data["runs"]["runs/again"] = again
     _edit(root, "sanet_quick.json", rerun)
     # where it ran in the heading: the same command on two CPUs would head two sections alike
