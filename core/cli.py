@@ -301,12 +301,14 @@ def _report(args: argparse.Namespace) -> int:
     from kukapick import report
 
     root = Path(args.root)
+    if args.summarise_run and not args.json:  # before reading the run: it may hold many files
+        raise ValueError("--summarise-run needs --json PATH")
+    if (args.record_machine or not args.summarise_run) and not (root / report.RESULTS_DIR).is_dir():
+        raise FileNotFoundError(f"{root / report.RESULTS_DIR}: no such folder; run from the repository root or give --root DIR")
     if args.record_machine:
         write_json_atomic(root / report.RESULTS_DIR / "machine.json", report.machine_info())
     if args.summarise_run:
         summary = report.summarise_run(Path(args.summarise_run))
-        if not args.json:
-            raise ValueError("--summarise-run needs --json PATH")
         write_json_atomic(Path(args.json), summary)
         print(f"{args.summarise_run}: {summary['files']} files over {summary['span_s']:.0f} s -> {args.json}")
         return 0

@@ -283,8 +283,12 @@ def test_summarise_dqn_run_reads_times_and_evaluations(tmp_path: Path, capsys):
     assert summary["kind"] == "dqn" and summary["span_s"] == pytest.approx(125)
     assert summary["evaluations"]["success_rate"] == [0.5, 1.0] and summary["evaluations"]["every_steps"] == 100
     assert report.minutes(summary["span_s"]) == "2 min 5 s"
-    assert main(["report", "--summarise-run", str(tmp_path / "nowhere")]) == 2
+    assert main(["report", "--summarise-run", str(tmp_path / "nowhere"), "--json", str(out)]) == 2
     assert f"{tmp_path / 'nowhere'}: no such run folder" in capsys.readouterr().err
+    for flags in (["--check"], ["--record-machine"], []):  # outside the repository: its results folder is missing
+        assert main(["report", "--root", str(run), *flags]) == 2
+        assert f"{run / 'docs' / 'results'}: no such folder; run from the repository root or give --root DIR" in capsys.readouterr().err
+    assert not (run / "docs").exists()
 
 
 def test_from_scratch_time_comes_from_the_pipelines_own_stage_timer(root: Path):
