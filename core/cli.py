@@ -146,6 +146,9 @@ def _perception_options(args: argparse.Namespace) -> dict | None:
     given = {key: value for key, value in (("detector", args.detector), ("mapping", args.mapping),
                                            ("redetect_every", args.redetect_every)) if value}
     if args.perception == "detector":
+        for key in ("detector", "mapping"):
+            if key in given and not Path(given[key]).exists():  # a run folder, or the detector's model.pth
+                raise FileNotFoundError(f"--{key} {given[key]}: no such run folder or file")
         return given
     if given:
         flags = ["--" + key.replace("_", "-") for key in given]

@@ -174,12 +174,22 @@ def test_video_episodes_without_video_are_refused_and_video_alone_saves_the_defa
         assert asked["video_episodes"] == count
 
 
-def test_detector_perception_passes_only_the_options_given(monkeypatch):
+def test_a_missing_detector_or_mapping_run_is_named_with_its_flag(tmp_path, capsys):
+    for flag in ("--detector", "--mapping"):
+        assert main(["evaluate", "--model", "models/dqn_default.zip", "--episodes", "1", "--perception", "detector",
+                     flag, str(tmp_path / "nowhere")]) == 2
+        assert f"{flag} {tmp_path / 'nowhere'}: no such run folder or file" in capsys.readouterr().err
+
+
+def test_detector_perception_passes_only_the_options_given(tmp_path):
     import kukapick.cli as cli
 
     parser = cli.build_parser()
-    args = parser.parse_args(["evaluate", "--model", "m.zip", "--perception", "detector", "--detector", "d", "--mapping", "m"])
-    assert cli._perception_options(args) == {"detector": "d", "mapping": "m"}  # VisionPerception's own default
+    detector, mapping = str(tmp_path / "d"), str(tmp_path / "m")
+    (tmp_path / "d").mkdir(), (tmp_path / "m").mkdir()
+    args = parser.parse_args(["evaluate", "--model", "m.zip", "--perception", "detector", "--detector", detector,
+                              "--mapping", mapping])
+    assert cli._perception_options(args) == {"detector": detector, "mapping": mapping}  # VisionPerception's own default
     args = parser.parse_args(["evaluate", "--model", "m.zip", "--perception", "detector", "--redetect-every", "3"])
     assert cli._perception_options(args) == {"redetect_every": 3}
 
