@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 
@@ -91,8 +93,6 @@ def test_the_render_stage_deletes_no_folder_it_did_not_render(tmp_path):
 
 
 def test_a_work_folder_of_another_preset_is_refused_not_reused(tmp_path):
-    import json
-
     from kukapick.mapping.run_pipeline import check_reusable
 
     (tmp_path / "detector_data").mkdir()
@@ -109,8 +109,6 @@ def test_a_work_folder_of_another_preset_is_refused_not_reused(tmp_path):
 def fake_stages(monkeypatch):
     """run_pipeline's stage functions replaced by recorders that write only what a later stage or a
     re-run looks for; returns the calls, in order."""
-    import json
-
     import kukapick.agents.evaluate as agents_evaluate
     import kukapick.detection.dataset as detection_dataset
     import kukapick.detection.train as detection_train
@@ -155,8 +153,6 @@ EVALUATIONS = [("evaluate", "detector"), ("evaluate", "oracle")]
 
 
 def test_the_pipeline_runs_its_stages_in_order_and_a_rerun_reuses_every_finished_one(fake_stages, tmp_path):
-    import json
-
     from kukapick.mapping.run_pipeline import run_pipeline
 
     report = run_pipeline("quick", tmp_path / "work", json_path=tmp_path / "copy.json")
@@ -184,8 +180,6 @@ def test_an_interrupted_detector_training_resumes_from_its_last_checkpoint(fake_
 
 
 def test_a_work_folder_of_another_preset_is_refused_before_any_stage_runs(fake_stages, tmp_path):
-    import json
-
     from kukapick.mapping.run_pipeline import run_pipeline
 
     run_pipeline("quick", tmp_path)

@@ -355,13 +355,21 @@ def test_masking_and_crops_on_a_synthetic_frame():
     assert dimmed[1, :3].max() == dimmed_crops[1, :, :3].max() == 1.0      # clipped
 
 
+def zero_shard(frames: int, height: int = 4, width: int = 4) -> dict[str, np.ndarray]:
+    """Every shard array (:data:`SHARD_FIELDS`), zeros, for ``frames`` frames of ``height`` x ``width`` px."""
+    sizes = {"H": height, "W": width}
+    return {name: np.zeros((frames, *[sizes.get(dim, dim) for dim in shape]), dtype)
+            for name, (dtype, shape) in SHARD_FIELDS.items()}
+
+
+def samples_of_actions(actions: np.ndarray) -> list:
+    """:func:`samples_of_shard` of a shard of zeros whose frames have these ``actions``."""
+    return samples_of_shard(zero_shard(len(actions)) | {"action": actions}, 0, np.random.default_rng(0))
+
+
 def test_triples_stay_inside_one_action():
     actions = np.array([-1] + [4] * 12 + [0] * 3 + [2] * 10, np.int8)
-    n = len(actions)
-    arrays = {"action": actions, "cell_xyz": np.zeros((n, 3), np.int8), "theta": np.zeros(n, np.int8),
-              "relative_xyz_m": np.zeros((n, 3), np.float32), "approach_axis": np.zeros((n, 3), np.float32),
-              "tcp_m": np.zeros((n, 3), np.float32)}
-    samples = samples_of_shard(arrays, 0, np.random.default_rng(0))
+    samples = samples_of_actions(actions)
     assert samples
     for sample in samples:
         first, middle, t = sample.frames
@@ -372,11 +380,7 @@ def test_triples_stay_inside_one_action():
 
 def test_no_triple_spans_frames_without_a_usable_action():
     actions = np.array([-1] + [4] * 3 + [-1] * 8 + [2] * 8, np.int8)  # -1: frames no action label fits
-    n = len(actions)
-    arrays = {"action": actions, "cell_xyz": np.zeros((n, 3), np.int8), "theta": np.zeros(n, np.int8),
-              "relative_xyz_m": np.zeros((n, 3), np.float32), "approach_axis": np.zeros((n, 3), np.float32),
-              "tcp_m": np.zeros((n, 3), np.float32)}
-    samples = samples_of_shard(arrays, 0, np.random.default_rng(0))
+    samples = samples_of_actions(actions)
     assert samples and {sample.labels[4] for sample in samples} == {2}
 
 
@@ -543,15 +547,11 @@ def test_bad_shards_are_named(tmp_path):
     (tmp_path / "episode_00002.npz").write_bytes(bytes(corrupt))
     with pytest.raises(SANetDataError, match="episode_00002.npz: truncated or not an NPZ shard"):
         load_shard(tmp_path / "episode_00002.npz", LABEL_FIELDS)
-    def shard_of(frames: int, height: int = 4, width: int = 4) -> dict[str, np.ndarray]:  # zeros of every field
-        sizes = {"H": height, "W": width}
-        return {name: np.zeros((frames, *[sizes.get(dim, dim) for dim in shape]), dtype)
-                for name, (dtype, shape) in SHARD_FIELDS.items()}
     for name, arrays, message in (
-            ("episode_00004.npz", shard_of(2) | {"depth_mm": np.zeros((2, 4, 4), np.float32)},
+            ("episode_00004.npz", zero_shard(2) | {"depth_mm": np.zeros((2, 4, 4), np.float32)},
              r"array 'depth_mm' is float32\(2, 4, 4\), expected uint16\(2, 4, 4\)"),
             # the frame count is the action's: the other arrays are a frame too long
-            ("episode_00005.npz", shard_of(2) | {"action": np.zeros(1, np.int8)},
+            ("episode_00005.npz", zero_shard(2) | {"action": np.zeros(1, np.int8)},
              r"array 'rgb' is uint8\(2, 4, 4, 3\), expected uint8\(1, 4, 4, 3\)")):
         np.savez_compressed(tmp_path / name, **arrays)
         with pytest.raises(SANetDataError, match=f"{name}: {message}"):
