@@ -8,8 +8,8 @@ observation through a [64, 64] ReLU MLP; with the seed net and observation the a
 own height or the gripper, so it learns slower (see docs/RESULTS.md).
 
 The run folder holds ``config.yml`` (the resolved settings), ``model.zip`` (final), ``best_model.zip``
-(best periodic evaluation), ``checkpoints/last.zip`` + ``last_replay_buffer.pkl`` (written atomically,
-for ``--resume``), ``evaluations.npz``, ``learning_curve.png`` and ``tensorboard/``. ``--resume`` needs the
+(best periodic evaluation), ``checkpoints/last.zip`` + ``last_replay_buffer.pkl`` (for ``--resume``),
+``evaluations.npz`` (each of these written atomically), ``learning_curve.png`` and ``tensorboard/``. ``--resume`` needs the
 settings config.yml holds (policy, envs, seed, hyperparameters); ``--timesteps`` (default: the run's own
 total), the evaluation and checkpoint intervals and ``--device`` may change.
 """
@@ -23,6 +23,7 @@ import math
 import os
 import zipfile
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -219,14 +220,41 @@ class AtomicCheckpoint(BaseCallback):
         self._last_saved = self.num_timesteps
 
 
+class AtomicEvalCallback(EvalCallback):
+    """SB3's ``EvalCallback`` with ``evaluations.npz`` and ``best_model.zip`` in ``out``, each written to a
+    temp file then renamed: SB3 writes both in place, so a run stopped mid-write lost its evaluations,
+    which ``--resume`` reads."""
+
+    def __init__(self, eval_env: VecEnv, out: Path, **options) -> None:
+        super().__init__(eval_env, log_path=str(out), best_model_save_path=None, **options)
+        self.evaluations_file = Path(out) / "evaluations.npz"
+        self.best_model_file = Path(out) / "best_model.zip"
+        self.log_path = str(Path(out) / ".evaluations.tmp")  # where SB3's np.savez writes (adding ".npz")
+
+    def _on_step(self) -> bool:
+        best_before = self.best_mean_reward
+        keep_going = super()._on_step()
+        written = Path(self.log_path + ".npz")
+        if written.exists():
+            os.replace(written, self.evaluations_file)
+        if self.best_mean_reward > best_before:
+            save_atomic(self.model.save, self.best_model_file)
+        return keep_going
+
+
+def save_atomic(saver: Callable[[Path], None], path: Path) -> None:
+    """``saver(temp)`` beside ``path``, then the temp file renamed to ``path``."""
+    temporary = path.with_name(f".{path.name}.tmp")
+    saver(temporary)
+    # SB3 appends ".zip" to a model path without that suffix.
+    written = temporary if temporary.exists() else temporary.with_name(temporary.name + ".zip")
+    os.replace(written, path)
+
+
 def save_run_state(model: DQN, folder: Path) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    for name, saver in (("last.zip", model.save), ("last_replay_buffer.pkl", model.save_replay_buffer)):
-        temporary = folder / f".{name}.tmp"
-        saver(temporary)
-        # SB3 appends ".zip" to a model path without that suffix.
-        written = temporary if temporary.exists() else temporary.with_name(temporary.name + ".zip")
-        os.replace(written, folder / name)
+    save_atomic(model.save, folder / "last.zip")
+    save_atomic(model.save_replay_buffer, folder / "last_replay_buffer.pkl")
 
 
 def train(settings: TrainSettings) -> Path:
@@ -303,9 +331,8 @@ def train(settings: TrainSettings) -> Path:
         # 4. Learn, with periodic evaluation (best model kept) and atomic checkpoints; Ctrl-C keeps both.
         checkpoint = AtomicCheckpoint(checkpoints,
                                       max(settings.checkpoint_every_steps // settings.n_envs, 1) * settings.n_envs)
-        evaluation = EvalCallback(eval_env, n_eval_episodes=settings.eval_episodes, best_model_save_path=str(out),
-                                  log_path=str(out), eval_freq=max(settings.eval_every_steps // settings.n_envs, 1),
-                                  deterministic=True, verbose=0)
+        evaluation = AtomicEvalCallback(eval_env, out, n_eval_episodes=settings.eval_episodes, deterministic=True,
+                                        eval_freq=max(settings.eval_every_steps // settings.n_envs, 1), verbose=0)
         if settings.resume:
             restore_evaluations(evaluation, out / "evaluations.npz", settings.eval_episodes, steps_done)
         # Written once the model is built: settings it cannot be built with leave no run to refuse a rerun.
@@ -323,8 +350,7 @@ def train(settings: TrainSettings) -> Path:
         finally:
             save_run_state(model, checkpoints)
             final = out / "model.zip"
-            model.save(out / ".model.tmp.zip")  # SB3 keeps a path that already ends in .zip as it is
-            os.replace(out / ".model.tmp.zip", final)
+            save_atomic(model.save, final)
     plot_learning_curve(out / "evaluations.npz", out / "learning_curve.png")
     if interrupted_at is not None:  # saved, but cut short: a caller (a script, the CLI's exit code) must know
         raise TrainingInterrupted(final, interrupted_at)

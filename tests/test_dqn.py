@@ -115,6 +115,21 @@ def test_a_resumed_run_keeps_its_evaluations_and_its_better_best_model(tiny_run,
     assert (run / "best_model.zip").read_bytes() == best
 
 
+def test_a_run_stopped_while_writing_its_evaluations_keeps_the_earlier_ones(tiny_run, tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    earlier = (run / "evaluations.npz").read_bytes()
+
+    def stopped_midway(path, **arrays):  # a Ctrl-C after the file's first bytes
+        with open(f"{path}.npz", "wb") as partial:
+            partial.write(b"PK\x03\x04")
+        raise KeyboardInterrupt
+    monkeypatch.setattr(np, "savez", stopped_midway)
+    with pytest.raises(train_dqn.TrainingInterrupted):
+        resume(run, last_checkpoint_steps(run) + 50, eval_every_steps=50)
+    assert (run / "evaluations.npz").read_bytes() == earlier
+
+
 def test_a_second_run_into_the_same_folder_is_refused(tiny_run):
     with pytest.raises(FileExistsError, match="--resume"):
         train(TrainSettings(out_dir=tiny_run, timesteps=10, progress=False))
