@@ -219,8 +219,10 @@ def _detector_train(args: argparse.Namespace) -> int:
 
     chosen = {**PRESETS[args.preset], **{k: v for k, v in vars(args).items() if k in PRESETS[args.preset]
                                          and v is not None}}
-    if args.resume and args.learning_rate is None:  # a resumed run keeps its own rate, not the preset's
-        del chosen["learning_rate"]
+    if args.resume:  # a resumed run keeps its own epochs, batch size and rate, not the preset's, unless given
+        for name in ("epochs", "batch_size", "learning_rate"):
+            if getattr(args, name) is None:
+                del chosen[name]
     summary = train_detector(DetectorTrainSettings(
         data_dir=Path(args.data), out_dir=Path(args.out), classes=args.classes, weights=args.weights,
         val_dir=Path(args.val) if args.val else None,
@@ -411,8 +413,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="quick: a small CNN trained from scratch on a CPU; full: ResNet-50 FPN (default)")
     dtrain.add_argument("--backbone", choices=("resnet50", "mobilenet_v3", "tiny"), help="overrides the preset")
     dtrain.add_argument("--weights", default="none", help="none, coco, imagenet (local torch hub cache), a .pth or a run folder")
-    dtrain.add_argument("--epochs", type=_positive_int, help="default: the preset's")
-    dtrain.add_argument("--batch-size", type=_positive_int, help="default: the preset's")
+    dtrain.add_argument("--epochs", type=_positive_int, help="default: the preset's; on --resume, the run's own")
+    dtrain.add_argument("--batch-size", type=_positive_int, help="default: the preset's; on --resume, the run's own")
     dtrain.add_argument("--learning-rate", type=float,
                         help="SGD's peak rate (default: the preset's; on --resume, the run's own)")
     dtrain.add_argument("--min-size", type=_positive_int, help="shorter image side inside the model, px "

@@ -70,10 +70,30 @@ def find_samples(data_dir: Path, annotations_dir: Path | None = None
             samples.append(Sample(xml_path, _image_of(xml_path, annotation.filename, data_dir, by_name), annotation))
         except AnnotationError as error:
             bad.append((str(xml_path), str(error)))
+    samples = _one_xml_per_image(samples, bad)
     # An image is annotated when an XML uses it, or when a broken XML (which cannot say what it means) bears its name.
     claimed = {s.image_path for s in samples}
     broken_stems = {Path(xml).stem for xml, _ in bad}
     return samples, bad, [path for path in images if path not in claimed and path.stem not in broken_stems]
+
+
+def _one_xml_per_image(samples: list[Sample], bad: list[tuple[str, str]]) -> list[Sample]:
+    """``samples`` less those whose image another XML also claims (their reasons added to ``bad``), but
+    for the XML named after the image, which LabelImg pairs with it: two XMLs on one image arise when
+    a renamed pair keeps a stale ``<filename>``, and one image's boxes would then train another."""
+    by_image: dict[Path, list[Sample]] = {}
+    for sample in samples:
+        by_image.setdefault(sample.image_path, []).append(sample)
+    kept = []
+    for image, claims in by_image.items():
+        owner = next((s for s in claims if s.xml_path.stem == image.stem), None) if len(claims) > 1 else claims[0]
+        kept += [owner] if owner is not None else []
+        for sample in claims:
+            if sample is not owner:
+                others = ", ".join(s.xml_path.name for s in claims if s is not sample)
+                bad.append((str(sample.xml_path), f"{sample.xml_path}: <filename> {sample.annotation.filename!r} "
+                                                  f"is {image.name}, which {others} annotate(s) too: fix <filename>"))
+    return sorted(kept, key=lambda s: s.xml_path)
 
 
 def _image_of(xml_path: Path, filename: str, data_dir: Path, by_name: dict[str, list[Path]]) -> Path:
@@ -118,7 +138,9 @@ def validate(sample: Sample, classes: list[str] | None) -> list[str]:
         label = f"{where}: object {index + 1} ({box.name})"
         if classes is not None and box.name not in classes:
             problems.append(f"{label}: unknown class, expected one of {classes}")
-        if box.xmax <= box.xmin or box.ymax <= box.ymin:
+        if box.xmax < box.xmin or box.ymax < box.ymin:
+            problems.append(f"{label}: box {box.xyxy} has its corners swapped (xmin, ymin, xmax, ymax)")
+        elif box.xmax == box.xmin or box.ymax == box.ymin:
             problems.append(f"{label}: box {box.xyxy} has zero area")
         elif box.xmin < 0 or box.ymin < 0 or box.xmax > width or box.ymax > height:
             problems.append(f"{label}: box {box.xyxy} lies outside the {width}x{height} image")
@@ -277,7 +299,7 @@ def render_dataset(out_dir: Path, n_images: int, seed: int = 0, distractors: boo
         write_bytes_atomic(folder / f"{name}.png", encoded.tobytes())
         annotation = ImageAnnotation(filename=f"{name}.png", width=DETECTOR_CAMERA.width,
                                      height=DETECTOR_CAMERA.height, objects=tuple(boxes),
-                                     folder=str(folder.resolve()), path=str((folder / f"{name}.png").resolve()))
+                                     folder=folder.name, path=str((folder / f"{name}.png").resolve()))
         write_bytes_atomic(folder / f"{name}.xml", to_xml(annotation).encode())
     env.close()
     return {"images": n_images, "splits": dict(Counter(split_of)), "objects_per_class": dict(per_class)}

@@ -1,6 +1,6 @@
 """Pascal VOC annotations exactly as LabelImg 1.8.6 writes and reads them.
 
-LabelImg writes tab-indented XML with no declaration: ``folder`` (the folder's full path),
+LabelImg writes tab-indented XML with no declaration: ``folder`` (the folder's name),
 ``filename``, ``path`` (absolute), ``source/database`` = Unknown, ``size`` (width, height, depth),
 ``segmented`` 0, and per object ``name``, ``pose`` Unspecified, ``truncated``, ``difficult`` and an
 integer ``bndbox``; ``verified="yes"`` on the root once a person has verified the file. Its reader
@@ -93,6 +93,8 @@ def read_xml(path: Path) -> ImageAnnotation:
         raise AnnotationError(f"{path}: malformed XML ({error})") from error
     except DefusedXmlException as error:  # LabelImg writes none: such a file is hostile or foreign
         raise AnnotationError(f"{path}: refused, it declares entities or external references ({error!r})") from error
+    except (ValueError, LookupError) as error:  # expat's refusal of a multi-byte or unknown declared encoding
+        raise AnnotationError(f"{path}: cannot decode its declared encoding ({error}); save it as UTF-8") from error
     except OSError as error:
         raise AnnotationError(f"{path}: cannot read ({error})") from error
     if root.tag != "annotation":

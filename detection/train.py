@@ -4,10 +4,11 @@ Data: ``DATA/train`` and ``DATA/val`` (or ``--val``), each a LabelImg folder. Au
 sim: colour jitter and horizontal flips (boxes flipped with the image). SGD with momentum, linear
 warm-up then cosine decay, a progress bar with the losses, validation mAP each epoch *in eval mode*,
 the best epoch kept as ``model.pth`` + ``model.json``, ``last.pth`` (weights, optimiser, scheduler,
-epoch, random generators, the model's config and weights source) for ``--resume``; all written
-atomically. A resumed run rebuilds the model it saved, refuses a command whose model settings differ
-from it, keeps its learning rate unless given another, and goes on with the data order, augmentations
-and (on the CPU) box sampling an uninterrupted run would have drawn.
+epoch, random generators, the model's config and weights source, epochs and batch size) for ``--resume``,
+first written before epoch 1 so that a run stopped at any point can resume; all written atomically. A
+resumed run rebuilds the model it saved, refuses a command whose model settings differ from it, keeps
+its epochs, batch size and learning rate unless given others (and prints those that change), and goes
+on with the data order, augmentations and (on the CPU) box sampling an uninterrupted run would have drawn.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from __future__ import annotations
 import math
 import os
 import random
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,8 +38,10 @@ class DetectorTrainSettings:
     classes: list[str] | None = None
     backbone: str = "resnet50"
     weights: str = "none"
-    epochs: int = 10
-    batch_size: int = 2
+    #: None: 10 for a new run, the run's own on --resume (as ``batch_size``; a value given then takes over).
+    epochs: int | None = None
+    #: None: 2 for a new run, the run's own on --resume.
+    batch_size: int | None = None
     #: None: 0.01 for a new run, the run's own rate on --resume (a rate given then takes over).
     learning_rate: float | None = None
     min_size: int = 480
@@ -106,6 +109,22 @@ def _as_random_state(saved: Any) -> tuple:
     return int(version), tuple(int(v) for v in internal), gauss
 
 
+#: What ``last.pth`` holds (``config``, ``weights``, ``settings`` and ``random`` only since later versions).
+CHECKPOINT_KEYS = frozenset({"model", "optimiser", "schedule", "epoch", "best_map"})
+#: The settings a resumed run keeps unless given others, with a new run's defaults.
+RUN_SETTING_DEFAULTS = {"epochs": 10, "batch_size": 2}
+
+
+def _run_setting(name: str, given: Any, own: Any, default: Any) -> Any:
+    """A run's ``name``: ``given``, else the resumed run's ``own``, else ``default``; printed when ``given``
+    changes ``own``."""
+    if given is None:
+        return default if own is None else own
+    if own is not None and given != own:
+        print(f"{name} {own} -> {given}")
+    return given
+
+
 def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
     """Train; returns the summary also written to ``RUN/train_summary.json``."""
     out = Path(settings.out_dir)
@@ -117,7 +136,14 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
     torch.manual_seed(settings.seed)
     # On the CPU: the random generators' states must be CPU tensors; the weights move with load_state_dict.
     state = load_torch_file(last, "a detector training checkpoint") if settings.resume else None
+    if state is not None and not (isinstance(state, dict) and CHECKPOINT_KEYS <= state.keys()):
+        raise ValueError(f"{last} is not a detector training checkpoint (it lacks "
+                         f"{sorted(CHECKPOINT_KEYS - set(state) if isinstance(state, dict) else CHECKPOINT_KEYS)}); "
+                         f"resume a run that `kukapick detector train` wrote, or choose another --out")
     saved_config = state.get("config") if state is not None else None  # None in a last.pth of before
+    saved_settings = state.get("settings", {}) if state is not None else {}  # {} in a last.pth of before
+    settings = replace(settings, **{name: _run_setting(name, getattr(settings, name), saved_settings.get(name), default)
+                                    for name, default in RUN_SETTING_DEFAULTS.items()})
 
     # 1. Data: the train and val folders, validated (a bad file stops the run unless --skip-bad). The
     # classes come first (given, the resumed run's, or the training data's), so that a validation
@@ -202,7 +228,22 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
     run_weights = str(state.get("weights", "none")) if state is not None else str(settings.weights)
     out.mkdir(parents=True, exist_ok=True)  # before the first save, whichever file that is
 
-    # 3. Epochs: train with a progress bar, validate in eval mode, keep the best and the last.
+    def save_checkpoint(epoch: int) -> None:
+        """``last.pth`` after ``epoch`` (0-based; -1: before the first), from which a resume goes on."""
+        checkpoint = {"model": model.state_dict(), "optimiser": optimiser.state_dict(),
+                      "schedule": schedule.state_dict(), "epoch": epoch, "best_map": best_map, "history": history,
+                      "config": run_config, "weights": run_weights,
+                      "settings": {name: getattr(settings, name) for name in RUN_SETTING_DEFAULTS},
+                      "random": {"order": loader.generator.get_state(), "augmentation": train_set.rng.getstate(),
+                                 "torch": torch.get_rng_state()}}
+        temporary = out / ".last.pth.tmp"
+        torch.save(checkpoint, temporary)
+        os.replace(temporary, last)
+
+    # 3. Epochs: train with a progress bar, validate in eval mode, keep the best and the last. A checkpoint
+    # comes first: a run stopped in epoch 1, even after its model.pth, then resumes rather than stalls.
+    if state is None:
+        save_checkpoint(-1)
     validator = Detector(model, config, settings.device)
     for epoch in range(start_epoch, settings.epochs):
         model.train()
@@ -230,14 +271,7 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
         if metrics["map"] > best_map or not (out / "model.pth").is_file():
             best_map = max(best_map, metrics["map"])
             save_model(model, config, out / "model.pth")
-        state = {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "schedule": schedule.state_dict(),
-                 "epoch": epoch, "best_map": best_map, "history": history, "config": run_config,
-                 "weights": run_weights, "random": {"order": loader.generator.get_state(),
-                                                    "augmentation": train_set.rng.getstate(),
-                                                    "torch": torch.get_rng_state()}}
-        temporary = out / ".last.pth.tmp"
-        torch.save(state, temporary)
-        os.replace(temporary, last)
+        save_checkpoint(epoch)
     summary = {"settings": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(settings).items()},
                "classes": classes, "train_images": len(train_samples), "val_images": len(val_samples),
                "learning_rate": schedule.base_lrs[0], "best_val_map": best_map, "history": history}

@@ -20,6 +20,7 @@ terminates, a success if the target's centre is at least ``TaskConfig.lift_succe
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Any
 
 import gymnasium as gym
@@ -85,7 +86,8 @@ class KukaPickEnv(gym.Env):
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         _check_target(target, "target")
         image_size, render_size = _check_size(image_size, "image_size"), _check_size(render_size, "render_size")
-        if not (math.isfinite(action_step_m) and 0 < ik_step_m <= action_step_m):
+        if not all(isinstance(v, numbers.Real) for v in (action_step_m, ik_step_m)) \
+                or not (math.isfinite(action_step_m) and 0 < ik_step_m <= action_step_m):
             raise ValueError(f"need 0 < ik_step_m <= action_step_m, got {ik_step_m} and {action_step_m}")
         n_substeps = action_step_m / ik_step_m
         if abs(n_substeps - round(n_substeps)) > 1e-6:
@@ -101,7 +103,7 @@ class KukaPickEnv(gym.Env):
         self.sim = Simulation(gui=render_mode == "human")
         try:  # the task and the cameras check their own arguments: a bad one must not leave the client connected
             self.arm = KukaArm(self.sim)
-            self.task = PickTask(self.sim, TaskConfig(scale_range=tuple(scale_range)))
+            self.task = PickTask(self.sim, TaskConfig(scale_range=scale_range))
             floor_z = self.sim.layout.tray_floor_z_m
             self._floor = np.array([0.0, 0.0, floor_z])
             self.grasp_height_m = float(self.workspace_low_m[2])
@@ -200,10 +202,12 @@ class KukaPickEnv(gym.Env):
         self.sim.step(self.close_substeps)
         if self.arm.pinches(self.task.target_id):
             self.arm.attach(self.task.target_id)
-        lift_steps = int(round(self.lift_m / self.action_step_m))
-        for _ in range(lift_steps):
-            self._commanded_tcp = self._commanded_tcp + np.array([0.0, 0.0, self.action_step_m])
-            self.arm.move_tcp(self._commanded_tcp, self.n_substeps)
+        # Whole action steps, then what is left of lift_m (none with the default 2 cm step and 20 cm lift).
+        whole_steps = int(math.floor(self.lift_m / self.action_step_m + 1e-9))
+        rest_m = self.lift_m - whole_steps * self.action_step_m
+        for step_m in [self.action_step_m] * whole_steps + ([rest_m] if rest_m > 1e-9 else []):
+            self._commanded_tcp = self._commanded_tcp + np.array([0.0, 0.0, step_m])
+            self.arm.move_tcp(self._commanded_tcp, max(1, int(round(self.n_substeps * step_m / self.action_step_m))))
         self.sim.step(self.hold_substeps)
         return self.task.lifted()
 

@@ -17,7 +17,8 @@ reward: with a larger closeness bonus a DQN learns to hover and farm it instead 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import numbers
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pybullet as p
@@ -68,8 +69,8 @@ class PickTask:
     """Places the duck and the ball, names the target, and scores the arm's progress towards it."""
 
     def __init__(self, sim: Simulation, config: TaskConfig = TaskConfig()) -> None:
-        scale_range = tuple(config.scale_range)
-        if len(scale_range) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in scale_range) \
+        scale_range = tuple(np.atleast_1d(config.scale_range))  # a bare number too gets the message below
+        if len(scale_range) != 2 or not all(isinstance(v, numbers.Real) and math.isfinite(v) for v in scale_range) \
                 or not 0.0 < scale_range[0] <= scale_range[1]:
             raise ValueError(f"scale_range must be (low, high) with 0 < low <= high, finite, got {config.scale_range}")
         # Placement draws pairs until one is far enough apart: up to the region's short side 8% or more of
@@ -80,7 +81,7 @@ class PickTask:
             raise ValueError(f"scale_range {config.scale_range}: objects scaled by {scale_range[1]} cannot be placed"
                              f" {config.clearance_m} m apart in the {region_side_m:.2f} m placement region")
         self.sim = sim
-        self.config = config
+        self.config = replace(config, scale_range=(float(scale_range[0]), float(scale_range[1])))
         self.body_ids: dict[str, int] = {}
         self.scales: dict[str, float] = {}
         self._rest_offset_m: dict[str, float] = {}

@@ -139,6 +139,10 @@ def load_dataset(path: Path) -> dict[str, np.ndarray]:
     for name, shape in expected.items():
         if name in arrays and arrays[name].shape != shape:
             raise ValueError(f"{path}: {name} is {arrays[name].shape}, expected {shape} (N = {n} boxes)")
+    for name in ("boxes_xyxy", "xy_m", "scales", "z_m"):  # a NaN would leave the fit no best epoch
+        if name in arrays and not np.isfinite(arrays[name]).all():
+            rows = np.flatnonzero(~np.isfinite(arrays[name].reshape(n, -1)).all(axis=1))
+            raise ValueError(f"{path}: {name} is not finite in row {int(rows[0])} ({len(rows)} row(s) in all)")
     return arrays
 
 

@@ -32,15 +32,20 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+#: The file a render writes before its first image and removes after ``render.json``.
+RENDER_STARTED = ".render_started"
+
+
 def render_stage(data: Path, images: int) -> bool:
     """Stage 1: render the detector dataset into ``data``, unless a finished render is there (its
-    ``render.json``, written last); returns whether it rendered. A folder without ``render.json`` that
-    holds only a render's files is an interrupted render, which
-    :func:`~kukapick.detection.dataset.render_dataset` would refuse to write into: rendering is seeded,
-    so it is rendered again from the start. A folder holding anything else is refused, not deleted."""
+    ``render.json``, written last); returns whether it rendered. A render first writes
+    ``RENDER_STARTED``: a folder holding it and, without ``render.json``, only a render's files is an
+    interrupted render, which :func:`~kukapick.detection.dataset.render_dataset` would refuse to write
+    into: rendering is seeded, so it is rendered again from the start. Any other folder is refused, not
+    deleted (a user's own LabelImg folder may well hold ``train/000001.png``)."""
     from kukapick.detection.dataset import render_dataset
 
-    marker = data / "render.json"
+    marker, started = data / "render.json", data / RENDER_STARTED
     if marker.is_file():
         return False
     if data.exists():
@@ -48,22 +53,28 @@ def render_stage(data: Path, images: int) -> bool:
         if foreign is not None:  # not ours to delete: a user's own data, say
             raise FileExistsError(f"{data} has no {marker.name} and holds {foreign}, which no render writes: "
                                   "move it, or choose another --workdir")
-        print(f"      {data} has no {marker.name} (an interrupted render, or one from before it was written): "
-              "rendering it again")
+        if not started.is_file() and any(data.iterdir()):
+            raise FileExistsError(f"{data} has no {marker.name} and no {started.name}, which a render writes "
+                                  "first: its files are not this command's to delete. Delete the folder if it is "
+                                  "an interrupted render, or choose another --workdir")
+        print(f"      {data} has no {marker.name} (an interrupted render): rendering it again")
         shutil.rmtree(data)
     print(f"[1/6] rendering {images} detector images into {data}")
+    data.mkdir(parents=True, exist_ok=True)
+    started.touch()
     write_json_atomic(marker, render_dataset(data, images))
+    started.unlink()
     return True
 
 
 def _rendered_here(data: Path, path: Path) -> bool:
-    """Whether ``path`` under ``data`` is what :func:`~kukapick.detection.dataset.render_dataset` writes:
-    the split folders, their ``000123.png`` / ``.xml`` files and the atomic writes' temporary files."""
+    """Whether ``path`` under ``data`` is what :func:`render_stage` writes: :data:`RENDER_STARTED`, the
+    split folders, their ``000123.png`` / ``.xml`` files and the atomic writes' temporary files."""
     from kukapick.detection.dataset import SPLITS
 
     parts = path.relative_to(data).parts
-    if len(parts) == 1 and re.fullmatch(r"\.render\.json\..+\.tmp", parts[0]):
-        return True  # the marker's own temporary file, left by a kill while it was written
+    if len(parts) == 1 and (parts[0] == RENDER_STARTED or re.fullmatch(r"\.render\.json\..+\.tmp", parts[0])):
+        return True  # the temporary file of render.json is left by a kill while it was written
     if parts[0] not in SPLITS or len(parts) > 2:
         return False
     return len(parts) == 1 or bool(re.fullmatch(r"\.?\d{6}\.(png|xml)(\..+\.tmp)?", parts[1]))

@@ -106,11 +106,17 @@ def test_xml_in_a_separate_folder_and_jpg_images(tmp_path):
         (lambda d: (d / "000.png").write_bytes(b"not an image"), "cannot be read"),
         (lambda d: write_sample(d, "000", [BoxAnnotation("duck", 50, 10, 70, 20)]), "outside"),
         (lambda d: write_sample(d, "000", [BoxAnnotation("duck", 10, 10, 10, 20)]), "zero area"),
+        (lambda d: write_sample(d, "000", [BoxAnnotation("duck", 20, 2, 2, 20)]), "corners swapped"),
+        (lambda d: (d / "000.xml").write_text('<?xml version="1.0" encoding="GB2312"?>' + (d / "000.xml").read_text()),
+         "cannot decode its declared encoding"),
+        (lambda d: (d / "000.xml").write_text('<?xml version="1.0" encoding="foo"?>' + (d / "000.xml").read_text()),
+         "cannot decode its declared encoding"),
         (lambda d: write_sample(d, "000", [BoxAnnotation("cat", 1, 1, 9, 9)]), "unknown class"),
         (lambda d: (d / "000.xml").write_text((d / "000.xml").read_text().replace("<width>64", "<width>65")),
          "<size> says 65x48"),
     ],
-    ids=["malformed", "missing-image", "unreadable-image", "outside", "zero-area", "unknown-class", "size"],
+    ids=["malformed", "missing-image", "unreadable-image", "outside", "zero-area", "swapped-corners",
+         "multi-byte-encoding", "unknown-encoding", "unknown-class", "size"],
 )
 def test_each_kind_of_bad_data_names_the_file(tmp_path, break_it, message):
     tiny_dataset(tmp_path, 3, seed=0)
@@ -120,6 +126,19 @@ def test_each_kind_of_bad_data_names_the_file(tmp_path, break_it, message):
     assert "000.xml" in str(error.value)
     usable, skipped = load_samples(tmp_path, ["duck", "ball"], skip_bad=True)
     assert len(usable) == 2 and len(skipped) == 1 and "000.xml" in skipped[0]
+
+
+def test_an_image_two_xml_files_claim_keeps_the_one_named_after_it(tmp_path):
+    from kukapick.detection.dataset import find_samples
+
+    write_sample(tmp_path, "0001", [BoxAnnotation("duck", 2, 2, 20, 20)])
+    write_sample(tmp_path, "b_0001", [BoxAnnotation("ball", 30, 10, 50, 30)])  # renamed, its <filename> stale:
+    (tmp_path / "b_0001.xml").write_text((tmp_path / "b_0001.xml").read_text().replace("b_0001.png", "0001.png"))
+    samples, bad, unannotated = find_samples(tmp_path)
+    assert [(s.xml_path.name, s.image_path.name) for s in samples] == [("0001.xml", "0001.png")]
+    assert len(bad) == 1 and re.search(r"b_0001\.xml: <filename> '0001\.png' is 0001\.png, which 0001\.xml "
+                                       r"annotate\(s\) too: fix <filename>", bad[0][1])
+    assert unannotated == []  # b_0001.png has an XML, a broken one
 
 
 def test_check_reports_counts_and_bad_files(tmp_path, capsys):
@@ -166,9 +185,16 @@ def test_a_few_iterations_lower_the_loss_and_the_model_saves_loads_predicts(tmp_
     assert losses[-1] < losses[0]
     detector = Detector.load(tmp_path / "run")
     assert detector.config.classes == ["duck", "ball"]
-    detections = detector.predict(cv2.cvtColor(cv2.imread(str(tmp_path / "data/val/000.png")), cv2.COLOR_BGR2RGB),
-                                  score_threshold=0.0)
-    assert detections.boxes_xyxy.shape[1] == 4 and set(detections.labels) <= {"duck", "ball"}
+    rgb = cv2.cvtColor(cv2.imread(str(tmp_path / "data/val/000.png")), cv2.COLOR_BGR2RGB)
+    detections = detector.predict(rgb, score_threshold=0.0)
+    # The same file's weights in a bare torchvision model, fed the image as torchvision wants it (CHW, 0-1)
+    reference = build_model(detector.config).eval()
+    reference.load_state_dict(torch.load(tmp_path / "run" / "model.pth", weights_only=True), strict=False)
+    with torch.no_grad():
+        expected = reference([torch.from_numpy(rgb).permute(2, 0, 1).float() / 255])[0]
+    assert len(detections.boxes_xyxy) > 0
+    np.testing.assert_allclose(detections.boxes_xyxy, expected["boxes"].numpy(), atol=1e-4)
+    assert detections.labels == [["duck", "ball"][int(i) - 1] for i in expected["labels"]]
     with pytest.raises(FileExistsError, match="--resume"):
         train_detector(DetectorTrainSettings(data_dir=tmp_path / "data", out_dir=tmp_path / "run", epochs=1))
     resumed = train_detector(DetectorTrainSettings(
@@ -406,10 +432,60 @@ def test_a_resumed_run_trains_as_the_uninterrupted_one_and_keeps_its_learning_ra
     assert all(torch.equal(whole[key], parts[key]) for key in whole)
     train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", resume=True,
                                          **{**options, "epochs": 3, "learning_rate": 0.002}))
+    assert "epochs 2 -> 3" in capsys.readouterr().out
     state = torch.load(tmp_path / "parts" / "last.pth", weights_only=True)
     assert state["optimiser"]["param_groups"][0]["initial_lr"] == 0.002 and state["schedule"]["base_lrs"] == [0.002]
     train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", resume=True, **{**options, "epochs": 4}))
     assert torch.load(tmp_path / "parts" / "last.pth", weights_only=True)["schedule"]["base_lrs"] == [0.002]
+    unsized = {key: value for key, value in options.items() if key not in ("epochs", "batch_size")}
+    summary = train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", resume=True, **unsized))
+    assert (summary["settings"]["epochs"], summary["settings"]["batch_size"]) == (4, 2)  # the run's own, not 10 and 2
+    assert "epoch 5" not in capsys.readouterr().out
+
+
+def test_a_run_stopped_in_its_first_epoch_after_saving_its_model_resumes(tmp_path, monkeypatch, capsys):
+    import kukapick.detection.train as train_module
+
+    tiny_dataset(tmp_path / "data" / "train", 4, seed=0)
+    tiny_dataset(tmp_path / "data" / "val", 1, seed=1)
+    options = {"data_dir": tmp_path / "data", "backbone": "tiny", "epochs": 1, "batch_size": 2, "min_size": 64,
+               "max_size": 64, "progress": False}
+    train_detector(DetectorTrainSettings(out_dir=tmp_path / "whole", **options))
+    saved = train_module.save_model
+
+    def stopped_after_the_model(*args):  # a kill before the epoch's last.pth
+        saved(*args)
+        raise KeyboardInterrupt
+    monkeypatch.setattr(train_module, "save_model", stopped_after_the_model)
+    with pytest.raises(KeyboardInterrupt):
+        train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", **options))
+    monkeypatch.setattr(train_module, "save_model", saved)
+    assert (tmp_path / "parts" / "model.pth").is_file()
+    train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", resume=True, **options))
+    whole, parts = (torch.load(tmp_path / run / "model.pth", weights_only=True) for run in ("whole", "parts"))
+    assert all(torch.equal(whole[key], parts[key]) for key in whole)
+
+
+def test_resuming_from_a_file_that_is_no_training_checkpoint_names_it(tmp_path):
+    tiny_dataset(tmp_path / "data" / "train", 2, seed=0)
+    tiny_dataset(tmp_path / "data" / "val", 1, seed=1)
+    (tmp_path / "run").mkdir()
+    torch.save({"backbone.weight": torch.zeros(1)}, tmp_path / "run" / "last.pth")  # a model.pth, copied
+    with pytest.raises(ValueError, match=r"run/last.pth is not a detector training checkpoint \(it lacks \['best_map'"):
+        train_detector(DetectorTrainSettings(data_dir=tmp_path / "data", out_dir=tmp_path / "run", resume=True,
+                                             backbone="tiny", progress=False))
+
+
+@pytest.mark.parametrize(("resume", "sizes"), [(False, (6, 4, 0.02)), (True, (None, None, None))])
+def test_the_cli_resumes_a_detector_with_its_own_epochs_not_the_presets(tmp_path, monkeypatch, resume, sizes):
+    import kukapick.detection.train as train_module
+    from kukapick.cli import main
+
+    given = []
+    monkeypatch.setattr(train_module, "train_detector", lambda settings: given.append(settings) or {"best_val_map": 0})
+    assert main(["detector", "train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--preset", "quick",
+                 *(["--resume"] if resume else [])]) == 0
+    assert (given[0].epochs, given[0].batch_size, given[0].learning_rate) == sizes  # None: the run's own
 
 
 def test_fine_tuning_from_our_own_batch_norm_run_keeps_its_batch_norm(tmp_path):

@@ -71,12 +71,29 @@ def test_numpy_integer_actions_are_accepted(make_env):
     [({"obs_mode": "pixels"}, "obs_mode"), ({"target": "cat"}, "target"), ({"render_mode": "x"}, "render_mode"),
      ({"scale_range": (1.2, 0.8)}, "scale_range"), ({"scale_range": (0.8,)}, "scale_range"),
      ({"scale_range": (1.0, float("inf"))}, "scale_range"), ({"ik_step_m": 0.003}, "ik_step_m"),
-     ({"action_step_m": float("inf")}, "action_step_m"), ({"image_size": (84,)}, "image_size"),
+     ({"action_step_m": float("inf")}, "action_step_m"), ({"action_step_m": "0.02"}, "action_step_m"),
+     ({"scale_range": 1.0}, r"scale_range must be \(low, high\).*got 1.0"), ({"image_size": (84,)}, "image_size"),
      ({"render_size": (0, 10)}, r"render_size must be \(height, width\).*got \(0, 10\)")],
 )
 def test_bad_constructor_option_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
         KukaPickEnv(**kwargs)
+
+
+def test_a_numpy_scale_range_is_taken_as_the_same_floats():
+    env = KukaPickEnv(scale_range=np.array([0.8, 1.2]))
+    assert env.task.config.scale_range == (0.8, 1.2) and all(type(v) is float for v in env.task.config.scale_range)
+    env.close()
+
+
+@pytest.mark.parametrize("action_step_m", [0.02, 0.03, 0.08])
+def test_the_grasp_lifts_the_tcp_by_lift_m_whatever_the_action_step(action_step_m):
+    env = KukaPickEnv(action_step_m=action_step_m, ik_step_m=0.001)
+    env.reset(seed=0)
+    before = env._commanded_tcp[2]
+    env._scripted_grasp()
+    assert env._commanded_tcp[2] - before == pytest.approx(env.lift_m, abs=1e-9)
+    env.close()
 
 
 def test_objects_too_large_to_place_are_refused_at_construction_not_at_a_random_reset():

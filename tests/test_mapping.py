@@ -245,3 +245,11 @@ def test_a_file_that_is_no_npz_archive_is_named_as_such(tmp_path, content):
     (tmp_path / "boxes.npz").write_bytes(content)
     with pytest.raises(ValueError, match=r"boxes.npz is not a mapping dataset \(.npz\): not a zip archive"):
         load_dataset(tmp_path / "boxes.npz")
+
+
+def test_a_dataset_with_a_value_that_is_not_finite_names_the_field_and_row(tmp_path):
+    xy_m = np.zeros((3, 2), np.float32)
+    xy_m[1, 0] = np.nan
+    np.savez(tmp_path / "nan.npz", boxes_xyxy=np.ones((3, 4), np.float32), xy_m=xy_m, classes=np.array(["duck"] * 3))
+    with pytest.raises(ValueError, match=r"nan.npz: xy_m is not finite in row 1 \(1 row\(s\) in all\)"):
+        load_dataset(tmp_path / "nan.npz")

@@ -70,11 +70,13 @@ def test_the_render_stage_renders_an_interrupted_render_again_and_reuses_a_finis
 
     data = tmp_path / "detector_data"
     (data / "train").mkdir(parents=True)
-    (data / "train" / "000000.xml").write_text("<annotation/>")  # what an interrupted render leaves
+    (data / ".render_started").touch()                              # what an interrupted render leaves
+    (data / "train" / "000000.xml").write_text("<annotation/>")
     (data / "train" / ".000001.png.k2j4.tmp").write_bytes(b"")     # its atomic writes' temporary files
     (data / ".render.json.x8q1.tmp").write_bytes(b"")
     assert render_stage(data, 3)
     assert len(list(data.glob("*/*.png"))) == 3 and (data / "render.json").is_file()
+    assert not (data / ".render_started").exists()
     written = {path: path.stat().st_mtime_ns for path in data.glob("*/*")}
     assert not render_stage(data, 3)                               # finished: reused as it is
     assert {path: path.stat().st_mtime_ns for path in data.glob("*/*")} == written
@@ -90,6 +92,10 @@ def test_the_render_stage_deletes_no_folder_it_did_not_render(tmp_path):
     with pytest.raises(FileExistsError, match=r"detector_data has no render.json and holds .*NOTES.txt, which no render"):
         render_stage(data, 3)
     assert (data / "NOTES.txt").read_text() == "mine" and (data / "train" / "000000.xml").is_file()
+    (data / "NOTES.txt").unlink()  # left: a user's LabelImg folder named as a render names its files
+    with pytest.raises(FileExistsError, match=r"detector_data has no render.json and no .render_started"):
+        render_stage(data, 3)
+    assert (data / "train" / "000000.xml").read_text() == "<annotation/>"
 
 
 def test_a_work_folder_of_another_preset_is_refused_not_reused(tmp_path):
@@ -118,7 +124,7 @@ def fake_stages(monkeypatch):
 
     def render_dataset(data, images):
         calls.append(("render_dataset", images))
-        data.mkdir(parents=True)
+        data.mkdir(parents=True, exist_ok=True)
         return {"images": images}  # render_stage writes it as render.json, which check_reusable reads
 
     def train_detector(settings):
