@@ -23,7 +23,6 @@ import math
 import os
 import zipfile
 import zlib
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,7 +39,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 import kukapick  # noqa: F401  (registers KukaPick-v0)
 from kukapick.agents.perception import PerceivedTargetWrapper, make_perception
-from kukapick.io import save_figure_atomic, settings_changes, write_bytes_atomic
+from kukapick.io import save_atomic, save_figure_atomic, settings_changes, write_bytes_atomic
 
 ENV_ID = "KukaPick-v0"
 from kukapick.agents.hyperparams import DEFAULT_HYPERPARAMS  # noqa: E402
@@ -223,7 +222,7 @@ class AtomicCheckpoint(BaseCallback):
 class AtomicEvalCallback(EvalCallback):
     """SB3's ``EvalCallback`` with ``evaluations.npz`` and ``best_model.zip`` in ``out``, each written to a
     temp file then renamed: SB3 writes both in place, so a run stopped mid-write lost its evaluations,
-    which ``--resume`` reads."""
+    which ``--resume`` reads. A new best model is saved before the evaluations that record it."""
 
     def __init__(self, eval_env: VecEnv, out: Path, **options) -> None:
         super().__init__(eval_env, log_path=str(out), best_model_save_path=None, **options)
@@ -231,28 +230,22 @@ class AtomicEvalCallback(EvalCallback):
         self.best_model_file = Path(out) / "best_model.zip"
         self.log_path = str(Path(out) / ".evaluations.tmp")  # where SB3's np.savez writes (adding ".npz")
 
+    def _init_callback(self) -> None:
+        super()._init_callback()
+        Path(self.log_path + ".npz").unlink(missing_ok=True)  # a stopped run's unfinished write
+
     def _on_step(self) -> bool:
+        evaluates = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0  # as EvalCallback decides
         best_before = self.best_mean_reward
         keep_going = super()._on_step()
-        written = Path(self.log_path + ".npz")
-        if written.exists():
-            os.replace(written, self.evaluations_file)
-        if self.best_mean_reward > best_before:
-            save_atomic(self.model.save, self.best_model_file)
+        if evaluates:
+            if self.best_mean_reward > best_before:
+                save_atomic(self.model.save, self.best_model_file)
+            os.replace(self.log_path + ".npz", self.evaluations_file)
         return keep_going
 
 
-def save_atomic(saver: Callable[[Path], None], path: Path) -> None:
-    """``saver(temp)`` beside ``path``, then the temp file renamed to ``path``."""
-    temporary = path.with_name(f".{path.name}.tmp")
-    saver(temporary)
-    # SB3 appends ".zip" to a model path without that suffix.
-    written = temporary if temporary.exists() else temporary.with_name(temporary.name + ".zip")
-    os.replace(written, path)
-
-
 def save_run_state(model: DQN, folder: Path) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
     save_atomic(model.save, folder / "last.zip")
     save_atomic(model.save_replay_buffer, folder / "last_replay_buffer.pkl")
 
@@ -267,7 +260,7 @@ def train(settings: TrainSettings) -> Path:
     if settings.n_envs <= 0:
         raise ValueError(f"n_envs must be positive, got {settings.n_envs}")
     if settings.resume:
-        for needed in (checkpoints / "last.zip", out / "config.yml"):
+        for needed in (checkpoints / "last.zip", checkpoints / "last_replay_buffer.pkl", out / "config.yml"):
             if not needed.is_file():
                 raise FileNotFoundError(f"nothing to resume: {needed} does not exist")
     if not settings.resume and (out / "config.yml").exists():
@@ -277,7 +270,10 @@ def train(settings: TrainSettings) -> Path:
     # without --timesteps goes on to its own total, not the file's.
     saved = (_read_yaml(out / "config.yml") or {}) if settings.resume else None
     params = load_hyperparams(settings.hyperparams_file, settings.overrides)
-    total_steps = int(settings.timesteps or (saved or {}).get("total_timesteps") or params["n_timesteps"])
+    total_steps = settings.timesteps or (saved or {}).get("total_timesteps") or params.get("n_timesteps")
+    if total_steps is None:
+        raise ValueError(f"{settings.hyperparams_file} gives no n_timesteps for {ENV_ID}: pass --timesteps")
+    total_steps = int(total_steps)
     obs_mode = "state"
     if settings.policy == "seed":
         if any(override.partition("=")[0] == "policy_kwargs" for override in settings.overrides):
@@ -336,6 +332,9 @@ def train(settings: TrainSettings) -> Path:
         if settings.resume:
             restore_evaluations(evaluation, out / "evaluations.npz", settings.eval_episodes, steps_done)
         # Written once the model is built: settings it cannot be built with leave no run to refuse a rerun.
+        # A new run's step-0 checkpoint comes first: killed before its first periodic one, it then resumes.
+        if not settings.resume:
+            save_run_state(model, checkpoints)
         if config != saved:
             write_bytes_atomic(out / "config.yml", yaml.safe_dump(config, sort_keys=False).encode())
         remaining = total_steps - model.num_timesteps

@@ -8,18 +8,25 @@ import json
 import os
 import pickle
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so that a reader sees either the old file or the whole new one."""
+    save_atomic(lambda temporary: Path(temporary).write_bytes(data), path)
+
+
+def save_atomic(saver: Callable[[str], Any], path: Path) -> None:
+    """``saver(temp)`` (``torch.save``, an SB3 model's ``save``: writers that take a path), then the temp
+    file renamed to ``path``; the temp file ends in ``path``'s suffix, which SB3 would otherwise append."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{path.suffix}")
+    os.close(handle)
     try:
-        with os.fdopen(handle, "wb") as file:
-            file.write(data)
+        saver(temporary)
         os.chmod(temporary, 0o666 & ~_umask())  # mkstemp creates 0600; give the usual permissions
         os.replace(temporary, path)
     except BaseException:

@@ -22,7 +22,6 @@ a torchvision state dict. Every file is read with ``torch.load(..., weights_only
 
 from __future__ import annotations
 
-import os
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from functools import partial
 from pathlib import Path
@@ -37,7 +36,7 @@ from torchvision.models.detection.backbone_utils import mobilenet_backbone, resn
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
 from torchvision.ops.misc import FrozenBatchNorm2d
 
-from kukapick.io import load_torch_file, read_json, write_json_atomic
+from kukapick.io import load_torch_file, read_json, save_atomic, write_json_atomic
 
 BACKBONES = ("resnet50", "mobilenet_v3", "tiny")
 #: torchvision's file names in the hub cache, by (backbone, weights).
@@ -394,9 +393,6 @@ class Detector:
 def save_model(model: nn.Module, config: DetectorConfig, weights_path: Path) -> None:
     """Write the state dict and its config; BatchNorm's step counters are left out so detecto loads it."""
     weights_path = Path(weights_path)
-    weights_path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
-    temporary = weights_path.with_name(f".{weights_path.name}.tmp")
-    torch.save(state, temporary)
-    os.replace(temporary, weights_path)
+    save_atomic(lambda temporary: torch.save(state, temporary), weights_path)
     write_json_atomic(weights_path.with_suffix(".json"), asdict(config))

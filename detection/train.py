@@ -14,7 +14,6 @@ on with the data order, augmentations and (on the CPU) box sampling an uninterru
 from __future__ import annotations
 
 import math
-import os
 import random
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -28,7 +27,7 @@ from tqdm import tqdm
 from kukapick.detection.dataset import Sample, collect_classes, load_samples, read_rgb
 from kukapick.detection.evaluate import compute_map
 from kukapick.detection.model import Detector, DetectorConfig, build_model, initial_model, save_model
-from kukapick.io import load_torch_file, settings_changes, write_json_atomic
+from kukapick.io import load_torch_file, save_atomic, settings_changes, write_json_atomic
 
 
 @dataclass
@@ -236,9 +235,7 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
                       "settings": {name: getattr(settings, name) for name in RUN_SETTING_DEFAULTS},
                       "random": {"order": loader.generator.get_state(), "augmentation": train_set.rng.getstate(),
                                  "torch": torch.get_rng_state()}}
-        temporary = out / ".last.pth.tmp"
-        torch.save(checkpoint, temporary)
-        os.replace(temporary, last)
+        save_atomic(lambda temporary: torch.save(checkpoint, temporary), last)
 
     # 3. Epochs: train with a progress bar, validate in eval mode, keep the best and the last. A checkpoint
     # comes first: a run stopped in epoch 1, even after its model.pth, then resumes rather than stalls.

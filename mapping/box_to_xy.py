@@ -15,7 +15,6 @@ height above the tray floor.
 from __future__ import annotations
 
 import io
-import os
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -26,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from kukapick.io import load_torch_file, save_figure_atomic, write_bytes_atomic
+from kukapick.io import load_torch_file, save_atomic, save_figure_atomic, write_bytes_atomic
 
 #: Height (m) of each class's centre above the tray floor at scale 1, for the geometric baseline.
 NOMINAL_CENTRE_HEIGHT_M = {"duck": 0.045, "ball": 0.03}
@@ -187,10 +186,8 @@ class BoxToXY(nn.Module):
             return self(torch.as_tensor(np.asarray(box_xyxy, dtype=np.float32).reshape(-1, 4)))[0].numpy()
 
     def save(self, path: Path) -> None:
-        temporary = Path(path).with_name(f".{Path(path).name}.tmp")
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"hidden": torch.tensor(self.hidden), "state": self.state_dict()}, temporary)
-        os.replace(temporary, path)
+        payload = {"hidden": torch.tensor(self.hidden), "state": self.state_dict()}
+        save_atomic(lambda temporary: torch.save(payload, temporary), path)
 
     @classmethod
     def load(cls, path: Path) -> BoxToXY:

@@ -73,11 +73,11 @@ def _rendered_here(data: Path, path: Path) -> bool:
     from kukapick.detection.dataset import SPLITS
 
     parts = path.relative_to(data).parts
-    if len(parts) == 1 and (parts[0] == RENDER_STARTED or re.fullmatch(r"\.render\.json\..+\.tmp", parts[0])):
+    if len(parts) == 1 and (parts[0] == RENDER_STARTED or re.fullmatch(r"\.render\.json\..+\.tmp(\.json)?", parts[0])):
         return True  # the temporary file of render.json is left by a kill while it was written
     if parts[0] not in SPLITS or len(parts) > 2:
         return False
-    return len(parts) == 1 or bool(re.fullmatch(r"\.?\d{6}\.(png|xml)(\..+\.tmp)?", parts[1]))
+    return len(parts) == 1 or bool(re.fullmatch(r"\.?\d{6}\.(png|xml)(\..+\.tmp(\.png|\.xml)?)?", parts[1]))
 
 
 def check_reusable(workdir: Path, preset: str) -> None:

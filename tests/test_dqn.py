@@ -125,9 +125,44 @@ def test_a_run_stopped_while_writing_its_evaluations_keeps_the_earlier_ones(tiny
             partial.write(b"PK\x03\x04")
         raise KeyboardInterrupt
     monkeypatch.setattr(np, "savez", stopped_midway)
+    steps = last_checkpoint_steps(run)
     with pytest.raises(train_dqn.TrainingInterrupted):
-        resume(run, last_checkpoint_steps(run) + 50, eval_every_steps=50)
+        resume(run, steps + 50, eval_every_steps=50)
     assert (run / "evaluations.npz").read_bytes() == earlier
+    monkeypatch.undo()  # the next resume, from the interrupt's checkpoint, must not take up the unfinished write
+    with np.load(run / "evaluations.npz") as data:
+        evaluated = list(data["timesteps"])
+    resume(run, steps + 100)  # no evaluation due: the unfinished file must not stand in for the evaluations
+    with np.load(run / "evaluations.npz") as data:
+        assert list(data["timesteps"]) == evaluated
+    assert not list(run.glob(".evaluations*"))
+
+
+def test_a_new_run_has_a_checkpoint_before_its_first_step(tmp_path, monkeypatch):
+    at_start = []
+
+    def stopped_at_once(model, total_timesteps, **options):  # as a kill -9 would: nothing saved after this
+        at_start.append(sorted(path.name for path in (tmp_path / "run" / "checkpoints").iterdir()))
+        raise KeyboardInterrupt
+    monkeypatch.setattr(DQN, "learn", stopped_at_once)
+    with pytest.raises(train_dqn.TrainingInterrupted):
+        train(TrainSettings(out_dir=tmp_path / "run", timesteps=100, overrides=TINY, progress=False, device="cpu"))
+    assert at_start == [["last.zip", "last_replay_buffer.pkl"]]
+
+
+def test_resume_without_the_replay_buffer_names_it(tiny_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    (run / "checkpoints" / "last_replay_buffer.pkl").unlink()
+    with pytest.raises(FileNotFoundError, match=r"nothing to resume: .*checkpoints/last_replay_buffer.pkl does not"):
+        resume(run, 300)
+
+
+def test_a_hyperparameter_file_without_n_timesteps_asks_for_timesteps(tmp_path):
+    conf = tmp_path / "minimal.yml"
+    conf.write_text("KukaPick-v0:\n  learning_rate: 0.001\n")
+    with pytest.raises(ValueError, match=re.escape(f"{conf} gives no n_timesteps for KukaPick-v0: pass --timesteps")):
+        train(TrainSettings(out_dir=tmp_path / "run", hyperparams_file=conf, progress=False))
 
 
 def test_a_second_run_into_the_same_folder_is_refused(tiny_run):

@@ -2,6 +2,7 @@
 
 import os
 import stat
+from pathlib import Path
 
 import matplotlib
 
@@ -42,3 +43,19 @@ def test_a_figure_is_saved_through_a_temporary_file_and_closed(tmp_path, monkeyp
     assert renamed == [tmp_path / "curve.png"]
     assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not plt.fignum_exists(figure.number)
+
+
+def test_a_saver_stopped_midway_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
+    target = tmp_path / "last.zip"
+    target.write_bytes(b"old")
+
+    def stopped(path):  # torch.save or SB3's save, cut short by Ctrl-C
+        assert path.endswith(".zip")  # SB3 would append .zip to a path without it
+        with open(path, "wb") as file:
+            file.write(b"ne")
+        raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        kio.save_atomic(stopped, target)
+    assert target.read_bytes() == b"old" and sorted(tmp_path.iterdir()) == [target]
+    kio.save_atomic(lambda path: Path(path).write_bytes(b"new"), target)
+    assert target.read_bytes() == b"new" and sorted(tmp_path.iterdir()) == [target]

@@ -72,8 +72,8 @@ def test_the_render_stage_renders_an_interrupted_render_again_and_reuses_a_finis
     (data / "train").mkdir(parents=True)
     (data / ".render_started").touch()                              # what an interrupted render leaves
     (data / "train" / "000000.xml").write_text("<annotation/>")
-    (data / "train" / ".000001.png.k2j4.tmp").write_bytes(b"")     # its atomic writes' temporary files
-    (data / ".render.json.x8q1.tmp").write_bytes(b"")
+    (data / "train" / ".000001.png.k2j4.tmp.png").write_bytes(b"")  # its atomic writes' temporary files
+    (data / ".render.json.x8q1.tmp.json").write_bytes(b"")
     assert render_stage(data, 3)
     assert len(list(data.glob("*/*.png"))) == 3 and (data / "render.json").is_file()
     assert not (data / ".render_started").exists()
