@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import re
 import signal
@@ -33,7 +34,16 @@ def _positive_int(text: str) -> int:
 
 
 def _seed(text: str) -> int:
-    return _number(text, int, lambda value: value >= 0, "a non-negative integer")  # gymnasium and numpy take none
+    # gymnasium and numpy take no negative seed, and SB3 seeds numpy's legacy generator, which takes 32 bits
+    return _number(text, int, lambda value: 0 <= value < 2**31, "a non-negative integer below 2**31")
+
+
+def _positive_float(text: str) -> float:
+    return _number(text, float, lambda value: math.isfinite(value) and value > 0, "a positive number")
+
+
+def _fraction(text: str) -> float:
+    return _number(text, float, lambda value: 0.0 <= value <= 1.0, "a fraction from 0 to 1")  # NaN fails both
 
 
 def _score(text: str) -> float:
@@ -308,6 +318,10 @@ def _report(args: argparse.Namespace) -> int:
     root = Path(args.root)
     if args.summarise_run and not args.json:  # before reading the run: it may hold many files
         raise ValueError("--summarise-run needs --json PATH")
+    if args.json and not args.summarise_run:
+        raise ValueError("--json PATH goes with --summarise-run RUN (the report itself writes docs/RESULTS.md)")
+    if args.summarise_run and args.check:  # a CI check would pass without checking anything
+        raise ValueError("--check checks the committed results; it does not go with --summarise-run")
     if (args.record_machine or not args.summarise_run) and not (root / report.RESULTS_DIR).is_dir():
         raise FileNotFoundError(f"{root / report.RESULTS_DIR}: no such folder; run from the repository root or give --root DIR")
     if args.record_machine:
@@ -396,7 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
     dataset.add_argument("--images", type=_positive_int, default=1000, help="images to render")
     dataset.add_argument("--seed", type=_seed, default=0)
     dataset.add_argument("--no-distractors", action="store_true", help="only the duck and the ball in the tray")
-    dataset.add_argument("--split", nargs=3, type=float, default=(0.8, 0.1, 0.1), metavar=("TRAIN", "VAL", "TEST"),
+    dataset.add_argument("--split", nargs=3, type=_fraction, default=(0.8, 0.1, 0.1), metavar=("TRAIN", "VAL", "TEST"),
                          help="fractions of the images for train/, val/ and test/")
     dataset.set_defaults(func=_detector_dataset)
     check = detector.add_parser("check", help="validate a LabelImg folder; non-zero exit when a file is bad")
@@ -415,7 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     dtrain.add_argument("--weights", default="none", help="none, coco, imagenet (local torch hub cache), a .pth or a run folder")
     dtrain.add_argument("--epochs", type=_positive_int, help="default: the preset's; on --resume, the run's own")
     dtrain.add_argument("--batch-size", type=_positive_int, help="default: the preset's; on --resume, the run's own")
-    dtrain.add_argument("--learning-rate", type=float,
+    dtrain.add_argument("--learning-rate", type=_positive_float,
                         help="SGD's peak rate (default: the preset's; on --resume, the run's own)")
     dtrain.add_argument("--min-size", type=_positive_int, help="shorter image side inside the model, px "
                                                                "(default: the preset's)")

@@ -48,7 +48,7 @@ def read_json(path: Path) -> Any:
     """``path``'s JSON; a file that is not JSON (a hand edit gone wrong, say) raises ValueError naming it."""
     try:
         return json.loads(Path(path).read_text())
-    except json.JSONDecodeError as error:
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:  # a hand edit saved as UTF-16, say
         raise ValueError(f"{path} is not valid JSON: {error}") from error
 
 

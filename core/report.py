@@ -528,6 +528,11 @@ mapping runs above, stage 5 the shipped `models/dqn_default.zip`. Evaluation on 
     return "\n".join(lines)
 
 
+def _all_stages_timed(scratch: dict[str, Any]) -> bool:
+    """Whether a pipeline report timed every stage: ``run_pipeline`` leaves the stages it reused untimed."""
+    return set(PIPELINE_STAGES) <= set(scratch["stage_seconds"])
+
+
 def _pipeline_from_scratch(name: str, scratch: dict[str, Any], scratch_run: dict[str, Any] | None,
                            report: dict[str, Any], goals: dict[str, Any]) -> str:
     """A bullet on ``kukapick pipeline`` run in an empty folder (``name``): its stages' time against the
@@ -536,11 +541,16 @@ def _pipeline_from_scratch(name: str, scratch: dict[str, Any], scratch_run: dict
     on_cpu = f" on {scratch['cpu']}" if scratch.get("cpu") else ""
     line = f"- From nothing{on_cpu}: `kukapick pipeline --preset quick` in an empty work folder"
     if scratch.get("stage_seconds"):  # the report's own stage timer; older runs only left file times
-        scratch_run = {"span_s": sum(scratch["stage_seconds"].values())}
-        line += (f" ran all six stages in **{minutes(scratch_run['span_s'])}** ("
-                 + ", ".join(f"{stage.replace('_', ' ')} {minutes(scratch['stage_seconds'][stage])}"
-                             for stage in PIPELINE_STAGES if stage in scratch["stage_seconds"])
-                 + ")")
+        timed = [stage for stage in PIPELINE_STAGES if stage in scratch["stage_seconds"]]
+        stages = ", ".join(f"{stage.replace('_', ' ')} {minutes(scratch['stage_seconds'][stage])}" for stage in timed)
+        span_s = sum(scratch["stage_seconds"].values())
+        if _all_stages_timed(scratch):
+            scratch_run = {"span_s": span_s}
+            line += f" ran all six stages in **{minutes(span_s)}** ({stages})"
+        else:  # a folder that was not empty: its finished stages were reused, untimed, and no goal is judged
+            scratch_run = None
+            line += (f" ran {len(timed)} of the six stages in {minutes(span_s)} ({stages}; the others were reused "
+                     "from the folder, so this is no from-scratch time)")
     elif scratch_run:
         line += (f" ran all six stages in **{minutes(scratch_run['span_s'])}** (first file to last, "
                  "`docs/results/run_pipeline_scratch.json`)")
@@ -1620,7 +1630,7 @@ def readme_table(root: Path = REPO_ROOT) -> str:
                      f"{original['dqn_successes']}/{original['dqn_episodes']}"])
     for name in ("pipeline_quick_from_scratch.json", *results.names("pipeline_quick_from_scratch_*.json")):
         scratch = results.get(name)
-        if scratch and scratch.get("stage_seconds"):
+        if scratch and scratch.get("stage_seconds") and _all_stages_timed(scratch):
             on_cpu = f", {scratch['cpu']}" if scratch.get("cpu") else ""
             rows.append([f"`./run demo` from an empty folder (quick preset, 2 CPU cores{on_cpu})",
                          f"{minutes(sum(scratch['stage_seconds'].values()))}, {count(scratch)}", ""])

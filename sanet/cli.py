@@ -6,7 +6,7 @@ import argparse
 import re
 from pathlib import Path
 
-from kukapick.cli import _device, _output_dir, _output_file, _positive_int, _seed
+from kukapick.cli import _device, _fraction, _output_dir, _output_file, _positive_float, _positive_int, _seed
 from kukapick.io import read_json, write_json_atomic
 
 #: ``sanet observe``'s new episode without --shard: its seed and frames.
@@ -264,7 +264,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
                          help="robustness sets: a look-alike distractor, ~50%% occlusion, light halved")
     dataset.add_argument("--dqn", metavar="ZIP",
                          help="DQN driving some episodes (default: the shipped models/dqn_default.zip, from any folder)")
-    dataset.add_argument("--dqn-fraction", type=float, default=0.2, help="share of episodes the DQN drives")
+    dataset.add_argument("--dqn-fraction", type=_fraction, default=0.2, help="share of episodes the DQN drives")
     dataset.add_argument("--image-size", default="320x240", metavar="WxH",
                          help="the observer camera's frame size (default: %(default)s)")
     dataset.add_argument("--workers", type=int, default=1, help="episodes recorded at once, one process each")
@@ -278,9 +278,9 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--preset", choices=sorted(PRESETS), default="quick")
     train.add_argument("--ablation", choices=ABLATIONS, default="none")
     train.add_argument("--max-epochs", type=int, help="override the preset's epoch limit")
-    train.add_argument("--occlusion-fraction", type=float, metavar="F",
+    train.add_argument("--occlusion-fraction", type=_fraction, metavar="F",
                        help="train on this share of samples with the gripper half-occluded (override the preset's)")
-    train.add_argument("--lr", type=float, help="override the preset's learning rate (Adam)")
+    train.add_argument("--lr", type=_positive_float, help="override the preset's learning rate (Adam)")
     train.add_argument("--frame-size", metavar="WxH", help="override the preset's masked frame size (the bottom stream's input)")
     train.add_argument("--seed", type=_seed, default=0)
     train.add_argument("--device", type=_device, default="cpu", help="torch device, e.g. cuda")

@@ -413,7 +413,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     settings = replace(PRESETS[preset], **overrides)
     if not 0.0 <= settings.occlusion_fraction <= 1.0:
         raise ValueError(f"occlusion_fraction must lie in [0, 1], got {settings.occlusion_fraction}")
-    if not settings.lr > 0:
+    if not (settings.lr > 0 and math.isfinite(settings.lr)):
         raise ValueError(f"lr must be positive, got {settings.lr}")
     if settings.max_epochs < 1:
         raise ValueError(f"max_epochs must be at least 1, got {settings.max_epochs}")

@@ -121,8 +121,18 @@ def test_every_option_s_help_shows_its_default(capsys, command, shown):
 
 
 @pytest.mark.parametrize("arguments, message", [
-    (["env", "demo", "--seed", "-1"], "argument --seed: must be a non-negative integer, got -1"),
-    (["env", "demo", "--seed", "abc"], "argument --seed: must be a non-negative integer, got abc"),
+    (["env", "demo", "--seed", "-1"], "argument --seed: must be a non-negative integer below 2**31, got -1"),
+    (["env", "demo", "--seed", "abc"], "argument --seed: must be a non-negative integer below 2**31, got abc"),
+    (["train", "--out", "r", "--seed", "4294967296"], "argument --seed: must be a non-negative integer below 2**31"),
+    (["detector", "train", "--data", "d", "--out", "r", "--learning-rate", "nan"],
+     "argument --learning-rate: must be a positive number, got nan"),
+    (["detector", "train", "--data", "d", "--out", "r", "--learning-rate", "-1"],
+     "argument --learning-rate: must be a positive number, got -1"),
+    (["detector", "dataset", "--out", "d", "--split", "nan", "0.5", "0.5"],
+     "argument --split: must be a fraction from 0 to 1, got nan"),
+    (["sanet", "train", "--data", "d", "--out", "r", "--lr", "inf"], "argument --lr: must be a positive number, got inf"),
+    (["sanet", "dataset", "--out", "d", "--episodes", "2", "--dqn-fraction", "1.5"],
+     "argument --dqn-fraction: must be a fraction from 0 to 1, got 1.5"),
     (["env", "demo", "--episodes", "2.5"], "argument --episodes: must be a positive integer, got 2.5"),
     (["sanet", "observe", "--model", "m.pt", "--out", "o.csv", "--seed", "-2"], "argument --seed: must be a non-negative"),
     (["evaluate", "--model", "m.zip", "--json", "{file}/sub/report.json"], "argument --json: {file} is a file, not a folder"),

@@ -59,3 +59,9 @@ def test_a_saver_stopped_midway_keeps_the_old_file_and_leaves_no_temporary(tmp_p
     assert target.read_bytes() == b"old" and sorted(tmp_path.iterdir()) == [target]
     kio.save_atomic(lambda path: Path(path).write_bytes(b"new"), target)
     assert target.read_bytes() == b"new" and sorted(tmp_path.iterdir()) == [target]
+
+
+def test_a_json_file_that_is_not_utf8_is_named(tmp_path):
+    (tmp_path / "report.json").write_bytes(b"\xff\xfe{\x00}\x00")  # saved as UTF-16
+    with pytest.raises(ValueError, match=r"report.json is not valid JSON"):
+        kio.read_json(tmp_path / "report.json")

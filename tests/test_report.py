@@ -289,24 +289,39 @@ def test_summarise_dqn_run_reads_times_and_evaluations(tmp_path: Path, capsys):
         assert main(["report", "--root", str(run), *flags]) == 2
         assert f"{run / 'docs' / 'results'}: no such folder; run from the repository root or give --root DIR" in capsys.readouterr().err
     assert not (run / "docs").exists()
+    for flags, refusal in ((["--check", "--json", str(out)], "--json PATH goes with --summarise-run"),
+                           (["--check", "--summarise-run", str(run), "--json", str(out)], "does not go with --summarise-run")):
+        assert main(["report", *flags]) == 2 and refusal in capsys.readouterr().err
 
 
 def test_from_scratch_time_comes_from_the_pipelines_own_stage_timer(root: Path):
     def timed(data):
-        data["stage_seconds"] = {"render_dataset": 200.0, "train_detector": 1000.0, "evaluate_detector": 40.0}
+        data["stage_seconds"] = {"render_dataset": 200.0, "train_detector": 1000.0, "evaluate_detector": 40.0,
+                                 "record_mapping_dataset": 60.0, "train_mapping": 20.0, "evaluate_oracle": 30.0}
 
     _edit(root, "pipeline_quick_from_scratch.json", timed)
     page = report.results_markdown(root)
-    assert "ran all six stages in **20 min 40 s** (render dataset 3 min 20 s, train detector 16 min 40 s" in page
+    assert "ran all six stages in **22 min 30 s** (render dataset 3 min 20 s, train detector 16 min 40 s" in page
     assert "Goal under 30 minutes: **met**" in page
+    assert "`./run demo` from an empty folder (quick preset, 2 CPU cores) | 22 min 30 s" in report.readme_table(root)
     assert ("The same training in the from-scratch pipeline run took 16 min 40 s "
             "(`docs/results/pipeline_quick_from_scratch.json`).") in page  # the detector section: the same run
+
+    def partly_reused(data):
+        del data["stage_seconds"]["train_detector"]
+    _edit(root, "pipeline_quick_from_scratch.json", partly_reused)
+    page = report.results_markdown(root)
+    assert ("ran 5 of the six stages in 5 min 50 s (render dataset 3 min 20 s, record mapping dataset 1 min 0 s"
+            in page and "the others were reused from the folder, so this is no from-scratch time" in page)
+    assert "Goal under 30 minutes" not in page.split("From nothing")[1].split("\n")[0]
+    assert "from an empty folder (quick preset, 2 CPU cores) |" not in report.readme_table(root)
 
 
 def test_a_from_scratch_run_on_another_cpu_gets_a_bullet_naming_it(root: Path):
     main = json.loads((root / "docs" / "results" / "pipeline_quick.json").read_text())
     other = {**main, "successes": main["successes"] - 2, "cpu": "AMD EPYC",
-             "stage_seconds": {"render_dataset": 300.0, "train_detector": 2400.0, "evaluate_detector": 100.0}}
+             "stage_seconds": {"render_dataset": 300.0, "train_detector": 2400.0, "evaluate_detector": 100.0,
+                               "record_mapping_dataset": 0.0, "train_mapping": 0.0, "evaluate_oracle": 0.0}}
     (root / "docs" / "results" / "pipeline_quick_from_scratch_amd_epyc.json").write_text(json.dumps(other))
     page = report.results_markdown(root)
     assert ("- From nothing on AMD EPYC: `kukapick pipeline --preset quick` in an empty work"
