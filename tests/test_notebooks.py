@@ -32,7 +32,8 @@ def test_stored_notebook_has_cleared_outputs(path: Path):
     for index, cell in enumerate(notebook.cells):
         if cell.cell_type == "code":
             assert cell.outputs == [] and cell.execution_count is None, f"{path.name} cell {index} has outputs"
-    assert any("KUKAPICK_QUICK" in cell.source for cell in notebook.cells[:3]), "no quick-mode switch at the top"
+    first_code = next(cell for cell in notebook.cells if cell.cell_type == "code")
+    assert 'os.environ.get("KUKAPICK_QUICK"' in first_code.source, "no quick-mode switch in the first code cell"
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=_ids)
