@@ -1,4 +1,5 @@
-"""CPU inference ms per 640x480 detector-camera image for each detector backbone, in one run.
+"""CPU inference ms per 640x480 detector-camera image for each detector backbone, in one run, and each
+backbone's time as a ratio of ResNet-50's (torchvision's standard Faster R-CNN, which detecto builds).
 
     python benchmarks/detector_speed.py [--repeats 5] [--json runs/bench/detector_speed.json]
 
@@ -43,7 +44,8 @@ def main() -> None:
             detector.predict(image)
             times.append(1000 * (time.perf_counter() - started))
         results[backbone] = statistics.median(times)
-        print(f"{backbone:13s} {results[backbone]:7.1f} ms per 640x480 image (median of {args.repeats})")
+        print(f"{backbone:13s} {results[backbone]:7.1f} ms per 640x480 image (median of {args.repeats}), "
+              f"{results[backbone] / results['resnet50']:.2f}x ResNet-50's")
     write_json_atomic(Path(args.json), {"machine": cpu_and_cores(), "threads": torch.get_num_threads(),
                                         "ms_per_image": results})
     print(f"wrote {args.json}")

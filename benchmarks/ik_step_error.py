@@ -96,6 +96,11 @@ def main() -> None:
                          "relative_error": error_m / step_m, "compute_ms_per_m": ms_per_m})
             print(f"{step_m:9.4f} {name:>16s} {1000 * error_m:11.2f} {error_m / step_m:8.2f} {ms_per_m:8.1f}")
     sim.close()
+    for per_action in (r for r in rows if r["scheme"] == "IK per action"):  # against the per-increment peer
+        peer = next(r for r in rows if r["scheme"] == "IK per increment" and r["ik_step_m"] == per_action["ik_step_m"])
+        print(f"IK step {per_action['ik_step_m']:.4f} m, per action / per increment: error "
+              f"{per_action['mean_error_m'] / peer['mean_error_m']:.2f}x, compute "
+              f"{per_action['compute_ms_per_m'] / peer['compute_ms_per_m']:.2f}x")
 
     figure, (absolute, relative) = plt.subplots(1, 2, figsize=(10, 4))
     for name, marker in (("IK per increment", "o-"), ("IK per action", "s--")):
