@@ -34,12 +34,13 @@ def _positive_int(text: str) -> int:
 
 
 def _seed(text: str) -> int:
-    # gymnasium and numpy take no negative seed, and SB3 seeds numpy's legacy generator, which takes 32 bits
+    # gymnasium and numpy take no negative seed, numpy's legacy generator (SB3 seeds it) none of 2**32 or more,
+    # and the commands add offsets to it (the evaluation env's, a fold's)
     return _number(text, int, lambda value: 0 <= value < 2**31, "a non-negative integer below 2**31")
 
 
 def _positive_float(text: str) -> float:
-    return _number(text, float, lambda value: math.isfinite(value) and value > 0, "a positive number")
+    return _number(text, float, lambda value: math.isfinite(value) and value > 0, "a positive, finite number")
 
 
 def _fraction(text: str) -> float:
@@ -238,7 +239,8 @@ def _detector_train(args: argparse.Namespace) -> int:
         val_dir=Path(args.val) if args.val else None,
         annotations_dir=Path(args.annotations) if args.annotations else None,
         val_annotations_dir=Path(args.val_annotations) if args.val_annotations else None, skip_bad=args.skip_bad,
-        resume=args.resume, device=args.device, seed=args.seed, max_train_images=args.max_train_images, **chosen,
+        resume=args.resume, device=args.device, seed=args.seed, max_train_images=args.max_train_images,
+        preset=args.preset, **chosen,
     ))
     print(f"best validation mAP {summary['best_val_map']:.3f}; model in {args.out}/model.pth")
     return 0

@@ -349,7 +349,7 @@ def _detector(results: Results) -> str:
     # The from-scratch pipeline run's own stage timer, else (runs before it had one) its files' times.
     timed, scratch = results.get("pipeline_quick_from_scratch.json"), results.get("run_pipeline_scratch.json")
     train_minutes, scratch_json = None, None
-    if timed and "train_detector" in timed.get("stage_seconds", {}):
+    if timed and timed.get("stage_seconds") and _all_stages_timed(timed):  # a resumed stage's time is only a part
         train_minutes, scratch_json = timed["stage_seconds"]["train_detector"] / 60, "pipeline_quick_from_scratch.json"
     elif scratch and {"detector_data", "detector"} <= set(scratch.get("stage_finished_s", {})):
         stages = scratch["stage_finished_s"]
@@ -539,20 +539,20 @@ def _pipeline_from_scratch(name: str, scratch: dict[str, Any], scratch_run: dict
     goal and its picks against ``report``'s (the main table's). ``scratch_run``: the file times of a run
     from before the pipeline timed its stages."""
     on_cpu = f" on {scratch['cpu']}" if scratch.get("cpu") else ""
-    line = f"- From nothing{on_cpu}: `kukapick pipeline --preset quick` in an empty work folder"
+    line = f"- From nothing{on_cpu}: `kukapick pipeline --preset quick`"
     if scratch.get("stage_seconds"):  # the report's own stage timer; older runs only left file times
         timed = [stage for stage in PIPELINE_STAGES if stage in scratch["stage_seconds"]]
         stages = ", ".join(f"{stage.replace('_', ' ')} {minutes(scratch['stage_seconds'][stage])}" for stage in timed)
         span_s = sum(scratch["stage_seconds"].values())
         if _all_stages_timed(scratch):
             scratch_run = {"span_s": span_s}
-            line += f" ran all six stages in **{minutes(span_s)}** ({stages})"
+            line += f" in an empty work folder ran all six stages in **{minutes(span_s)}** ({stages})"
         else:  # a folder that was not empty: its finished stages were reused, untimed, and no goal is judged
             scratch_run = None
             line += (f" ran {len(timed)} of the six stages in {minutes(span_s)} ({stages}; the others were reused "
                      "from the folder, so this is no from-scratch time)")
     elif scratch_run:
-        line += (f" ran all six stages in **{minutes(scratch_run['span_s'])}** (first file to last, "
+        line += (f" in an empty work folder ran all six stages in **{minutes(scratch_run['span_s'])}** (first file to last, "
                  "`docs/results/run_pipeline_scratch.json`)")
     line += f" and picked {count(scratch)}"
     if scratch["successes"] == report["successes"]:

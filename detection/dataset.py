@@ -70,9 +70,10 @@ def find_samples(data_dir: Path, annotations_dir: Path | None = None
             samples.append(Sample(xml_path, _image_of(xml_path, annotation.filename, data_dir, by_name), annotation))
         except AnnotationError as error:
             bad.append((str(xml_path), str(error)))
+    claimed = {s.image_path for s in samples}  # also the images two XMLs claim, which neither may then keep
     samples = _one_xml_per_image(samples, bad)
+    bad.sort()
     # An image is annotated when an XML uses it, or when a broken XML (which cannot say what it means) bears its name.
-    claimed = {s.image_path for s in samples}
     broken_stems = {Path(xml).stem for xml, _ in bad}
     return samples, bad, [path for path in images if path not in claimed and path.stem not in broken_stems]
 

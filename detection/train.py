@@ -27,6 +27,7 @@ from tqdm import tqdm
 from kukapick.detection.dataset import Sample, collect_classes, load_samples, read_rgb
 from kukapick.detection.evaluate import compute_map
 from kukapick.detection.model import Detector, DetectorConfig, build_model, initial_model, save_model
+from kukapick.detection.presets import PRESETS
 from kukapick.io import load_torch_file, save_atomic, settings_changes, write_json_atomic
 
 
@@ -37,10 +38,13 @@ class DetectorTrainSettings:
     classes: list[str] | None = None
     backbone: str = "resnet50"
     weights: str = "none"
-    #: None: 10 for a new run, the run's own on --resume (as ``batch_size``; a value given then takes over).
+    #: None: ``preset``'s (else 10) for a new run, the run's own on --resume (as ``batch_size``; a value given
+    #: then takes over). A ``last.pth`` from before it recorded them resumes with ``preset``'s.
     epochs: int | None = None
-    #: None: 2 for a new run, the run's own on --resume.
+    #: None: ``preset``'s (else 2) for a new run, the run's own on --resume.
     batch_size: int | None = None
+    #: A name in :data:`kukapick.detection.presets.PRESETS`: where ``epochs`` and ``batch_size`` default to.
+    preset: str | None = None
     #: None: 0.01 for a new run, the run's own rate on --resume (a rate given then takes over).
     learning_rate: float | None = None
     min_size: int = 480
@@ -110,7 +114,7 @@ def _as_random_state(saved: Any) -> tuple:
 
 #: What ``last.pth`` holds (``config``, ``weights``, ``settings`` and ``random`` only since later versions).
 CHECKPOINT_KEYS = frozenset({"model", "optimiser", "schedule", "epoch", "best_map"})
-#: The settings a resumed run keeps unless given others, with a new run's defaults.
+#: The settings a resumed run keeps unless given others, with a new run's defaults where no preset is named.
 RUN_SETTING_DEFAULTS = {"epochs": 10, "batch_size": 2}
 
 
@@ -141,8 +145,12 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
                          f"resume a run that `kukapick detector train` wrote, or choose another --out")
     saved_config = state.get("config") if state is not None else None  # None in a last.pth of before
     saved_settings = state.get("settings", {}) if state is not None else {}  # {} in a last.pth of before
+    if settings.preset is not None and settings.preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {settings.preset!r}")
+    defaults = {name: PRESETS[settings.preset][name] if settings.preset else default
+                for name, default in RUN_SETTING_DEFAULTS.items()}
     settings = replace(settings, **{name: _run_setting(name, getattr(settings, name), saved_settings.get(name), default)
-                                    for name, default in RUN_SETTING_DEFAULTS.items()})
+                                    for name, default in defaults.items()})
 
     # 1. Data: the train and val folders, validated (a bad file stops the run unless --skip-bad). The
     # classes come first (given, the resumed run's, or the training data's), so that a validation

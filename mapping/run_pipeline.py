@@ -58,7 +58,8 @@ def render_stage(data: Path, images: int) -> bool:
                                   "first: its files are not this command's to delete. Delete the folder if it is "
                                   "an interrupted render, or choose another --workdir")
         print(f"      {data} has no {marker.name} (an interrupted render): rendering it again")
-        shutil.rmtree(data)
+        for path in sorted(data.iterdir(), key=lambda path: path == started):  # the marker last: a Ctrl-C keeps it
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
     print(f"[1/6] rendering {images} detector images into {data}")
     data.mkdir(parents=True, exist_ok=True)
     started.touch()

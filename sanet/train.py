@@ -414,7 +414,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     if not 0.0 <= settings.occlusion_fraction <= 1.0:
         raise ValueError(f"occlusion_fraction must lie in [0, 1], got {settings.occlusion_fraction}")
     if not (settings.lr > 0 and math.isfinite(settings.lr)):
-        raise ValueError(f"lr must be positive, got {settings.lr}")
+        raise ValueError(f"lr must be positive and finite, got {settings.lr}")
     if settings.max_epochs < 1:
         raise ValueError(f"max_epochs must be at least 1, got {settings.max_epochs}")
     if only_folds is not None and not 1 <= only_folds <= folds:

@@ -139,6 +139,10 @@ def test_an_image_two_xml_files_claim_keeps_the_one_named_after_it(tmp_path):
     assert len(bad) == 1 and re.search(r"b_0001\.xml: <filename> '0001\.png' is 0001\.png, which 0001\.xml "
                                        r"annotate\(s\) too: fix <filename>", bad[0][1])
     assert unannotated == []  # b_0001.png has an XML, a broken one
+    (tmp_path / "0001.xml").rename(tmp_path / "a_copy.xml")  # now neither XML is named after 0001.png
+    samples, bad, unannotated = find_samples(tmp_path)
+    assert samples == [] and [Path(xml).name for xml, _ in bad] == ["a_copy.xml", "b_0001.xml"]
+    assert unannotated == []  # claimed twice, not left without an XML
 
 
 def test_check_reports_counts_and_bad_files(tmp_path, capsys):
@@ -464,6 +468,21 @@ def test_a_run_stopped_in_its_first_epoch_after_saving_its_model_resumes(tmp_pat
     train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", resume=True, **options))
     whole, parts = (torch.load(tmp_path / run / "model.pth", weights_only=True) for run in ("whole", "parts"))
     assert all(torch.equal(whole[key], parts[key]) for key in whole)
+
+
+def test_a_checkpoint_from_before_it_recorded_its_epochs_resumes_with_its_presets(tmp_path, capsys):
+    tiny_dataset(tmp_path / "data" / "train", 2, seed=0)
+    tiny_dataset(tmp_path / "data" / "val", 1, seed=1)
+    options = {"data_dir": tmp_path / "data", "out_dir": tmp_path / "run", "backbone": "tiny", "min_size": 64,
+               "max_size": 64, "progress": False, "preset": "quick"}
+    train_detector(DetectorTrainSettings(epochs=6, batch_size=4, **options))  # the quick preset's 6 and 4
+    state = torch.load(tmp_path / "run" / "last.pth", weights_only=True)
+    del state["settings"]
+    torch.save(state, tmp_path / "run" / "last.pth")
+    capsys.readouterr()
+    summary = train_detector(DetectorTrainSettings(resume=True, **options))
+    assert (summary["settings"]["epochs"], summary["settings"]["batch_size"]) == (6, 4)  # not 10 and 2
+    assert "epoch 7" not in capsys.readouterr().out
 
 
 def test_resuming_from_a_file_that_is_no_training_checkpoint_names_it(tmp_path):

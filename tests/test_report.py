@@ -307,12 +307,14 @@ def test_from_scratch_time_comes_from_the_pipelines_own_stage_timer(root: Path):
     assert ("The same training in the from-scratch pipeline run took 16 min 40 s "
             "(`docs/results/pipeline_quick_from_scratch.json`).") in page  # the detector section: the same run
 
-    def partly_reused(data):
-        del data["stage_seconds"]["train_detector"]
+    def partly_reused(data):  # the render reused: the detector's time may be a resumed run's last epochs
+        del data["stage_seconds"]["render_dataset"]
     _edit(root, "pipeline_quick_from_scratch.json", partly_reused)
     page = report.results_markdown(root)
-    assert ("ran 5 of the six stages in 5 min 50 s (render dataset 3 min 20 s, record mapping dataset 1 min 0 s"
-            in page and "the others were reused from the folder, so this is no from-scratch time" in page)
+    assert ("- From nothing: `kukapick pipeline --preset quick` ran 5 of the six stages in 19 min 10 s (train detector"
+            " 16 min 40 s, record mapping dataset 1 min 0 s" in page
+            and "the others were reused from the folder, so this is no from-scratch time" in page)
+    assert "took 16 min 40 s (`docs/results/pipeline_quick_from_scratch.json`)" not in page
     assert "Goal under 30 minutes" not in page.split("From nothing")[1].split("\n")[0]
     assert "from an empty folder (quick preset, 2 CPU cores) |" not in report.readme_table(root)
 
