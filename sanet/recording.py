@@ -22,7 +22,7 @@ Each episode is one compressed NPZ shard (:data:`SHARD_FIELDS`), written atomica
 run resumes where it stopped. ``dataset.json`` says how the folder was recorded and, once complete, how
 many episodes it holds: :func:`list_shards` takes those, and refuses a recording that did not finish.
 Conditions for the robustness sets: ``distractor`` (a look-alike WSG-50
-gripper on the table), ``occlusion`` (a cardboard-coloured patch over about half of the gripper,
+gripper lying on the table or in the tray), ``occlusion`` (a cardboard-coloured patch over about half of the gripper,
 painted into the image in front of it) and ``dim`` (ambient and diffuse light halved).
 """
 
@@ -48,6 +48,7 @@ from kukapick.io import read_json, settings_changes, write_bytes_atomic, write_j
 from kukapick.envs.camera import Camera, Lighting
 from kukapick.envs.kuka_pick_env import ACTION_DIRECTIONS, KukaPickEnv
 from kukapick.envs.robot import GRIPPER_YAW_JOINT, RIGHT_TIP_JOINT
+from kukapick.envs.sim import Simulation
 from kukapick.sanet.labels import GRID, HEADING_DIRECTIONS, NUM_CLASSES, heading_label
 from kukapick.sanet.settings import CONDITIONS, GAP_RANGE
 
@@ -77,6 +78,9 @@ SHARD_FIELDS = {
 #: The per-frame labels and targets: all that indexing samples and counting labels needs.
 LABEL_FIELDS = ("action", "cell_xyz", "theta", "relative_xyz_m", "approach_axis", "tcp_m")
 OCCLUDER_RGB = (176, 136, 92)
+#: How the ``distractor`` condition's look-alike lies, in a set's ``dataset.json``: sets recorded before it was
+#: placed so had it 7-33 cm above the tray floor, floating (or falling, in the episodes the DQN drives).
+DISTRACTOR_PLACEMENT = "static, its lowest point on the table or tray"
 #: The fewest frames an episode can hold a sample in: frames t-2g, t-g, t with the smallest gap g.
 MIN_FRAMES_PER_EPISODE = 2 * GAP_RANGE[0] + 1
 
@@ -281,18 +285,38 @@ class EpisodeRecorder:
         }
 
     def _place_distractor(self, rng: np.random.Generator) -> None:
-        """The look-alike: a loose WSG-50 gripper (the arm's own gripper model) lying on the table."""
+        """The look-alike: a loose WSG-50 gripper (the arm's own gripper model) lying on the table or in the
+        tray (:data:`DISTRACTOR_PLACEMENT`), at a random place and orientation, its lowest point at the height
+        of the surface below its base. Static (massless): it stays where it lies in the episodes the DQN
+        drives, which step the physics, as in the others."""
         if self.config.condition != "distractor":
             return
-        sim = self.env.sim
+        sim, cid = self.env.sim, self.env.sim.client_id
         if self._distractor_id is None:
             self._distractor_id = sim.load_sdf("gripper/wsg50_one_motor_gripper_new_free_base.sdf")
-        position = (rng.uniform(0.45, 0.8), rng.uniform(-0.25, 0.35), -0.1 + rng.uniform(0.0, 0.25))
-        orientation = p.getQuaternionFromEuler(tuple(rng.uniform(-math.pi, math.pi, size=3)))
-        sim.set_body_pose(self._distractor_id, np.array(position), np.array(orientation))
-        # Its fingers keep whatever the last episode's physics left them at: reset, so that an episode's
-        # frames depend on its seed alone, not on the episodes this recorder recorded before it.
+            for link in range(-1, p.getNumJoints(self._distractor_id, physicsClientId=cid)):
+                p.changeDynamics(self._distractor_id, link, mass=0.0, physicsClientId=cid)
+        x, y = rng.uniform(0.45, 0.8), rng.uniform(-0.25, 0.35)
+        orientation = np.array(p.getQuaternionFromEuler(tuple(rng.uniform(-math.pi, math.pi, size=3))))
+        # Its fingers at rest first (the last episode's physics may have moved them), so that the episode's
+        # frames depend on its seed alone; then out of the way of the ray that finds the surface below.
         sim.reset_joints(self._distractor_id)
+        sim.set_body_pose(self._distractor_id, np.array([x, y, 10.0]), orientation)
+        surface_z = furniture_height_m(sim, x, y)
+        lowest_z = min(p.getAABB(self._distractor_id, link, physicsClientId=cid)[0][2]
+                       for link in range(-1, p.getNumJoints(self._distractor_id, physicsClientId=cid)))
+        sim.set_body_pose(self._distractor_id, np.array([x, y, 10.0 + surface_z - lowest_z]), orientation)
+
+
+def furniture_height_m(sim: Simulation, x_m: float, y_m: float) -> float:
+    """The height (m) of the table or tray top at ``(x_m, y_m)``: a ray cast straight down, cast again below
+    whatever else it meets first (the arm, the duck, the ball)."""
+    top_z = 1.0
+    while True:
+        hit = p.rayTest([x_m, y_m, top_z], [x_m, y_m, sim.layout.plane_z_m], physicsClientId=sim.client_id)[0]
+        if hit[0] in (sim.table_id, sim.tray_id, sim.plane_id, -1):
+            return float(hit[3][2]) if hit[0] != -1 else sim.layout.plane_z_m
+        top_z = hit[3][2] - 1e-4
 
 
 def occlude_gripper(rgb: np.ndarray, depth_m: np.ndarray, gripper_mask: np.ndarray, box: np.ndarray, side: int) -> None:
@@ -385,7 +409,8 @@ def record_dataset(out: Path, episodes: int, seed: int, config: RecordingConfig,
     # The driver's file by its hash: resuming with another --dqn would mix two drivers' episodes.
     dqn_sha256 = None if config.dqn_fraction == 0 else hashlib.sha256(Path(dqn_model_path).read_bytes()).hexdigest()
     settings = json.loads(json.dumps({"seed": seed, "config": asdict(config), "camera": camera_dict(camera),
-                                      "dqn_sha256": dqn_sha256}))
+                                      "dqn_sha256": dqn_sha256,
+                                      **({"distractor": DISTRACTOR_PLACEMENT} if config.condition == "distractor" else {})}))
     if manifest_path.exists():
         previous = read_json(manifest_path)
         if changes := settings_changes(previous.get("settings") or {}, settings):

@@ -505,6 +505,29 @@ def test_a_distractor_episode_does_not_depend_on_the_episodes_recorded_before_it
     assert all(np.array_equal(a[name], b[name]) for name in a)
 
 
+@pytest.mark.parametrize("dqn_fraction", [0.0, 1.0])  # the DQN's episodes step the physics
+def test_the_distractor_lies_on_the_furniture_and_stays_there(dqn_fraction):
+    import pybullet as p
+
+    from kukapick.mapping.run_pipeline import SHIPPED_DQN
+    from kukapick.sanet.recording import furniture_height_m
+
+    config = RecordingConfig(frames_per_episode=5, dqn_fraction=dqn_fraction, condition="distractor")
+    recorder = EpisodeRecorder(config, SHIPPED_DQN, camera=replace(SANET_CAMERA, width=80, height=60))
+    sim, placed = recorder.env.sim, []
+    real_pose = sim.set_body_pose
+    sim.set_body_pose = lambda body, position, orientation: (placed.append(np.array(position)),
+                                                              real_pose(body, position, orientation))
+    recorder.record(7)
+    body, cid = recorder._distractor_id, sim.client_id
+    position = sim.body_pose(body)[0]
+    lowest_z = min(p.getAABB(body, link, physicsClientId=cid)[0][2] for link in range(-1, p.getNumJoints(body, physicsClientId=cid)))
+    assert np.allclose(position, placed[-1], atol=1e-6)  # where the episode began
+    assert lowest_z == pytest.approx(furniture_height_m(sim, position[0], position[1]), abs=1e-3)
+    assert -0.2 < lowest_z < 0.0  # the tray's floor or rim, or the table: not in the air
+    recorder.close()
+
+
 def test_the_dqn_drivers_exploration_is_drawn_from_the_episode_seed():
     class Greedy:  # a stand-in for the DQN: always action 3 when greedy
         def __init__(self, exploration_rate: float) -> None:
