@@ -23,7 +23,7 @@ import math
 import os
 import zipfile
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +68,10 @@ _COUNT_KEYS = frozenset({"n_timesteps", "buffer_size", "learning_starts", "batch
 _ACTIVATIONS = ("nn.Tanh", "nn.ReLU", "th.nn.Tanh", "th.nn.ReLU")
 
 
+#: A new run's evaluation and checkpoint intervals (steps) and evaluation episodes; a resumed run keeps its own.
+RUN_INTERVAL_DEFAULTS = {"eval_every_steps": 10_000, "eval_episodes": 20, "checkpoint_every_steps": 10_000}
+
+
 @dataclass
 class TrainSettings:
     out_dir: Path
@@ -78,9 +82,10 @@ class TrainSettings:
     resume: bool = False
     hyperparams_file: Path = DEFAULT_HYPERPARAMS
     overrides: tuple[str, ...] = ()
-    eval_every_steps: int = 10_000
-    eval_episodes: int = 20
-    checkpoint_every_steps: int = 10_000
+    #: None: :data:`RUN_INTERVAL_DEFAULTS`' for a new run, the run's own (``config.yml``'s ``intervals``) on resume.
+    eval_every_steps: int | None = None
+    eval_episodes: int | None = None
+    checkpoint_every_steps: int | None = None
     device: str = "auto"
     progress: bool = True
 
@@ -287,12 +292,19 @@ def train(settings: TrainSettings) -> Path:
               "hyperparams": {**params, "policy_kwargs": _describe(params.get("policy_kwargs", {}))}}
     config = yaml.safe_load(yaml.safe_dump(config, sort_keys=False))  # as config.yml holds it, to compare
     # A resumed run keeps its model's settings (DQN.load takes them from the checkpoint, not from the options):
-    # only a new total step count may differ, and config.yml is rewritten only for that.
+    # only a new total step count and the intervals may differ, and config.yml is rewritten only for those.
+    # Intervals not given are the run's own (runs from before config.yml held them: the defaults).
+    own_intervals = (saved or {}).get("intervals") or {}
+    intervals = {name: getattr(settings, name) or own_intervals.get(name) or default
+                 for name, default in RUN_INTERVAL_DEFAULTS.items()}
+    settings = replace(settings, **intervals)
     if saved is not None:
         wanted, config = config, {**saved, "total_timesteps": total_steps}
+        config.pop("intervals", None)
         if changes := settings_changes(config, wanted):
             raise ValueError(f"{out} holds a run with other settings ({'; '.join(changes)}); resume with its own "
                              f"options or choose another --out")
+    config["intervals"] = intervals
 
     with contextlib.ExitStack() as closing:  # the envs are closed however training ends
         # 2. The model: the last checkpoint (loaded first, for its step count) or, once the envs exist, a fresh one.
@@ -301,6 +313,10 @@ def train(settings: TrainSettings) -> Path:
                          tensorboard_log=str(out / "tensorboard")) if settings.resume else None
         steps_done = 0 if model is None else model.num_timesteps
         if model is not None:
+            if total_steps < steps_done:
+                raise ValueError(f"{out} is at step {steps_done} already: --timesteps {total_steps} would undo nothing"
+                                 f" and learn nothing; give at least {steps_done}")
+            print(f"resuming {out} at step {steps_done} of {total_steps}")
             keep_exploration_steps(model, total_steps)
 
         # 3. Environments: N training envs, one evaluation env on seeds of its own. A resumed run's seeds move on

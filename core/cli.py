@@ -375,11 +375,13 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--resume", action="store_true", help="continue from RUN/checkpoints/last.zip")
     train.add_argument("--conf", default=str(DEFAULT_HYPERPARAMS), help="zoo-format hyperparameter YAML")
     train.add_argument("--hp", nargs="*", default=[], metavar="KEY=VALUE", help="override hyperparameters")
-    train.add_argument("--eval-every", type=_positive_int, default=10_000, metavar="STEPS",
-                       help="periodic evaluation (best_model.zip, evaluations.npz) every STEPS steps")
-    train.add_argument("--eval-episodes", type=_positive_int, default=20, help="episodes per periodic evaluation")
-    train.add_argument("--checkpoint-every", type=_positive_int, default=10_000, metavar="STEPS",
-                       help="checkpoint for --resume every STEPS steps")
+    train.add_argument("--eval-every", type=_positive_int, metavar="STEPS",
+                       help="periodic evaluation (best_model.zip, evaluations.npz) every STEPS steps "
+                            "(default: 10000; on --resume, the run's own)")
+    train.add_argument("--eval-episodes", type=_positive_int,
+                       help="episodes per periodic evaluation (default: 20; on --resume, the run's own)")
+    train.add_argument("--checkpoint-every", type=_positive_int, metavar="STEPS",
+                       help="checkpoint for --resume every STEPS steps (default: 10000; on --resume, the run's own)")
     train.add_argument("--device", type=_device_or_auto, default="auto", help="torch device (cpu, cuda, auto)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(func=_train)

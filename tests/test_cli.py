@@ -113,7 +113,7 @@ def test_pipeline_evaluates_the_dqn_it_is_given_and_names_a_missing_one(tmp_path
 
 
 @pytest.mark.parametrize("command, shown", [(["evaluate"], "(default: 100)"), (["sanet", "train"], "--seed SEED           default: 0"),
-                                            (["train"], "(default: 10000)")])
+                                            (["train"], "(default: 10000;")])
 def test_every_option_s_help_shows_its_default(capsys, command, shown):
     with pytest.raises(SystemExit):
         main([*command, "--help"])

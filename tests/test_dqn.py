@@ -189,11 +189,34 @@ def test_resume_rewrites_config_yml_only_for_a_new_step_count(tiny_run, tmp_path
     shutil.copytree(tiny_run, run)
     saved = yaml.safe_load((run / "config.yml").read_text())
     inode = os.stat(run / "config.yml").st_ino
-    resume(run, saved["total_timesteps"])
+    own = {"eval_every_steps": None, "checkpoint_every_steps": None, "eval_episodes": None}  # the run's own
+    resume(run, saved["total_timesteps"], **own)
     assert os.stat(run / "config.yml").st_ino == inode  # not rewritten
-    resume(run, saved["total_timesteps"] + 20)
+    resume(run, saved["total_timesteps"] + 20, **own)
     rewritten = yaml.safe_load((run / "config.yml").read_text())
     assert list(rewritten.items()) == list({**saved, "total_timesteps": saved["total_timesteps"] + 20}.items())
+
+
+def test_a_resumed_run_keeps_its_own_intervals_unless_given(tiny_run, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    assert yaml.safe_load((run / "config.yml").read_text())["intervals"] == {
+        "eval_every_steps": 100, "eval_episodes": 1, "checkpoint_every_steps": 100}
+    steps = last_checkpoint_steps(run)
+    train(TrainSettings(out_dir=run, timesteps=steps + 100, overrides=TINY, resume=True, progress=False, device="cpu"))
+    assert f"resuming {run} at step {steps} of {steps + 100}" in capsys.readouterr().out
+    with np.load(run / "evaluations.npz") as data:
+        assert data["timesteps"][-1] == steps + 100 and data["results"].shape[1] == 1  # every 100 steps, 1 episode
+    assert last_checkpoint_steps(run) == steps + 100
+
+
+def test_resuming_to_fewer_steps_than_done_is_refused(tiny_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    config = (run / "config.yml").read_bytes()
+    with pytest.raises(ValueError, match=r"is at step 200 already: --timesteps 100 .* give at least 200"):
+        resume(run, 100)
+    assert (run / "config.yml").read_bytes() == config
 
 
 def test_a_copied_run_resumes_logging_into_its_own_folder(tiny_run, tmp_path):
@@ -218,10 +241,10 @@ def test_a_resumed_run_goes_on_with_new_env_seeds(tmp_path, monkeypatch):
 def test_a_resume_without_timesteps_goes_on_to_the_run_s_own_total(tiny_run, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(tiny_run, run)
-    config = (run / "config.yml").read_bytes()
+    total = yaml.safe_load((run / "config.yml").read_text())["total_timesteps"]
     resume(run, None)
-    assert (run / "config.yml").read_bytes() == config  # not the hyperparameter file's n_timesteps
-    assert DQN.load(run / "model.zip").num_timesteps == yaml.safe_load(config)["total_timesteps"]
+    assert yaml.safe_load((run / "config.yml").read_text())["total_timesteps"] == total  # not the file's n_timesteps
+    assert DQN.load(run / "model.zip").num_timesteps == total
 
 
 def test_a_resumed_run_checkpoints_every_steps_after_its_start(tiny_run, tmp_path, monkeypatch):
