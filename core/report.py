@@ -1092,23 +1092,37 @@ def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_ro
     # counts included, tell whether a set of the same name (recorded again, say) holds the frames the main
     # run's scores came from, and whether the calibration episodes were the same (another seed would move
     # them): then the main table's centroid rows (the baseline's own scoring) stand here too.
-    same_sets = run.get("recording") == main_run.get("recording") and all(
-        name in main_robustness and (result["samples"], result["centroid"])
-        == (main_robustness[name]["samples"], main_robustness[name]["centroid"]) for name, result in scores.items())
+    shared = [name for name in scores if name in main_robustness]
+    same_sets = bool(shared) and run.get("recording") == main_run.get("recording") and all(
+        (scores[name]["samples"], scores[name]["centroid"])
+        == (main_robustness[name]["samples"], main_robustness[name]["centroid"]) for name in shared)
     rows = []
     for name, result in sorted(scores.items(), key=lambda item: _condition_order(item[0])):
         rows.append(_robustness_row("SA-Net, this run", name, result, "sanet"))
         if name in main_robustness:
             rows.append(_robustness_row("SA-Net, the main run", name, main_robustness[name], "sanet"))
-        rows.append(_robustness_row("centroid tracking", name, result, "centroid", baseline if same_sets else None))
+        # A set the main run was not scored on has no main-run frames to match: the baseline's rows where it scored it
+        rows.append(_robustness_row("centroid tracking", name, result, "centroid",
+                                    baseline if same_sets or name not in main_robustness else None))
+    new = [name for name in sorted(scores, key=_condition_order) if name not in main_robustness]
     return ("\n\nIts fold models on the robustness sets (`--test-data`; the sets of the Robustness section below,"
             " mean ± SD over the folds), beside the main run's on the set of the same name"
             + (" (each set's sample count and the centroid baseline's scores in this run's `sanet eval` were those"
                " of the main run's, to the digit: the same frames, as far as the baseline tells"
                + ("; the centroid rows are `kukapick sanet baseline`'s, as in the Robustness section, which says"
                   " which sets it recorded again" if baseline else "") + ")" if same_sets else "")
+            + (f"; the main run's fold models were not scored on {', '.join(f'`{name}`' for name in new)}"
+               + "".join(f" (`{name}`: the distractor condition's command as it now records, the look-alike at rest)"
+                         for name in new if _distractor_at_rest(scores[name])) if new else "")
             + ":\n\n"
             + table(["", *SANET_HEADS], rows))
+
+
+def _distractor_at_rest(result: dict[str, Any]) -> bool:
+    """Whether a robustness set is a distractor set recorded with the look-alike lying static on the
+    furniture (its ``dataset.json`` says so), not floating as before."""
+    recording = result.get("recording") or {}
+    return recording.get("config", {}).get("condition") == "distractor" and "distractor" in recording
 
 
 def _centroid_baseline_note(baseline: dict[str, Any] | None, robustness: dict[str, Any]) -> list[str]:
@@ -1141,18 +1155,34 @@ def _centroid_baseline_note(baseline: dict[str, Any] | None, robustness: dict[st
     return ["", text]
 
 
-def _distractor_recording_note(robustness: dict) -> str:
-    """A sentence for distractor sets recorded before each episode set the look-alike's fingers at rest
-    (their results hold no ``recording``, or one without ``dqn_sha256``, which came a commit later)."""
-    early = [name for name, result in sorted(robustness.items())
-             if "distractor" in name and "dqn_sha256" not in (result.get("recording") or {})]
-    if not early:
-        return ""
-    names = ", ".join(f"`{name}`" for name in early)
-    return (f" {names} was recorded before each episode put the look-alike's fingers back at rest"
-            " (they kept the motion of the episodes recorded before, so an episode depended on those): its"
-            " command now records a slightly different set: other frames and, in some of the episodes the DQN"
-            " drives, other labels.")
+def _distractor_recording_note(robustness: dict, at_rest_elsewhere: list[str]) -> str:
+    """Sentences for distractor sets recorded before each episode set the look-alike's fingers at rest
+    (their results hold no ``recording``, or one without ``dqn_sha256``, which came a commit later), and
+    before it lay on the furniture (``at_rest_elsewhere``: the sets recorded so that other runs scored)."""
+    distractors = [name for name, result in sorted(robustness.items()) if "distractor" in name]
+    early = [name for name in distractors if "dqn_sha256" not in (robustness[name].get("recording") or {})]
+    floating = [name for name in distractors if not _distractor_at_rest(robustness[name])]
+    text = ""
+    if early:
+        text += (f" {', '.join(f'`{name}`' for name in early)} was recorded before each episode put the look-alike's"
+                 " fingers back at rest (they kept the motion of the episodes recorded before, so an episode depended"
+                 " on those): its command now records a slightly different set: other frames and, in some of the"
+                 " episodes the DQN drives, other labels.")
+    if floating:
+        text += (f" {', '.join(f'`{name}`' for name in floating)} was also recorded with the look-alike placed 7-33 cm"
+                 " above the tray floor, not on the table: floating where the episode is driven at random, falling"
+                 " through the scene where the DQN drives it. Its command now lays it, static, on the table or"
+                 " tray" + (f" ({', '.join(f'`{name}`' for name in at_rest_elsewhere)}: the same command with `--out"
+                            f" runs/NAME`, recorded so, is scored in the sections of the runs that name it)"
+                            if at_rest_elsewhere else "") + ".")
+    return text
+
+
+def _distractor_sets_at_rest(sanet: dict[str, Any], main_robustness: dict[str, Any]) -> list[str]:
+    """The distractor sets recorded with the look-alike at rest that some run of ``sanet`` scored and the
+    main run did not."""
+    return sorted({name for run in sanet["runs"].values() for name, result in (run.get("robustness") or {}).items()
+                   if name not in main_robustness and _distractor_at_rest(result)})
 
 
 def _condition_order(test_set: str) -> int:
@@ -1304,8 +1334,9 @@ Held-out accuracy (%), the shape of the thesis's Table 4.3 (± the folds' sample
         lines += ["", "### Robustness (Tables 4.5 and 4.6): the fold models on separately recorded test sets", "",
                   f"Each set is 40 new episodes (`kukapick sanet dataset --out {_data_args([set_prefix + 'CONDITION'])} --episodes 40 --seed S"
                   f" --condition CONDITION{_sanet_size_flag(run)}`, seeds 1-4 for normal, distractor, occlusion, dim):"
-                  " a look-alike WSG-50 gripper on the table, a cardboard patch over about half the gripper, light"
-                  " halved. SA-Net: mean ± SD over the fold models." + _distractor_recording_note(robustness),
+                  " a look-alike WSG-50 gripper (the command lays it on the table or tray), a cardboard patch over"
+                  " about half the gripper, light halved. SA-Net: mean ± SD over the fold models."
+                  + _distractor_recording_note(robustness, _distractor_sets_at_rest(main, robustness)),
                   "", table(["", *SANET_HEADS], rows), *_centroid_baseline_note(baseline, robustness)]
         lines += _other_run_robustness(ablations, robustness, run)
     if observe:

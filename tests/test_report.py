@@ -349,6 +349,33 @@ def test_a_distractor_set_recorded_before_the_fingers_were_reset_says_so(root: P
     assert note not in report.results_markdown(root)
 
 
+def test_a_distractor_set_with_the_look_alike_in_the_air_says_so_and_names_the_set_recorded_at_rest(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    main_name = main_json["main_run"]
+    distractor = next(name for name in main_json["robustness"] if "distractor" in name)
+    heads = main_json["robustness"][distractor]["sanet"]
+    floating = f"`{distractor}` was also recorded with the look-alike placed 7-33 cm above the tray floor"
+    assert floating in report.results_markdown(root)
+
+    def add(data):
+        again = json.loads(json.dumps(data["runs"][main_name]))
+        again["robustness"] = {"test_distractor_resting": {
+            "samples": 12, "sanet": {head: [70.0, 80.0] for head in heads}, "centroid": {head: [11.1] for head in heads},
+            "recording": {"seed": 2, "config": {"condition": "distractor"}, "distractor": "static"}}}
+        data["runs"]["runs/again"] = again
+    _edit(root, "sanet_quick.json", add)
+    page = report.results_markdown(root)
+    assert floating in page and (" Its command now lays it, static, on the table or tray (`test_distractor_resting`: the"
+                                 " same command with `--out runs/NAME`, recorded so, is scored in the sections of the"
+                                 " runs that name it).") in page
+    section = page[page.index("--out runs/again"):]
+    section = section[:section.index("###")]
+    assert ("the main run's fold models were not scored on `test_distractor_resting` (`test_distractor_resting`: the"
+            " distractor condition's command as it now records, the look-alike at rest):") in section
+    assert "| SA-Net, this run, test_distractor_resting (12 samples) | 75.0 ± 7.1 |" in section
+    assert "SA-Net, the main run, test_distractor_resting" not in section
+
+
 def test_a_later_runs_robustness_scores_sit_beside_the_main_runs_on_each_set(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
     main_name, test_set = main_json["main_run"], next(name for name in main_json["robustness"] if "occlusion" in name)
