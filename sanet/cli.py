@@ -26,6 +26,8 @@ def _dataset(args: argparse.Namespace) -> int:
     from kukapick.sanet.recording import SANET_CAMERA, RecordingConfig, record_dataset
 
     camera = SANET_CAMERA.resized(*_width_height(args.image_size, "--image-size", "480x360"))
+    if args.dqn and args.dqn_fraction == 0:
+        raise ValueError("--dqn names the DQN that drives --dqn-fraction of the episodes; with --dqn-fraction 0 it drives none")
     config = RecordingConfig(frames_per_episode=args.frames, dqn_fraction=args.dqn_fraction, condition=args.condition)
     dqn = None if args.dqn_fraction == 0 else Path(args.dqn) if args.dqn else SHIPPED_DQN
     manifest = record_dataset(Path(args.out), args.episodes, args.seed, config, dqn, camera, args.workers)
@@ -71,13 +73,15 @@ def _baseline(args: argparse.Namespace) -> int:
     from kukapick.sanet.evaluate import CENTROID_CALIBRATION_EPISODES, centroid_robustness, format_table
     from kukapick.sanet.recording import dataset_settings
 
+    from kukapick.sanet.recording import list_shards
+
     results = centroid_robustness(Path(args.data), [Path(path) for path in args.test_data], args.seed)
+    calibrated_on = min(CENTROID_CALIBRATION_EPISODES, len(list_shards(Path(args.data))))
     print(format_table({f"centroid, {name} ({result['samples']} samples)": result["centroid"]
                         for name, result in results.items()},
-                       f"the centroid baseline, calibrated on {args.data}'s first {CENTROID_CALIBRATION_EPISODES} "
-                       "episodes: accuracy (%)"))
+                       f"the centroid baseline, calibrated on {args.data}'s first {calibrated_on} episodes: accuracy (%)"))
     if args.json:
-        calibration = {"data": args.data, "episodes": CENTROID_CALIBRATION_EPISODES,
+        calibration = {"data": args.data, "episodes": calibrated_on,
                        "recording": dataset_settings(Path(args.data))}
         write_json_atomic(Path(args.json), {"calibration": calibration, "seed": args.seed, "robustness": results})
     return 0
@@ -211,6 +215,10 @@ def _observe(args: argparse.Namespace) -> int:
 
     if args.shard and (args.seed is not None or args.frames is not None):
         raise ValueError("--seed and --frames describe the episode recorded without --shard; the shards are recorded already")
+    frames = OBSERVE_FRAMES if args.frames is None else args.frames
+    if not args.shard and frames < 2 * args.gap + 1:  # before minutes of recording
+        raise ValueError(f"--frames {frames} holds no frame triple t-{2 * args.gap}, t-{args.gap}, t of --gap {args.gap}:"
+                         f" give at least {2 * args.gap + 1}")
     seed = OBSERVE_SEED if args.seed is None else args.seed
     # the camera that rendered the frames: the shards' dataset's, or else the model's training data's,
     # with which the episode is recorded
@@ -230,7 +238,6 @@ def _observe(args: argparse.Namespace) -> int:
         # Recorded in a child process, so that the observing process holds SA-Net and the frames, not
         # PyBullet and its renderer: its peak memory is then the observer's own (the thesis's Table 4.13).
         with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            frames = OBSERVE_FRAMES if args.frames is None else args.frames
             episodes = [(f"seed {seed}", pool.submit(_record_episode, frames, seed, observer.camera).result())]
     rows, summary = observer.observe_episodes(episodes)
     summary["seed"] = None if args.shard else seed
@@ -308,7 +315,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     baseline.set_defaults(func=_baseline)
     evaluate = sanet.add_parser("eval", help="accuracy tables per fold, ablations, robustness, confusion PNGs")
     evaluate.add_argument("--run", required=True, nargs="+", metavar="RUN", help="one run, or several for the ablation table")
-    evaluate.add_argument("--test-data", nargs="*", metavar="DIR", help="robustness sets (with the centroid baseline)")
+    evaluate.add_argument("--test-data", nargs="+", metavar="DIR", help="robustness sets (with the centroid baseline)")
     evaluate.add_argument("--confusion-dir", type=_output_dir, metavar="DIR", help="write sanet_confusion_<head>.png here")
     evaluate.add_argument("--json", type=_output_file, metavar="PATH")
     evaluate.add_argument("--merge", action="store_true",

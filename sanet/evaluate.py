@@ -58,7 +58,10 @@ def fold_table(report: dict) -> str:
     for fold in range(report["folds_run"]):
         lines.append(f"| {fold + 1} | " + " | ".join(f"{table[name][fold]:.2f}" for name in HEAD_NAMES) + " |")
     mean, sd = report["mean_accuracy_percent"], report["sd_accuracy_percent"]
-    lines.append("| mean ± SD | " + " | ".join(f"{mean[name]:.2f} ± {sd[name]:.2f}" for name in HEAD_NAMES) + " |")
+    if report["folds_run"] > 1:
+        lines.append("| mean ± SD | " + " | ".join(f"{mean[name]:.2f} ± {sd[name]:.2f}" for name in HEAD_NAMES) + " |")
+    else:  # one fold has no spread to show
+        lines.append("| mean (one fold: no SD) | " + " | ".join(f"{mean[name]:.2f}" for name in HEAD_NAMES) + " |")
     lines.append("| thesis (PhantomX arm) | " + " | ".join(f"{THESIS_ARM_PERCENT[name]:.2f}" for name in HEAD_NAMES) + " |")
     return "\n".join(lines)
 
@@ -280,6 +283,7 @@ def _prepared_test_sets(train_data: Path, test_sets: Sequence[Path], seed: int
     no usable sample, or recorded at another size than ``train_data``, is refused before any scoring."""
     check_test_set_names(test_sets)
     trained_on = dataset_camera(train_data)
+    training_seed = dataset_settings(train_data).get("seed")
     prepared = {}
     for test_set in test_sets:
         shards = list_shards(test_set)
@@ -292,6 +296,10 @@ def _prepared_test_sets(train_data: Path, test_sets: Sequence[Path], seed: int
             raise ValueError(f"{test_set} was recorded at {camera.width} x {camera.height}, the training data "
                              f"{train_data} at {trained_on.width} x {trained_on.height}: record it with the same "
                              "--image-size")
+        if dataset_settings(test_set).get("seed") == training_seed:  # episode k's motion: seed * 100003 + k
+            raise ValueError(f"{test_set} was recorded with --seed {training_seed}, as {train_data} was: its episodes"
+                             " are that data's (the same motion and labels, at most the light or a patch differs);"
+                             " record the test set with another --seed")
         prepared[Path(test_set).name] = (Path(test_set), shards, samples, camera)
     return prepared
 

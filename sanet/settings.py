@@ -45,7 +45,7 @@ class TrainPreset:
     #: ``occlusion`` test set (:func:`~kukapick.sanet.inputs.occluded_frames`); 0 turns it off.
     occlusion_fraction: float = 0.0
     approach_axis_weight: float = APPROACH_AXIS_WEIGHT
-    #: Where the TCP losses (the voted TCP's and every vote's) turn from quadratic to linear, in cm
+    #: Where the voted TCP's losses turn from quadratic to linear, in cm
     #: (:func:`kukapick.sanet.train.sanet_loss`).
     tcp_huber_beta_cm: float = TCP_HUBER_BETA_CM
     #: Channels of the vote branch's convolutions (:class:`kukapick.sanet.model.PointVotes`).

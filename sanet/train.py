@@ -425,8 +425,9 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     try:
         SANet(config)  # milliseconds, where a frame too small for the bottom stream would fail after the input cache
     except (RuntimeError, ValueError) as error:
-        raise ValueError(f"frame_hw {tuple(settings.frame_hw)} (height, width) is too small for the bottom stream's"
-                         f" convolutions and pools ({error})") from None
+        height, width = settings.frame_hw
+        raise ValueError(f"--frame-size {width}x{height} is too small for the bottom stream's convolutions and pools"
+                         f" ({error})") from None
     compute_dtype = autocast_dtype(precision, device)
     out = Path(out)
     started_run = time.perf_counter()

@@ -141,13 +141,13 @@ def test_the_default_config_is_the_quick_presets_network():
     assert SANetConfig() == SANetConfig.for_ablation("none", **PRESETS["quick"].model_sizes())
 
 
-@pytest.mark.parametrize(("override", "message"), [({"lr": 0.0}, "lr must be positive, got 0.0"),
+@pytest.mark.parametrize(("override", "message"), [({"lr": 0.0}, "lr must be positive and finite, got 0.0"),
                                                     ({"occlusion_fraction": 1.5}, r"occlusion_fraction must lie in \[0, 1\], got 1.5"),
                                                     ({"max_epochs": 0}, "max_epochs must be at least 1, got 0"),
                                                     ({"only_folds": 0}, r"only_folds must lie in \[1, folds=5\], got 0"),
                                                     ({"seed": -1}, r"seed must lie in \[0, 2\*\*32 - 1\], got -1"),
                                                     ({"seed": 2**32}, r"seed must lie in \[0, 2\*\*32 - 1\], got 4294967296"),
-                                                    ({"frame_hw": (30, 40)}, r"frame_hw \(30, 40\) \(height, width\) is too small"),
+                                                    ({"frame_hw": (30, 40)}, r"--frame-size 40x30 is too small"),
                                                     ({}, "data: no dataset.json")])  # a wrong --data
 def test_training_rejects_a_bad_override_before_writing_anything(tmp_path, override, message):
     from kukapick.sanet.train import train_sanet
@@ -390,6 +390,14 @@ def tiny_dataset(tmp_path_factory):
     config = RecordingConfig(frames_per_episode=16, dqn_fraction=0.0, segment_steps=(12, 16))
     manifest = record_dataset(root, 4, seed=3, config=config)
     return root, manifest
+
+
+@pytest.fixture(scope="module")
+def tiny_test_set(tmp_path_factory):
+    """Two episodes recorded as ``tiny_dataset``'s, with another seed: other episodes, as a robustness set's."""
+    root = tmp_path_factory.mktemp("sanet_test") / "test_normal"
+    record_dataset(root, 2, seed=4, config=RecordingConfig(frames_per_episode=16, dqn_fraction=0.0, segment_steps=(12, 16)))
+    return root
 
 
 def test_a_resumed_recording_records_a_truncated_shard_again_and_keeps_the_others(tmp_path):
@@ -987,22 +995,25 @@ def test_the_centroid_tracker_follows_the_moving_gripper_not_the_grey_scenery(ti
         tracker.points_m(np.zeros((24, 32, 3), np.uint8), np.zeros((24, 32), np.uint16))
 
 
-def test_sanet_baseline_scores_the_centroid_alone_on_each_set(tiny_dataset, tmp_path, capsys):
+def test_sanet_baseline_scores_the_centroid_alone_on_each_set(tiny_dataset, tiny_test_set, tmp_path, capsys):
     from kukapick.cli import main
 
     root, _ = tiny_dataset
-    assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(root), "--json",
+    assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(tiny_test_set), "--json",
                  str(tmp_path / "baseline.json")]) == 0
-    assert "centroid, data (" in capsys.readouterr().out
+    assert "calibrated on " + str(root) + "'s first 4 episodes" in (printed := capsys.readouterr().out)
+    assert "centroid, test_normal (" in printed
     written = json.loads((tmp_path / "baseline.json").read_text())
-    assert written["calibration"] == {"data": str(root), "episodes": 30, "recording": dataset_settings(root)}
+    assert written["calibration"] == {"data": str(root), "episodes": 4, "recording": dataset_settings(root)}  # of 30
     assert written["seed"] == 0
-    scored = written["robustness"]["data"]
-    assert scored["samples"] == len(index_samples(list_shards(root), 0)) and set(scored["centroid"]) == set(HEAD_NAMES)
-    other = tmp_path / "elsewhere" / "data"  # the same folder name as the first set
+    scored = written["robustness"]["test_normal"]
+    assert scored["samples"] == len(index_samples(list_shards(tiny_test_set), 0)) and set(scored["centroid"]) == set(HEAD_NAMES)
+    other = tmp_path / "elsewhere" / "test_normal"  # the same folder name as the first set
     other.mkdir(parents=True)
-    assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(root), str(other)]) == 2
-    assert f"test sets share a folder name (data: {root}, {other})" in capsys.readouterr().err
+    assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(tiny_test_set), str(other)]) == 2
+    assert f"test sets share a folder name (test_normal: {tiny_test_set}, {other})" in capsys.readouterr().err
+    assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(root)]) == 2  # its own episodes
+    assert f"{root} was recorded with --seed 3, as {root} was: its episodes are that data's" in capsys.readouterr().err
 
 
 def test_a_confusion_row_without_samples_is_nan_not_zeros():
@@ -1035,7 +1046,7 @@ def test_the_observer_feeds_a_no_detection_model_whole_frames(tiny_dataset, tmp_
         assert calls[0][2] == (2, 4, 6) and np.array_equal(calls[0][3], arrays["gripper_box_xyxy"][6])  # frame t's box
 
 
-def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
+def test_cross_validation_run_eval_and_observer(tiny_dataset, tiny_test_set, tmp_path, capsys):
     from kukapick.cli import main
     from kukapick.sanet.evaluate import held_out_arrays, hidden_gripper_errors, robustness as score_test_sets, state_errors
     from kukapick.sanet.observer import SANetObserver
@@ -1112,7 +1123,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     assert main(["sanet", "calibrate", "--run", str(run)]) == 0  # a calibrated run is left as it was
     assert json.loads((run / "report.json").read_text())["per_fold_accuracy_percent"] == report["per_fold_accuracy_percent"]
     assert main(["sanet", "eval", "--run", str(run), "--confusion-dir", str(tmp_path / "png"),
-                 "--test-data", str(root), "--json", str(tmp_path / "eval.json")]) == 0
+                 "--test-data", str(tiny_test_set), "--json", str(tmp_path / "eval.json")]) == 0
     assert len(list((tmp_path / "png").glob("sanet_confusion_*.png"))) == 5
     larger = tmp_path / "larger"                               # test sets must share the training data's frame size
     larger.mkdir()
@@ -1154,7 +1165,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     assert main(keep_main) == 2 and "give --json PATH --merge" in capsys.readouterr().err
     assert main([*keep_main, "--merge", "--confusion-dir", str(tmp_path / "png")]) == 2
     assert "confusion matrices (--confusion-dir) stay as they are" in capsys.readouterr().err
-    assert main([*keep_main, "--merge", "--test-data", str(root)]) == 0
+    assert main([*keep_main, "--merge", "--test-data", str(tiny_test_set)]) == 0
     kept = json.loads((tmp_path / "main.json").read_text())
     assert kept["main_run"] == "gone/main" and kept["state_errors"] == {"x": "kept"} and set(kept["runs"]) == {"gone/main", str(run)}
     assert (kept["robustness"], kept["robustness_run"]) == ({"kept": {}}, "gone/main")
@@ -1162,9 +1173,9 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tmp_path, capsys):
     (tmp_path / "no_main.json").write_text(json.dumps({"runs": {"gone/run": {"folds_run": 1}}}))
     assert main(["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "no_main.json"), "--merge", "--keep-main"]) == 2
     assert "no_main.json names no main run among its runs" in capsys.readouterr().err
-    robustness = payload["robustness"]["data"]
+    robustness = payload["robustness"]["test_normal"]
     assert len(robustness["sanet"]["x"]) == 2 and len(robustness["centroid"]["x"]) == 1
-    assert robustness["recording"] == json.loads((root / "dataset.json").read_text())["settings"]  # how the set was made
+    assert robustness["recording"] == json.loads((tiny_test_set / "dataset.json").read_text())["settings"]  # how it was made
     errors = json.loads((tmp_path / "eval.json").read_text())["state_errors"]
     assert payload["runs"][str(run)]["state_errors"] == errors  # each run's row holds its own
     arrays = held_out_arrays(run)
@@ -1327,3 +1338,26 @@ def test_accuracy_by_heading_and_by_hidden_gripper_is_scored_on_each_subset_alon
     assert by_gripper["hidden"] == pytest.approx({"percent_of_samples": 25, "x": 100, "y": 50, "z": 0})
     assert by_gripper["visible"] == pytest.approx({"percent_of_samples": 75, "x": 50, "y": 100, "z": 100 * 4 / 6})
     assert by_gripper["hidden_headings_percent"] == {"north": 50, "south": 0, "east": 50, "west": 0, "up": 0, "down": 0}
+
+
+@pytest.mark.parametrize(("arguments", "message"), [
+    (["sanet", "dataset", "--out", "{tmp}/d", "--episodes", "1", "--dqn", "x.zip", "--dqn-fraction", "0"],
+     "with --dqn-fraction 0 it drives none"),
+    (["sanet", "observe", "--model", "m.pt", "--out", "{tmp}/o.csv", "--frames", "5", "--gap", "3"],
+     "--frames 5 holds no frame triple t-6, t-3, t of --gap 3: give at least 7"),
+])
+def test_sanet_options_that_would_be_ignored_or_fail_late_are_refused_first(tmp_path, capsys, arguments, message):
+    from kukapick.cli import main
+
+    assert main([argument.format(tmp=tmp_path) for argument in arguments]) == 2
+    assert message in capsys.readouterr().err and not list(tmp_path.iterdir())
+
+
+def test_a_one_fold_table_shows_no_sd():
+    from kukapick.sanet.evaluate import fold_table
+
+    table = {name: [50.0] for name in HEAD_NAMES}
+    printed = fold_table({"folds_run": 1, "per_fold_accuracy_percent": table,
+                          "mean_accuracy_percent": {name: 50.0 for name in HEAD_NAMES},
+                          "sd_accuracy_percent": {name: 0.0 for name in HEAD_NAMES}})
+    assert "| mean (one fold: no SD) | 50.00 |" in printed and "±" not in printed
