@@ -217,6 +217,9 @@ def _detector_check(args: argparse.Namespace) -> int:
     if unannotated := report["images_without_xml"]:
         print(f"{len(unannotated)} image(s) without XML, left out: {', '.join(unannotated[:shown])}"
               + (", ..." if len(unannotated) > shown else ""))
+    for group in report["classes_differing_in_case"]:
+        print(f"WARNING: classes {', '.join(map(repr, group))} differ only in case: a typo? each would train as a "
+              "class of its own (fix the XML, or pass --classes to train)")
     for bad in report["bad_files"]:
         print(f"BAD {bad['reason']}")
     if args.json:

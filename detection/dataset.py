@@ -177,6 +177,7 @@ def check_dataset(data_dir: Path, classes: list[str] | None = None,
                                  "image": str(s.image_path)}
                                 for s in good if s.image_path.name != Path(s.annotation.filename).name],
         "images_without_xml": [str(path) for path in unannotated],
+        "classes_differing_in_case": names_differing_in_case(list(per_class)),
     }
 
 
@@ -198,14 +199,23 @@ def load_samples(data_dir: Path, classes: list[str] | None, annotations_dir: Pat
         if not found:
             usable.append(sample)
     if problems and not skip_bad:
-        raise AnnotationError(f"{len(problems)} problem(s) in {data_dir} (use --skip-bad to leave those "
-                              f"files out):\n  " + "\n  ".join(problems))
+        raise AnnotationError(f"{len(problems)} problem(s) in {data_dir} (--skip-bad, or skip_bad=True in Python, "
+                              f"leaves those files out):\n  " + "\n  ".join(problems))
     return usable, problems
 
 
 def collect_classes(samples: list[Sample]) -> list[str]:
     """Class names found in the data, sorted."""
     return sorted({box.name for s in samples for box in s.annotation.objects})
+
+
+def names_differing_in_case(names: list[str]) -> list[list[str]]:
+    """Groups of class names that differ only in case (``duck`` beside ``Duck``): a typo in one XML, which
+    would otherwise train as a class of its own."""
+    groups: dict[str, list[str]] = {}
+    for name in sorted(set(names)):
+        groups.setdefault(name.casefold(), []).append(name)
+    return [group for group in groups.values() if len(group) > 1]
 
 
 def read_rgb(path: Path) -> np.ndarray:

@@ -24,7 +24,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from kukapick.detection.dataset import Sample, collect_classes, load_samples, read_rgb
+from kukapick.detection.dataset import Sample, collect_classes, load_samples, names_differing_in_case, read_rgb
 from kukapick.detection.evaluate import compute_map
 from kukapick.detection.model import Detector, DetectorConfig, build_model, initial_model, save_model
 from kukapick.detection.presets import PRESETS
@@ -167,6 +167,10 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
     classes = known or collect_classes(train_samples)
     if not classes:
         raise ValueError(f"no objects in the {len(train_samples)} training image(s) of {train_dir}: nothing to learn")
+    if not known:
+        print(f"classes (from the training data; --classes sets them): {classes}")
+        for group in names_differing_in_case(classes):
+            print(f"WARNING: classes {', '.join(map(repr, group))} differ only in case: a typo in an XML?")
     val_samples, val_skipped = load_samples(val_dir, classes, settings.val_annotations_dir, settings.skip_bad)
     for problem in skipped + val_skipped:
         print(f"skipped: {problem}")
@@ -189,8 +193,10 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
     if saved_config:
         saved = {**{key: saved_config.get(key) for key in wanted}, "weights": state["weights"]}
         if changes := settings_changes(saved, wanted):
+            flags = " ".join(f"--{key.replace('_', '-')} {' '.join(map(str, saved[key])) if key == 'classes' else saved[key]}"
+                             for key in wanted if saved[key] != wanted[key])
             raise ValueError(f"{last} was trained with other model settings ({'; '.join(changes)}); resume with "
-                             f"the run's own options or choose another --out")
+                             f"the run's own ({flags}, or the --preset it was trained with) or choose another --out")
         config = DetectorConfig(**saved_config)
         model = build_model(config).to(settings.device)
     else:  # a fresh run, or a last.pth from before the config was saved: the options describe the model
@@ -235,8 +241,11 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
     run_weights = str(state.get("weights", "none")) if state is not None else str(settings.weights)
     out.mkdir(parents=True, exist_ok=True)  # before the first save, whichever file that is
 
+    checkpointed = start_epoch - 1  # the epoch (0-based) last.pth holds the run after
+
     def save_checkpoint(epoch: int) -> None:
         """``last.pth`` after ``epoch`` (0-based; -1: before the first), from which a resume goes on."""
+        nonlocal checkpointed
         checkpoint = {"model": model.state_dict(), "optimiser": optimiser.state_dict(),
                       "schedule": schedule.state_dict(), "epoch": epoch, "best_map": best_map, "history": history,
                       "config": run_config, "weights": run_weights,
@@ -244,39 +253,46 @@ def train_detector(settings: DetectorTrainSettings) -> dict[str, Any]:
                       "random": {"order": loader.generator.get_state(), "augmentation": train_set.rng.getstate(),
                                  "torch": torch.get_rng_state()}}
         save_atomic(lambda temporary: torch.save(checkpoint, temporary), last)
+        checkpointed = epoch
 
     # 3. Epochs: train with a progress bar, validate in eval mode, keep the best and the last. A checkpoint
     # comes first: a run stopped in epoch 1, even after its model.pth, then resumes rather than stalls.
     if state is None:
         save_checkpoint(-1)
     validator = Detector(model, config, settings.device)
-    for epoch in range(start_epoch, settings.epochs):
-        model.train()
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{settings.epochs}", disable=not settings.progress)
-        losses = []
-        for images, targets in bar:
-            images = [image.to(settings.device) for image in images]
-            targets = [{k: v.to(settings.device) for k, v in t.items()} for t in targets]
-            loss_parts = model(images, targets)
-            loss = sum(loss_parts.values())
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-            schedule.step()
-            losses.append(loss.item())
-            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}",
-                            cls=f"{loss_parts['loss_classifier'].item():.3f}",
-                            box=f"{loss_parts['loss_box_reg'].item():.3f}")
-        metrics = compute_map(validator, val_samples, classes)
-        history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_map": metrics["map"],
-                        "val_ap_80": metrics["ap"]["0.8"]})
-        print(f"epoch {epoch + 1}: loss {np.mean(losses):.3f}, val mAP {metrics['map']:.3f}, "
-              f"AP@0.8 {metrics['ap']['0.8']:.3f}")
-        # A run always leaves a model.pth, even if no epoch beats the -1 that stands for "no score".
-        if metrics["map"] > best_map or not (out / "model.pth").is_file():
-            best_map = max(best_map, metrics["map"])
-            save_model(model, config, out / "model.pth")
-        save_checkpoint(epoch)
+    try:
+        for epoch in range(start_epoch, settings.epochs):
+            model.train()
+            bar = tqdm(loader, desc=f"epoch {epoch + 1}/{settings.epochs}", disable=not settings.progress)
+            losses = []
+            for images, targets in bar:
+                images = [image.to(settings.device) for image in images]
+                targets = [{k: v.to(settings.device) for k, v in t.items()} for t in targets]
+                loss_parts = model(images, targets)
+                loss = sum(loss_parts.values())
+                optimiser.zero_grad()
+                loss.backward()
+                optimiser.step()
+                schedule.step()
+                losses.append(loss.item())
+                bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}",
+                                cls=f"{loss_parts['loss_classifier'].item():.3f}",
+                                box=f"{loss_parts['loss_box_reg'].item():.3f}")
+            metrics = compute_map(validator, val_samples, classes)
+            history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_map": metrics["map"],
+                            "val_ap_80": metrics["ap"]["0.8"]})
+            print(f"epoch {epoch + 1}: loss {np.mean(losses):.3f}, val mAP {metrics['map']:.3f}, "
+                  f"AP@0.8 {metrics['ap']['0.8']:.3f}")
+            # A run always leaves a model.pth, even if no epoch beats the -1 that stands for "no score".
+            if metrics["map"] > best_map or not (out / "model.pth").is_file():
+                best_map = max(best_map, metrics["map"])
+                save_model(model, config, out / "model.pth")
+            save_checkpoint(epoch)
+    except KeyboardInterrupt:  # the CLI exits 130; say what a --resume starts from
+        done = checkpointed + 1
+        print(f"interrupted in epoch {epoch + 1}: {last} holds the run "
+              + (f"after epoch {done}" if done else "before its first epoch") + f"; --resume goes on from epoch {done + 1}")
+        raise
     summary = {"settings": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(settings).items()},
                "classes": classes, "train_images": len(train_samples), "val_images": len(val_samples),
                "learning_rate": schedule.base_lrs[0], "best_val_map": best_map, "history": history}

@@ -145,6 +145,16 @@ def test_an_image_two_xml_files_claim_keeps_the_one_named_after_it(tmp_path):
     assert unannotated == []  # claimed twice, not left without an XML
 
 
+def test_class_names_differing_only_in_case_are_warned_of(tmp_path, capsys):
+    from kukapick.cli import main
+
+    tiny_dataset(tmp_path, 2, seed=1)
+    (tmp_path / "001.xml").write_text((tmp_path / "001.xml").read_text().replace("<name>duck<", "<name>Duck<"))
+    assert check_dataset(tmp_path)["classes_differing_in_case"] == [["Duck", "duck"]]
+    assert main(["detector", "check", "--data", str(tmp_path)]) == 0
+    assert "WARNING: classes 'Duck', 'duck' differ only in case" in capsys.readouterr().out
+
+
 def test_check_reports_counts_and_bad_files(tmp_path, capsys):
     from kukapick.cli import main
 
@@ -327,7 +337,8 @@ def test_a_pretrained_run_resumes_with_its_frozen_norm_and_refuses_other_model_s
     options = {"data_dir": tmp_path / "data", "out_dir": tmp_path / "run", "backbone": "mobilenet_v3",
                "weights": "imagenet", "batch_size": 2, "min_size": 64, "max_size": 64, "progress": False}
     train_detector(DetectorTrainSettings(epochs=1, **options))
-    with pytest.raises(ValueError, match=r"other model settings \(min_size: 64 -> 96; weights: 'imagenet' -> 'none'\)"):
+    with pytest.raises(ValueError, match=r"other model settings \(min_size: 64 -> 96; weights: 'imagenet' -> 'none'\);"
+                                         r" resume with the run's own \(--min-size 64 --weights imagenet, or the --preset"):
         train_detector(DetectorTrainSettings(epochs=2, resume=True, **{**options, "min_size": 96, "weights": "none"}))
     (tmp_path / "torch" / "hub" / "checkpoints" / "mobilenet_v3_large-8738ca79.pth").unlink()  # resuming needs none
     resumed = train_detector(DetectorTrainSettings(epochs=2, resume=True, **options))
@@ -425,10 +436,12 @@ def test_a_resumed_run_trains_as_the_uninterrupted_one_and_keeps_its_learning_ra
         return scored(*args)
 
     monkeypatch.setattr(train_module, "compute_map", interrupted_after_one_epoch)
+    capsys.readouterr()
     with pytest.raises(KeyboardInterrupt):
         train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", **options))
+    assert (f"interrupted in epoch 2: {tmp_path / 'parts' / 'last.pth'} holds the run after epoch 1; --resume goes on"
+            " from epoch 2") in capsys.readouterr().out
     monkeypatch.setattr(train_module, "compute_map", scored)
-    capsys.readouterr()
     train_detector(DetectorTrainSettings(out_dir=tmp_path / "parts", resume=True, **options))
     trained = capsys.readouterr().out
     assert "epoch 2:" in trained and "epoch 1:" not in trained  # the same weights by resuming, not by starting over
