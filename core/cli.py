@@ -413,7 +413,8 @@ def build_parser() -> argparse.ArgumentParser:
     detector = groups.add_parser("detector", help="Faster R-CNN: LabelImg datasets, training, mAP").add_subparsers(
         dest="command", required=True, metavar="COMMAND")
     dataset = detector.add_parser("dataset", help="render a LabelImg dataset from the detector camera")
-    dataset.add_argument("--out", type=_output_dir, required=True, metavar="DIR")
+    dataset.add_argument("--out", type=_output_dir, required=True, metavar="DIR",
+                         help="new folder for train/, val/ and test/ LabelImg folders (refused if it holds a dataset)")
     dataset.add_argument("--images", type=_positive_int, default=1000, help="images to render")
     dataset.add_argument("--seed", type=_seed, default=0)
     dataset.add_argument("--no-distractors", action="store_true", help="only the duck and the ball in the tray")
@@ -424,11 +425,12 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--data", required=True, metavar="DIR", help="folder of images (and XML)")
     check.add_argument("--annotations", metavar="DIR", help="folder of the XML files, if not beside the images")
     check.add_argument("--classes", nargs="+", help="known classes (default: whatever the data holds)")
-    check.add_argument("--json", type=_output_file, metavar="PATH")
+    check.add_argument("--json", type=_output_file, metavar="PATH", help="also write the full report (every bad file) as JSON")
     check.set_defaults(func=_detector_check)
     dtrain = detector.add_parser("train", help="fine-tune Faster R-CNN (ResNet-50 FPN by default)")
     dtrain.add_argument("--data", required=True, metavar="DIR", help="holds train/ and val/ LabelImg folders")
-    dtrain.add_argument("--out", type=_output_dir, required=True, metavar="RUN")
+    dtrain.add_argument("--out", type=_output_dir, required=True, metavar="RUN",
+                        help="run folder: model.pth + model.json (best epoch), last.pth (for --resume), train_summary.json")
     dtrain.add_argument("--classes", nargs="+", help="class names (default: collected from the data)")
     dtrain.add_argument("--preset", choices=sorted(PRESETS), default="full",
                         help="quick: a small CNN trained from scratch on a CPU; full: ResNet-50 FPN (default)")
@@ -454,17 +456,17 @@ def build_parser() -> argparse.ArgumentParser:
     dtrain.set_defaults(func=_detector_train)
     deval = detector.add_parser("eval", help="mAP, AP at IoU 0.5/0.8/0.85/0.9 per class, PR plot, speed")
     deval.add_argument("--model", required=True, metavar="RUN", help="run folder, model.pth or a detecto .pth")
-    deval.add_argument("--data", required=True, metavar="DIR")
+    deval.add_argument("--data", required=True, metavar="DIR", help="a LabelImg folder to score (e.g. DATA/test)")
     deval.add_argument("--classes", nargs="+", help="needed for a bare detecto file")
     deval.add_argument("--annotations", metavar="DIR", help="XML folder, if not beside the images")
-    deval.add_argument("--skip-bad", action="store_true")
-    deval.add_argument("--json", type=_output_file, metavar="PATH")
+    deval.add_argument("--skip-bad", action="store_true", help="leave bad files out (each is listed)")
+    deval.add_argument("--json", type=_output_file, metavar="PATH", help="write the scores (mAP, AP per IoU and class) as JSON")
     deval.add_argument("--pr-png", type=_output_file, metavar="PATH", help="precision-recall plot")
     deval.add_argument("--device", type=_device, default="cpu")
     deval.set_defaults(func=_detector_eval)
     predict = detector.add_parser("predict", help="draw boxes on images and print them as JSON")
-    predict.add_argument("images", nargs="+", metavar="IMAGE")
-    predict.add_argument("--model", required=True, metavar="RUN")
+    predict.add_argument("images", nargs="+", metavar="IMAGE", help="images to detect in (.png, .jpg)")
+    predict.add_argument("--model", required=True, metavar="RUN", help="run folder, model.pth or a detecto .pth")
     predict.add_argument("--out", type=_output_dir, default="predictions", metavar="DIR", help="where the drawn images go")
     predict.add_argument("--score", type=_score, default=0.5, help="minimum score, 0 to 1")
     predict.add_argument("--classes", nargs="+", help="needed for a bare detecto file")
@@ -474,15 +476,16 @@ def build_parser() -> argparse.ArgumentParser:
     mapping = groups.add_parser("mapping", help="box-to-table-XY model").add_subparsers(
         dest="command", required=True, metavar="COMMAND")
     mdata = mapping.add_parser("dataset", help="detector boxes of randomly placed objects beside their true XY")
-    mdata.add_argument("--detector", required=True, metavar="RUN")
+    mdata.add_argument("--detector", required=True, metavar="RUN", help="the detector run whose boxes are recorded")
     mdata.add_argument("--samples", type=_positive_int, default=4000, help="detected boxes to record")
     mdata.add_argument("--out", type=_output_file, required=True, metavar="FILE", help=".npz to write (never overwritten)")
     mdata.add_argument("--seed", type=_seed, default=0)
     mdata.add_argument("--workers", type=_positive_int, default=1, help="processes (the samples equal the serial run's)")
     mdata.set_defaults(func=_mapping_dataset)
     mtrain = mapping.add_parser("train", help="fit the 4-6-10-2 MLP; report errors beside the geometric baseline")
-    mtrain.add_argument("--data", required=True, metavar="FILE")
-    mtrain.add_argument("--out", type=_output_dir, required=True, metavar="RUN")
+    mtrain.add_argument("--data", required=True, metavar="FILE", help="the .npz of `kukapick mapping dataset`")
+    mtrain.add_argument("--out", type=_output_dir, required=True, metavar="RUN",
+                        help="run folder: mapping.pth, report.json, error_histogram.png")
     mtrain.add_argument("--hidden", type=_positive_int, nargs="+", default=[6, 10], help="hidden layer sizes")
     mtrain.add_argument("--seed", type=_seed, default=0)
     mtrain.add_argument("--restarts", type=_positive_int, default=5, help="seeds fitted; the best on validation is kept")
@@ -499,12 +502,16 @@ def build_parser() -> argparse.ArgumentParser:
                           help="the policy to evaluate (default: the shipped models/dqn_default.zip)")
     pipeline.set_defaults(func=_pipeline)
 
-    report = groups.add_parser("report", help="regenerate docs/RESULTS.md and the README's results from docs/results")
+    report = groups.add_parser("report", help="regenerate docs/RESULTS.md and the README's results from docs/results",
+                               description="Regenerate docs/RESULTS.md and the README's results table under --root from"
+                                           " the JSON reports in docs/results (both pages are written in place); --check"
+                                           " only compares and exits 1 if one is out of date, printing nothing when"
+                                           " both are current.")
     report.add_argument("--check", action="store_true", help="exit 1 if a generated page is out of date")
     report.add_argument("--root", default=".", metavar="DIR", help="repository root (default: here)")
     report.add_argument("--record-machine", action="store_true", help="write docs/results/machine.json for this machine")
     report.add_argument("--summarise-run", metavar="RUN", help="write what a run folder's files tell as JSON (--json)")
-    report.add_argument("--json", type=_output_file, metavar="PATH")
+    report.add_argument("--json", type=_output_file, metavar="PATH", help="where --summarise-run writes its summary")
     report.set_defaults(func=_report)
 
     from kukapick.sanet.cli import add_sanet_commands

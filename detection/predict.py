@@ -32,9 +32,12 @@ def draw(rgb: np.ndarray, detections: Detections, classes: list[str]) -> np.ndar
 def output_paths(images: list[Path], out_dir: Path) -> list[Path]:
     """Where each drawn image goes (``out_dir/<name>``, ``.png`` for other formats), checked up front.
 
-    Refuses a target that is one of the inputs (``--out`` being the image folder, say), two inputs with
+    Refuses an image that is not there, a target that is one of the inputs (``--out`` being the image folder, say), two inputs with
     the same name, and a target that already exists: nothing is ever overwritten.
     """
+    for path in images:  # named here, before OpenCV's own warning and the model's load
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"image {path} not found")
     inputs = {Path(path).resolve() for path in images}
     targets: dict[Path, Path] = {}
     for path in images:

@@ -263,8 +263,9 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
         dest="command", required=True, metavar="COMMAND")
 
     dataset = sanet.add_parser("dataset", help="record observer-camera episodes with simulator labels (NPZ shards)")
-    dataset.add_argument("--out", type=_output_dir, required=True, metavar="DIR")
-    dataset.add_argument("--episodes", type=int, required=True)
+    dataset.add_argument("--out", type=_output_dir, required=True, metavar="DIR",
+                         help="folder of episode_*.npz shards and dataset.json; an unfinished recording resumes")
+    dataset.add_argument("--episodes", type=_positive_int, required=True, help="episodes to record")
     dataset.add_argument("--seed", type=_seed, default=0)
     dataset.add_argument("--frames", type=int, default=40, help="frames per episode (the quick set: 6000 episodes of 12)")
     dataset.add_argument("--condition", choices=CONDITIONS, default="normal",
@@ -278,9 +279,10 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     dataset.set_defaults(func=_dataset)
 
     train = sanet.add_parser("train", help="stratified k-fold training with early stopping")
-    train.add_argument("--data", required=True, metavar="DIR")
+    train.add_argument("--data", required=True, metavar="DIR", help="a folder of `kukapick sanet dataset`")
     train.add_argument("--out", type=_output_dir, required=True, metavar="RUN", help="a finished or half-finished run here resumes")
-    train.add_argument("--folds", type=int, default=5)
+    train.add_argument("--folds", type=int, default=5,
+                       help="cross-validation folds, at least 2 (--only-folds N trains only the first N)")
     train.add_argument("--only-folds", type=int, metavar="K", help="train only the first K folds (ablations)")
     train.add_argument("--preset", choices=sorted(PRESETS), default="quick")
     train.add_argument("--ablation", choices=ABLATIONS, default="none")
@@ -301,7 +303,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.set_defaults(func=_train)
 
     calibrate = sanet.add_parser("calibrate", help="choose the vote sharpness of runs trained before training did it")
-    calibrate.add_argument("--run", required=True, nargs="+", metavar="RUN")
+    calibrate.add_argument("--run", required=True, nargs="+", metavar="RUN", help="runs of `kukapick sanet train`")
     calibrate.add_argument("--device", type=_device, default="cpu")
     calibrate.add_argument("--threads", type=_positive_int, help="torch CPU threads")
     calibrate.set_defaults(func=_calibrate)
@@ -311,13 +313,13 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
                           help="training data: the baseline is calibrated on its first episodes")
     baseline.add_argument("--test-data", required=True, nargs="+", metavar="DIR", help="the sets to score")
     baseline.add_argument("--seed", type=_seed, default=0, help="a run's --seed: which frame triples are scored")
-    baseline.add_argument("--json", type=_output_file, metavar="PATH")
+    baseline.add_argument("--json", type=_output_file, metavar="PATH", help="also write the scores as JSON")
     baseline.set_defaults(func=_baseline)
     evaluate = sanet.add_parser("eval", help="accuracy tables per fold, ablations, robustness, confusion PNGs")
     evaluate.add_argument("--run", required=True, nargs="+", metavar="RUN", help="one run, or several for the ablation table")
     evaluate.add_argument("--test-data", nargs="+", metavar="DIR", help="robustness sets (with the centroid baseline)")
     evaluate.add_argument("--confusion-dir", type=_output_dir, metavar="DIR", help="write sanet_confusion_<head>.png here")
-    evaluate.add_argument("--json", type=_output_file, metavar="PATH")
+    evaluate.add_argument("--json", type=_output_file, metavar="PATH", help="write the tables' figures as JSON")
     evaluate.add_argument("--merge", action="store_true",
                           help="keep the runs (and robustness scores) already in --json that this call does not replace")
     evaluate.add_argument("--keep-main", action="store_true",
@@ -329,7 +331,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
 
     observe = sanet.add_parser("observe", help="estimated (state, action) per step of an episode beside the truth, as CSV")
     observe.add_argument("--model", required=True, metavar="PT", help="a fold's model.pt")
-    observe.add_argument("--out", type=_output_file, required=True, metavar="CSV")
+    observe.add_argument("--out", type=_output_file, required=True, metavar="CSV",
+                         help="per step: the estimated state and action beside the simulator's")
     observe.add_argument("--shard", nargs="+", metavar="NPZ",
                          help="episode shards of one dataset; by default a new episode is recorded")
     # no defaults here: both are refused with --shard (see _observe)
@@ -338,6 +341,6 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     observe.add_argument("--frames", type=int, help=f"the new episode's frames (default {OBSERVE_FRAMES})")
     observe.add_argument("--gap", type=int, default=2,
                          help="frames t-2g, t-g, t (2-6); the estimate lags an action change by up to 2g steps")
-    observe.add_argument("--json", type=_output_file, metavar="PATH")
+    observe.add_argument("--json", type=_output_file, metavar="PATH", help="also write the summary (agreement, timing) as JSON")
     observe.add_argument("--device", type=_device, default="cpu")
     observe.set_defaults(func=_observe)

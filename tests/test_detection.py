@@ -383,6 +383,8 @@ def test_predict_never_overwrites_an_input_an_existing_file_or_another_predictio
     with pytest.raises(FileExistsError, match=r"out/000\.png already exists"):
         list(predict_files(tmp_path / "run", [tmp_path / "b" / "000.png"], tmp_path / "out"))
     assert (tmp_path / "out" / "000.png").read_bytes() == drawn
+    with pytest.raises(FileNotFoundError, match=r"image .*nonexistent\.png not found"):
+        list(predict_files(tmp_path / "run", [tmp_path / "nonexistent.png"], tmp_path / "out2"))
 
 
 def test_a_jpeg_with_an_exif_rotation_is_read_as_stored_like_labelimg(tmp_path):
