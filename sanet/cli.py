@@ -37,14 +37,24 @@ def _dataset(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train(args: argparse.Namespace) -> int:
-    import torch
+#: ``--threads`` of the commands that run SA-Net.
+THREADS_HELP = ("torch CPU threads; 1 is much faster when another job holds a core (default: torch's own, a thread"
+                " per core)")
 
+
+def _set_threads(threads: int | None) -> None:
+    """``--threads``: torch's CPU threads for this process (its default, one per core, when not given)."""
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def _train(args: argparse.Namespace) -> int:
     from kukapick.sanet.evaluate import fold_table
     from kukapick.sanet.train import train_sanet
 
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    _set_threads(args.threads)
 
     report = train_sanet(Path(args.data), Path(args.out), folds=args.folds, preset=args.preset,
                          ablation=args.ablation, seed=args.seed, device=args.device, max_epochs=args.max_epochs,
@@ -57,13 +67,10 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    import torch
-
     from kukapick.sanet.evaluate import fold_table
     from kukapick.sanet.train import calibrate_run
 
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    _set_threads(args.threads)
     for run in args.run:
         print(fold_table(calibrate_run(Path(run), args.device)))
     return 0
@@ -94,6 +101,7 @@ def _eval(args: argparse.Namespace) -> int:
     from kukapick.sanet.recording import dataset_settings
     from kukapick.sanet.train import RUN_METADATA_KEYS, read_report
 
+    _set_threads(args.threads)
     # checked before minutes of scoring: the test sets' names, the --merge file, --keep-main
     check_test_set_names([Path(test_set) for test_set in args.test_data or ()])
     earlier = _earlier_eval(args)
@@ -213,6 +221,7 @@ def _observe(args: argparse.Namespace) -> int:
     from kukapick.sanet.observer import SANetObserver, rows_to_csv
     from kukapick.sanet.recording import dataset_camera, load_shard
 
+    _set_threads(args.threads)
     if args.shard and (args.seed is not None or args.frames is not None):
         raise ValueError("--seed and --frames describe the episode recorded without --shard; the shards are recorded already")
     frames = OBSERVE_FRAMES if args.frames is None else args.frames
@@ -293,8 +302,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--frame-size", metavar="WxH", help="override the preset's masked frame size (the bottom stream's input)")
     train.add_argument("--seed", type=_seed, default=0)
     train.add_argument("--device", type=_device, default="cpu", help="torch device, e.g. cuda")
-    train.add_argument("--threads", type=_positive_int, help="torch CPU threads; 1 is much faster when another job holds a core "
-                                                                "(default: torch's own, a thread per core)")
+    train.add_argument("--threads", type=_positive_int, help=THREADS_HELP)
     train.add_argument("--precision", choices=PRECISIONS, default="auto",
                        help="the training step's compute type; auto: bf16 where the CPU or GPU has it natively")
     train.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
@@ -305,7 +313,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     calibrate = sanet.add_parser("calibrate", help="choose the vote sharpness of runs trained before training did it")
     calibrate.add_argument("--run", required=True, nargs="+", metavar="RUN", help="runs of `kukapick sanet train`")
     calibrate.add_argument("--device", type=_device, default="cpu")
-    calibrate.add_argument("--threads", type=_positive_int, help="torch CPU threads")
+    calibrate.add_argument("--threads", type=_positive_int, help=THREADS_HELP)
     calibrate.set_defaults(func=_calibrate)
 
     baseline = sanet.add_parser("baseline", help="the centroid-tracking baseline alone on robustness sets")
@@ -327,6 +335,7 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
                                "matrices and robustness scores); these runs join it as later runs (with --test-data, "
                                "the first one's robustness scores are its own)")
     evaluate.add_argument("--device", type=_device, default="cpu")
+    evaluate.add_argument("--threads", type=_positive_int, help=THREADS_HELP)
     evaluate.set_defaults(func=_eval)
 
     observe = sanet.add_parser("observe", help="estimated (state, action) per step of an episode beside the truth, as CSV")
@@ -343,4 +352,5 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
                          help="frames t-2g, t-g, t (2-6); the estimate lags an action change by up to 2g steps")
     observe.add_argument("--json", type=_output_file, metavar="PATH", help="also write the summary (agreement, timing) as JSON")
     observe.add_argument("--device", type=_device, default="cpu")
+    observe.add_argument("--threads", type=_positive_int, help=THREADS_HELP)
     observe.set_defaults(func=_observe)

@@ -1125,6 +1125,11 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tiny_test_set, tmp
     assert main(["sanet", "eval", "--run", str(run), "--confusion-dir", str(tmp_path / "png"),
                  "--test-data", str(tiny_test_set), "--json", str(tmp_path / "eval.json")]) == 0
     assert len(list((tmp_path / "png").glob("sanet_confusion_*.png"))) == 5
+    shrunk = tmp_path / "shrunk"  # as if its data had been recorded with more --episodes since
+    shutil.copytree(run, shrunk)
+    (shrunk / "report.json").write_text(json.dumps(json.loads((run / "report.json").read_text()) | {"episodes": 3}))
+    assert main(["sanet", "eval", "--run", str(shrunk)]) == 2
+    assert f"{shrunk} was trained on 3 episodes of {root}, which holds 4 now" in capsys.readouterr().err
     larger = tmp_path / "larger"                               # test sets must share the training data's frame size
     larger.mkdir()
     for shard in list_shards(root):
@@ -1361,3 +1366,16 @@ def test_a_one_fold_table_shows_no_sd():
                           "mean_accuracy_percent": {name: 50.0 for name in HEAD_NAMES},
                           "sd_accuracy_percent": {name: 0.0 for name in HEAD_NAMES}})
     assert "| mean (one fold: no SD) | 50.00 |" in printed and "±" not in printed
+
+
+@pytest.mark.parametrize("command", [["observe", "--model", "missing.pt", "--out", "{tmp}/o.csv"],
+                                     ["eval", "--run", "{tmp}/missing"]])
+def test_sanet_threads_option_sets_torch_s_threads(tmp_path, command):
+    from kukapick.cli import main
+
+    before = torch.get_num_threads()
+    try:
+        main(["sanet", *[argument.format(tmp=tmp_path) for argument in command], "--threads", "1"])  # fails later
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
