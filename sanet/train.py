@@ -535,8 +535,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
             state["seconds"] += time.perf_counter() - started
             state["history"].append({"epoch": state["epoch"], "validation_loss": validation_loss,
                                      "validation_accuracy": accuracy})
-            print(f"fold {fold + 1} epoch {state['epoch']}: validation loss {validation_loss:.4f}, "
-                  + ", ".join(f"{name} {value:.3f}" for name, value in accuracy.items()))
+            print(f"fold {fold + 1} ({fold_dir.name}) epoch {state['epoch']}: validation loss {validation_loss:.4f}, "
+                  "validation accuracy (%) " + ", ".join(f"{name} {100 * value:.1f}" for name, value in accuracy.items()))
             extra = {"relative_mean": relative_mean, "relative_std": relative_std, "camera": data_camera}
             if validation_loss < state["best_loss"]:
                 state["best_loss"], state["best_epoch"] = validation_loss, state["epoch"]
