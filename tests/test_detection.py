@@ -420,14 +420,21 @@ def test_validation_xml_in_a_folder_of_its_own_is_read_for_the_validation_images
     assert json.loads((tmp_path / "run" / "train_summary.json").read_text())["val_images"] == 1
 
 
+def trained_whole_run(tmp_path: Path, train_images: int, epochs: int) -> dict:
+    """A tiny train/val dataset in ``tmp_path/data`` and the options of a tiny detector run on it, trained
+    uninterrupted into ``tmp_path/whole``: what an interrupted and resumed run must reproduce."""
+    tiny_dataset(tmp_path / "data" / "train", train_images, seed=0)
+    tiny_dataset(tmp_path / "data" / "val", 1, seed=1)
+    options = {"data_dir": tmp_path / "data", "backbone": "tiny", "epochs": epochs, "batch_size": 2, "min_size": 64,
+               "max_size": 64, "progress": False}
+    train_detector(DetectorTrainSettings(out_dir=tmp_path / "whole", **options))
+    return options
+
+
 def test_a_resumed_run_trains_as_the_uninterrupted_one_and_keeps_its_learning_rate_unless_given(tmp_path, monkeypatch, capsys):
     import kukapick.detection.train as train_module
 
-    tiny_dataset(tmp_path / "data" / "train", 6, seed=0)
-    tiny_dataset(tmp_path / "data" / "val", 1, seed=1)
-    options = {"data_dir": tmp_path / "data", "backbone": "tiny", "epochs": 2, "batch_size": 2, "min_size": 64,
-               "max_size": 64, "progress": False}
-    train_detector(DetectorTrainSettings(out_dir=tmp_path / "whole", **options))
+    options = trained_whole_run(tmp_path, train_images=6, epochs=2)
     scored = train_module.compute_map
     epochs_scored = []
 
@@ -465,11 +472,7 @@ def test_a_resumed_run_trains_as_the_uninterrupted_one_and_keeps_its_learning_ra
 def test_a_run_stopped_in_its_first_epoch_after_saving_its_model_resumes(tmp_path, monkeypatch, capsys):
     import kukapick.detection.train as train_module
 
-    tiny_dataset(tmp_path / "data" / "train", 4, seed=0)
-    tiny_dataset(tmp_path / "data" / "val", 1, seed=1)
-    options = {"data_dir": tmp_path / "data", "backbone": "tiny", "epochs": 1, "batch_size": 2, "min_size": 64,
-               "max_size": 64, "progress": False}
-    train_detector(DetectorTrainSettings(out_dir=tmp_path / "whole", **options))
+    options = trained_whole_run(tmp_path, train_images=4, epochs=1)
     saved = train_module.save_model
 
     def stopped_after_the_model(*args):  # a kill before the epoch's last.pth
