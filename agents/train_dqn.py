@@ -293,10 +293,12 @@ def train(settings: TrainSettings) -> Path:
     config = yaml.safe_load(yaml.safe_dump(config, sort_keys=False))  # as config.yml holds it, to compare
     # A resumed run keeps its model's settings (DQN.load takes them from the checkpoint, not from the options):
     # only a new total step count and the intervals may differ, and config.yml is rewritten only for those.
-    # Intervals not given are the run's own (runs from before config.yml held them: the defaults).
-    own_intervals = (saved or {}).get("intervals") or {}
+    # Intervals not given are the run's own (runs from before config.yml held them: what their evaluations
+    # show, else the defaults; config.yml gets them only once one is given).
+    own_intervals = (saved or {}).get("intervals") or (_logged_intervals(out / "evaluations.npz") if saved else {})
     intervals = {name: getattr(settings, name) or own_intervals.get(name) or default
                  for name, default in RUN_INTERVAL_DEFAULTS.items()}
+    record_intervals = saved is None or "intervals" in saved or any(getattr(settings, name) for name in intervals)
     settings = replace(settings, **intervals)
     if saved is not None:
         wanted, config = config, {**saved, "total_timesteps": total_steps}
@@ -304,7 +306,8 @@ def train(settings: TrainSettings) -> Path:
         if changes := settings_changes(config, wanted):
             raise ValueError(f"{out} holds a run with other settings ({'; '.join(changes)}); resume with its own "
                              f"options or choose another --out")
-    config["intervals"] = intervals
+    if record_intervals:
+        config["intervals"] = intervals
 
     with contextlib.ExitStack() as closing:  # the envs are closed however training ends
         # 2. The model: the last checkpoint (loaded first, for its step count) or, once the envs exist, a fresh one.
@@ -313,7 +316,10 @@ def train(settings: TrainSettings) -> Path:
                          tensorboard_log=str(out / "tensorboard")) if settings.resume else None
         steps_done = 0 if model is None else model.num_timesteps
         if model is not None:
-            if total_steps < steps_done:
+            # SB3 collects train_freq steps per env at a time, so a run may end a few steps past its total: only
+            # a --timesteps below both that total and the steps done asks for what cannot be.
+            planned = (saved or {}).get("total_timesteps", steps_done)
+            if settings.timesteps is not None and total_steps < min(steps_done, planned):
                 raise ValueError(f"{out} is at step {steps_done} already: --timesteps {total_steps} would undo nothing"
                                  f" and learn nothing; give at least {steps_done}")
             print(f"resuming {out} at step {steps_done} of {total_steps}")
@@ -390,6 +396,20 @@ def keep_exploration_steps(model: DQN, total_steps: int) -> None:
         model._total_timesteps = total_steps
         model.exploration_schedule = LinearSchedule(model.exploration_initial_eps, model.exploration_final_eps,
                                                    model.exploration_fraction)
+
+
+def _logged_intervals(evaluations: Path) -> dict[str, int]:
+    """The evaluation interval and episodes an older run's ``evaluations.npz`` shows (its rows' spacing and
+    width), for runs from before ``config.yml`` recorded them; {} without the file or with an unreadable one."""
+    try:
+        with np.load(evaluations) as data:
+            timesteps, results = data["timesteps"], data["results"]
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        return {}
+    if len(timesteps) == 0:
+        return {}
+    every = int(timesteps[1] - timesteps[0]) if len(timesteps) > 1 else int(timesteps[0])
+    return {"eval_every_steps": every, "eval_episodes": int(results.shape[1])}
 
 
 def restore_evaluations(evaluation: EvalCallback, evaluations: Path, episodes: int, steps_done: int) -> None:

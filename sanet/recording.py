@@ -80,7 +80,7 @@ LABEL_FIELDS = ("action", "cell_xyz", "theta", "relative_xyz_m", "approach_axis"
 OCCLUDER_RGB = (176, 136, 92)
 #: How the ``distractor`` condition's look-alike lies, in a set's ``dataset.json``: sets recorded before it was
 #: placed so had it 7-33 cm above the tray floor, floating (or falling, in the episodes the DQN drives).
-DISTRACTOR_PLACEMENT = "static, its lowest point on the table or tray"
+DISTRACTOR_PLACEMENT = "static, lowered onto the table or tray, clear of the duck and the ball"
 #: The fewest frames an episode can hold a sample in: frames t-2g, t-g, t with the smallest gap g.
 MIN_FRAMES_PER_EPISODE = 2 * GAP_RANGE[0] + 1
 
@@ -286,9 +286,10 @@ class EpisodeRecorder:
 
     def _place_distractor(self, rng: np.random.Generator) -> None:
         """The look-alike: a loose WSG-50 gripper (the arm's own gripper model) lying on the table or in the
-        tray (:data:`DISTRACTOR_PLACEMENT`), at a random place and orientation, its lowest point at the height
-        of the surface below its base. Static (massless): it stays where it lies in the episodes the DQN
-        drives, which step the physics, as in the others."""
+        tray (:data:`DISTRACTOR_PLACEMENT`) at a random place and orientation: lowered until it touches them
+        (:func:`rest_height_m`), clear of the duck and the ball (a pose that would overlap them is drawn
+        again). Static (massless): it stays where it lies in the episodes the DQN drives, which step the
+        physics, as in the others."""
         if self.config.condition != "distractor":
             return
         sim, cid = self.env.sim, self.env.sim.client_id
@@ -296,27 +297,49 @@ class EpisodeRecorder:
             self._distractor_id = sim.load_sdf("gripper/wsg50_one_motor_gripper_new_free_base.sdf")
             for link in range(-1, p.getNumJoints(self._distractor_id, physicsClientId=cid)):
                 p.changeDynamics(self._distractor_id, link, mass=0.0, physicsClientId=cid)
-        x, y = rng.uniform(0.45, 0.8), rng.uniform(-0.25, 0.35)
-        orientation = np.array(p.getQuaternionFromEuler(tuple(rng.uniform(-math.pi, math.pi, size=3))))
         # Its fingers at rest first (the last episode's physics may have moved them), so that the episode's
-        # frames depend on its seed alone; then out of the way of the ray that finds the surface below.
+        # frames depend on its seed alone.
         sim.reset_joints(self._distractor_id)
-        sim.set_body_pose(self._distractor_id, np.array([x, y, 10.0]), orientation)
-        surface_z = furniture_height_m(sim, x, y)
-        lowest_z = min(p.getAABB(self._distractor_id, link, physicsClientId=cid)[0][2]
-                       for link in range(-1, p.getNumJoints(self._distractor_id, physicsClientId=cid)))
-        sim.set_body_pose(self._distractor_id, np.array([x, y, 10.0 + surface_z - lowest_z]), orientation)
+        for _ in range(DISTRACTOR_PLACEMENT_TRIES):
+            xy = np.array([rng.uniform(0.45, 0.8), rng.uniform(-0.25, 0.35)])
+            orientation = np.array(p.getQuaternionFromEuler(tuple(rng.uniform(-math.pi, math.pi, size=3))))
+            z_m = rest_height_m(sim, self._distractor_id, xy, orientation, (sim.table_id, sim.tray_id))
+            sim.set_body_pose(self._distractor_id, np.array([*xy, z_m]), orientation)
+            if all(_gap_m(sim, self._distractor_id, body) >= 0.0 for body in self.env.task.body_ids.values()):
+                return
 
 
-def furniture_height_m(sim: Simulation, x_m: float, y_m: float) -> float:
-    """The height (m) of the table or tray top at ``(x_m, y_m)``: a ray cast straight down, cast again below
-    whatever else it meets first (the arm, the duck, the ball)."""
-    top_z = 1.0
-    while True:
-        hit = p.rayTest([x_m, y_m, top_z], [x_m, y_m, sim.layout.plane_z_m], physicsClientId=sim.client_id)[0]
-        if hit[0] in (sim.table_id, sim.tray_id, sim.plane_id, -1):
-            return float(hit[3][2]) if hit[0] != -1 else sim.layout.plane_z_m
-        top_z = hit[3][2] - 1e-4
+#: Poses drawn for the look-alike before one clear of the duck and the ball is kept (the last, failing that).
+DISTRACTOR_PLACEMENT_TRIES = 20
+
+
+def _gap_m(sim: Simulation, body_a: int, body_b: int, reach_m: float = 1.0) -> float:
+    """The closest distance (m) between two bodies' collision shapes, negative where they overlap; ``reach_m``
+    where they lie farther apart than that."""
+    points = p.getClosestPoints(body_a, body_b, reach_m, physicsClientId=sim.client_id)
+    return min((point[8] for point in points), default=reach_m)
+
+
+def rest_height_m(sim: Simulation, body: int, xy_m: np.ndarray, orientation_xyzw: np.ndarray,
+                  supports: tuple[int, ...], step_m: float = 0.005, tolerance_m: float = 5e-4) -> float:
+    """The base height (m) at which ``body``, at ``xy_m`` in ``orientation_xyzw`` and lowered straight down
+    from well above the tray's rim, first touches one of ``supports`` (the table and the tray): lowered in
+    ``step_m`` steps until it would overlap one, then bisected to within ``tolerance_m``. (Bisecting the
+    whole range would not do: lower down, the body may fit under the table top.)"""
+    def clear(z_m: float) -> bool:
+        sim.set_body_pose(body, np.array([*xy_m, z_m]), orientation_xyzw)
+        return all(_gap_m(sim, body, support) >= 0.0 for support in supports)
+
+    high_m = sim.layout.tray_floor_z_m + 0.6
+    while clear(high_m - step_m):
+        high_m -= step_m
+        if high_m < sim.layout.plane_z_m:
+            raise RuntimeError(f"body {body} fell through the table and tray at {xy_m}")
+    low_m = high_m - step_m
+    while high_m - low_m > tolerance_m:
+        middle_m = (low_m + high_m) / 2
+        low_m, high_m = (low_m, middle_m) if clear(middle_m) else (middle_m, high_m)
+    return high_m
 
 
 def occlude_gripper(rgb: np.ndarray, depth_m: np.ndarray, gripper_mask: np.ndarray, box: np.ndarray, side: int) -> None:

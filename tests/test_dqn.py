@@ -210,6 +210,27 @@ def test_a_resumed_run_keeps_its_own_intervals_unless_given(tiny_run, tmp_path, 
     assert last_checkpoint_steps(run) == steps + 100
 
 
+def test_a_run_that_ended_past_its_total_resumes_with_its_own_total(tmp_path):
+    run = tmp_path / "run"  # SB3 collects train_freq (4) steps at a time: 202 ends at 204
+    train(TrainSettings(out_dir=run, timesteps=202, overrides=TINY, eval_every_steps=1000, eval_episodes=1,
+                        progress=False, device="cpu"))
+    assert last_checkpoint_steps(run) == 204
+    resume(run, None)
+    resume(run, 202)
+    assert last_checkpoint_steps(run) == 204
+
+
+def test_a_run_from_before_config_yml_held_its_intervals_keeps_config_yml_as_it_is(tiny_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    config = yaml.safe_load((run / "config.yml").read_text())
+    del config["intervals"]
+    (run / "config.yml").write_text(yaml.safe_dump(config, sort_keys=False))
+    written = (run / "config.yml").read_bytes()
+    train(TrainSettings(out_dir=run, resume=True, overrides=TINY, progress=False, device="cpu"))
+    assert (run / "config.yml").read_bytes() == written  # no defaults recorded as the run's own
+
+
 def test_resuming_to_fewer_steps_than_done_is_refused(tiny_run, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(tiny_run, run)

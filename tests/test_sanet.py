@@ -514,11 +514,10 @@ def test_a_distractor_episode_does_not_depend_on_the_episodes_recorded_before_it
 
 
 @pytest.mark.parametrize("dqn_fraction", [0.0, 1.0])  # the DQN's episodes step the physics
-def test_the_distractor_lies_on_the_furniture_and_stays_there(dqn_fraction):
+def test_the_distractor_lies_on_the_furniture_clear_of_the_objects_and_stays_there(dqn_fraction):
     import pybullet as p
 
     from kukapick.mapping.run_pipeline import SHIPPED_DQN
-    from kukapick.sanet.recording import furniture_height_m
 
     config = RecordingConfig(frames_per_episode=5, dqn_fraction=dqn_fraction, condition="distractor")
     recorder = EpisodeRecorder(config, SHIPPED_DQN, camera=replace(SANET_CAMERA, width=80, height=60))
@@ -526,13 +525,15 @@ def test_the_distractor_lies_on_the_furniture_and_stays_there(dqn_fraction):
     real_pose = sim.set_body_pose
     sim.set_body_pose = lambda body, position, orientation: (placed.append(np.array(position)),
                                                               real_pose(body, position, orientation))
-    recorder.record(7)
-    body, cid = recorder._distractor_id, sim.client_id
-    position = sim.body_pose(body)[0]
-    lowest_z = min(p.getAABB(body, link, physicsClientId=cid)[0][2] for link in range(-1, p.getNumJoints(body, physicsClientId=cid)))
-    assert np.allclose(position, placed[-1], atol=1e-6)  # where the episode began
-    assert lowest_z == pytest.approx(furniture_height_m(sim, position[0], position[1]), abs=1e-3)
-    assert -0.2 < lowest_z < 0.0  # the tray's floor or rim, or the table: not in the air
+    for seed in (7, 38, 45):  # 38 and 45 met the ball and the tray's wall when placed by a ray and boxes
+        recorder.record(seed)
+        body, cid = recorder._distractor_id, sim.client_id
+
+        def gap_m(other):  # true distances between the collision shapes, negative inside
+            return min(point[8] for point in p.getClosestPoints(body, other, 1.0, physicsClientId=cid))
+        assert np.allclose(sim.body_pose(body)[0], placed[-1], atol=1e-6)  # where the episode began
+        assert 0.0 <= min(gap_m(sim.table_id), gap_m(sim.tray_id)) < 1e-3  # touching the table or tray
+        assert all(gap_m(other) >= 0.0 for other in recorder.env.task.body_ids.values())
     recorder.close()
 
 
