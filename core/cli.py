@@ -219,7 +219,7 @@ def _detector_check(args: argparse.Namespace) -> int:
               + (", ..." if len(unannotated) > shown else ""))
     for group in report["classes_differing_in_case"]:
         print(f"WARNING: classes {', '.join(map(repr, group))} differ only in case: a typo? each would train as a "
-              "class of its own (fix the XML, or pass --classes to train)")
+              "class of its own; fix the XML (with --classes, the one not named is refused as unknown)")
     for bad in report["bad_files"]:
         print(f"BAD {bad['reason']}")
     if args.json:

@@ -1093,7 +1093,8 @@ def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_ro
     # run's scores came from, and whether the calibration episodes were the same (another seed would move
     # them): then the main table's centroid rows (the baseline's own scoring) stand here too.
     shared = [name for name in scores if name in main_robustness]
-    same_sets = bool(shared) and run.get("recording") == main_run.get("recording") and all(
+    same_data = run.get("recording") == main_run.get("recording")  # the baseline is calibrated on the main run's
+    same_sets = bool(shared) and same_data and all(
         (scores[name]["samples"], scores[name]["centroid"])
         == (main_robustness[name]["samples"], main_robustness[name]["centroid"]) for name in shared)
     rows = []
@@ -1103,7 +1104,7 @@ def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_ro
             rows.append(_robustness_row("SA-Net, the main run", name, main_robustness[name], "sanet"))
         # A set the main run was not scored on has no main-run frames to match: the baseline's rows where it scored it
         rows.append(_robustness_row("centroid tracking", name, result, "centroid",
-                                    baseline if same_sets or name not in main_robustness else None))
+                                    baseline if same_sets or (same_data and name not in main_robustness) else None))
     new = [name for name in sorted(scores, key=_condition_order) if name not in main_robustness]
     return ("\n\nIts fold models on the robustness sets (`--test-data`; the sets of the Robustness section below,"
             " mean ± SD over the folds), beside the main run's on the set of the same name"
@@ -1169,7 +1170,7 @@ def _distractor_recording_note(robustness: dict, at_rest_elsewhere: list[str]) -
                  " on those): its command now records a slightly different set: other frames and, in some of the"
                  " episodes the DQN drives, other labels.")
     if floating:
-        text += (f" {', '.join(f'`{name}`' for name in floating)} was also recorded with the look-alike placed 7-33 cm"
+        text += (f" {', '.join(f'`{name}`' for name in floating)} was{' also' if early else ''} recorded with the look-alike placed 7-33 cm"
                  " above the tray floor, not on the table: floating where the episode is driven at random, falling"
                  " through the scene where the DQN drives it. Its command now lays it, static, on the table or"
                  " tray" + (f" ({', '.join(f'`{name}`' for name in at_rest_elsewhere)}: the same command with `--out"

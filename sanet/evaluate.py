@@ -149,8 +149,8 @@ def _checked_held_out(run: Path) -> tuple[dict[str, np.ndarray], list[Sample], l
     trained_on = read_report(run).get("episodes")
     if trained_on is not None and trained_on != len(shards):  # `sanet dataset` with more --episodes grows a set
         raise ValueError(f"{run} was trained on {trained_on} episodes of {read_report(run)['settings']['data']}, which"
-                         f" holds {len(shards)} now: score it on the data it was trained on (record the larger set"
-                         " into another --out)")
+                         f" holds {len(shards)} now (recorded again with other --episodes): score it on the data it"
+                         " was trained on, and record other sets into another --out")
     if not np.array_equal(np.array([sample.labels for sample in samples]).reshape(-1, 5), arrays["truth"]):
         raise ValueError(f"{run}: its held-out predictions do not match the folds cut from its data now"
                          " (was the data recorded again, or the run trained on other folds?)")

@@ -374,6 +374,16 @@ def test_a_distractor_set_with_the_look_alike_in_the_air_says_so_and_names_the_s
             " distractor condition's command as it now records, the look-alike at rest):") in section
     assert "| SA-Net, this run, test_distractor_resting (12 samples) | 75.0 ± 7.1 |" in section
     assert "SA-Net, the main run, test_distractor_resting" not in section
+    baseline = json.loads((root / "docs" / "results" / "sanet_centroid.json").read_text())["robustness"]
+    # the baseline's row (the committed sanet_centroid.json scored the set): calibrated on this run's data
+    assert f"| centroid tracking, test_distractor_resting ({baseline['test_distractor_resting']['samples']} samples)" in section
+
+    def other_data(data):  # trained on data the baseline was not calibrated on: the run's own centroid row
+        data["runs"]["runs/again"]["recording"] = {"other": True}
+    _edit(root, "sanet_quick.json", other_data)
+    page = report.results_markdown(root)
+    section = page[page.index("--out runs/again"):]
+    assert "| centroid tracking, test_distractor_resting (12 samples) | 11.1 |" in section[:section.index("###")]
 
 
 def test_a_later_runs_robustness_scores_sit_beside_the_main_runs_on_each_set(root: Path):
