@@ -182,12 +182,16 @@ def _evaluate(args: argparse.Namespace) -> int:
                             perception_options=_perception_options(args), progress=True)
     low, high = report["ci95"]
     classes = ", ".join(f"{name} {c['successes']}/{c['episodes']}" for name, c in report["per_class"].items())
+    failures = ", ".join(f"{cause} {count}" for cause, count in report["failures"].items() if count)
     print(f"picked {report['successes']}/{report['episodes']} (95% CI {100 * low:.1f}-{100 * high:.1f}%; {classes}); "
-          f"mean {report['mean_step_ms']:.2f} ms per step, {report['mean_episode_ms']:.0f} ms per episode")
-    if args.json:
-        write_json_atomic(Path(args.json), report)
-    if args.csv:
-        write_bytes_atomic(Path(args.csv), rows_to_csv(rows))
+          + (f"failures: {failures}; " if failures else "")
+          + f"mean {report['mean_step_ms']:.2f} ms per step, {report['mean_episode_ms']:.0f} ms per episode")
+    for path, write in ((args.json, lambda target: write_json_atomic(target, report)),
+                        (args.csv, lambda target: write_bytes_atomic(target, rows_to_csv(rows)))):
+        if path:
+            if Path(path).exists():  # a report is meant to be written again, but not unnoticed
+                print(f"replacing {path}")
+            write(Path(path))
     return 0
 
 
@@ -402,7 +406,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--seed", type=_seed, default=EVAL_FIRST_SEED, help="seed of the first episode")
     evaluate.add_argument("--workers", type=_positive_int, default=1, help="parallel processes")
     evaluate.add_argument("--json", type=_output_file, metavar="PATH", help="write the report as JSON")
-    evaluate.add_argument("--csv", type=_output_file, metavar="PATH", help="write one row per episode as CSV")
+    evaluate.add_argument("--csv", type=_output_file, metavar="PATH",
+                          help="write one row per episode as CSV (its stage columns include the reset's detection,"
+                               " episode_ms leaves the reset out)")
     evaluate.add_argument("--video", type=_output_dir, metavar="DIR", help="save the first episodes as GIFs (observer camera)")
     evaluate.add_argument("--video-episodes", type=_positive_int, metavar="N",  # no default: refused without --video
                           help=f"how many GIFs --video saves (default {VIDEO_EPISODES})")
@@ -480,7 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
     mdata.add_argument("--samples", type=_positive_int, default=4000, help="detected boxes to record")
     mdata.add_argument("--out", type=_output_file, required=True, metavar="FILE", help=".npz to write (never overwritten)")
     mdata.add_argument("--seed", type=_seed, default=0)
-    mdata.add_argument("--workers", type=_positive_int, default=1, help="processes (the samples equal the serial run's)")
+    mdata.add_argument("--workers", type=_positive_int, default=1,
+                       help="processes (the samples are the serial run's; boxes may differ by float rounding, ~1e-4 px)")
     mdata.set_defaults(func=_mapping_dataset)
     mtrain = mapping.add_parser("train", help="fit the 4-6-10-2 MLP; report errors beside the geometric baseline")
     mtrain.add_argument("--data", required=True, metavar="FILE", help="the .npz of `kukapick mapping dataset`")

@@ -106,8 +106,10 @@ def read_config(path: Path) -> DetectorConfig:
 
 
 def weights_file(path: Path) -> Path:
-    """``path`` itself, or ``path/model.pth`` for a run folder."""
+    """``path`` itself, or ``path/model.pth`` for a run folder; a mapping run's folder is named as such."""
     path = Path(path)
+    if path.is_dir() and not (path / "model.pth").exists() and (path / "mapping.pth").exists():
+        raise FileNotFoundError(f"{path} is a box-to-XY mapping run (it holds mapping.pth), not a detector run")
     return path / "model.pth" if path.is_dir() else path
 
 

@@ -120,6 +120,8 @@ def record_dataset(detector_path: Path, samples: int, out_file: Path, seed: int 
 def load_dataset(path: Path) -> dict[str, np.ndarray]:
     """A mapping dataset; a clear error when the file is not one."""
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder, not a mapping dataset (.npz of `kukapick mapping dataset`)")
     if not path.is_file():
         raise FileNotFoundError(f"mapping dataset not found: {path}")
     if not zipfile.is_zipfile(path):  # np.load would read a .npy's one array, or any other file as a pickle
@@ -350,6 +352,10 @@ def fit_mlp(boxes: np.ndarray, xy: np.ndarray, train: np.ndarray, val: np.ndarra
     return model.eval(), best, epochs
 
 
+#: What :func:`train_mapping` writes into its run folder.
+MAPPING_RUN_FILES = ("mapping.pth", "report.json", "error_histogram.png")
+
+
 def train_mapping(settings: MappingTrainSettings) -> dict[str, Any]:
     """Fit the MLP(s); write ``mapping.pth``, ``report.json`` and ``error_histogram.png`` to the run."""
     from kukapick.envs import DETECTOR_CAMERA
@@ -359,6 +365,8 @@ def train_mapping(settings: MappingTrainSettings) -> dict[str, Any]:
     out = Path(settings.out_dir)
     if (out / "mapping.pth").exists():
         raise FileExistsError(f"{out} already holds a mapping model; choose another --out")
+    if taken := [name for name in MAPPING_RUN_FILES if (out / name).exists()]:  # another run's, or the user's own
+        raise FileExistsError(f"{out} holds {', '.join(taken)}, which a mapping run would overwrite; choose another --out")
     if settings.restarts <= 0:
         raise ValueError(f"restarts must be positive, got {settings.restarts}")
     data = load_dataset(settings.data_file)

@@ -760,3 +760,10 @@ def test_a_small_detection_inside_a_difficult_box_is_ignored_by_the_ap_but_a_fal
                     "scores": torch.tensor([0.99, 0.98]), "labels": torch.tensor([1, 1])}]
     assert average_precision(predictions, targets, ["duck"])["ap"]["0.9"] == pytest.approx(1.0)
     assert count_matches(predictions, targets, ["duck"], 0.5, 0.8) == {"duck": {"tp": 1, "fn": 0, "fp": 1}}
+
+
+def test_a_mapping_run_given_as_the_detector_is_named_so(tmp_path):
+    (tmp_path / "mapping").mkdir()
+    (tmp_path / "mapping" / "mapping.pth").write_bytes(b"")
+    with pytest.raises(FileNotFoundError, match=r"mapping is a box-to-XY mapping run \(it holds mapping.pth\), not a detector"):
+        Detector.load(tmp_path / "mapping")

@@ -369,13 +369,19 @@ def test_evaluation_is_deterministic_and_parallel_equals_serial(tiny_run, capsys
     assert sum(b["episodes"] for b in serial["per_size"].values()) == 4
 
 
-def test_evaluate_cli_writes_json_and_csv(tiny_run, tmp_path):
+def test_evaluate_cli_writes_json_and_csv(tiny_run, tmp_path, capsys):
     report, table = tmp_path / "report.json", tmp_path / "episodes.csv"
-    assert main(["evaluate", "--model", str(tiny_run / "model.zip"), "--episodes", "2",
-                 "--json", str(report), "--csv", str(table)]) == 0
+    command = ["evaluate", "--model", str(tiny_run / "model.zip"), "--episodes", "2", "--json", str(report),
+               "--csv", str(table)]
+    assert main(command) == 0
     data = json.loads(report.read_text())
     assert {"episodes", "successes", "success_rate", "ci95", "mean_step_ms", "per_class"} <= set(data)
     assert len(table.read_text().strip().splitlines()) == 3
+    printed = capsys.readouterr().out
+    failed = {cause: count for cause, count in data["failures"].items() if count}
+    assert all(f"{cause} {count}" in printed for cause, count in failed.items()) and "replacing" not in printed
+    assert main(command) == 0
+    assert f"replacing {report}" in (printed := capsys.readouterr().out) and f"replacing {table}" in printed
 
 
 def test_wilson_interval_matches_hand_computation():

@@ -253,3 +253,15 @@ def test_a_dataset_with_a_value_that_is_not_finite_names_the_field_and_row(tmp_p
     np.savez(tmp_path / "nan.npz", boxes_xyxy=np.ones((3, 4), np.float32), xy_m=xy_m, classes=np.array(["duck"] * 3))
     with pytest.raises(ValueError, match=r"nan.npz: xy_m is not finite in row 1 \(1 row\(s\) in all\)"):
         load_dataset(tmp_path / "nan.npz")
+
+
+def test_mapping_train_writes_into_no_folder_holding_its_files_and_names_a_folder_given_as_data(tmp_path):
+    from kukapick.mapping.box_to_xy import MappingTrainSettings, train_mapping
+
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "report.json").write_text('{"mine": "precious"}')
+    with pytest.raises(FileExistsError, match=r"run holds report.json, which a mapping run would overwrite"):
+        train_mapping(MappingTrainSettings(tmp_path / "data.npz", tmp_path / "run"))
+    assert (tmp_path / "run" / "report.json").read_text() == '{"mine": "precious"}'
+    with pytest.raises(IsADirectoryError, match=r"run is a folder, not a mapping dataset"):
+        load_dataset(tmp_path / "run")
