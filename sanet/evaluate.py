@@ -134,8 +134,13 @@ def state_errors(run: Path, near_m: float = 0.01) -> dict[str, dict[str, float]]
 def held_out_samples(run: Path) -> tuple[list[Sample], list[Path]]:
     """The samples behind :func:`held_out_arrays`' rows, in its order (each scored fold's test rows as
     :func:`~kukapick.sanet.train.fold_splits` cuts them from the run's data), and the data's shards."""
-    settings = read_report(run)["settings"]
+    report = read_report(run)
+    settings = report["settings"]
     shards, samples = _run_samples(run)
+    if report.get("episodes") not in (None, len(shards)):  # `sanet dataset` with other --episodes into its folder
+        raise ValueError(f"{run} was trained on {report['episodes']} episodes of {settings['data']}, which holds"
+                         f" {len(shards)} now (recorded again with other --episodes): score it on the data it was"
+                         " trained on, and record other sets into another --out")
     tests = [test for _, _, test in fold_splits(samples, settings["folds"], settings["seed"],
                                                   settings["train"]["validation_fraction"])]
     rows = np.concatenate([tests[fold] for fold, _ in _scored_folds(run)])
@@ -146,11 +151,6 @@ def _checked_held_out(run: Path) -> tuple[dict[str, np.ndarray], list[Sample], l
     """:func:`held_out_arrays` and :func:`held_out_samples`, checked to hold the same labels row by row."""
     arrays = held_out_arrays(run)
     samples, shards = held_out_samples(run)
-    trained_on = read_report(run).get("episodes")
-    if trained_on is not None and trained_on != len(shards):  # `sanet dataset` with more --episodes grows a set
-        raise ValueError(f"{run} was trained on {trained_on} episodes of {read_report(run)['settings']['data']}, which"
-                         f" holds {len(shards)} now (recorded again with other --episodes): score it on the data it"
-                         " was trained on, and record other sets into another --out")
     if not np.array_equal(np.array([sample.labels for sample in samples]).reshape(-1, 5), arrays["truth"]):
         raise ValueError(f"{run}: its held-out predictions do not match the folds cut from its data now"
                          " (was the data recorded again, or the run trained on other folds?)")
