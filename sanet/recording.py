@@ -35,7 +35,7 @@ import math
 import multiprocessing
 import zipfile
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
@@ -80,7 +80,7 @@ LABEL_FIELDS = ("action", "cell_xyz", "theta", "relative_xyz_m", "approach_axis"
 OCCLUDER_RGB = (176, 136, 92)
 #: How the ``distractor`` condition's look-alike lies, in a set's ``dataset.json``: sets recorded before it was
 #: placed so had it 7-33 cm above the tray floor, floating (or falling, in the episodes the DQN drives).
-DISTRACTOR_PLACEMENT = "static, lowered onto the table or tray, clear of the duck and the ball"
+DISTRACTOR_PLACEMENT = "static, its visual shapes lowered onto the table or tray, clear of the duck and the ball"
 #: The fewest frames an episode can hold a sample in: frames t-2g, t-g, t with the smallest gap g.
 MIN_FRAMES_PER_EPISODE = 2 * GAP_RANGE[0] + 1
 
@@ -196,6 +196,7 @@ class EpisodeRecorder:
         self.env = KukaPickEnv(obs_mode="state")
         self.lighting = DIM_LIGHT if config.condition == "dim" else NORMAL_LIGHT
         self._distractor_id: int | None = None
+        self._distractor_shapes: VisualShapeProxies | None = None
 
     def close(self) -> None:
         self.env.close()
@@ -286,10 +287,11 @@ class EpisodeRecorder:
 
     def _place_distractor(self, rng: np.random.Generator) -> None:
         """The look-alike: a loose WSG-50 gripper (the arm's own gripper model) lying on the table or in the
-        tray (:data:`DISTRACTOR_PLACEMENT`) at a random place and orientation: lowered until it touches them
-        (:func:`rest_height_m`), clear of the duck and the ball (a pose that would overlap them is drawn
-        again). Static (massless): it stays where it lies in the episodes the DQN drives, which step the
-        physics, as in the others."""
+        tray (:data:`DISTRACTOR_PLACEMENT`) at a random place and orientation: lowered until what the camera
+        sees of it touches them (:func:`rest_height_m`; the model's only collision shapes are its fingers, so
+        its visual shapes are measured through :class:`VisualShapeProxies`), clear of the duck and the ball
+        (a pose that would overlap them is drawn again). Static (massless): it stays where it lies in the
+        episodes the DQN drives, which step the physics, as in the others."""
         if self.config.condition != "distractor":
             return
         sim, cid = self.env.sim, self.env.sim.client_id
@@ -297,20 +299,72 @@ class EpisodeRecorder:
             self._distractor_id = sim.load_sdf("gripper/wsg50_one_motor_gripper_new_free_base.sdf")
             for link in range(-1, p.getNumJoints(self._distractor_id, physicsClientId=cid)):
                 p.changeDynamics(self._distractor_id, link, mass=0.0, physicsClientId=cid)
+            self._distractor_shapes = VisualShapeProxies(sim, self._distractor_id)
         # Its fingers at rest first (the last episode's physics may have moved them), so that the episode's
         # frames depend on its seed alone.
         sim.reset_joints(self._distractor_id)
-        for _ in range(DISTRACTOR_PLACEMENT_TRIES):
-            xy = np.array([rng.uniform(0.45, 0.8), rng.uniform(-0.25, 0.35)])
-            orientation = np.array(p.getQuaternionFromEuler(tuple(rng.uniform(-math.pi, math.pi, size=3))))
-            z_m = rest_height_m(sim, self._distractor_id, xy, orientation, (sim.table_id, sim.tray_id))
-            sim.set_body_pose(self._distractor_id, np.array([*xy, z_m]), orientation)
-            if all(_gap_m(sim, self._distractor_id, body) >= 0.0 for body in self.env.task.body_ids.values()):
-                return
+        shapes = self._distractor_shapes
+        try:
+            for _ in range(DISTRACTOR_PLACEMENT_TRIES):
+                xy = np.array([rng.uniform(0.45, 0.8), rng.uniform(-0.25, 0.35)])
+                orientation = np.array(p.getQuaternionFromEuler(tuple(rng.uniform(-math.pi, math.pi, size=3))))
+
+                def place(z_m: float) -> list[int]:
+                    sim.set_body_pose(self._distractor_id, np.array([*xy, z_m]), orientation)
+                    return shapes.follow()
+
+                z_m = rest_height_m(sim, place, (sim.table_id, sim.tray_id))
+                if all(_gap_m(sim, shape, body) >= 0.0 for shape in place(z_m) for body in self.env.task.body_ids.values()):
+                    return
+        finally:
+            shapes.park()
 
 
 #: Poses drawn for the look-alike before one clear of the duck and the ball is kept (the last, failing that).
 DISTRACTOR_PLACEMENT_TRIES = 20
+
+
+class VisualShapeProxies:
+    """Invisible static bodies whose collision shapes are another body's visual shapes (meshes as their
+    convex hulls, which they fit or slightly exceed): where a model's collision shapes leave out what the
+    camera sees of it, distances to its visual shapes come from these. :meth:`follow` puts them where the
+    body's visual shapes are now; :meth:`park` puts them out of the scene, where they touch nothing."""
+
+    PARKED_M = np.array([0.0, 0.0, 50.0])
+
+    def __init__(self, sim: Simulation, body: int) -> None:
+        self.sim, self.body, self.shapes = sim, body, []
+        cid = sim.client_id
+        for shape in p.getVisualShapeData(body, physicsClientId=cid):
+            link, geometry, dimensions, mesh, local_position, local_orientation = shape[1:7]
+            if geometry == p.GEOM_MESH:
+                collision = p.createCollisionShape(p.GEOM_MESH, fileName=mesh.decode(), meshScale=dimensions,
+                                                   physicsClientId=cid)
+            elif geometry == p.GEOM_BOX:
+                collision = p.createCollisionShape(p.GEOM_BOX, halfExtents=np.array(dimensions) / 2, physicsClientId=cid)
+            else:
+                raise ValueError(f"body {body} link {link}: visual geometry type {geometry} has no proxy here")
+            proxy = p.createMultiBody(0.0, collision, -1, list(self.PARKED_M), physicsClientId=cid)
+            self.shapes.append((link, proxy, local_position, local_orientation))
+
+    def follow(self) -> list[int]:
+        """The proxies at the body's visual shapes as it stands; returns them and the body itself (whose own
+        collision shapes count too)."""
+        cid = self.sim.client_id
+        for link, proxy, local_position, local_orientation in self.shapes:
+            if link == -1:
+                position, orientation = self.sim.body_pose(self.body)
+            else:
+                position, orientation = p.getLinkState(self.body, link, computeForwardKinematics=True,
+                                                       physicsClientId=cid)[4:6]
+            world_position, world_orientation = p.multiplyTransforms(position, orientation, local_position,
+                                                                     local_orientation)
+            self.sim.set_body_pose(proxy, np.array(world_position), np.array(world_orientation))
+        return [self.body, *(proxy for _, proxy, _, _ in self.shapes)]
+
+    def park(self) -> None:
+        for _, proxy, _, _ in self.shapes:
+            self.sim.set_body_pose(proxy, self.PARKED_M, np.array([0.0, 0.0, 0.0, 1.0]))
 
 
 def _gap_m(sim: Simulation, body_a: int, body_b: int, reach_m: float = 1.0) -> float:
@@ -320,21 +374,21 @@ def _gap_m(sim: Simulation, body_a: int, body_b: int, reach_m: float = 1.0) -> f
     return min((point[8] for point in points), default=reach_m)
 
 
-def rest_height_m(sim: Simulation, body: int, xy_m: np.ndarray, orientation_xyzw: np.ndarray,
-                  supports: tuple[int, ...], step_m: float = 0.005, tolerance_m: float = 5e-4) -> float:
-    """The base height (m) at which ``body``, at ``xy_m`` in ``orientation_xyzw`` and lowered straight down
-    from well above the tray's rim, first touches one of ``supports`` (the table and the tray): lowered in
-    ``step_m`` steps until it would overlap one, then bisected to within ``tolerance_m``. (Bisecting the
-    whole range would not do: lower down, the body may fit under the table top.)"""
+def rest_height_m(sim: Simulation, place: Callable[[float], Sequence[int]], supports: tuple[int, ...],
+                  step_m: float = 0.005, tolerance_m: float = 5e-4) -> float:
+    """The base height (m) at which a body lowered straight down from well above the tray's rim first touches
+    one of ``supports`` (the table and the tray): ``place(z)`` puts it at base height ``z`` and returns the
+    bodies whose collision shapes stand for it. Lowered in ``step_m`` steps until it would overlap one, then
+    bisected to within ``tolerance_m``. (Bisecting the whole range would not do: lower down, the body may
+    fit under the table top.)"""
     def clear(z_m: float) -> bool:
-        sim.set_body_pose(body, np.array([*xy_m, z_m]), orientation_xyzw)
-        return all(_gap_m(sim, body, support) >= 0.0 for support in supports)
+        return all(_gap_m(sim, shape, support) >= 0.0 for shape in place(z_m) for support in supports)
 
     high_m = sim.layout.tray_floor_z_m + 0.6
     while clear(high_m - step_m):
         high_m -= step_m
         if high_m < sim.layout.plane_z_m:
-            raise RuntimeError(f"body {body} fell through the table and tray at {xy_m}")
+            raise RuntimeError(f"the body fell through the table and tray at base height {high_m:.3f} m")
     low_m = high_m - step_m
     while high_m - low_m > tolerance_m:
         middle_m = (low_m + high_m) / 2

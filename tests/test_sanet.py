@@ -523,17 +523,23 @@ def test_the_distractor_lies_on_the_furniture_clear_of_the_objects_and_stays_the
     recorder = EpisodeRecorder(config, SHIPPED_DQN, camera=replace(SANET_CAMERA, width=80, height=60))
     sim, placed = recorder.env.sim, []
     real_pose = sim.set_body_pose
-    sim.set_body_pose = lambda body, position, orientation: (placed.append(np.array(position)),
-                                                              real_pose(body, position, orientation))
-    for seed in (7, 38, 45):  # 38 and 45 met the ball and the tray's wall when placed by a ray and boxes
+    sim.set_body_pose = lambda body, position, orientation: (
+        placed.append(np.array(position)) if body == recorder._distractor_id else None,
+        real_pose(body, position, orientation))
+    for seed in (7, 38, 40, 45):  # 38, 40 and 45 met the ball or sank into the tray when placed by its fingers
         recorder.record(seed)
         body, cid = recorder._distractor_id, sim.client_id
-
-        def gap_m(other):  # true distances between the collision shapes, negative inside
-            return min(point[8] for point in p.getClosestPoints(body, other, 1.0, physicsClientId=cid))
         assert np.allclose(sim.body_pose(body)[0], placed[-1], atol=1e-6)  # where the episode began
+        proxies = recorder._distractor_shapes
+        assert all(sim.body_pose(proxy)[0][2] == 50.0 for _, proxy, _, _ in proxies.shapes)  # out of the scene
+        shapes = proxies.follow()  # the body and its visual shapes, which the camera sees
+        assert len(shapes) > 1 + 2  # more than the two fingers, the model's own collision shapes
+
+        def gap_m(other):  # true distances between the shapes, negative inside
+            return min(point[8] for shape in shapes for point in p.getClosestPoints(shape, other, 1.0, physicsClientId=cid))
         assert 0.0 <= min(gap_m(sim.table_id), gap_m(sim.tray_id)) < 1e-3  # touching the table or tray
         assert all(gap_m(other) >= 0.0 for other in recorder.env.task.body_ids.values())
+        proxies.park()
     recorder.close()
 
 
