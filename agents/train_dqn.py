@@ -294,11 +294,13 @@ def train(settings: TrainSettings) -> Path:
     # A resumed run keeps its model's settings (DQN.load takes them from the checkpoint, not from the options):
     # only a new total step count and the intervals may differ, and config.yml is rewritten only for those.
     # Intervals not given are the run's own (runs from before config.yml held them: what their evaluations
-    # show, else the defaults; config.yml gets them only once one is given).
+    # show, else the defaults). config.yml records a new run's, and otherwise only those given or known.
     own_intervals = (saved or {}).get("intervals") or (_logged_intervals(out / "evaluations.npz") if saved else {})
-    intervals = {name: getattr(settings, name) or own_intervals.get(name) or default
-                 for name, default in RUN_INTERVAL_DEFAULTS.items()}
-    record_intervals = saved is None or "intervals" in saved or any(getattr(settings, name) for name in intervals)
+    known = {name: getattr(settings, name) or own_intervals.get(name) for name in RUN_INTERVAL_DEFAULTS}
+    intervals = {name: known[name] or default for name, default in RUN_INTERVAL_DEFAULTS.items()}
+    given = any(getattr(settings, name) for name in intervals)
+    recorded = intervals if saved is None else {name: value for name, value in known.items() if value}
+    record_intervals = saved is None or "intervals" in saved or given
     settings = replace(settings, **intervals)
     if saved is not None:
         wanted, config = config, {**saved, "total_timesteps": total_steps}
@@ -307,7 +309,7 @@ def train(settings: TrainSettings) -> Path:
             raise ValueError(f"{out} holds a run with other settings ({'; '.join(changes)}); resume with its own "
                              f"options or choose another --out")
     if record_intervals:
-        config["intervals"] = intervals
+        config["intervals"] = recorded
 
     with contextlib.ExitStack() as closing:  # the envs are closed however training ends
         # 2. The model: the last checkpoint (loaded first, for its step count) or, once the envs exist, a fresh one.
@@ -321,7 +323,7 @@ def train(settings: TrainSettings) -> Path:
             planned = (saved or {}).get("total_timesteps", steps_done)
             if settings.timesteps is not None and total_steps < min(steps_done, planned):
                 raise ValueError(f"{out} is at step {steps_done} already: --timesteps {total_steps} would undo nothing"
-                                 f" and learn nothing; give at least {steps_done}")
+                                 f" and learn nothing; give at least {min(steps_done, planned)}")
             print(f"resuming {out} at step {steps_done} of {total_steps}")
             keep_exploration_steps(model, total_steps)
 

@@ -231,6 +231,16 @@ def test_a_run_from_before_config_yml_held_its_intervals_keeps_config_yml_as_it_
     assert (run / "config.yml").read_bytes() == written  # no defaults recorded as the run's own
 
 
+def test_an_older_runs_evaluation_interval_and_episodes_are_read_from_its_evaluations(tmp_path):
+    from kukapick.agents.train_dqn import _logged_intervals
+
+    np.savez(tmp_path / "rows.npz", timesteps=np.array([300, 600, 900]), results=np.zeros((3, 4)), ep_lengths=np.zeros((3, 4)))
+    assert _logged_intervals(tmp_path / "rows.npz") == {"eval_every_steps": 300, "eval_episodes": 4}
+    np.savez(tmp_path / "row.npz", timesteps=np.array([500]), results=np.zeros((1, 2)), ep_lengths=np.zeros((1, 2)))
+    assert _logged_intervals(tmp_path / "row.npz") == {"eval_every_steps": 500, "eval_episodes": 2}
+    assert _logged_intervals(tmp_path / "missing.npz") == {}
+
+
 def test_resuming_to_fewer_steps_than_done_is_refused(tiny_run, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(tiny_run, run)
