@@ -14,7 +14,6 @@ height above the tray floor.
 
 from __future__ import annotations
 
-import io
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -25,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from kukapick.io import load_torch_file, save_atomic, save_figure_atomic, write_bytes_atomic
+from kukapick.io import load_torch_file, save_atomic, save_figure_atomic
 
 #: Height (m) of each class's centre above the tray floor at scale 1, for the geometric baseline.
 NOMINAL_CENTRE_HEIGHT_M = {"duck": 0.045, "ball": 0.03}
@@ -108,12 +107,11 @@ def record_dataset(detector_path: Path, samples: int, out_file: Path, seed: int 
         if not any(part_rows for part_rows, _ in parts):
             raise ValueError(f"the detector found no object in {needed} scenes; is {detector_path} trained?")
     rows = rows[:samples]
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, boxes_xyxy=np.array([r[0] for r in rows], dtype=np.float32),
-                        xy_m=np.array([r[1] for r in rows], dtype=np.float32), classes=np.array([r[2] for r in rows]),
-                        scales=np.array([r[3] for r in rows], dtype=np.float32),
-                        z_m=np.array([r[4] for r in rows], dtype=np.float32), detector=str(detector_path))
-    write_bytes_atomic(out_file, buffer.getvalue())
+    arrays = {"boxes_xyxy": np.array([r[0] for r in rows], dtype=np.float32),
+              "xy_m": np.array([r[1] for r in rows], dtype=np.float32), "classes": np.array([r[2] for r in rows]),
+              "scales": np.array([r[3] for r in rows], dtype=np.float32),
+              "z_m": np.array([r[4] for r in rows], dtype=np.float32), "detector": str(detector_path)}
+    save_atomic(lambda temporary: np.savez_compressed(temporary, **arrays), out_file)
     return {"samples": len(rows), "missed_detections": missed, "out": str(out_file)}
 
 
@@ -265,14 +263,10 @@ class MappingSet:
         return out
 
     def save(self, path: Path) -> None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         payload = {"format": 2, "models": {name: {"hidden": torch.tensor(m.hidden), "state": m.state_dict()}
                                            for name, m in self.models.items()},
                    "heights": {name: torch.as_tensor(c) for name, c in self.heights.items()}}
-        buffer = io.BytesIO()
-        torch.save(payload, buffer)
-        write_bytes_atomic(path, buffer.getvalue())
+        save_atomic(lambda temporary: torch.save(payload, temporary), path)
 
     @classmethod
     def load(cls, path: Path) -> MappingSet:

@@ -78,9 +78,7 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 def _baseline(args: argparse.Namespace) -> int:
     from kukapick.sanet.evaluate import CENTROID_CALIBRATION_EPISODES, centroid_robustness, format_table
-    from kukapick.sanet.recording import dataset_settings
-
-    from kukapick.sanet.recording import list_shards
+    from kukapick.sanet.recording import dataset_settings, list_shards
 
     results = centroid_robustness(Path(args.data), [Path(path) for path in args.test_data], args.seed)
     calibrated_on = min(CENTROID_CALIBRATION_EPISODES, len(list_shards(Path(args.data))))

@@ -29,7 +29,6 @@ painted into the image in front of it) and ``dim`` (ambient and diffuse light ha
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import math
 import multiprocessing
@@ -44,7 +43,7 @@ import numpy as np
 import pybullet as p
 from tqdm import tqdm
 
-from kukapick.io import read_json, settings_changes, write_bytes_atomic, write_json_atomic
+from kukapick.io import read_json, save_atomic, settings_changes, write_json_atomic
 from kukapick.envs.camera import Camera, Lighting
 from kukapick.envs.kuka_pick_env import ACTION_DIRECTIONS, KukaPickEnv
 from kukapick.envs.robot import GRIPPER_YAW_JOINT, RIGHT_TIP_JOINT
@@ -422,9 +421,7 @@ def shard_path(root: Path, index: int) -> Path:
 
 
 def write_shard(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
-    write_bytes_atomic(path, buffer.getvalue())
+    save_atomic(lambda temporary: np.savez_compressed(temporary, **arrays), path)
 
 
 def load_shard(path: Path, fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:

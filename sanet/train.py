@@ -18,7 +18,6 @@ inputs are computed once per dataset and sizes into a memory-mapped cache beside
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import time
@@ -34,7 +33,7 @@ from sklearn.model_selection import StratifiedGroupKFold
 from torch import nn
 from tqdm import tqdm
 
-from kukapick.io import load_torch_file, read_json, settings_changes, write_bytes_atomic, write_json_atomic
+from kukapick.io import load_torch_file, read_json, save_atomic, settings_changes, write_json_atomic
 from kukapick import machine
 from kukapick.sanet.inputs import CachedStream, InputCache, Sample, index_samples, labels_by_head
 from kukapick.sanet.labels import HEAD_NAMES, accuracy_by_head
@@ -164,9 +163,8 @@ def _predicted_labels(outputs: dict[str, torch.Tensor]) -> np.ndarray:
 
 def save_checkpoint(path: Path, model: SANet, extra: dict) -> None:
     """Atomic ``torch.save`` of the weights, the config and plain-data extras (weights_only-safe)."""
-    buffer = io.BytesIO()
-    torch.save({"state_dict": model.state_dict(), "config": model.config.to_dict(), **extra}, buffer)
-    write_bytes_atomic(path, buffer.getvalue())
+    checkpoint = {"state_dict": model.state_dict(), "config": model.config.to_dict(), **extra}
+    save_atomic(lambda temporary: torch.save(checkpoint, temporary), path)
 
 
 def load_model(path: Path, device: str = "cpu") -> tuple[SANet, dict]:
@@ -314,9 +312,7 @@ def score_fold(fold_dir: Path, validation: Iterable, test: Iterable, device: str
         extra = {key: value for key, value in checkpoint.items() if key not in ("state_dict", "config")}
         save_checkpoint(fold_dir / "model.pt", model, extra | {"vote_calibration": scores["vote_calibration"]})
     arrays = predict_arrays(model, test, device)  # labels and, with the vote branch, the voted TCP
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
-    write_bytes_atomic(fold_dir / "test_predictions.npz", buffer.getvalue())
+    save_atomic(lambda temporary: np.savez_compressed(temporary, **arrays), fold_dir / "test_predictions.npz")
     return scores | {"accuracy": accuracy_by_head(arrays["predicted"], arrays["truth"])}
 
 
