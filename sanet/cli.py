@@ -212,6 +212,28 @@ def _record_episode(frames: int, seed: int, camera) -> dict:
     return arrays
 
 
+def _refuse_training_episodes(observer, model: str, shards: list[Path], folder: Path | None, seed: int) -> None:
+    """``sanet observe`` on an episode the model trained on would report its fit, not its agreement: refused,
+    for a model whose checkpoint names its training episodes (``SANetObserver.training_episode_seeds``)."""
+    from kukapick.sanet.recording import dataset_settings, episode_seed
+
+    trained = observer.training_episode_seeds
+    if trained is None:
+        return
+    if folder is None:
+        if seed in trained:
+            raise ValueError(f"--seed {seed} is episode {seed - trained.start} of {model}'s training data (episode "
+                             f"seeds {trained.start}-{trained.stop - 1}): give another --seed")
+        return
+    data_seed = dataset_settings(folder)["seed"]
+    for shard in shards:
+        index = re.fullmatch(r"episode_(\d+)", shard.stem)
+        if index and episode_seed(data_seed, int(index[1])) in trained:
+            raise ValueError(f"--shard {shard} is an episode of {model}'s training data (episode seed "
+                             f"{episode_seed(data_seed, int(index[1]))}, of {trained.start}-{trained.stop - 1}): observe "
+                             "a test set's episodes (`kukapick sanet dataset` with another --seed)")
+
+
 def _observe(args: argparse.Namespace) -> int:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
@@ -239,6 +261,7 @@ def _observe(args: argparse.Namespace) -> int:
     folder = folders.pop() if folders else None
     camera = None if folder is None else dataset_camera(folder)
     observer = SANetObserver(Path(args.model), gap=args.gap, device=args.device, camera=camera)
+    _refuse_training_episodes(observer, args.model, [Path(shard) for shard in args.shard or ()], folder, seed)
     if args.shard:
         episodes = ((Path(shard).stem, load_shard(Path(shard))) for shard in args.shard)
     else:
@@ -343,8 +366,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     observe.add_argument("--shard", nargs="+", metavar="NPZ",
                          help="episode shards of one dataset; by default a new episode is recorded")
     # no defaults here: both are refused with --shard (see _observe)
-    observe.add_argument("--seed", type=_seed, help=f"the new episode's seed (default {OBSERVE_SEED}); datasets use"
-                         " seed * 100003 + index, so the default is none of theirs")
+    observe.add_argument("--seed", type=_seed, help=f"the new episode's seed (default {OBSERVE_SEED}); dataset episodes"
+                         " use --seed * 100003 + index, and the model's own training episodes are refused")
     observe.add_argument("--frames", type=int, help=f"the new episode's frames (default {OBSERVE_FRAMES})")
     observe.add_argument("--gap", type=int, default=2,
                          help="frames t-2g, t-g, t (2-6); the estimate lags an action change by up to 2g steps")

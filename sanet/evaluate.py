@@ -22,7 +22,7 @@ from kukapick.sanet.inputs import Sample, ShardStream, index_samples
 from kukapick.sanet.labels import GRID, HEAD_NAMES, HEADING_NAMES, NUM_CLASSES, accuracy_by_head
 from kukapick.envs.camera import Camera
 from kukapick.envs.kuka_pick_env import ACTION_NAMES
-from kukapick.sanet.recording import dataset_camera, dataset_settings, list_shards, load_shard
+from kukapick.sanet.recording import dataset_camera, dataset_settings, episode_seeds, list_shards, load_shard
 from kukapick.sanet.train import fold_splits, load_model, predict_stream, read_report
 
 CLASS_NAMES = {"theta": HEADING_NAMES, "action": ACTION_NAMES}
@@ -288,7 +288,8 @@ def _prepared_test_sets(train_data: Path, test_sets: Sequence[Path], seed: int
     no usable sample, or recorded at another size than ``train_data``, is refused before any scoring."""
     check_test_set_names(test_sets)
     trained_on = dataset_camera(train_data)
-    training_seed = dataset_settings(train_data).get("seed")
+    training_seed = dataset_settings(train_data)["seed"]
+    training_episodes = episode_seeds(train_data)
     prepared = {}
     for test_set in test_sets:
         shards = list_shards(test_set)
@@ -301,9 +302,12 @@ def _prepared_test_sets(train_data: Path, test_sets: Sequence[Path], seed: int
             raise ValueError(f"{test_set} was recorded at {camera.width} x {camera.height}, the training data "
                              f"{train_data} at {trained_on.width} x {trained_on.height}: record it with the same "
                              "--image-size")
-        if dataset_settings(test_set).get("seed") == training_seed:  # episode k's motion: seed * 100003 + k
-            raise ValueError(f"{test_set} was recorded with --seed {training_seed}, as {train_data} was: its episodes"
-                             " are that data's (the same motion and labels, at most the light or a patch differs);"
+        test_episodes = episode_seeds(test_set)
+        shared = range(max(test_episodes.start, training_episodes.start), min(test_episodes.stop, training_episodes.stop))
+        if shared:
+            raise ValueError(f"{test_set} (--seed {dataset_settings(test_set)['seed']}) holds {len(shared)} of the "
+                             f"episodes of {train_data} (--seed {training_seed}): episode seeds {shared.start}-"
+                             f"{shared.stop - 1}, the same motion and labels (at most the light or a patch differs);"
                              " record the test set with another --seed")
         prepared[Path(test_set).name] = (Path(test_set), shards, samples, camera)
     return prepared

@@ -54,6 +54,9 @@ GRIPPER_SURFACE_PERCENTILE = 50
 #: The first numbers of :func:`box_geometry`, the box's centre and size: the only ones that need no depth.
 BOX_PLACE_SIZE = 4
 BOX_GEOMETRY_SIZE = BOX_PLACE_SIZE + len(BOX_DEPTH_PERCENTILES) + 9
+#: Part of :class:`InputCache`'s key, with the constants above: raise it when :func:`make_inputs` changes what it
+#: computes, so that no cache built by the older code is read back.
+INPUTS_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -318,10 +321,13 @@ class InputCache:
         folder = Path(data) / ".sanet_cache" / f"{frame_hw[0]}x{frame_hw[1]}_{crop_hw[0]}x{crop_hw[1]}_{kind}"
         camera = dataset_camera(data)
         # The recording's settings (its camera among them), not only its labels: a folder re-recorded in
-        # another condition has the same labels and boxes, and other frames.
-        key = hashlib.sha256(json.dumps([[Path(path).name for path in shards], [(s.shard, s.frames) for s in samples],
-                                         dataset_settings(data), BOX_GEOMETRY_SIZE, cls.ARRAYS, TARGET_SIZE]).encode()
-                             ).hexdigest()
+        # another condition has the same labels and boxes, and other frames. The shards' sizes: one recorded
+        # again by other code. The phase I constants: inputs computed otherwise.
+        phase_one = [CROP_MIN_PX, CROP_FACTOR, DEPTH_SCALE_M, BOX_DEPTH_PERCENTILES, GRIPPER_SURFACE_PERCENTILE, INPUTS_VERSION]
+        key = hashlib.sha256(json.dumps([[(Path(path).name, Path(path).stat().st_size) for path in shards],
+                                         [(s.shard, s.frames, s.labels, s.tcp_m) for s in samples],
+                                         dataset_settings(data), BOX_GEOMETRY_SIZE, cls.ARRAYS, TARGET_SIZE, phase_one]
+                                        ).encode()).hexdigest()
         meta = folder / "meta.json"
         folder.parent.mkdir(parents=True, exist_ok=True)
         # One build of a folder at a time: two commands on the same data and sizes (two ablations started

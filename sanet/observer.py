@@ -59,6 +59,9 @@ class SANetObserver:
                              f"the camera renders {self.camera.width} x {self.camera.height}")
         self.gap = gap
         self.device = device
+        #: The episode seeds (:func:`kukapick.sanet.recording.episode_seed`) of the model's training data, for
+        #: a checkpoint that records them (trained since they were saved with the weights); else None.
+        self.training_episode_seeds = range(*checkpoint["episode_seeds"]) if "episode_seeds" in checkpoint else None
 
     def estimate(self, rgb: np.ndarray, depth_mm: np.ndarray, boxes_xyxy: np.ndarray, step: int) -> StepEstimate:
         """The estimate at ``step`` from an episode's frames ``rgb (T, H, W, 3)``, ``depth_mm (T, H, W)``

@@ -80,6 +80,10 @@ OCCLUDER_RGB = (176, 136, 92)
 #: How the ``distractor`` condition's look-alike lies, in a set's ``dataset.json``: sets recorded before it was
 #: placed so had it 7-33 cm above the tray floor, floating (or falling, in the episodes the DQN drives).
 DISTRACTOR_PLACEMENT = "static, its visual shapes lowered onto the table or tray, clear of the duck and the ball"
+#: Episode ``index`` of a dataset recorded with ``--seed s`` is driven and rendered from seed
+#: ``s * EPISODE_SEED_STRIDE + index`` (:func:`episode_seed`): sets of other seeds hold other episodes while
+#: they hold fewer episodes than this.
+EPISODE_SEED_STRIDE = 100_003
 #: The fewest frames an episode can hold a sample in: frames t-2g, t-g, t with the smallest gap g.
 MIN_FRAMES_PER_EPISODE = 2 * GAP_RANGE[0] + 1
 
@@ -526,8 +530,20 @@ def _start_worker(config: RecordingConfig, dqn_model_path: Path | None, camera: 
     _worker_recorder = EpisodeRecorder(config, dqn_model_path, camera)
 
 
+def episode_seed(seed: int, index: int) -> int:
+    """The seed :meth:`EpisodeRecorder.record` takes for episode ``index`` of a set of ``--seed seed``."""
+    return seed * EPISODE_SEED_STRIDE + index
+
+
+def episode_seeds(root: Path) -> range:
+    """The episode seeds (:func:`episode_seed`) of a dataset folder's episodes: two folders share an episode
+    (its motion and labels; the light or a patch may differ) where these meet."""
+    first = episode_seed(dataset_settings(root)["seed"], 0)
+    return range(first, first + len(list_shards(root)))
+
+
 def _record_episode(out: Path, seed: int, index: int) -> int:
-    write_shard(shard_path(out, index), _worker_recorder.record(seed * 100_003 + index))
+    write_shard(shard_path(out, index), _worker_recorder.record(episode_seed(seed, index)))
     return index
 
 

@@ -39,7 +39,7 @@ from kukapick.sanet.inputs import CachedStream, InputCache, Sample, index_sample
 from kukapick.sanet.labels import HEAD_NAMES, accuracy_by_head
 from kukapick.sanet.model import SANet, SANetConfig
 from kukapick.envs.camera import Camera
-from kukapick.sanet.recording import SANET_CAMERA, camera_dict, camera_from_dict, dataset_camera, list_shards
+from kukapick.sanet.recording import SANET_CAMERA, camera_dict, camera_from_dict, dataset_camera, episode_seeds, list_shards
 from kukapick.sanet.settings import ABLATIONS, APPROACH_AXIS_WEIGHT, PRECISIONS, PRESETS, TCP_HUBER_BETA_CM, TrainPreset
 
 
@@ -432,6 +432,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     # 1. samples and folds, read before anything is written (a wrong --data leaves --out as it was)
     shards = list_shards(data)
     data_camera = camera_dict(dataset_camera(data))  # saved with the weights: the observer renders as the data did
+    # also saved with the weights: `sanet observe` refuses the training episodes wherever the model goes
+    training_episodes = episode_seeds(data)
     samples = index_samples(shards, seed)
     episodes = len({sample.shard for sample in samples})
     if episodes < folds + 1:  # each fold holds out whole episodes and validates on another
@@ -533,7 +535,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
                                      "validation_accuracy": accuracy})
             print(f"fold {fold + 1} ({fold_dir.name}) epoch {state['epoch']}: validation loss {validation_loss:.4f}, "
                   "validation accuracy (%) " + ", ".join(f"{name} {100 * value:.1f}" for name, value in accuracy.items()))
-            extra = {"relative_mean": relative_mean, "relative_std": relative_std, "camera": data_camera}
+            extra = {"relative_mean": relative_mean, "relative_std": relative_std, "camera": data_camera,
+                     "episode_seeds": [training_episodes.start, training_episodes.stop]}
             if validation_loss < state["best_loss"]:
                 state["best_loss"], state["best_epoch"] = validation_loss, state["epoch"]
                 save_checkpoint(fold_dir / "model.pt", model, extra)

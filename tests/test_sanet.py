@@ -25,6 +25,7 @@ from kukapick.sanet.model import ConvLSTM, ConvLSTMCell, PointVotes, SANet, SANe
 from kukapick.sanet.recording import (
     LABEL_FIELDS, SANET_CAMERA, SHARD_FIELDS, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera,
     dataset_settings, dqn_action, list_shards, load_shard, occlude_gripper, orientation_for, record_dataset, visible_action,
+    write_shard,
 )
 from kukapick.io import settings_changes
 from kukapick.sanet.settings import PRESETS
@@ -829,6 +830,33 @@ def test_the_input_cache_is_rebuilt_for_a_folder_recorded_again_in_another_condi
     assert json.loads((again.folder / "meta.json").read_text())["key"] != key
 
 
+def test_the_input_cache_is_rebuilt_for_other_labels_shards_or_phase_one(tiny_dataset, tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from kukapick.sanet import inputs
+
+    data = _copy_dataset(tiny_dataset[0], tmp_path / "data")
+    shards = list_shards(data)
+    samples = index_samples(shards)[:4]
+    keys = set()
+
+    def key(samples: list) -> str:
+        cache = InputCache.build(data, shards, samples, **TINY, progress=False)
+        keys.add(json.loads((cache.folder / "meta.json").read_text())["key"])
+        return len(keys)
+
+    assert key(samples) == 1 and key(samples) == 1
+    assert key([replace(samples[0], labels=(0, 0, 0, 0, 0)), *samples[1:]]) == 2     # the same frames, other labels
+    arrays = load_shard(shards[0])
+    arrays["rgb"][0] = 0  # the same names and labels, another recording's frames
+    write_shard(shards[0], arrays)
+    assert key(samples) == 3
+    monkeypatch.setattr(inputs, "CROP_MIN_PX", 12.0)
+    assert key(samples) == 4
+    monkeypatch.setattr(inputs, "INPUTS_VERSION", inputs.INPUTS_VERSION + 1)
+    assert key(samples) == 5
+
+
 def test_a_bad_dqn_fails_before_any_worker_starts_or_anything_is_written(tmp_path):
     config = RecordingConfig(frames_per_episode=5, dqn_fraction=0.5)
     with pytest.raises(FileNotFoundError, match="model not found: .*missing.zip"):  # a pool would respawn its workers forever
@@ -1002,7 +1030,7 @@ def test_the_centroid_tracker_follows_the_moving_gripper_not_the_grey_scenery(ti
         tracker.points_m(np.zeros((24, 32, 3), np.uint8), np.zeros((24, 32), np.uint16))
 
 
-def test_sanet_baseline_scores_the_centroid_alone_on_each_set(tiny_dataset, tiny_test_set, tmp_path, capsys):
+def test_sanet_baseline_scores_the_centroid_alone_on_each_set(tiny_dataset, tiny_test_set, tmp_path, capsys, monkeypatch):
     from kukapick.cli import main
 
     root, _ = tiny_dataset
@@ -1020,7 +1048,12 @@ def test_sanet_baseline_scores_the_centroid_alone_on_each_set(tiny_dataset, tiny
     assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(tiny_test_set), str(other)]) == 2
     assert f"test sets share a folder name (test_normal: {tiny_test_set}, {other})" in capsys.readouterr().err
     assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(root)]) == 2  # its own episodes
-    assert f"{root} was recorded with --seed 3, as {root} was: its episodes are that data's" in capsys.readouterr().err
+    assert (f"{root} (--seed 3) holds 4 of the episodes of {root} (--seed 3): episode seeds 300009-300012"
+            in capsys.readouterr().err)
+    # Another seed's episodes meet these once a set holds more episodes than the stride (here 3: 9-12 and 12-13)
+    monkeypatch.setattr("kukapick.sanet.recording.EPISODE_SEED_STRIDE", 3)
+    assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(tiny_test_set)]) == 2
+    assert f"{tiny_test_set} (--seed 4) holds 1 of the episodes of {root} (--seed 3): episode seeds 12-12" in capsys.readouterr().err
 
 
 def test_a_confusion_row_without_samples_is_nan_not_zeros():
@@ -1235,7 +1268,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tiny_test_set, tmp
     assert 0.0 <= summary["agreement"]["x"] <= 1.0 and summary["peak_memory_bytes"] > 0
     assert {"x_estimated", "x_true", "action_name"} <= set(rows[0])
     assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--shard",
-                 str(list_shards(root)[1]), "--out", str(tmp_path / "obs.csv")]) == 0
+                 str(list_shards(tiny_test_set)[1]), "--out", str(tmp_path / "obs.csv")]) == 0
     assert (tmp_path / "obs.csv").read_text().count("\n") == 1 + 16 - 4  # the default gap 2: steps 4-15
     # several episodes: one row per step with its episode's name, one summary over them all
     episodes = [(path.stem, load_shard(path)) for path in list_shards(root)[:2]]
@@ -1249,8 +1282,16 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tiny_test_set, tmp
         assert summary["action_agreement_steady"] == pytest.approx(
             np.mean([row["action_estimated"] == row["action_true"] for row in steady]))
     assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--shard",
-                 *map(str, list_shards(root)[:2]), "--out", str(tmp_path / "two.csv"), "--json", str(tmp_path / "two.json")]) == 0
+                 *map(str, list_shards(tiny_test_set)), "--out", str(tmp_path / "two.csv"), "--json", str(tmp_path / "two.json")]) == 0
     assert json.loads((tmp_path / "two.json").read_text())["episodes"] == 2
+    # the model's own training episodes, as shards or as the seed of a new recording (seed 3's episode 1: 300010)
+    assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--shard", str(list_shards(root)[1]),
+                 "--out", str(tmp_path / "fit.csv")]) == 2
+    assert (f"--shard {list_shards(root)[1]} is an episode of {run / 'fold_0' / 'model.pt'}'s training data (episode seed"
+            " 300010, of 300009-300012)") in capsys.readouterr().err
+    assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--seed", "300012", "--frames", "5",
+                 "--out", str(tmp_path / "fit.csv")]) == 2
+    assert "--seed 300012 is episode 3 of " in capsys.readouterr().err and not (tmp_path / "fit.csv").exists()
     (tmp_path / "elsewhere").mkdir()
     shutil.copy(list_shards(root)[0], tmp_path / "elsewhere" / "episode_00000.npz")
     assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--shard", str(list_shards(root)[0]),
