@@ -1337,6 +1337,13 @@ Held-out accuracy (%), the shape of the thesis's Table 4.3 (± the folds' sample
                   f" --condition CONDITION{_sanet_size_flag(run)}`, seeds 1-4 for normal, distractor, occlusion, dim):"
                   " a look-alike WSG-50 gripper (the command lays it on the table or tray), a cardboard patch over"
                   " about half the gripper, light halved. SA-Net: mean ± SD over the fold models."
+                  # what a reader would otherwise take the tables to show
+                  " What the sets test: phase I is the projection of the known gripper links, so SA-Net is given the"
+                  " true box in every set (the look-alike never draws it, the patch never shrinks it, a hidden gripper"
+                  " is boxed all the same) and the sets test phase II alone; the centroid baseline is given no box."
+                  " Training scales RGB by a factor drawn from [0.5, 1.1], which reaches the dim set's halved light."
+                  " The ± is the fold models' spread on the same 40 episodes, not the sets' sampling error: a set's"
+                  " samples come from its 40 episodes, and those of one episode are alike."
                   + _distractor_recording_note(robustness, _distractor_sets_at_rest(main, robustness)),
                   "", table(["", *SANET_HEADS], rows), *_centroid_baseline_note(baseline, robustness)]
         lines += _other_run_robustness(ablations, robustness, run)
