@@ -1287,7 +1287,7 @@ Held-out accuracy (%), the shape of the thesis's Table 4.3 (± the folds' sample
              f" {settings['train']['max_epochs']} epochs on this CPU, with Adam at a learning rate of {settings['train']['lr']:g}.",
              "", "Confusion matrices over all held-out folds (row-normalised):", "",
              " ".join(f"![{name}](sanet_confusion_{name}.png)" for name in SANET_HEADS),
-             *(_sanet_later_run(name, later, run, thesis, robustness, dict(later_runs), baseline)
+             *(_sanet_later_run(name, later, run, thesis, robustness, dict(later_runs), baseline, run_name)
                for name, later in later_runs)]
     if ablations:
         groups = [(dict(sorted(runs.items(), key=lambda item: _sanet_row_order(item[1], reference or run))), reference)
@@ -1458,8 +1458,8 @@ def _filled_train_settings(report: dict[str, Any]) -> dict[str, Any]:
 
 def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
                      thesis: dict[str, Any], main_robustness: dict[str, Any] | None = None,
-                     later_runs: dict[str, dict[str, Any]] | None = None, baseline: dict[str, Any] | None = None
-                     ) -> str:
+                     later_runs: dict[str, dict[str, Any]] | None = None, baseline: dict[str, Any] | None = None,
+                     main_name: str = "main run") -> str:
     """A run after the first in ``sanet_quick.json``: the main run's command again, on its data or on a set
     of another size, with preset settings overridden or not (e.g. trained for more epochs), its folds in
     Table 4.3's shape, its robustness scores where it has them, and, for a run with a flag trained on
@@ -1497,6 +1497,7 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
 - Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds{_sanet_commands_text(run)}{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.""" + (f"\n-{tcp_errors}" if tcp_errors else "") + _sanet_pose_errors(run) \
+        + _sanet_epochs_for_episodes(name, run, main_run, {main_name: main_run} | (later_runs or {})) \
         + _later_run_robustness(run, main_run, main_robustness, baseline) \
         + (_sanet_like_for_like(name, run, main_run, later_runs) if flags and machine else "")
 
@@ -1515,6 +1516,47 @@ def _sanet_like_for_like(name: str, run: dict[str, Any], main_run: dict[str, Any
     return (f"\n- Beside the main command on the same data, CPU and precision (`{twin_name}`): X / Y / Z / theta /"
             f" action {_mean_accuracy_text(run)} against {_mean_accuracy_text(twin)}; its epochs took {minutes(run['train_seconds'])} against"
             f" {minutes(twin['train_seconds'])} ({twin['train_seconds'] / run['train_seconds']:.2f}x as fast).")
+
+
+def _sanet_epochs_for_episodes(name: str, run: dict[str, Any], main_run: dict[str, Any],
+                               runs: dict[str, dict[str, Any]]) -> str:
+    """Bullets (each with a leading newline) for a run trained for fewer epochs than the main run: beside a
+    run on fewer episodes for as many more epochs (the same training steps) on the same CPU and precision, and
+    beside a run on the same data (the same split) for more epochs, fold by fold over the folds both scored; ""
+    where there is neither. Otherwise both train with the same settings and network."""
+    def differs_in_epochs_only(other: dict[str, Any]) -> bool:
+        ours, theirs = _filled_train_settings(run), _filled_train_settings(other)
+        return (run["settings"]["ablation"] == other["settings"]["ablation"] == "none"
+                and {**ours, "max_epochs": 0} == {**theirs, "max_epochs": 0} and _sanet_network(run) == _sanet_network(other)
+                and _sanet_data(run)[1:] == _sanet_data(other)[1:])
+
+    def scored(report: dict[str, Any], folds: int) -> str:  # mean X / Y / Z / theta / action over its first folds
+        return " / ".join(f"{np.mean(report['per_fold_accuracy_percent'][head][:folds]):.2f}" for head in SANET_HEADS)
+
+    epochs, episodes = run["settings"]["train"]["max_epochs"], _sanet_data(run)[0]
+    if epochs >= main_run["settings"]["train"]["max_epochs"]:
+        return ""
+    text = ""
+    for other_name, other in runs.items():
+        if other_name == name or not differs_in_epochs_only(other):
+            continue
+        other_epochs, other_episodes = other["settings"]["train"]["max_epochs"], _sanet_data(other)[0]
+        if (other_episodes < episodes and other_episodes * other_epochs == episodes * epochs
+                and _sanet_same_machine(run, other)):
+            text += (f"\n- The same training steps on fewer episodes (`{other_name}`: {other_episodes} episodes for"
+                     f" {other_epochs} epochs against {episodes} for {epochs}), on the same CPU in the same precision,"
+                     f" each on its data's own split: X / Y / Z / theta / action {_mean_accuracy_text(run)} over"
+                     f" {run['folds_run']} fold(s) against {_mean_accuracy_text(other)} over {other['folds_run']}"
+                     f" ({scored(other, run['folds_run'])} over its first {run['folds_run']}); its epochs took"
+                     f" {minutes(run['train_seconds'] / run['folds_run'])} a fold against"
+                     f" {minutes(other['train_seconds'] / other['folds_run'])}.")
+        both = min(run["folds_run"], other["folds_run"])
+        if (other_episodes == episodes and other_epochs > epochs and _sanet_data(other) == _sanet_data(run)
+                and other["settings"]["seed"] == run["settings"]["seed"] and both):
+            text += (f"\n- The same folds (the same data and split) trained for {other_epochs} epochs (`{other_name}`"
+                     f"{'' if _sanet_same_machine(run, other) else ',' + _sanet_trained_on(other)}): over folds"
+                     f" 1-{both}, X / Y / Z / theta / action {scored(run, both)} against {scored(other, both)}.")
+    return text
 
 
 def _sanet_commands_text(run: dict[str, Any]) -> str:

@@ -239,6 +239,45 @@ def test_a_flagged_run_trained_elsewhere_sits_beside_the_main_command_on_its_cpu
             " 25 min 0 s (1.50x as fast).") in report.results_markdown(root)
 
 
+def test_a_run_on_more_episodes_for_fewer_epochs_sits_beside_the_same_steps_and_its_own_folds_for_longer(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    main_run = main_json["runs"][main_json["main_run"]]
+    cpu = {"cpu": "AMD EPYC"}
+    peer = json.loads(json.dumps(main_run)) | cpu | {"train_seconds": 5000.0}     # 6000 episodes, 6 epochs, 5 folds
+    peer["settings"]["precision"] = "fp32"
+    wider = json.loads(json.dumps(peer)) | {"episodes": 2 * peer["episodes"], "folds_run": 2, "train_seconds": 4000.0}
+    wider["settings"]["train"]["max_epochs"], wider["settings"]["data"] = 3, "/data/big"
+    for head in report.SANET_HEADS:
+        wider["per_fold_accuracy_percent"][head] = [90.0, 92.0]
+        wider["mean_accuracy_percent"][head] = 91.0
+    longer = json.loads(json.dumps(wider)) | {"folds_run": 5}   # the same data and split, 6 epochs, on another CPU
+    longer["settings"]["train"]["max_epochs"], longer["cpu"] = 6, "Intel(R) Xeon(R) Processor @ 2.00GHz"
+    for head in report.SANET_HEADS:
+        longer["per_fold_accuracy_percent"][head] = [94.0, 96.0, 0.0, 0.0, 0.0]
+
+    def only(*runs):
+        def edit(data):
+            data["runs"] = {data["main_run"]: main_run, **dict(runs)}
+        return edit
+    _edit(root, "sanet_quick.json", only(("runs/wider", wider), ("runs/peer", peer), ("runs/longer", longer)))
+    page = report.results_markdown(root)
+    peer_first_two = " / ".join(f"{np.mean(peer['per_fold_accuracy_percent'][head][:2]):.2f}" for head in report.SANET_HEADS)
+    assert ("- The same training steps on fewer episodes (`runs/peer`: 6000 episodes for 6 epochs against 12000 for 3),"
+            " on the same CPU in the same precision, each on its data's own split: X / Y / Z / theta / action 91.00 / 91.00"
+            f" / 91.00 / 91.00 / 91.00 over 2 fold(s) against {report._mean_accuracy_text(peer)} over 5 ({peer_first_two}"
+            " over its first 2); its epochs took 33 min 20 s a fold against 16 min 40 s.") in page
+    assert ("- The same folds (the same data and split) trained for 6 epochs (`runs/longer`, on Intel(R) Xeon(R) Processor"
+            " @ 2.00GHz, in float32): over folds 1-2, X / Y / Z / theta / action 91.00 / 91.00 / 91.00 / 91.00 / 91.00"
+            " against 95.00 / 95.00 / 95.00 / 95.00 / 95.00.") in page
+    assert page.count("- The same training steps on fewer episodes") == 1  # only for the run with fewer epochs
+    longer["cpu"] = "AMD EPYC"  # on the same CPU as well: where it ran goes unsaid
+    peer["cpu"] = "Intel(R) Xeon(R) Processor @ 2.00GHz"  # and the peer elsewhere: its steps' time says nothing here
+    _edit(root, "sanet_quick.json", only(("runs/wider", wider), ("runs/peer", peer), ("runs/longer", longer)))
+    page = report.results_markdown(root)
+    assert "The same training steps on fewer episodes" not in page
+    assert "trained for 6 epochs (`runs/longer`): over folds 1-2" in page
+
+
 def test_a_later_run_on_more_episodes_shows_how_its_data_was_recorded(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
     main_name = main_json["main_run"]
