@@ -1658,6 +1658,7 @@ def _sanet_observer_gaps(results: Results) -> list[str]:
         return []
     first = reports[0]
     gaps = " ".join(str(report["gap"]) for report in reports)
+    times = [report["mean_ms_per_observation"] for report in reports]
     rows = [[f"{report['gap']} (t-{2 * report['gap']}, t-{report['gap']}, t)",
              *(f"{100 * report['agreement'][head]:.1f}" for head in SANET_HEADS),
              f"{100 * report['action_agreement_steady']:.1f} ({report['steady_steps']} of {report['steps']} steps)"]
@@ -1670,7 +1671,10 @@ def _sanet_observer_gaps(results: Results) -> list[str]:
             "- The action is what the arm did since the previous frame. At a step where it changed within the last "
             "2g frames, the frames show the previous action as well: the estimate lags the change by up to 2g steps. "
             "The last column counts only the steps whose frames show one action, as every training sample does. "
-            "`sanet observe` and `SANetObserver` default to gap 2, whose lag is the shortest."]
+            "`sanet observe` and `SANetObserver` default to gap 2, whose lag is the shortest."
+            f"\n- These runs' own times per observation (`mean_ms_per_observation`) range from {min(times):.1f} to"
+            f" {max(times):.1f} ms: a spread of the machine's load while they ran, not of the gap, since every gap runs"
+            " the same network on inputs of the same size. The time goal is judged on the run above alone."]
 
 
 SECTIONS: tuple[Callable[[Results], str], ...] = (_header, _environment, _ik_step, _oracle, _dqn, _detector, _mapping,

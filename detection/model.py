@@ -141,9 +141,10 @@ def build_model(config: DetectorConfig, num_classes: int | None = None) -> Faste
 def _tiny_faster_rcnn(num_classes: int, kwargs: dict[str, Any]) -> FasterRCNN:
     """Faster R-CNN on a five-layer CNN (stride 8, 128 channels) with a 256-wide box head.
 
-    For training from scratch on a CPU: MobileNetV3-FPN from scratch reaches only mAP 0.37 after 15
-    minutes here, since a pretrained backbone is out of reach; this one does a step several times
-    faster on the simple rendered scenes. It has no pretrained weights (``--weights none`` only).
+    For training from scratch on a CPU: MobileNetV3-FPN from scratch reached only validation mAP 0.17
+    (AP@0.8 0.00) after 2 epochs at 320 px here (``docs/results/run_detector_mobilenet_partial.json``), since
+    a pretrained backbone is out of reach; this one does a step several times faster on the simple
+    rendered scenes. It has no pretrained weights (``--weights none`` only).
     """
     from torchvision.models.detection.faster_rcnn import TwoMLPHead
     from torchvision.ops import MultiScaleRoIAlign

@@ -327,8 +327,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--precision", choices=PRECISIONS, default="auto",
                        help="the training step's compute type; auto: bf16 where the CPU or GPU has it natively")
     train.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
-                       help="compile the training step with torch.compile (its epochs 1.5x faster on this "
-                            "2-core CPU; the first run on a machine spends 40-90 s compiling)")
+                       help="compile the training step with torch.compile (a float32 step 1.1-1.2x faster on "
+                            "2-core CPUs, benchmarks/sanet_train_step.py; the first run on a machine spends 40-90 s compiling)")
     train.set_defaults(func=_train)
 
     calibrate = sanet.add_parser("calibrate", help="choose the vote sharpness of runs trained before training did it")

@@ -11,8 +11,9 @@ Two drivers move the arm (``kukapick sanet dataset``):
 
 A random episode keeps one gripper pose (heading, tilt, roll, finger opening) throughout, so the
 number of episodes, not of frames, is how many poses the data shows: at the same number of samples
-(the same training time), 2400 episodes of 12 frames beat 600 of 40 on four of the five heads (the
-ablation tables of ``docs/RESULTS.md``).
+(the same training time), 2400 episodes of 12 frames beat 600 of 40 on all five heads over 5 folds each
+(the ablation tables of ``docs/RESULTS.md``; the 600-episode run predates the vote branch's heading
+context, so the networks differ too).
 
 A frame's action label is what the arm *visibly did* since the previous frame: the commanded action
 when the TCP moved at least half a step along its axis, ``stop`` (0) when it stayed within 5 mm, and

@@ -768,9 +768,9 @@ def test_sanet_observer_gap_table_reads_each_gaps_report(root: Path):
     for path in (root / "docs" / "results").glob("sanet_observe_gap*.json"):
         path.unlink()
     assert "at each frame gap g" not in report.results_markdown(root)
-    for gap, action in ((4, 0.7), (2, 0.9)):
+    for gap, action, ms in ((4, 0.7, 120.0), (2, 0.9, 9.5)):
         summary = {"gap": gap, "episodes": 40, "steps": 1600 - 80 * gap, "steady_steps": 1000, "data": "test_normal",
-                   "model": "runs/r/fold_0/model.pt", "action_agreement_steady": 0.99,
+                   "model": "runs/r/fold_0/model.pt", "action_agreement_steady": 0.99, "mean_ms_per_observation": ms,
                    "agreement": {"x": 0.95, "y": 0.9, "z": 0.92, "theta": 1.0, "action": action}}
         (root / "docs" / "results" / f"sanet_observe_gap{gap}.json").write_text(json.dumps(summary))
     page = report.results_markdown(root)
@@ -778,6 +778,7 @@ def test_sanet_observer_gap_table_reads_each_gaps_report(root: Path):
     assert "for g in 2 4; do kukapick sanet observe --model runs/r/fold_0/model.pt --shard test_normal/episode_*.npz" in page
     assert page.index("| 2 (t-4, t-2, t) | 95.0 | 90.0 | 92.0 | 100.0 | 90.0 | 99.0 (1000 of 1440 steps) |") \
         < page.index("| 4 (t-8, t-4, t) | 95.0 | 90.0 | 92.0 | 100.0 | 70.0 | 99.0 (1000 of 1280 steps) |")
+    assert "own times per observation (`mean_ms_per_observation`) range from 9.5 to 120.0 ms: a spread of the machine's" in page
 
 
 def test_the_training_step_benchmark_projects_the_main_runs_steps_onto_its_cpu(root: Path):
