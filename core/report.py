@@ -800,9 +800,7 @@ def _sanet_more_data(runs: dict[str, Any], main_runs: dict[str, Any]) -> list[st
     main table; fold 1 of each data's own split), and over the folds each scored the mean accuracy, Z,
     the voted TCP's z error and Z pointing South, where Z goes wrong most."""
     def same_but_episodes(run: dict[str, Any], peer: dict[str, Any]) -> bool:
-        return (run["settings"]["ablation"] == peer["settings"]["ablation"] == "none"
-                and run["settings"]["train"] == peer["settings"]["train"] and _sanet_network(run) == _sanet_network(peer)
-                and _sanet_same_machine(run, peer) and _sanet_data(run)[1:] == _sanet_data(peer)[1:]
+        return (_sanet_same_recipe(run, peer) and _sanet_same_machine(run, peer)
                 and _sanet_data(run)[0] > _sanet_data(peer)[0]
                 and all("vote_sharpness_per_fold" in report and "errors_by_heading" in report for report in (run, peer)))
 
@@ -1341,7 +1339,7 @@ Held-out accuracy (%), the shape of the thesis's Table 4.3 (± the folds' sample
                   " What the sets test: phase I is the projection of the known gripper links, so SA-Net is given the"
                   " true box in every set (the look-alike never draws it, the patch never shrinks it, a hidden gripper"
                   " is boxed all the same) and the sets test phase II alone; the centroid baseline is given no box."
-                  " Training scales RGB by a factor drawn from [0.5, 1.1], which reaches the dim set's halved light."
+                  + _brightness_note(run) +
                   " The ± is the fold models' spread on the same 40 episodes, not the sets' sampling error: a set's"
                   " samples come from its 40 episodes, and those of one episode are alike."
                   + _distractor_recording_note(robustness, _distractor_sets_at_rest(main, robustness)),
@@ -1518,18 +1516,24 @@ def _sanet_like_for_like(name: str, run: dict[str, Any], main_run: dict[str, Any
             f" {minutes(twin['train_seconds'])} ({twin['train_seconds'] / run['train_seconds']:.2f}x as fast).")
 
 
+def _sanet_same_recipe(run: dict[str, Any], other: dict[str, Any], but_epochs: bool = False) -> bool:
+    """Whether two full-model runs trained with the same settings (but their epochs, with ``but_epochs``) and
+    network on data recorded alike (the same settings, episodes of the same length and frame size), their
+    number of episodes aside."""
+    ours, theirs = _filled_train_settings(run), _filled_train_settings(other)
+    if but_epochs:
+        ours, theirs = {**ours, "max_epochs": 0}, {**theirs, "max_epochs": 0}
+    return (run["settings"]["ablation"] == other["settings"]["ablation"] == "none" and ours == theirs
+            and _sanet_network(run) == _sanet_network(other) and _sanet_data(run)[1:] == _sanet_data(other)[1:]
+            and run.get("recording") == other.get("recording"))
+
+
 def _sanet_epochs_for_episodes(name: str, run: dict[str, Any], main_run: dict[str, Any],
                                runs: dict[str, dict[str, Any]]) -> str:
     """Bullets (each with a leading newline) for a run trained for fewer epochs than the main run: beside a
     run on fewer episodes for as many more epochs (the same training steps) on the same CPU and precision, and
     beside a run on the same data (the same split) for more epochs, fold by fold over the folds both scored; ""
-    where there is neither. Otherwise both train with the same settings and network."""
-    def differs_in_epochs_only(other: dict[str, Any]) -> bool:
-        ours, theirs = _filled_train_settings(run), _filled_train_settings(other)
-        return (run["settings"]["ablation"] == other["settings"]["ablation"] == "none"
-                and {**ours, "max_epochs": 0} == {**theirs, "max_epochs": 0} and _sanet_network(run) == _sanet_network(other)
-                and _sanet_data(run)[1:] == _sanet_data(other)[1:])
-
+    where there is neither. Otherwise both train alike (:func:`_sanet_same_recipe`)."""
     def scored(report: dict[str, Any], folds: int) -> str:  # mean X / Y / Z / theta / action over its first folds
         return " / ".join(f"{np.mean(report['per_fold_accuracy_percent'][head][:folds]):.2f}" for head in SANET_HEADS)
 
@@ -1538,7 +1542,7 @@ def _sanet_epochs_for_episodes(name: str, run: dict[str, Any], main_run: dict[st
         return ""
     text = ""
     for other_name, other in runs.items():
-        if other_name == name or not differs_in_epochs_only(other):
+        if other_name == name or not _sanet_same_recipe(run, other, but_epochs=True):
             continue
         other_epochs, other_episodes = other["settings"]["train"]["max_epochs"], _sanet_data(other)[0]
         if (other_episodes < episodes and other_episodes * other_epochs == episodes * epochs
@@ -1547,16 +1551,28 @@ def _sanet_epochs_for_episodes(name: str, run: dict[str, Any], main_run: dict[st
                      f" {other_epochs} epochs against {episodes} for {epochs}), on the same CPU in the same precision,"
                      f" each on its data's own split: X / Y / Z / theta / action {_mean_accuracy_text(run)} over"
                      f" {run['folds_run']} fold(s) against {_mean_accuracy_text(other)} over {other['folds_run']}"
-                     f" ({scored(other, run['folds_run'])} over its first {run['folds_run']}); its epochs took"
-                     f" {minutes(run['train_seconds'] / run['folds_run'])} a fold against"
+                     + (f" ({scored(other, run['folds_run'])} over its first {run['folds_run']})"
+                        if other["folds_run"] > run["folds_run"] else "")
+                     + f"; this run's epochs took {minutes(run['train_seconds'] / run['folds_run'])} a fold against"
                      f" {minutes(other['train_seconds'] / other['folds_run'])}.")
         both = min(run["folds_run"], other["folds_run"])
-        if (other_episodes == episodes and other_epochs > epochs and _sanet_data(other) == _sanet_data(run)
-                and other["settings"]["seed"] == run["settings"]["seed"] and both):
+        same_split = [other["settings"][key] == run["settings"][key] for key in ("seed", "folds")] + [
+            Path(other["settings"]["data"]).name == Path(run["settings"]["data"]).name]
+        if other_episodes == episodes and other_epochs > epochs and all(same_split) and both:
             text += (f"\n- The same folds (the same data and split) trained for {other_epochs} epochs (`{other_name}`"
                      f"{'' if _sanet_same_machine(run, other) else ',' + _sanet_trained_on(other)}): over folds"
                      f" 1-{both}, X / Y / Z / theta / action {scored(run, both)} against {scored(other, both)}.")
     return text
+
+
+def _brightness_note(run: dict[str, Any]) -> str:
+    """" Training scales RGB by a factor drawn from [a, b]..." for a run trained with the lighting augmentation,
+    else ""."""
+    low_high = _filled_train_settings(run).get("brightness_range")
+    if not low_high:
+        return ""
+    reach = ", which reaches the dim set's halved light" if low_high[0] <= 0.5 else ""
+    return f" Training scales RGB by a factor drawn from [{low_high[0]:g}, {low_high[1]:g}]{reach}."
 
 
 def _sanet_commands_text(run: dict[str, Any]) -> str:
@@ -1673,8 +1689,8 @@ def _sanet_observer_gaps(results: Results) -> list[str]:
             "The last column counts only the steps whose frames show one action, as every training sample does. "
             "`sanet observe` and `SANetObserver` default to gap 2, whose lag is the shortest."
             f"\n- These runs' own times per observation (`mean_ms_per_observation`) range from {min(times):.1f} to"
-            f" {max(times):.1f} ms: a spread of the machine's load while they ran, not of the gap, since every gap runs"
-            " the same network on inputs of the same size. The time goal is judged on the run above alone."]
+            f" {max(times):.1f} ms, not a spread of the gap (every gap runs the same network on inputs of the same"
+            " size), likely of the machine's load while they ran. The time goal is judged on the run above alone."]
 
 
 SECTIONS: tuple[Callable[[Results], str], ...] = (_header, _environment, _ik_step, _oracle, _dqn, _detector, _mapping,

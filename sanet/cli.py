@@ -214,8 +214,8 @@ def _record_episode(frames: int, seed: int, camera) -> dict:
 
 def _refuse_training_episodes(observer, model: str, shards: list[Path], folder: Path | None, seed: int) -> None:
     """``sanet observe`` on an episode the model trained on would report its fit, not its agreement: refused,
-    for a model whose checkpoint names its training episodes (``SANetObserver.training_episode_seeds``)."""
-    from kukapick.sanet.recording import dataset_settings, episode_seed
+    where the model's training episodes are known (``SANetObserver.training_episode_seeds``)."""
+    from kukapick.sanet.recording import dataset_settings, episode_seed, shard_index
 
     trained = observer.training_episode_seeds
     if trained is None:
@@ -227,10 +227,13 @@ def _refuse_training_episodes(observer, model: str, shards: list[Path], folder: 
         return
     data_seed = dataset_settings(folder)["seed"]
     for shard in shards:
-        index = re.fullmatch(r"episode_(\d+)", shard.stem)
-        if index and episode_seed(data_seed, int(index[1])) in trained:
+        index = shard_index(shard)
+        if index is None:  # which episode it holds is then unknown
+            raise ValueError(f"--shard {shard}: not named as `kukapick sanet dataset` names its episodes "
+                             "(episode_NNNNN.npz), so whether it is one of the model's training episodes is unknown")
+        if episode_seed(data_seed, index) in trained:
             raise ValueError(f"--shard {shard} is an episode of {model}'s training data (episode seed "
-                             f"{episode_seed(data_seed, int(index[1]))}, of {trained.start}-{trained.stop - 1}): observe "
+                             f"{episode_seed(data_seed, index)}, of {trained.start}-{trained.stop - 1}): observe "
                              "a test set's episodes (`kukapick sanet dataset` with another --seed)")
 
 
@@ -367,7 +370,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
                          help="episode shards of one dataset; by default a new episode is recorded")
     # no defaults here: both are refused with --shard (see _observe)
     observe.add_argument("--seed", type=_seed, help=f"the new episode's seed (default {OBSERVE_SEED}); dataset episodes"
-                         " use --seed * 100003 + index, and the model's own training episodes are refused")
+                         " use --seed * 100003 + index; the model's own training episodes are refused where its checkpoint or run"
+                         " folder names its data")
     observe.add_argument("--frames", type=int, help=f"the new episode's frames (default {OBSERVE_FRAMES})")
     observe.add_argument("--gap", type=int, default=2,
                          help="frames t-2g, t-g, t (2-6); the estimate lags an action change by up to 2g steps")

@@ -305,10 +305,11 @@ def _prepared_test_sets(train_data: Path, test_sets: Sequence[Path], seed: int
         test_episodes = episode_seeds(test_set)
         shared = range(max(test_episodes.start, training_episodes.start), min(test_episodes.stop, training_episodes.stop))
         if shared:
+            seeds = f"{shared.start}" if len(shared) == 1 else f"{shared.start}-{shared.stop - 1}"
             raise ValueError(f"{test_set} (--seed {dataset_settings(test_set)['seed']}) holds {len(shared)} of the "
-                             f"episodes of {train_data} (--seed {training_seed}): episode seeds {shared.start}-"
-                             f"{shared.stop - 1}, the same motion and labels (at most the light or a patch differs);"
-                             " record the test set with another --seed")
+                             f"episodes of {train_data} (--seed {training_seed}): episode seed(s) {seeds}, driven as"
+                             " those were (the same motion and labels where the settings match; at most the light or"
+                             " a patch differs); record the test set with another --seed")
         prepared[Path(test_set).name] = (Path(test_set), shards, samples, camera)
     return prepared
 

@@ -27,7 +27,7 @@ import json
 import shutil
 import tempfile
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 from pathlib import Path
 
 import cv2
@@ -325,7 +325,7 @@ class InputCache:
         # again by other code. The phase I constants: inputs computed otherwise.
         phase_one = [CROP_MIN_PX, CROP_FACTOR, DEPTH_SCALE_M, BOX_DEPTH_PERCENTILES, GRIPPER_SURFACE_PERCENTILE, INPUTS_VERSION]
         key = hashlib.sha256(json.dumps([[(Path(path).name, Path(path).stat().st_size) for path in shards],
-                                         [(s.shard, s.frames, s.labels, s.tcp_m) for s in samples],
+                                         [astuple(sample) for sample in samples],
                                          dataset_settings(data), BOX_GEOMETRY_SIZE, cls.ARRAYS, TARGET_SIZE, phase_one]
                                         ).encode()).hexdigest()
         meta = folder / "meta.json"

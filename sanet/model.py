@@ -24,8 +24,8 @@ phase I's box geometry (:func:`kukapick.sanet.inputs.box_geometry`: centre, size
 percentiles, and the extent of the gripper's surface back-projected into world metres) into the
 intercept branch and the state heads. The ``no_box_geometry`` ablation drops it; beside the vote
 branch it adds little: on fold 1 of 6000 episodes of 12 frames (both with the dense vote loss of the time)
-X, Y, Z came out within 0.2 points of the full model's with each fold's vote sharpness calibrated, as in
-the main table, and Z a point lower as trained (``docs/RESULTS.md``'s ablation table).
+X, Y, Z came out within 0.3 points of the full model's, as trained and with the vote sharpness calibrated as
+in the main table (``docs/RESULTS.md``'s ablation table, ``docs/results/sanet_ablations.json``).
 
 A third addition, for the precision the grid cells need (the thesis's 95% on 9 cm cells means the
 TCP to about 4 mm): the *vote branch* (:class:`PointVotes`) looks at frame t's crop with the world
@@ -190,8 +190,9 @@ class PointVotes(nn.Module):
     scales and shifts each channel of the dilated convolutions' inputs (FiLM, Perez et al.
     2018): the offset from a pixel to the TCP depends on the gripper's whole pose, and with that
     context X, Y and Z gained 1.6-4.2 points each on fold 1 of 3000 episodes of 12 frames (8 epochs,
-    dilations 2 and 4, against either of two full-model runs so trained) and 0.9-1.8 on fold 1 of 6000
-    (``--ablation no_vote_heading`` in ``docs/RESULTS.md``'s ablation tables, as trained). The modulation starts at zero, so an untrained branch
+    dilations 2 and 4, against either of two full-model runs so trained) and 0.6-2.2 on fold 1 of 6000
+    (both with the dense vote loss of the time; ``--ablation no_vote_heading`` in ``docs/RESULTS.md``'s
+    ablation tables, as trained). The modulation starts at zero, so an untrained branch
     votes as it would without it. For the same reason each vote sees about the whole crop: the third
     dilated convolution (dilation 8) widens a vote's view from 27 to 59 of the crop's pixels, and on
     fold 1 of 3000 episodes of 12 frames it cut the voted TCP's held-out error from 6.0 / 6.0 / 8.0 mm to

@@ -24,9 +24,10 @@ import torch
 
 from kukapick.envs.camera import Camera
 from kukapick.envs.kuka_pick_env import ACTION_NAMES
-from kukapick.io import write_bytes_atomic
+from kukapick.io import read_json, write_bytes_atomic
 from kukapick.sanet.inputs import make_inputs
 from kukapick.sanet.labels import HEAD_NAMES, HEADING_NAMES
+from kukapick.sanet.recording import episode_seeds
 from kukapick.sanet.train import checkpoint_camera, load_model
 
 
@@ -40,6 +41,17 @@ class StepEstimate:
     z: int
     theta: int
     action: int
+
+
+def training_episode_seeds(model_path: Path, checkpoint: dict) -> range | None:
+    """The episode seeds (:func:`kukapick.sanet.recording.episode_seed`) of a model's training data: as its
+    checkpoint records them, or for one saved before it did, its run's data folder's (``RUN/settings.json``
+    beside ``RUN/fold_k/model.pt``) where that folder is here; else None."""
+    if "episode_seeds" in checkpoint:
+        return range(*checkpoint["episode_seeds"])
+    settings_path = model_path.parent.parent / "settings.json"
+    data = Path(read_json(settings_path).get("data", "")) if settings_path.is_file() else None
+    return episode_seeds(data) if data and (data / "dataset.json").is_file() else None
 
 
 class SANetObserver:
@@ -59,9 +71,7 @@ class SANetObserver:
                              f"the camera renders {self.camera.width} x {self.camera.height}")
         self.gap = gap
         self.device = device
-        #: The episode seeds (:func:`kukapick.sanet.recording.episode_seed`) of the model's training data, for
-        #: a checkpoint that records them (trained since they were saved with the weights); else None.
-        self.training_episode_seeds = range(*checkpoint["episode_seeds"]) if "episode_seeds" in checkpoint else None
+        self.training_episode_seeds = training_episode_seeds(Path(model_path), checkpoint)
 
     def estimate(self, rgb: np.ndarray, depth_mm: np.ndarray, boxes_xyxy: np.ndarray, step: int) -> StepEstimate:
         """The estimate at ``step`` from an episode's frames ``rgb (T, H, W, 3)``, ``depth_mm (T, H, W)``

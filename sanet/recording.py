@@ -11,9 +11,9 @@ Two drivers move the arm (``kukapick sanet dataset``):
 
 A random episode keeps one gripper pose (heading, tilt, roll, finger opening) throughout, so the
 number of episodes, not of frames, is how many poses the data shows: at the same number of samples
-(the same training time), 2400 episodes of 12 frames beat 600 of 40 on all five heads over 5 folds each
-(the ablation tables of ``docs/RESULTS.md``; the 600-episode run predates the vote branch's heading
-context, so the networks differ too).
+(the same training time), 2400 episodes of 12 frames beat 600 of 40 on X, Y, Z and theta by 1.9-8.8
+points over 5 folds each, the action level (the ablation tables of ``docs/RESULTS.md``; the 600-episode run
+predates the vote branch's heading context, so the networks differ too).
 
 A frame's action label is what the arm *visibly did* since the previous frame: the commanded action
 when the TCP moved at least half a step along its axis, ``stop`` (0) when it stayed within 5 mm, and
@@ -33,6 +33,7 @@ import hashlib
 import json
 import math
 import multiprocessing
+import re
 import zipfile
 import zlib
 from collections.abc import Callable, Sequence
@@ -425,6 +426,12 @@ def shard_path(root: Path, index: int) -> Path:
     return Path(root) / f"episode_{index:05d}.npz"
 
 
+def shard_index(path: Path) -> int | None:
+    """The episode index a shard's name (:func:`shard_path`) gives, or None for a file not so named."""
+    match = re.fullmatch(r"episode_(\d+)\.npz", Path(path).name)
+    return int(match[1]) if match else None
+
+
 def write_shard(path: Path, arrays: dict[str, np.ndarray]) -> None:
     save_atomic(lambda temporary: np.savez_compressed(temporary, **arrays), path)
 
@@ -473,8 +480,8 @@ def record_dataset(out: Path, episodes: int, seed: int, config: RecordingConfig,
     ``dataset.json``; returns that manifest. ``workers`` processes record at once, each with its own
     :class:`EpisodeRecorder`; episode ``k``'s seed depends only on ``k``, so the shards are the same
     for any number of workers."""
-    if episodes < 1:
-        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    if not 1 <= episodes < EPISODE_SEED_STRIDE:  # beyond, its episodes would be the next --seed's
+        raise ValueError(f"episodes must be in 1..{EPISODE_SEED_STRIDE - 1}, got {episodes}")
     if seed < 0:  # numpy's generators take no negative seed
         raise ValueError(f"seed must not be negative, got {seed}")
     if workers < 1:

@@ -265,11 +265,20 @@ def test_a_run_on_more_episodes_for_fewer_epochs_sits_beside_the_same_steps_and_
     assert ("- The same training steps on fewer episodes (`runs/peer`: 6000 episodes for 6 epochs against 12000 for 3),"
             " on the same CPU in the same precision, each on its data's own split: X / Y / Z / theta / action 91.00 / 91.00"
             f" / 91.00 / 91.00 / 91.00 over 2 fold(s) against {report._mean_accuracy_text(peer)} over 5 ({peer_first_two}"
-            " over its first 2); its epochs took 33 min 20 s a fold against 16 min 40 s.") in page
+            " over its first 2); this run's epochs took 33 min 20 s a fold against 16 min 40 s.") in page
     assert ("- The same folds (the same data and split) trained for 6 epochs (`runs/longer`, on Intel(R) Xeon(R) Processor"
             " @ 2.00GHz, in float32): over folds 1-2, X / Y / Z / theta / action 91.00 / 91.00 / 91.00 / 91.00 / 91.00"
             " against 95.00 / 95.00 / 95.00 / 95.00 / 95.00.") in page
     assert page.count("- The same training steps on fewer episodes") == 1  # only for the run with fewer epochs
+    for key, value in (("folds", 10), ("data", "/data/other_big")):  # another split: no fold-by-fold bullet
+        split_apart = json.loads(json.dumps(longer))
+        split_apart["settings"][key] = value
+        _edit(root, "sanet_quick.json", only(("runs/wider", wider), ("runs/peer", peer), ("runs/longer", split_apart)))
+        assert "The same folds (the same data and split)" not in report.results_markdown(root), key
+    peer["folds_run"] = 2  # as many folds as this run: no mean over the peer's first folds
+    _edit(root, "sanet_quick.json", only(("runs/wider", wider), ("runs/peer", peer)))
+    assert f"over 2 fold(s) against {report._mean_accuracy_text(peer)} over 2; this run's epochs" in report.results_markdown(root)
+    peer["folds_run"] = 5
     longer["cpu"] = "AMD EPYC"  # on the same CPU as well: where it ran goes unsaid
     peer["cpu"] = "Intel(R) Xeon(R) Processor @ 2.00GHz"  # and the peer elsewhere: its steps' time says nothing here
     _edit(root, "sanet_quick.json", only(("runs/wider", wider), ("runs/peer", peer), ("runs/longer", longer)))
@@ -778,7 +787,7 @@ def test_sanet_observer_gap_table_reads_each_gaps_report(root: Path):
     assert "for g in 2 4; do kukapick sanet observe --model runs/r/fold_0/model.pt --shard test_normal/episode_*.npz" in page
     assert page.index("| 2 (t-4, t-2, t) | 95.0 | 90.0 | 92.0 | 100.0 | 90.0 | 99.0 (1000 of 1440 steps) |") \
         < page.index("| 4 (t-8, t-4, t) | 95.0 | 90.0 | 92.0 | 100.0 | 70.0 | 99.0 (1000 of 1280 steps) |")
-    assert "own times per observation (`mean_ms_per_observation`) range from 9.5 to 120.0 ms: a spread of the machine's" in page
+    assert "own times per observation (`mean_ms_per_observation`) range from 9.5 to 120.0 ms, not a spread of the gap" in page
 
 
 def test_the_training_step_benchmark_projects_the_main_runs_steps_onto_its_cpu(root: Path):

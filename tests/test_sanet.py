@@ -488,8 +488,9 @@ def test_two_workers_record_the_same_shards_as_one(tiny_dataset, tmp_path):
         assert all(np.array_equal(a[name], b[name]) for name in a), one.name
     with pytest.raises(ValueError, match="workers must be at least 1"):
         record_dataset(tmp_path / "none", 1, seed=3, config=config, workers=0)
-    with pytest.raises(ValueError, match="episodes must be at least 1, got 0"):
-        record_dataset(tmp_path / "none", 0, seed=3, config=config)
+    for episodes in (0, 100_003):  # at the stride, the last episode would be --seed 4's first
+        with pytest.raises(ValueError, match=f"episodes must be in 1..100002, got {episodes}"):
+            record_dataset(tmp_path / "none", episodes, seed=3, config=config)
     with pytest.raises(ValueError, match="seed must not be negative, got -1"):
         record_dataset(tmp_path / "none", 1, seed=-1, config=config)
     assert not (tmp_path / "none").exists()
@@ -1048,12 +1049,12 @@ def test_sanet_baseline_scores_the_centroid_alone_on_each_set(tiny_dataset, tiny
     assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(tiny_test_set), str(other)]) == 2
     assert f"test sets share a folder name (test_normal: {tiny_test_set}, {other})" in capsys.readouterr().err
     assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(root)]) == 2  # its own episodes
-    assert (f"{root} (--seed 3) holds 4 of the episodes of {root} (--seed 3): episode seeds 300009-300012"
+    assert (f"{root} (--seed 3) holds 4 of the episodes of {root} (--seed 3): episode seed(s) 300009-300012"
             in capsys.readouterr().err)
     # Another seed's episodes meet these once a set holds more episodes than the stride (here 3: 9-12 and 12-13)
     monkeypatch.setattr("kukapick.sanet.recording.EPISODE_SEED_STRIDE", 3)
     assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(tiny_test_set)]) == 2
-    assert f"{tiny_test_set} (--seed 4) holds 1 of the episodes of {root} (--seed 3): episode seeds 12-12" in capsys.readouterr().err
+    assert f"{tiny_test_set} (--seed 4) holds 1 of the episodes of {root} (--seed 3): episode seed(s) 12, driven" in capsys.readouterr().err
 
 
 def test_a_confusion_row_without_samples_is_nan_not_zeros():
@@ -1292,6 +1293,20 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tiny_test_set, tmp
     assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--seed", "300012", "--frames", "5",
                  "--out", str(tmp_path / "fit.csv")]) == 2
     assert "--seed 300012 is episode 3 of " in capsys.readouterr().err and not (tmp_path / "fit.csv").exists()
+    renamed = tmp_path / "renamed"  # a test set's episode under another name: which episode it is is unknown
+    _copy_dataset(tiny_test_set, renamed)
+    (renamed / "episode_00000.npz").rename(renamed / "first.npz")
+    assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--shard", str(renamed / "first.npz"),
+                 "--out", str(tmp_path / "fit.csv")]) == 2
+    assert "first.npz: not named as `kukapick sanet dataset` names its episodes" in capsys.readouterr().err
+    # a checkpoint saved before it recorded its data's episodes: its run's settings.json names the data
+    checkpoint = torch.load(run / "fold_0" / "model.pt", weights_only=True)
+    assert checkpoint.pop("episode_seeds") == [300009, 300013]
+    torch.save(checkpoint, run / "fold_0" / "model.pt")
+    assert SANetObserver(run / "fold_0" / "model.pt").training_episode_seeds == range(300009, 300013)
+    (tmp_path / "moved").mkdir()
+    shutil.copy(run / "fold_0" / "model.pt", tmp_path / "moved" / "model.pt")
+    assert SANetObserver(tmp_path / "moved" / "model.pt").training_episode_seeds is None  # no run beside it: unknown
     (tmp_path / "elsewhere").mkdir()
     shutil.copy(list_shards(root)[0], tmp_path / "elsewhere" / "episode_00000.npz")
     assert main(["sanet", "observe", "--model", str(run / "fold_0" / "model.pt"), "--shard", str(list_shards(root)[0]),
