@@ -1251,7 +1251,7 @@ Held-out accuracy (%), the shape of the thesis's Table 4.3 (± the folds' sample
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
-- {time_text}; goal under 45 minutes for the quick preset: {time_goal_text}."""
+- {time_text}; goal under 45 minutes for the quick preset: {time_goal_text}.{_sanet_cache_text(run)}"""
              + _sanet_step_benchmarks(results)
              + _sanet_allocator_comparison(results.get("sanet_allocator.json"))
              + ("" if "fold_seeds" in run else "\n- This run was trained before each fold's initial weights had a seed"
@@ -1494,7 +1494,7 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
-- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds{_sanet_commands_text(run)}{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.""" + (f"\n-{tcp_errors}" if tcp_errors else "") + _sanet_pose_errors(run) \
+- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds{_sanet_commands_text(run)}{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.{_sanet_cache_text(run)}""" + (f"\n-{tcp_errors}" if tcp_errors else "") + _sanet_pose_errors(run) \
         + _sanet_epochs_for_episodes(name, run, main_run, {main_name: main_run} | (later_runs or {})) \
         + _later_run_robustness(run, main_run, main_robustness, baseline) \
         + (_sanet_like_for_like(name, run, main_run, later_runs) if flags and machine else "")
@@ -1573,6 +1573,19 @@ def _brightness_note(run: dict[str, Any]) -> str:
         return ""
     reach = ", which reaches the dim set's halved light" if low_high[0] <= 0.5 else ""
     return f" Training scales RGB by a factor drawn from [{low_high[0]:g}, {low_high[1]:g}]{reach}."
+
+
+def _sanet_cache_text(run: dict[str, Any]) -> str:
+    """The size of the phase I input cache a run read and its build time, as ``sanet train`` reported them
+    (runs trained before it did so report none: "")."""
+    cache = run.get("input_cache", {})
+    if "bytes" not in cache:
+        return ""
+    size = f"{cache['bytes'] / 1e9:.1f} GB for {cache['samples']} samples ({cache['bytes'] / 1e6 / cache['samples']:.2f} MB a sample)"
+    built = (f", built in {minutes(cache['build_seconds'])} on {cache['cpu']}"
+             + (", within the training time" if cache["built_by_this_command"] else " by an earlier command")
+             if "build_seconds" in cache else "")
+    return f" Phase I's input cache (`DATA/.sanet_cache/`): {size}{built}."
 
 
 def _sanet_commands_text(run: dict[str, Any]) -> str:

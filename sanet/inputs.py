@@ -26,6 +26,7 @@ import hashlib
 import json
 import shutil
 import tempfile
+import time
 from collections.abc import Iterator, Sequence
 from dataclasses import astuple, dataclass
 from pathlib import Path
@@ -38,6 +39,7 @@ from tqdm import tqdm
 
 from kukapick.envs.camera import Camera
 from kukapick.io import read_json
+from kukapick.machine import cpu_model
 from kukapick.sanet.labels import HEAD_NAMES
 from kukapick.sanet.recording import LABEL_FIELDS, dataset_camera, dataset_settings, load_shard, occlude_gripper
 from kukapick.sanet.settings import GAP_RANGE
@@ -300,8 +302,12 @@ class InputCache:
 
     ARRAYS = ("frames", "crops", "geometry", "points")
 
-    def __init__(self, folder: Path) -> None:
+    def __init__(self, folder: Path, built: bool = False) -> None:
         self.folder = Path(folder)
+        self.built = built  # by the :meth:`build` that returned it, not found built
+        #: ``meta.json``: the samples' ``key`` and count and, for caches built since it was recorded, the
+        #: build's ``build_seconds`` (s), ``bytes`` (the arrays' size on disk) and ``cpu``
+        self.meta = read_json(self.folder / "meta.json")
         for name in self.ARRAYS:
             setattr(self, name, np.load(self.folder / f"{name}.npy", mmap_mode="r"))
         with np.load(self.folder / "labels.npz") as small:
@@ -338,15 +344,19 @@ class InputCache:
             for stale in folder.parent.glob(f"{folder.name}.partial.*"):  # a killed build's: none other runs now
                 shutil.rmtree(stale, ignore_errors=True)
             partial = Path(tempfile.mkdtemp(prefix=f"{folder.name}.partial.", dir=folder.parent))
+            started = time.perf_counter()
             try:
                 cls._write(partial, shards, samples, frame_hw, crop_hw, camera, detection, progress, occluded)
             except BaseException:  # an interrupt or a bad shard leaves no half-written folder behind
                 shutil.rmtree(partial, ignore_errors=True)
                 raise
-            (partial / "meta.json").write_text(json.dumps({"key": key, "samples": len(samples)}))
+            size_bytes = sum(path.stat().st_size for path in partial.iterdir())
+            (partial / "meta.json").write_text(json.dumps({
+                "key": key, "samples": len(samples), "build_seconds": time.perf_counter() - started,
+                "bytes": size_bytes, "cpu": cpu_model()}))
             shutil.rmtree(folder, ignore_errors=True)
             partial.rename(folder)
-            return cls(folder)
+            return cls(folder, built=True)
 
     @classmethod
     def _write(cls, partial: Path, shards: Sequence[Path], samples: Sequence[Sample], frame_hw: tuple[int, int],

@@ -319,7 +319,7 @@ def score_fold(fold_dir: Path, validation: Iterable, test: Iterable, device: str
 #: What ``sanet train`` records in ``report.json`` about its own commands beside the folds' summary
 #: (:func:`train_sanet`); :func:`calibrate_run` keeps them.
 RUN_METADATA_KEYS = ("wall_seconds", "commands", "untimed_folds", "untimed_commands", "torch_threads", "cpu",
-                     "compiled_step", "kept_freed_memory", "fold_seeds")
+                     "compiled_step", "kept_freed_memory", "fold_seeds", "input_cache")
 
 
 def read_report(run: Path) -> dict:
@@ -567,6 +567,9 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     report["fold_seeds"] = [fold_seed(seed, fold) for fold in range(len(fold_results))]  # each fold's initial weights
     report["compiled_step"] = compile_step
     report["kept_freed_memory"] = kept_freed_memory
+    # phase I's inputs: their size, and how long they took to build (this command's time if it built them)
+    report["input_cache"] = {key: cache.meta[key] for key in ("samples", "bytes", "build_seconds", "cpu")
+                             if key in cache.meta} | {"built_by_this_command": cache.built}
     write_json_atomic(report_path, report)
     running_path.unlink()
     return report

@@ -111,6 +111,15 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     run["fold_seeds"] = [0, 1]
     (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
     assert "initial weights had a seed" not in report.results_markdown(root)
+    assert "input cache" not in report.results_markdown(root)  # a run trained before sanet train reported its cache
+    run["input_cache"] = {"samples": 100, "bytes": 35e6, "build_seconds": 95.0, "cpu": "AMD EPYC", "built_by_this_command": True}
+    (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
+    assert ("**met**. Phase I's input cache (`DATA/.sanet_cache/`): 0.0 GB for 100 samples (0.35 MB a sample), built in"
+            " 1 min 35 s on AMD EPYC, within the training time.") in report.results_markdown(root)
+    run["input_cache"]["built_by_this_command"] = False
+    (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
+    assert "built in 1 min 35 s on AMD EPYC by an earlier command." in report.results_markdown(root)
+    del run["input_cache"]
     run["commands"] = [{"folds_trained": 1, "wall_seconds": 400.0}, {"folds_trained": 1, "wall_seconds": 260.0}]  # resumed
     (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
     assert ("Training time 11 min 0 s for the 2 folds in 2 `sanet train` commands (fold 1 in 6 min 40 s, fold 2 in 4 min 20 s),"

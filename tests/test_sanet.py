@@ -777,8 +777,12 @@ def test_the_input_cache_matches_the_shard_stream_and_is_reused(tiny_dataset):
     cache = InputCache.build(root, shards, samples, TINY["frame_hw"], TINY["crop_hw"], progress=False)
     meta = cache.folder / "meta.json"
     built_ns = meta.stat().st_mtime_ns
-    assert InputCache.build(root, shards, samples, **TINY, progress=False).folder == cache.folder
+    reused = InputCache.build(root, shards, samples, **TINY, progress=False)
+    assert reused.folder == cache.folder and cache.built and not reused.built
     assert meta.stat().st_mtime_ns == built_ns                      # same samples: reused, not rebuilt
+    arrays_bytes = sum(path.stat().st_size for path in cache.folder.iterdir() if path.name != "meta.json")
+    assert reused.meta["bytes"] == arrays_bytes and reused.meta["samples"] == len(samples)
+    assert reused.meta["build_seconds"] > 0 and reused.meta["cpu"]
     rows = np.arange(0, len(samples), 2)
     for use_depth in (True, False):
         direct = next(iter(ShardStream(shards, [samples[i] for i in rows], 64, camera=dataset_camera(root),
@@ -1104,6 +1108,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tiny_test_set, tmp
     assert report["settings"]["train"]["lr"] == 0.002 and report["compiled_step"] is False
     assert report["kept_freed_memory"] is sys.platform.startswith("linux")  # glibc keeps the steps' freed memory
     assert report["cpu"] == cpu_model() and report["fold_seeds"] == [0, 1]  # the CPU of the times; the folds' seeds
+    assert report["input_cache"]["samples"] == report["samples"] and report["input_cache"]["bytes"] > 0
     # a resumed run's fold starts from the draw an uninterrupted run gave it, and trains to the same weights
     assert not (run / "command_running.json").exists() and "untimed_commands" not in report  # it ran to its end
     resumed = tmp_path / "resumed"
@@ -1113,6 +1118,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tiny_test_set, tmp
     resumed_report = json.loads((resumed / "report.json").read_text())  # fold 1 came with no report: untimed
     assert resumed_report["untimed_folds"] == 1 and [command["folds_trained"] for command in resumed_report["commands"]] == [1]
     assert resumed_report["untimed_commands"] == 1 and not (resumed / "command_running.json").exists()
+    assert resumed_report["input_cache"]["built_by_this_command"] is False  # the first command's cache
     weights = [torch.load(folder / "fold_1" / "model.pt", weights_only=True)["state_dict"] for folder in (run, resumed)]
     assert all(torch.equal(weights[0][name], weights[1][name]) for name in weights[0])
     # a finished fold of another split (the dataset grew since) is not mixed into the report
