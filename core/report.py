@@ -1114,7 +1114,23 @@ def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_ro
                + "".join(f" (`{name}`: the distractor condition's command as it now records, the look-alike at rest)"
                          for name in new if _distractor_at_rest(scores[name])) if new else "")
             + ":\n\n"
-            + table(["", *SANET_HEADS], rows))
+            + table(["", *SANET_HEADS], rows)
+            + "".join(_fresh_normal_set_text(name, scores[name], run) for name in new))
+
+
+def _fresh_normal_set_text(name: str, result: dict[str, Any], run: dict[str, Any]) -> str:
+    """For a normal-condition robustness set the main run was not scored on, where the run trained on data of
+    ``--seed 0`` (that of the recordings on whose fold 1 the ablations and sweeps chose the design and the
+    preset): a paragraph saying what the set checks; "" otherwise."""
+    recording = result.get("recording") or {}
+    if recording.get("config", {}).get("condition") != "normal" or run.get("recording_seed") != 0:
+        return ""
+    episodes = f"{result['episodes']} episodes" if "episodes" in result else "episodes"
+    return (f"\n\n`{name}` is {episodes} of {recording['config']['frames_per_episode']} frames recorded with"
+            f" `--seed {recording['seed']}` in the normal condition ({result['samples']} samples). The held-out folds"
+            " are episodes of the `--seed 0` recordings, on whose fold 1 the ablations and sweeps chose the network's"
+            " design and the preset: each fold's score is its own model's on episodes it never saw, but the choice"
+            " among designs was made on such scores. No choice was made on this set's episodes.")
 
 
 def _distractor_at_rest(result: dict[str, Any]) -> bool:

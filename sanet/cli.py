@@ -124,6 +124,7 @@ def _eval(args: argparse.Namespace) -> int:
         recorded = dataset_settings(Path(report["settings"]["data"]))
         payload["runs"][run]["recording"] = recorded["config"] | {"image_size": [recorded["camera"]["width"],
                                                                                  recorded["camera"]["height"]]}
+        payload["runs"][run]["recording_seed"] = recorded["seed"]
     if len(reports) > 1:
         rows = {f"{run}: {report['settings']['ablation']}, {report['episodes']} episodes ({report['folds_run']} fold{'s' if report['folds_run'] > 1 else ''})":
                 report["per_fold_accuracy_percent"] for run, report in reports.items()}

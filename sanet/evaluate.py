@@ -265,7 +265,7 @@ def robustness(run: Path, test_sets: Sequence[Path], device: str = "cpu",
 
 def centroid_robustness(train_data: Path, test_sets: Sequence[Path], seed: int = 0,
                         calibration_episodes: int = CENTROID_CALIBRATION_EPISODES) -> dict[str, dict]:
-    """Per test set: its sample count, how it was recorded and the centroid baseline's accuracy
+    """Per test set: its sample and episode counts, how it was recorded and the centroid baseline's accuracy
     (``centroid``), the baseline calibrated on ``train_data``'s first episodes; the samples are those
     :func:`index_samples` draws with ``seed`` (a run's seed: the samples its fold models are scored on)."""
     return _centroid_scores(train_data, _prepared_test_sets(train_data, test_sets, seed), calibration_episodes)
@@ -317,11 +317,11 @@ def _prepared_test_sets(train_data: Path, test_sets: Sequence[Path], seed: int
 def _centroid_scores(train_data: Path, prepared: dict[str, tuple[Path, list[Path], list[Sample], Camera]],
                      calibration_episodes: int) -> dict[str, dict]:
     """The centroid baseline, calibrated on ``train_data``'s first episodes, on each prepared test set: its
-    sample count, how it was recorded and the baseline's accuracy (``centroid``)."""
+    sample and episode counts, how it was recorded and the baseline's accuracy (``centroid``)."""
     tracker = CentroidTracker.calibrate(list_shards(train_data)[:calibration_episodes], dataset_camera(train_data))
     results = {}
     for name, (folder, shards, samples, camera) in prepared.items():
         baseline = accuracy_percent(*centroid_predictions(replace(tracker, camera=camera), shards, samples))
-        results[name] = {"samples": len(samples), "recording": dataset_settings(folder),
+        results[name] = {"samples": len(samples), "episodes": len(shards), "recording": dataset_settings(folder),
                          "centroid": {head: [baseline[head]] for head in HEAD_NAMES}}
     return results

@@ -910,3 +910,26 @@ def test_the_rgb_only_note_says_whether_the_corrected_ablation_was_run():
     assert report._rgb_only_note({"old": run(None)}).endswith("the corrected ablation has not been run again yet.")
     assert report._rgb_only_note({"old": run(None), "new": run(True)}).endswith(
         "an RGB-only row without that label is the corrected ablation (`new`).")
+
+
+def test_a_fresh_normal_set_of_a_run_on_seed_0_data_says_no_choice_was_made_on_it(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    main_name = main_json["main_run"]
+    heads = next(iter(main_json["robustness"].values()))["sanet"]
+    note = ("`test_normal500` is 500 episodes of 12 frames recorded with `--seed 5` in the normal condition (4000"
+            " samples). The held-out folds are episodes of the `--seed 0` recordings")
+
+    def add(data, recording_seed=0, condition="normal"):
+        again = json.loads(json.dumps(data["runs"][main_name])) | {"recording_seed": recording_seed}
+        again["robustness"] = {"test_normal500": {
+            "samples": 4000, "episodes": 500, "sanet": {head: [97.0] for head in heads},
+            "centroid": {head: [11.1] for head in heads},
+            "recording": {"seed": 5, "config": {"condition": condition, "frames_per_episode": 12}}}}
+        data["runs"]["runs/again"] = again
+    _edit(root, "sanet_quick.json", add)
+    section = report.results_markdown(root)
+    section = section[section.index("--out runs/again"):]
+    assert note in section[:section.index("###")] and "No choice was made on this set's episodes." in section
+    for other in ({"recording_seed": 7}, {"condition": "dim"}):  # other training data; not the normal condition
+        _edit(root, "sanet_quick.json", lambda data: add(data, **other))
+        assert note not in report.results_markdown(root)

@@ -1188,6 +1188,8 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tiny_test_set, tmp
     assert re.search("larger was recorded at 480 x 240, .* at 320 x 240", capsys.readouterr().err)
     payload = json.loads((tmp_path / "eval.json").read_text())
     assert payload["runs"][str(run)]["recording"]["frames_per_episode"] == 16  # how the run's data was recorded
+    assert payload["runs"][str(run)]["recording_seed"] == json.loads((root / "dataset.json").read_text())["settings"]["seed"]
+    assert payload["runs"][str(run)]["input_cache"]["samples"] == report["samples"]  # sanet train's report, carried over
     assert payload["runs"][str(run)]["commands"] == report["commands"]        # the training's time per command
     assert payload["robustness_run"] == str(run)                              # whose fold models scored the sets
     assert payload["main_run"] == str(run)  # the first --run: the keys are written sorted, so order would not say
@@ -1228,6 +1230,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tiny_test_set, tmp
     robustness = payload["robustness"]["test_normal"]
     assert len(robustness["sanet"]["x"]) == 2 and len(robustness["centroid"]["x"]) == 1
     assert robustness["recording"] == json.loads((tiny_test_set / "dataset.json").read_text())["settings"]  # how it was made
+    assert robustness["episodes"] == len(list_shards(tiny_test_set))
     errors = json.loads((tmp_path / "eval.json").read_text())["state_errors"]
     assert payload["runs"][str(run)]["state_errors"] == errors  # each run's row holds its own
     arrays = held_out_arrays(run)
