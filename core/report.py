@@ -1121,7 +1121,7 @@ def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_ro
 def _fresh_normal_set_text(name: str, result: dict[str, Any], run: dict[str, Any]) -> str:
     """For a normal-condition robustness set the main run was not scored on, where the run trained on data of
     ``--seed 0`` (that of the recordings on whose fold 1 the ablations and sweeps chose the design and the
-    preset): a paragraph saying what the set checks; "" otherwise."""
+    preset): a paragraph saying how its episodes differ from the held-out folds'; "" otherwise."""
     recording = result.get("recording") or {}
     if recording.get("config", {}).get("condition") != "normal" or run.get("recording_seed") != 0:
         return ""
@@ -1130,7 +1130,8 @@ def _fresh_normal_set_text(name: str, result: dict[str, Any], run: dict[str, Any
             f" `--seed {recording['seed']}` in the normal condition ({result['samples']} samples). The held-out folds"
             " are episodes of the `--seed 0` recordings, on whose fold 1 the ablations and sweeps chose the network's"
             " design and the preset: each fold's score is its own model's on episodes it never saw, but the choice"
-            " among designs was made on such scores. No choice was made on this set's episodes.")
+            " among designs was made on such scores. This set's episodes are none of those (its seed is another;"
+            " `sanet eval` refuses a set whose episode seeds meet the training data's).")
 
 
 def _distractor_at_rest(result: dict[str, Any]) -> bool:
@@ -1592,16 +1593,23 @@ def _brightness_note(run: dict[str, Any]) -> str:
 
 
 def _sanet_cache_text(run: dict[str, Any]) -> str:
-    """The size of the phase I input cache a run read and its build time, as ``sanet train`` reported them
-    (runs trained before it did so report none: "")."""
-    cache = run.get("input_cache", {})
-    if "bytes" not in cache:
+    """The phase I input cache a run read: its folders, size and build time, and whether the training time
+    holds the build (the run's commands' ``cache_build_seconds``), as ``sanet train`` reported them (runs
+    trained before it did so report none: "")."""
+    cache = run.get("input_cache")
+    if not cache:
         return ""
-    size = f"{cache['bytes'] / 1e9:.1f} GB for {cache['samples']} samples ({cache['bytes'] / 1e6 / cache['samples']:.2f} MB a sample)"
-    built = (f", built in {minutes(cache['build_seconds'])} on {cache['cpu']}"
-             + (", within the training time" if cache["built_by_this_command"] else " by an earlier command")
-             if "build_seconds" in cache else "")
-    return f" Phase I's input cache (`DATA/.sanet_cache/`): {size}{built}."
+    folders = " and ".join(f"`DATA/.sanet_cache/{folder}/`" for folder in cache["folders"])
+    text = (f" Phase I's input cache ({folders}): {cache['bytes'] / 1e9:.1f} GB for {cache['samples']} samples"
+            f" ({cache['bytes'] / 1e6 / cache['samples'] / len(cache['folders']):.2f} MB a sample)")
+    if "build_seconds" in cache:
+        text += f", built in {minutes(cache['build_seconds'])} on {cache['cpu']}"
+    commands = run.get("commands", ())
+    if commands and all("cache_build_seconds" in command for command in commands):
+        building = sum(command["cache_build_seconds"] for command in commands)
+        text += (f"; {minutes(building)} of the training time went to building it" if building
+                 else "; found built, so not in the training time")
+    return text + "."
 
 
 def _sanet_commands_text(run: dict[str, Any]) -> str:

@@ -295,7 +295,7 @@ class InputCache:
     """Phase I's inputs of every sample of a dataset, computed once and memory-mapped from disk.
 
     Decoding the shards and cropping cost more than the training step itself on this CPU, again every
-    epoch; the cache (frames and crops with depth in float16, frame t's points in float32; about 0.35
+    epoch; the cache (frames and crops with depth in float16, frame t's points in float32; about 0.37
     MB a sample at the quick preset's sizes) is read back a batch at a time, so memory stays flat. It lives in
     ``DATA/.sanet_cache/<sizes>/`` and is rebuilt when the dataset's samples change.
     """
@@ -306,7 +306,7 @@ class InputCache:
         self.folder = Path(folder)
         self.built = built  # by the :meth:`build` that returned it, not found built
         #: ``meta.json``: the samples' ``key`` and count and, for caches built since it was recorded, the
-        #: build's ``build_seconds`` (s), ``bytes`` (the arrays' size on disk) and ``cpu``
+        #: build's ``build_seconds`` (s) and ``cpu``
         self.meta = read_json(self.folder / "meta.json")
         for name in self.ARRAYS:
             setattr(self, name, np.load(self.folder / f"{name}.npy", mmap_mode="r"))
@@ -315,6 +315,10 @@ class InputCache:
 
     def __len__(self) -> int:
         return len(self.labels)
+
+    def size_bytes(self) -> int:
+        """The cache's files' size on disk (bytes; its arrays are written in full)."""
+        return sum(path.stat().st_size for path in self.folder.iterdir())
 
     @classmethod
     def build(cls, data: Path, shards: Sequence[Path], samples: Sequence[Sample], frame_hw: tuple[int, int],
@@ -350,10 +354,8 @@ class InputCache:
             except BaseException:  # an interrupt or a bad shard leaves no half-written folder behind
                 shutil.rmtree(partial, ignore_errors=True)
                 raise
-            size_bytes = sum(path.stat().st_size for path in partial.iterdir())
             (partial / "meta.json").write_text(json.dumps({
-                "key": key, "samples": len(samples), "build_seconds": time.perf_counter() - started,
-                "bytes": size_bytes, "cpu": cpu_model()}))
+                "key": key, "samples": len(samples), "build_seconds": time.perf_counter() - started, "cpu": cpu_model()}))
             shutil.rmtree(folder, ignore_errors=True)
             partial.rename(folder)
             return cls(folder, built=True)

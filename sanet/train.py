@@ -464,6 +464,8 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
                           detection=config.detection)
     cache = build_cache()
     occluded = build_cache(occluded=True) if settings.occlusion_fraction > 0 else None
+    caches = [cache] if occluded is None else [cache, occluded]
+    cache_build_seconds = sum(built.meta["build_seconds"] for built in caches if built.built)
     fold_results, resumed_folds = [], 0
     for fold, (fit_index, validation_index, test_index) in enumerate(splits):
         fold_dir = out / f"fold_{fold}"
@@ -558,7 +560,7 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     # Wall clock: indexing, the input cache, every epoch and the held-out scoring, over the commands that
     # trained the folds (a resumed run's earlier ones from the report they left).
     report |= _commands_timed(earlier_report, resumed_folds, len(fold_results) - resumed_folds,
-                              time.perf_counter() - started_run)
+                              time.perf_counter() - started_run, cache_build_seconds)
     untimed_commands = (earlier_report or {}).get("untimed_commands", 0) + stopped_commands
     if untimed_commands:
         report["untimed_commands"] = untimed_commands
@@ -567,18 +569,23 @@ def train_sanet(data: Path, out: Path, folds: int = 5, preset: str = "quick", ab
     report["fold_seeds"] = [fold_seed(seed, fold) for fold in range(len(fold_results))]  # each fold's initial weights
     report["compiled_step"] = compile_step
     report["kept_freed_memory"] = kept_freed_memory
-    # phase I's inputs: their size, and how long they took to build (this command's time if it built them)
-    report["input_cache"] = {key: cache.meta[key] for key in ("samples", "bytes", "build_seconds", "cpu")
-                             if key in cache.meta} | {"built_by_this_command": cache.built}
+    # phase I's inputs (with --occlusion-fraction also their occluded copy): their size and, where their
+    # meta.json recorded it, their build's time and CPU (built by this run or found built: `commands` says)
+    report["input_cache"] = {"folders": [built.folder.name for built in caches], "samples": len(cache),
+                             "bytes": sum(built.size_bytes() for built in caches)}
+    if all("build_seconds" in built.meta for built in caches):
+        report["input_cache"] |= {"build_seconds": sum(built.meta["build_seconds"] for built in caches),
+                                  "cpu": cache.meta["cpu"]}
     write_json_atomic(report_path, report)
     running_path.unlink()
     return report
 
 
 def _commands_timed(earlier_report: dict | None, resumed_folds: int, trained_folds: int,
-                    wall_seconds: float) -> dict:
+                    wall_seconds: float, cache_build_seconds: float) -> dict:
     """A report's ``wall_seconds`` (s) and ``commands`` (each ``sanet train`` command that trained folds of
-    the run: ``folds_trained``, ``wall_seconds``), this one's last. A resumed run adds the commands its
+    the run: ``folds_trained``, ``wall_seconds``, and ``cache_build_seconds``, the part of it spent building
+    the input cache, 0 where it found the cache built), this one's last. A resumed run adds the commands its
     earlier report lists (one from before reports listed them counts as one command); where they do not
     account for exactly the folds found finished (an earlier command was killed after a fold, or a fold was
     trained again), their times are left out and ``untimed_folds`` says how many folds that leaves (the
@@ -595,7 +602,8 @@ def _commands_timed(earlier_report: dict | None, resumed_folds: int, trained_fol
     if trained_folds == 0 and earlier:  # nothing trained: opening the cache again adds no training time
         commands = earlier
     else:
-        commands = [*earlier, {"folds_trained": trained_folds, "wall_seconds": wall_seconds}]
+        commands = [*earlier, {"folds_trained": trained_folds, "wall_seconds": wall_seconds,
+                               "cache_build_seconds": cache_build_seconds}]
     timed = {"wall_seconds": float(sum(command["wall_seconds"] for command in commands)), "commands": commands}
     untimed = resumed_folds - sum(command["folds_trained"] for command in earlier)
     return timed | ({"untimed_folds": untimed} if untimed else {})

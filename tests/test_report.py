@@ -112,13 +112,18 @@ def test_sanet_section_only_when_its_reports_exist(root: Path):
     (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
     assert "initial weights had a seed" not in report.results_markdown(root)
     assert "input cache" not in report.results_markdown(root)  # a run trained before sanet train reported its cache
-    run["input_cache"] = {"samples": 100, "bytes": 35e6, "build_seconds": 95.0, "cpu": "AMD EPYC", "built_by_this_command": True}
+    run["input_cache"] = {"folders": ["60x80_75x50_box"], "samples": 100, "bytes": 37e6, "build_seconds": 95.0,
+                          "cpu": "AMD EPYC"}
+    run["commands"] = [{"folds_trained": 2, "wall_seconds": 660.0, "cache_build_seconds": 95.0}]
     (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
-    assert ("**met**. Phase I's input cache (`DATA/.sanet_cache/`): 0.0 GB for 100 samples (0.35 MB a sample), built in"
-            " 1 min 35 s on AMD EPYC, within the training time.") in report.results_markdown(root)
-    run["input_cache"]["built_by_this_command"] = False
+    assert ("**met**. Phase I's input cache (`DATA/.sanet_cache/60x80_75x50_box/`): 0.0 GB for 100 samples (0.37 MB a"
+            " sample), built in 1 min 35 s on AMD EPYC; 1 min 35 s of the training time went to building it.") in report.results_markdown(root)
+    run["commands"][0]["cache_build_seconds"] = 0.0
     (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
-    assert "built in 1 min 35 s on AMD EPYC by an earlier command." in report.results_markdown(root)
+    assert "built in 1 min 35 s on AMD EPYC; found built, so not in the training time." in report.results_markdown(root)
+    del run["commands"], run["input_cache"]["build_seconds"]  # a cache built before its meta.json held the time
+    (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
+    assert "0.0 GB for 100 samples (0.37 MB a sample).\n" in report.results_markdown(root)
     del run["input_cache"]
     run["commands"] = [{"folds_trained": 1, "wall_seconds": 400.0}, {"folds_trained": 1, "wall_seconds": 260.0}]  # resumed
     (root / "docs" / "results" / "sanet_quick.json").write_text(json.dumps({"runs": {"runs/s": run}, "thesis": thesis}))
@@ -912,7 +917,7 @@ def test_the_rgb_only_note_says_whether_the_corrected_ablation_was_run():
         "an RGB-only row without that label is the corrected ablation (`new`).")
 
 
-def test_a_fresh_normal_set_of_a_run_on_seed_0_data_says_no_choice_was_made_on_it(root: Path):
+def test_a_fresh_normal_set_of_a_run_on_seed_0_data_says_its_episodes_are_not_those_the_design_was_chosen_on(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
     main_name = main_json["main_run"]
     heads = next(iter(main_json["robustness"].values()))["sanet"]
@@ -929,7 +934,7 @@ def test_a_fresh_normal_set_of_a_run_on_seed_0_data_says_no_choice_was_made_on_i
     _edit(root, "sanet_quick.json", add)
     section = report.results_markdown(root)
     section = section[section.index("--out runs/again"):]
-    assert note in section[:section.index("###")] and "No choice was made on this set's episodes." in section
+    assert note in section[:section.index("###")] and "This set's episodes are none of those (its seed is another;" in section
     for other in ({"recording_seed": 7}, {"condition": "dim"}):  # other training data; not the normal condition
         _edit(root, "sanet_quick.json", lambda data: add(data, **other))
         assert note not in report.results_markdown(root)

@@ -780,9 +780,8 @@ def test_the_input_cache_matches_the_shard_stream_and_is_reused(tiny_dataset):
     reused = InputCache.build(root, shards, samples, **TINY, progress=False)
     assert reused.folder == cache.folder and cache.built and not reused.built
     assert meta.stat().st_mtime_ns == built_ns                      # same samples: reused, not rebuilt
-    arrays_bytes = sum(path.stat().st_size for path in cache.folder.iterdir() if path.name != "meta.json")
-    assert reused.meta["bytes"] == arrays_bytes and reused.meta["samples"] == len(samples)
-    assert reused.meta["build_seconds"] > 0 and reused.meta["cpu"]
+    assert reused.size_bytes() == sum(path.stat().st_size for path in cache.folder.iterdir()) > cache.frames.nbytes
+    assert reused.meta["samples"] == len(samples) and reused.meta["build_seconds"] > 0 and reused.meta["cpu"]
     rows = np.arange(0, len(samples), 2)
     for use_depth in (True, False):
         direct = next(iter(ShardStream(shards, [samples[i] for i in rows], 64, camera=dataset_camera(root),
@@ -991,15 +990,17 @@ def test_the_threads_options_take_only_a_positive_count(capsys):
 def test_a_resumed_run_adds_the_earlier_commands_time():
     from kukapick.sanet.train import _commands_timed
 
-    assert _commands_timed(None, 0, 5, 60.0) == {"wall_seconds": 60.0, "commands": [{"folds_trained": 5, "wall_seconds": 60.0}]}
+    assert _commands_timed(None, 0, 5, 60.0, 12.0) == {"wall_seconds": 60.0, "commands": [
+        {"folds_trained": 5, "wall_seconds": 60.0, "cache_build_seconds": 12.0}]}
     two_folds = {"folds_run": 2, "wall_seconds": 100.0}  # a report from before reports listed their commands
-    resumed = _commands_timed(two_folds, 2, 3, 150.0)
+    resumed = _commands_timed(two_folds, 2, 3, 150.0, 0.0)
     assert resumed == {"wall_seconds": 250.0, "commands": [{"folds_trained": 2, "wall_seconds": 100.0},
-                                                           {"folds_trained": 3, "wall_seconds": 150.0}]}
-    assert _commands_timed(resumed, 5, 0, 9.0) == resumed  # run again when finished: the same time
-    killed = _commands_timed(two_folds, 3, 2, 80.0)       # a third fold finished by a command killed before its report
-    assert killed == {"wall_seconds": 80.0, "commands": [{"folds_trained": 2, "wall_seconds": 80.0}], "untimed_folds": 3}
-    assert _commands_timed(killed, 5, 0, 9.0) == killed   # run again when finished: its untimed folds stay untimed
+                                                           {"folds_trained": 3, "wall_seconds": 150.0, "cache_build_seconds": 0.0}]}
+    assert _commands_timed(resumed, 5, 0, 9.0, 0.0) == resumed  # run again when finished: the same time
+    killed = _commands_timed(two_folds, 3, 2, 80.0, 5.0)  # a third fold finished by a command killed before its report
+    assert killed == {"wall_seconds": 80.0, "commands": [{"folds_trained": 2, "wall_seconds": 80.0, "cache_build_seconds": 5.0}],
+                      "untimed_folds": 3}
+    assert _commands_timed(killed, 5, 0, 9.0, 0.0) == killed   # run again when finished: its untimed folds stay untimed
 
 
 def test_the_centroid_tracker_refuses_shards_that_never_show_the_gripper(tmp_path, monkeypatch):
@@ -1108,7 +1109,11 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tiny_test_set, tmp
     assert report["settings"]["train"]["lr"] == 0.002 and report["compiled_step"] is False
     assert report["kept_freed_memory"] is sys.platform.startswith("linux")  # glibc keeps the steps' freed memory
     assert report["cpu"] == cpu_model() and report["fold_seeds"] == [0, 1]  # the CPU of the times; the folds' seeds
-    assert report["input_cache"]["samples"] == report["samples"] and report["input_cache"]["bytes"] > 0
+    cache = report["input_cache"]  # the plain and the occluded cache (--occlusion-fraction 0.5)
+    assert cache["samples"] == report["samples"] and len(cache["folders"]) == 2 and cache["folders"][1].endswith("_occluded")
+    assert cache["bytes"] == sum(path.stat().st_size for name in cache["folders"]
+                                 for path in (root / ".sanet_cache" / name).iterdir())
+    assert cache["build_seconds"] > 0 and cache["cpu"] == cpu_model()
     # a resumed run's fold starts from the draw an uninterrupted run gave it, and trains to the same weights
     assert not (run / "command_running.json").exists() and "untimed_commands" not in report  # it ran to its end
     resumed = tmp_path / "resumed"
@@ -1118,7 +1123,7 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tiny_test_set, tmp
     resumed_report = json.loads((resumed / "report.json").read_text())  # fold 1 came with no report: untimed
     assert resumed_report["untimed_folds"] == 1 and [command["folds_trained"] for command in resumed_report["commands"]] == [1]
     assert resumed_report["untimed_commands"] == 1 and not (resumed / "command_running.json").exists()
-    assert resumed_report["input_cache"]["built_by_this_command"] is False  # the first command's cache
+    assert resumed_report["commands"][-1]["cache_build_seconds"] == 0  # the first command built the cache
     weights = [torch.load(folder / "fold_1" / "model.pt", weights_only=True)["state_dict"] for folder in (run, resumed)]
     assert all(torch.equal(weights[0][name], weights[1][name]) for name in weights[0])
     # a finished fold of another split (the dataset grew since) is not mixed into the report
