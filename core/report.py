@@ -54,6 +54,11 @@ def minutes(seconds: float) -> str:
     return f"{whole // 60} min {whole % 60} s" if whole >= 60 else f"{whole} s"
 
 
+def fold_count(number: int) -> str:
+    """"1 fold", "5 folds"."""
+    return f"{number} fold{'' if number == 1 else 's'}"
+
+
 def met(flag: bool) -> str:
     return "**met**" if flag else "**not met**"
 
@@ -772,7 +777,7 @@ def _sanet_preset_comparisons(runs: dict[str, Any]) -> list[str]:
         if not peers:
             continue
         peer_name, peer = peers[0]
-        lines += ["", f"`{flags}` against `--preset quick`, the same {run['folds_run']} fold(s) of "
+        lines += ["", f"`{flags}` against `--preset quick`, the same {fold_count(run['folds_run'])} of "
                       f"{_sanet_data_text(run)} (`{name}`, `{peer_name}`): X / Y / Z / theta / action {_mean_accuracy_text(run)} "
                       f"against {_mean_accuracy_text(peer)} (mean over the folds, each fold's vote sharpness chosen on validation); "
                       f"its epochs took {minutes(run['train_seconds'])} against {minutes(peer['train_seconds'])} "
@@ -998,7 +1003,7 @@ def _sanet_allocator_comparison(evaluated: dict[str, Any] | None) -> str:
     same = _mean_accuracy_text(kept) == _mean_accuracy_text(default)
     return (f"\n- `sanet train` has glibc's malloc keep freed memory for reuse (`kukapick.machine.keep_freed_memory`):"
             f" each step frees and allocates the same activations, which malloc's defaults map afresh, a page fault"
-            f" per 4 KiB touched. {kept['folds_run']} fold(s) of {_sanet_data_text(kept)} with `--preset {_preset(kept)}`"
+            f" per 4 KiB touched. {fold_count(kept['folds_run'])} of {_sanet_data_text(kept)} with `--preset {_preset(kept)}`"
             f" (`{kept_name}`, `{default_name}`; `kukapick sanet eval --run {kept_name} {default_name} --json"
             f" docs/results/sanet_allocator.json`): its epochs took {minutes(kept['train_seconds'])} against"
             f" {minutes(default['train_seconds'])} with malloc's defaults (`train_sanet(..., keep_freed_memory=False)`),"
@@ -1414,8 +1419,11 @@ def _sanet_fold_rows(run: dict[str, Any], thesis: dict[str, Any]) -> list[list[s
     """Table 4.3's rows: a run's held-out accuracy (%) per fold, their mean ± SD, and the thesis's."""
     folds = run["per_fold_accuracy_percent"]
     rows = [[str(fold + 1), *(f"{folds[name][fold]:.2f}" for name in SANET_HEADS)] for fold in range(run["folds_run"])]
-    rows.append(["mean ± SD", *(f"**{run['mean_accuracy_percent'][name]:.2f}** ± {run['sd_accuracy_percent'][name]:.2f}"
-                                for name in SANET_HEADS)])
+    if run["folds_run"] == 1:  # one fold has no spread: an SD of 0 would claim one
+        rows.append(["mean (one fold: no SD)", *(f"**{run['mean_accuracy_percent'][name]:.2f}**" for name in SANET_HEADS)])
+    else:
+        rows.append(["mean ± SD", *(f"**{run['mean_accuracy_percent'][name]:.2f}** ± {run['sd_accuracy_percent'][name]:.2f}"
+                                    for name in SANET_HEADS)])
     rows.append(["thesis, PhantomX arm (Table 4.3)", *(f"{thesis['arm_percent'][name]:.1f}" for name in SANET_HEADS)])
     return rows
 
@@ -1490,6 +1498,8 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
     # "again" alone would head two sections alike where the command ran again on two CPUs
     label = " ".join(([f"on {_sanet_data_text(run, main_run)}"] if other_data else [])
                      + ([f"with `{flags}`"] if flags else [])) or f"again{',' + machine if machine else ''}"
+    # a run that stopped short of its folds was trained so (its command alone would train them all)
+    only_folds = f" --only-folds {run['folds_run']}" if run["folds_run"] < run["settings"]["folds"] else ""
     test_sets = sorted(run.get("robustness", ()), key=_condition_order)
     test_data = " \\\n        --test-data " + _data_args(test_sets) if test_sets else ""
     if other_data:
@@ -1503,7 +1513,7 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
     return f"""
 ### The main run's command {label}
 
-{dataset_line}    kukapick sanet train --data {_data_args([_dataset(run)])} --out {name} --folds {settings['folds']} --preset {settings['preset']}{' ' + flags if flags else ''}
+{dataset_line}    kukapick sanet train --data {_data_args([_dataset(run)])} --out {name} --folds {settings['folds']} --preset {settings['preset']}{' ' + flags if flags else ''}{only_folds}
     kukapick sanet eval --run {name} --json docs/results/sanet_quick.json --merge --keep-main{test_data}
 
 {same} Held-out accuracy (%):
@@ -1511,7 +1521,7 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
 - Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
-- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {run['folds_run']} folds{_sanet_commands_text(run)}{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.{_sanet_cache_text(run)}""" + (f"\n-{tcp_errors}" if tcp_errors else "") + _sanet_pose_errors(run) \
+- Training time {minutes(run.get('wall_seconds', run['train_seconds']))} for the {fold_count(run['folds_run'])}{_sanet_commands_text(run)}{machine}, against {minutes(main_run.get('wall_seconds', main_run['train_seconds']))} for the main table's ({main_data}up to {settings['train']['max_epochs']} epochs){main_machine}.{_sanet_cache_text(run)}""" + (f"\n-{tcp_errors}" if tcp_errors else "") + _sanet_pose_errors(run) \
         + _sanet_epochs_for_episodes(name, run, main_run, {main_name: main_run} | (later_runs or {})) \
         + _later_run_robustness(run, main_run, main_robustness, baseline) \
         + (_sanet_like_for_like(name, run, main_run, later_runs) if flags and machine else "")
@@ -1567,7 +1577,7 @@ def _sanet_epochs_for_episodes(name: str, run: dict[str, Any], main_run: dict[st
             text += (f"\n- The same training steps on fewer episodes (`{other_name}`: {other_episodes} episodes for"
                      f" {other_epochs} epochs against {episodes} for {epochs}), on the same CPU in the same precision,"
                      f" each on its data's own split: X / Y / Z / theta / action {_mean_accuracy_text(run)} over"
-                     f" {run['folds_run']} fold(s) against {_mean_accuracy_text(other)} over {other['folds_run']}"
+                     f" {fold_count(run['folds_run'])} against {_mean_accuracy_text(other)} over {other['folds_run']}"
                      + (f" ({scored(other, run['folds_run'])} over its first {run['folds_run']})"
                         if other["folds_run"] > run["folds_run"] else "")
                      + f"; this run's epochs took {minutes(run['train_seconds'] / run['folds_run'])} a fold against"
@@ -1577,8 +1587,8 @@ def _sanet_epochs_for_episodes(name: str, run: dict[str, Any], main_run: dict[st
             Path(other["settings"]["data"]).name == Path(run["settings"]["data"]).name]
         if other_episodes == episodes and other_epochs > epochs and all(same_split) and both:
             text += (f"\n- The same folds (the same data and split) trained for {other_epochs} epochs (`{other_name}`"
-                     f"{'' if _sanet_same_machine(run, other) else ',' + _sanet_trained_on(other)}): over folds"
-                     f" 1-{both}, X / Y / Z / theta / action {scored(run, both)} against {scored(other, both)}.")
+                     f"{'' if _sanet_same_machine(run, other) else ',' + _sanet_trained_on(other)}): over"
+                     f" {'fold 1' if both == 1 else f'folds 1-{both}'}, X / Y / Z / theta / action {scored(run, both)} against {scored(other, both)}.")
     return text
 
 
@@ -1786,7 +1796,7 @@ def readme_table(root: Path = REPO_ROOT) -> str:
             suffix = ", " + " ".join(part for part in said if part) if any(said) else ""
             rows.append(["SA-Net held-out accuracy x / y / z / theta / action (%)" + suffix,
                          " / ".join(f"{sanet_run['mean_accuracy_percent'][name]:.1f}" for name in SANET_HEADS)
-                         + f" ({sanet_run['folds_run']} folds, {_sanet_data_text(sanet_run)})",
+                         + f" ({fold_count(sanet_run['folds_run'])}, {_sanet_data_text(sanet_run)})",
                          " / ".join(f"{sanet['thesis']['arm_percent'][name]:.1f}" for name in SANET_HEADS) + " (thesis)"])
     return "\n".join([README_BEGIN, table(["what", "kukapick", "original work / peer"], rows), README_END])
 

@@ -230,6 +230,27 @@ def test_a_later_run_at_another_frame_size_and_cpu_shows_its_flag_and_where_each
         report.results_markdown(root)
 
 
+def test_a_one_fold_run_is_counted_in_the_singular(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    main_run = main_json["runs"][main_json["main_run"]]
+    one_fold = json.loads(json.dumps(main_run))
+    one_fold["settings"]["precision"], one_fold["cpu"] = "fp32", "Intel(R) Xeon(R) Processor @ 2.00GHz"
+    one_fold["folds_run"] = 1
+    for per_fold in ("per_fold_accuracy_percent", "per_fold_accuracy_as_trained_percent"):
+        one_fold[per_fold] = {head: scores[:1] for head, scores in main_run[per_fold].items()}
+
+    def add(data):
+        data["runs"]["runs/one_fold"] = one_fold
+    _edit(root, "sanet_quick.json", add)
+    page = report.results_markdown(root)
+    assert "for the 1 fold on Intel(R) Xeon(R)" in page
+    assert "--out runs/one_fold --folds 5 --preset quick --only-folds 1\n" in page  # the command that trained it
+    one_fold_rows = page.split("--out runs/one_fold")[1]
+    assert "| mean (one fold: no SD) | **" in one_fold_rows and "± 0.00" not in one_fold_rows.split("###")[0]
+    table = report.readme_table(root)
+    assert table.count("(1 fold, 6000 episodes") == 1 and "1 folds" not in table
+
+
 def test_a_flagged_run_trained_elsewhere_sits_beside_the_main_command_on_its_cpu(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
     main_run = main_json["runs"][main_json["main_run"]]
@@ -278,7 +299,7 @@ def test_a_run_on_more_episodes_for_fewer_epochs_sits_beside_the_same_steps_and_
     peer_first_two = " / ".join(f"{np.mean(peer['per_fold_accuracy_percent'][head][:2]):.2f}" for head in report.SANET_HEADS)
     assert ("- The same training steps on fewer episodes (`runs/peer`: 6000 episodes for 6 epochs against 12000 for 3),"
             " on the same CPU in the same precision, each on its data's own split: X / Y / Z / theta / action 91.00 / 91.00"
-            f" / 91.00 / 91.00 / 91.00 over 2 fold(s) against {report._mean_accuracy_text(peer)} over 5 ({peer_first_two}"
+            f" / 91.00 / 91.00 / 91.00 over 2 folds against {report._mean_accuracy_text(peer)} over 5 ({peer_first_two}"
             " over its first 2); this run's epochs took 33 min 20 s a fold against 16 min 40 s.") in page
     assert ("- The same folds (the same data and split) trained for 6 epochs (`runs/longer`, on Intel(R) Xeon(R) Processor"
             " @ 2.00GHz, in float32): over folds 1-2, X / Y / Z / theta / action 91.00 / 91.00 / 91.00 / 91.00 / 91.00"
@@ -291,7 +312,7 @@ def test_a_run_on_more_episodes_for_fewer_epochs_sits_beside_the_same_steps_and_
         assert "The same folds (the same data and split)" not in report.results_markdown(root), key
     peer["folds_run"] = 2  # as many folds as this run: no mean over the peer's first folds
     _edit(root, "sanet_quick.json", only(("runs/wider", wider), ("runs/peer", peer)))
-    assert f"over 2 fold(s) against {report._mean_accuracy_text(peer)} over 2; this run's epochs" in report.results_markdown(root)
+    assert f"over 2 folds against {report._mean_accuracy_text(peer)} over 2; this run's epochs" in report.results_markdown(root)
     peer["folds_run"] = 5
     longer["cpu"] = "AMD EPYC"  # on the same CPU as well: where it ran goes unsaid
     peer["cpu"] = "Intel(R) Xeon(R) Processor @ 2.00GHz"  # and the peer elsewhere: its steps' time says nothing here
@@ -730,7 +751,7 @@ def test_a_run_of_another_preset_is_compared_with_the_quick_run_on_its_data_fold
                       "mean_accuracy_percent": {**run["mean_accuracy_percent"], "x": x}}
     fast, quick = trained("fast", 1000.0, 95.0), trained("quick", 2000.0, 96.0)
     lines = report._sanet_preset_comparisons({"runs/f": fast, "runs/q": quick})
-    assert lines == ["", "`--preset fast` against `--preset quick`, the same 2 fold(s) of 3000 episodes of 12 frames at 320 x 240"
+    assert lines == ["", "`--preset fast` against `--preset quick`, the same 2 folds of 3000 episodes of 12 frames at 320 x 240"
                          " (`runs/f`, `runs/q`): X / Y / Z / theta / action 95.00 / 50.00 / 50.00 / 50.00 / 50.00 against"
                          " 96.00 / 50.00 / 50.00 / 50.00 / 50.00 (mean over the folds, each fold's vote sharpness chosen on"
                          " validation); its epochs took 16 min 40 s against 33 min 20 s (2.00x as fast) on CPU A."]
@@ -738,7 +759,7 @@ def test_a_run_of_another_preset_is_compared_with_the_quick_run_on_its_data_fold
     smaller = trained("quick", 1400.0, 95.5)
     smaller["settings"] = {**smaller["settings"], "train": {**smaller["settings"]["train"], "frame_hw": [60, 80]}}
     lines = report._sanet_preset_comparisons({"runs/s": smaller, "runs/q": quick})
-    assert lines[1].startswith("`--preset quick --frame-size 80x60` against `--preset quick`, the same 2 fold(s)")
+    assert lines[1].startswith("`--preset quick --frame-size 80x60` against `--preset quick`, the same 2 folds")
     assert "its epochs took 23 min 20 s against 33 min 20 s (1.43x as fast) on CPU A." in lines[1]
     # a run with freed memory kept against one from before sanet train kept it: the ratio says it mixes both
     lines = report._sanet_preset_comparisons({"runs/s": smaller | {"kept_freed_memory": True}, "runs/q": quick})
@@ -755,7 +776,7 @@ def test_the_allocator_pair_compares_epochs_time_and_accuracy_and_refuses_other_
         return run | {"settings": {**run["settings"], "preset": "fast"}, "train_seconds": seconds, "cpu": "CPU A",
                       "kept_freed_memory": kept, "mean_accuracy_percent": {**run["mean_accuracy_percent"], "x": x}}
     line = report._sanet_allocator_comparison({"runs": {"runs/k": trained(True, 400.0), "runs/d": trained(False, 540.0)}})
-    assert ("1 fold(s) of 3000 episodes of 12 frames at 320 x 240 with `--preset fast` (`runs/k`, `runs/d`; `kukapick sanet"
+    assert ("1 fold of 3000 episodes of 12 frames at 320 x 240 with `--preset fast` (`runs/k`, `runs/d`; `kukapick sanet"
             " eval --run runs/k runs/d --json docs/results/sanet_allocator.json`): its epochs took 6 min 40 s against 9 min 0 s"
             " with malloc's defaults (`train_sanet(..., keep_freed_memory=False)`), 1.35x as fast, on CPU A; held-out"
             " X / Y / Z / theta / action 96.00 / 50.00 / 50.00 / 50.00 / 50.00 in both.") in line
