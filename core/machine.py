@@ -25,9 +25,19 @@ def _cpuinfo() -> str:
 
 
 def cpu_model() -> str:
-    """The CPU's model name (Linux's ``/proc/cpuinfo``; elsewhere what :func:`platform.processor` says)."""
-    found = re.search(r"^model name\s*:\s*(.+)$", _cpuinfo(), re.MULTILINE)
-    return found.group(1).strip() if found else (platform.processor() or platform.machine())
+    """The CPU's model name (Linux's ``/proc/cpuinfo``; elsewhere what :func:`platform.processor` says).
+    A name without a number, as virtual machines give ("AMD EPYC"), gets the CPU's family and model numbers:
+    here "AMD EPYC" has named a CPU without bfloat16 instructions and a later one (family 26) with them."""
+    info = _cpuinfo()
+    found = re.search(r"^model name\s*:\s*(.+)$", info, re.MULTILINE)
+    if not found:
+        return platform.processor() or platform.machine()
+    name = found.group(1).strip()
+    family = re.search(r"^cpu family\s*:\s*(\d+)$", info, re.MULTILINE)
+    model = re.search(r"^model\s*:\s*(\d+)$", info, re.MULTILINE)
+    if re.search(r"\d", name) or not (family and model):
+        return name
+    return f"{name} (family {family.group(1)}, model {model.group(1)})"
 
 
 def cpu_and_cores() -> str:

@@ -32,6 +32,14 @@ def test_the_model_name_and_bfloat16_come_from_cpuinfo(cpuinfo: Path):
     assert machine.cpu_model() == "Intel(R) Xeon(R) Processor @ 2.00GHz" and not machine.cpu_has_bf16()
 
 
+def test_a_model_name_without_a_number_gets_the_family_and_model(cpuinfo: Path):
+    cpuinfo.write_text("processor\t: 0\ncpu family\t: 26\nmodel\t\t: 2\nmodel name\t: AMD EPYC\n"
+                       "flags\t\t: fpu avx2 avx512f avx512_bf16\n")
+    assert machine.cpu_model() == "AMD EPYC (family 26, model 2)" and machine.cpu_has_bf16()
+    cpuinfo.write_text("processor\t: 0\ncpu family\t: 6\nmodel\t\t: 143\n" + XEON_AMX.split("\n", 1)[1])
+    assert machine.cpu_model() == "Intel(R) Xeon(R) Platinum 8481C CPU @ 2.70GHz"  # a numbered name as it is
+
+
 def test_without_cpuinfo_the_model_is_platforms_and_bfloat16_is_not_assumed(cpuinfo: Path):
     assert not cpuinfo.exists()
     assert machine.cpu_model() and not machine.cpu_has_bf16()
