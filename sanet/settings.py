@@ -76,7 +76,10 @@ class TrainPreset:
 #: main table) 97.1 / 94.7 / 95.1 / 99.4 against 96.6 / 94.8 / 94.4 / 98.9 (``docs/RESULTS.md``); on 500 new
 #: episodes (``kukapick sanet dataset --out test_normal500 --episodes 500 --frames 12 --seed 5``, then ``sanet eval
 #: --run RUN --test-data test_normal500``), fold 1's models 97.7 / 91.9 / 94.0 / 99.4 against 97.1 / 93.7 / 94.3 /
-#: 98.8. On 3000 episodes, fold 1 at 8, 10 and 12 epochs had scored X / Y / Z 97.5 / 93.9 / 95.0, 97.9 / 94.8 / 94.9
+#: 98.8. Doubling again does not pay: fold 1 of 12000 episodes at 3 epochs against 6000 at 6, on one CPU in
+#: bfloat16, X / Y / Z 96.52 / 94.00 / 94.78 against 97.29 / 95.10 / 95.36, its epochs 1.7 times as long (its 25.5 GB
+#: input cache does not fit in that machine's 24 GiB of memory; ``docs/RESULTS.md``). On 3000 episodes, fold 1 at 8,
+#: 10 and 12 epochs had scored X / Y / Z 97.5 / 93.9 / 95.0, 97.9 / 94.8 / 94.9
 #: and 97.8 / 94.9 / 94.8: more epochs gave less each time. Its learning rate (chosen at 8 epochs) is the one of
 #: 1e-3, 2e-3, 3e-3, 5e-3, 8e-3 and 1.5e-2 that scored best on fold 1's validation slice (``--lr``; the test fold
 #: played no part; X, Y, Z once calibrated): at 1e-3 the net underfit in 8 epochs (fold 1's validation loss still
