@@ -71,8 +71,10 @@ class TrainPreset:
 #: without them (the reruns in ``docs/RESULTS.md``). Trained up to 10 epochs instead (``--max-epochs 10``, 85
 #: minutes), the same 5 folds scored X / Y / Z 97.65 / 95.65 / 95.63 against 97.16 / 94.81 / 95.30, beyond the
 #: thesis's X and Y but not its Z (``docs/RESULTS.md``); the preset keeps 6 for the 45-minute goal, which 6 miss
-#: too. At the same number of steps, twice the episodes beat twice the epochs: over the 5 folds, 6000 episodes at 6
-#: epochs against 3000 at 12 (both with the dense vote loss of the time), X / Y / Z / action (calibrated, as the
+#: too on those CPUs, but not on an AMD EPYC of family 26 with AVX512-BF16, where in bfloat16 the 5 folds took 37 min
+#: 27 s, the input cache's build included (two commands: fold 1, then the rest), and scored 97.19 / 95.03 / 94.93. At
+#: the same number of steps, twice the episodes beat twice the epochs: over the 5 folds, 6000 episodes at 6 epochs
+#: against 3000 at 12 (both with the dense vote loss of the time), X / Y / Z / action (calibrated, as the
 #: main table) 97.1 / 94.7 / 95.1 / 99.4 against 96.6 / 94.8 / 94.4 / 98.9 (``docs/RESULTS.md``); on 500 new
 #: episodes (``kukapick sanet dataset --out test_normal500 --episodes 500 --frames 12 --seed 5``, then ``sanet eval
 #: --run RUN --test-data test_normal500``), fold 1's models 97.7 / 91.9 / 94.0 / 99.4 against 97.1 / 93.7 / 94.3 /
