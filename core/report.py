@@ -59,6 +59,11 @@ def fold_count(number: int) -> str:
     return f"{number} fold{'' if number == 1 else 's'}"
 
 
+def fold_range(first: int, count: int) -> str:
+    """``count`` folds from fold ``first`` (1-based): "no fold", "fold 3", "folds 3-5"."""
+    return {0: "no fold", 1: f"fold {first}"}.get(count, f"folds {first}-{first + count - 1}")
+
+
 def met(flag: bool) -> str:
     return "**met**" if flag else "**not met**"
 
@@ -912,7 +917,7 @@ def _sanet_rows(runs: dict[str, Any], reference: dict[str, Any]) -> list[list[An
         occluded = report["settings"]["train"].get("occlusion_fraction", 0.0)
         if occluded != reference["settings"]["train"].get("occlusion_fraction", 0.0):
             label += f", {occluded:.0%} of the training samples half-occluded (`--occlusion-fraction {occluded:g}`)"
-        rows.append([f"{label} ({report['folds_run']} fold{'s' if report['folds_run'] > 1 else ''})",
+        rows.append([f"{label} ({fold_count(report['folds_run'])})",
                      *(f"{mean[name]:.1f} ± {sd[name]:.1f}" if report["folds_run"] > 1 else f"{mean[name]:.1f}"
                        for name in SANET_HEADS)])
     return rows
@@ -1588,7 +1593,7 @@ def _sanet_epochs_for_episodes(name: str, run: dict[str, Any], main_run: dict[st
         if other_episodes == episodes and other_epochs > epochs and all(same_split) and both:
             text += (f"\n- The same folds (the same data and split) trained for {other_epochs} epochs (`{other_name}`"
                      f"{'' if _sanet_same_machine(run, other) else ',' + _sanet_trained_on(other)}): over"
-                     f" {'fold 1' if both == 1 else f'folds 1-{both}'}, X / Y / Z / theta / action {scored(run, both)} against {scored(other, both)}.")
+                     f" {fold_range(1, both)}, X / Y / Z / theta / action {scored(run, both)} against {scored(other, both)}.")
     return text
 
 
@@ -1626,14 +1631,11 @@ def _sanet_commands_text(run: dict[str, Any]) -> str:
     """For a run trained in more than one ``sanet train`` command (resumed, e.g. after ``--only-folds``):
     " in 2 `sanet train` commands (folds 1-2 in ..., folds 3-5 in ...)", each command's wall clock with its
     own indexing and input cache; "" for a run trained in one."""
-    def folds(first: int, count: int) -> str:
-        return {0: "no fold", 1: f"fold {first}"}.get(count, f"folds {first}-{first + count - 1}")
-
     untimed = run.get("untimed_folds", 0)
-    parts = [f"{folds(1, untimed)} by a command that left no time"] if untimed else []
+    parts = [f"{fold_range(1, untimed)} by a command that left no time"] if untimed else []
     first = untimed + 1
     for command in run.get("commands", ()):
-        parts.append(f"{folds(first, command['folds_trained'])} in {minutes(command['wall_seconds'])}")
+        parts.append(f"{fold_range(first, command['folds_trained'])} in {minutes(command['wall_seconds'])}")
         first += command["folds_trained"]
     text = f" in {len(parts)} `sanet train` commands ({', '.join(parts)})" if len(parts) > 1 else ""
     stopped = run.get("untimed_commands", 0)  # killed or failed before their report: their wall clock is lost

@@ -51,6 +51,7 @@ def _set_threads(threads: int | None) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
+    from kukapick.report import fold_count
     from kukapick.sanet.evaluate import fold_table
     from kukapick.sanet.train import train_sanet
 
@@ -62,7 +63,7 @@ def _train(args: argparse.Namespace) -> int:
                          occlusion_fraction=args.occlusion_fraction, lr=args.lr, compile_step=args.compile,
                          frame_hw=None if args.frame_size is None else _width_height(args.frame_size, "--frame-size", "80x60")[::-1])
     print(fold_table(report))
-    print(f"training time {report['train_seconds'] / 60:.1f} min over {report['folds_run']} fold(s)")
+    print(f"training time {report['train_seconds'] / 60:.1f} min over {fold_count(report['folds_run'])}")
     return 0
 
 
@@ -97,6 +98,7 @@ def _eval(args: argparse.Namespace) -> int:
                                          hidden_gripper_errors, plot_confusions, robustness, run_model_config,
                                          state_errors)
     from kukapick.sanet.recording import dataset_settings
+    from kukapick.report import fold_count
     from kukapick.sanet.train import RUN_METADATA_KEYS, read_report
 
     _set_threads(args.threads)
@@ -126,7 +128,7 @@ def _eval(args: argparse.Namespace) -> int:
                                                                                  recorded["camera"]["height"]]}
         payload["runs"][run]["recording_seed"] = recorded["seed"]
     if len(reports) > 1:
-        rows = {f"{run}: {report['settings']['ablation']}, {report['episodes']} episodes ({report['folds_run']} fold{'s' if report['folds_run'] > 1 else ''})":
+        rows = {f"{run}: {report['settings']['ablation']}, {report['episodes']} episodes ({fold_count(report['folds_run'])})":
                 report["per_fold_accuracy_percent"] for run, report in reports.items()}
         print()
         print(format_table(rows, "ablations: held-out accuracy (%), mean ± SD over folds"))
