@@ -22,7 +22,7 @@ import numpy as np
 
 from kukapick.io import load_torch_file, read_json
 from kukapick.machine import cpu_model
-from kukapick.sanet.settings import GAP_RANGE
+from kukapick.sanet.settings import DISTRACTOR_PLACEMENT, GAP_RANGE
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RESULTS_MD = Path("docs/RESULTS.md")
@@ -1110,10 +1110,14 @@ def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_ro
         rows.append(_robustness_row("SA-Net, this run", name, result, "sanet"))
         if name in main_robustness:
             rows.append(_robustness_row("SA-Net, the main run", name, main_robustness[name], "sanet"))
-        # A set the main run was not scored on has no main-run frames to match: the baseline's rows where it scored it
+        # A set the main run was not scored on has no main-run frames to match: the baseline's rows where it scored
+        # the same recording
+        own_frames = same_data and name not in main_robustness and _baseline_recording(baseline, name) == result.get("recording")
         rows.append(_robustness_row("centroid tracking", name, result, "centroid",
-                                    baseline if same_sets or (same_data and name not in main_robustness) else None))
+                                    baseline if same_sets or own_frames else None))
     new = [name for name in sorted(scores, key=_condition_order) if name not in main_robustness]
+    pushed = [name for name in new if _distractor_at_rest(scores[name])
+              and scores[name]["recording"]["distractor"] != DISTRACTOR_PLACEMENT]
     return ("\n\nIts fold models on the robustness sets (`--test-data`; the sets of the Robustness section below,"
             " mean ± SD over the folds), beside the main run's on the set of the same name"
             + (" (each set's sample count and the centroid baseline's scores in this run's `sanet eval` were those"
@@ -1125,7 +1129,17 @@ def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_ro
                          for name in new if _distractor_at_rest(scores[name])) if new else "")
             + ":\n\n"
             + table(["", *SANET_HEADS], rows)
+            + "".join(f"\n\n`{name}` was scored here as recorded before each reset took the last episode's look-alike"
+                      " out of the scene: where it lay where the duck or the ball settled, it pushed them, so those"
+                      " episodes' frames (and, where the DQN drives, its moves) differ from what the set's command"
+                      " records now; its centroid row is this run's `sanet eval`'s, on the same frames." for name in pushed)
             + "".join(_fresh_normal_set_text(name, scores[name], run) for name in new))
+
+
+def _baseline_recording(baseline: dict[str, Any] | None, test_set: str) -> dict[str, Any] | None:
+    """How ``kukapick sanet baseline`` found ``test_set`` recorded (its ``dataset.json`` settings), or None where
+    it did not score it."""
+    return ((baseline or {}).get("robustness", {}).get(test_set) or {}).get("recording")
 
 
 def _fresh_normal_set_text(name: str, result: dict[str, Any], run: dict[str, Any]) -> str:

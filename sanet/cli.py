@@ -81,16 +81,42 @@ def _baseline(args: argparse.Namespace) -> int:
     from kukapick.sanet.evaluate import CENTROID_CALIBRATION_EPISODES, centroid_robustness, format_table
     from kukapick.sanet.recording import dataset_settings, list_shards
 
-    results = centroid_robustness(Path(args.data), [Path(path) for path in args.test_data], args.seed)
     calibrated_on = min(CENTROID_CALIBRATION_EPISODES, len(list_shards(Path(args.data))))
+    calibration = {"data": args.data, "episodes": calibrated_on, "recording": dataset_settings(Path(args.data))}
+    earlier = _earlier_baseline(args, calibration)  # before minutes of scoring
+    results = centroid_robustness(Path(args.data), [Path(path) for path in args.test_data], args.seed)
     print(format_table({f"centroid, {name} ({result['samples']} samples)": result["centroid"]
                         for name, result in results.items()},
                        f"the centroid baseline, calibrated on {args.data}'s first {calibrated_on} episodes: accuracy (%)"))
     if args.json:
-        calibration = {"data": args.data, "episodes": calibrated_on,
-                       "recording": dataset_settings(Path(args.data))}
-        write_json_atomic(Path(args.json), {"calibration": calibration, "seed": args.seed, "robustness": results})
+        write_json_atomic(Path(args.json), {"calibration": calibration, "seed": args.seed,
+                                            "robustness": (earlier or {}).get("robustness", {}) | results})
     return 0
+
+
+def _earlier_baseline(args: argparse.Namespace, calibration: dict) -> dict | None:
+    """``sanet baseline --json PATH --merge``: the earlier baseline scores in PATH that this call adds to, or None
+    when there are none (no ``--merge``, or no file yet); a file of another calibration or seed is refused, since
+    its sets' scores would sit beside scores of another tracker."""
+    if args.merge and not args.json:
+        raise ValueError("--merge adds to the --json file of an earlier sanet baseline: give --json PATH")
+    if not (args.merge and Path(args.json).is_file()):
+        return None
+    earlier = read_json(Path(args.json))
+    if not isinstance(earlier, dict) or not {"calibration", "seed", "robustness"} <= earlier.keys():
+        raise ValueError(f"{args.json} holds no 'calibration', 'seed' and 'robustness' of an earlier sanet baseline:"
+                         " --merge adds to such a file")
+    was = earlier["calibration"]
+    differences = [f"{key} {was.get(key)!r} against {calibration[key]!r}" for key in ("data", "episodes")
+                   if was.get(key) != calibration[key]]
+    if was.get("recording") != calibration["recording"]:
+        differences.append(f"the calibration data's settings ({Path(calibration['data']) / 'dataset.json'})")
+    if earlier["seed"] != args.seed:
+        differences.append(f"--seed {earlier['seed']} against {args.seed}")
+    if differences:
+        raise ValueError(f"{args.json} holds a baseline calibrated otherwise ({'; '.join(differences)}): --merge adds"
+                         " only scores of the same tracker; write another --json")
+    return earlier
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -349,6 +375,8 @@ def add_sanet_commands(groups: argparse._SubParsersAction) -> None:
     baseline.add_argument("--test-data", required=True, nargs="+", metavar="DIR", help="the sets to score")
     baseline.add_argument("--seed", type=_seed, default=0, help="a run's --seed: which frame triples are scored")
     baseline.add_argument("--json", type=_output_file, metavar="PATH", help="also write the scores as JSON")
+    baseline.add_argument("--merge", action="store_true",
+                          help="keep the sets already in --json (of the same calibration) that this call does not score")
     baseline.set_defaults(func=_baseline)
     evaluate = sanet.add_parser("eval", help="accuracy tables per fold, ablations, robustness, confusion PNGs")
     evaluate.add_argument("--run", required=True, nargs="+", metavar="RUN", help="one run, or several for the ablation table")

@@ -51,7 +51,7 @@ from kukapick.envs.kuka_pick_env import ACTION_DIRECTIONS, KukaPickEnv
 from kukapick.envs.robot import GRIPPER_YAW_JOINT, RIGHT_TIP_JOINT
 from kukapick.envs.sim import Simulation
 from kukapick.sanet.labels import GRID, HEADING_DIRECTIONS, NUM_CLASSES, heading_label
-from kukapick.sanet.settings import CONDITIONS, GAP_RANGE
+from kukapick.sanet.settings import CONDITIONS, DISTRACTOR_PLACEMENT, GAP_RANGE
 
 #: The observer's 45-degree view (yaw 45, pitch -45, as the env's ``OBSERVER_CAMERA``), aimed at the
 #: SA-Net's workspace grid, so that all of it is in view; the gripper's box spans about 40 x 50 px of its
@@ -79,9 +79,6 @@ SHARD_FIELDS = {
 #: The per-frame labels and targets: all that indexing samples and counting labels needs.
 LABEL_FIELDS = ("action", "cell_xyz", "theta", "relative_xyz_m", "approach_axis", "tcp_m")
 OCCLUDER_RGB = (176, 136, 92)
-#: How the ``distractor`` condition's look-alike lies, in a set's ``dataset.json``: sets recorded before it was
-#: placed so had it 7-33 cm above the tray floor, floating (or falling, in the episodes the DQN drives).
-DISTRACTOR_PLACEMENT = "static, its visual shapes lowered onto the table or tray, clear of the duck and the ball"
 #: Episode ``index`` of a dataset recorded with ``--seed s`` is driven and rendered from seed
 #: ``s * EPISODE_SEED_STRIDE + index`` (:func:`episode_seed`): sets of other seeds hold other episodes while
 #: they hold fewer episodes than this.
@@ -209,6 +206,10 @@ class EpisodeRecorder:
     def record(self, seed: int) -> dict[str, np.ndarray]:
         """One episode's arrays (:data:`SHARD_FIELDS`), reproducible from ``seed``."""
         rng = np.random.default_rng(seed)
+        if self._distractor_id is not None:
+            # Out of the scene while the reset settles the duck and the ball: where the last episode left it, it
+            # could push them, and the episode would depend on the one before.
+            self.env.sim.set_body_pose(self._distractor_id, VisualShapeProxies.PARKED_M, (0.0, 0.0, 0.0, 1.0))
         observation, _ = self.env.reset(seed=seed)
         self._place_distractor(rng)
         occluder_side = int(rng.integers(4))
@@ -292,11 +293,11 @@ class EpisodeRecorder:
 
     def _place_distractor(self, rng: np.random.Generator) -> None:
         """The look-alike: a loose WSG-50 gripper (the arm's own gripper model) lying on the table or in the
-        tray (:data:`DISTRACTOR_PLACEMENT`) at a random place and orientation: lowered until what the camera
-        sees of it touches them (:func:`rest_height_m`; the model's only collision shapes are its fingers, so
-        its visual shapes are measured through :class:`VisualShapeProxies`), clear of the duck and the ball
-        (a pose that would overlap them is drawn again). Static (massless): it stays where it lies in the
-        episodes the DQN drives, which step the physics, as in the others."""
+        tray (:data:`kukapick.sanet.settings.DISTRACTOR_PLACEMENT`) at a random place and orientation: lowered
+        until what the camera sees of it touches them (:func:`rest_height_m`; the model's only collision shapes
+        are its fingers, so its visual shapes are measured through :class:`VisualShapeProxies`), clear of the
+        duck and the ball (a pose that would overlap them is drawn again). Static (massless): it stays where it
+        lies in the episodes the DQN drives, which step the physics, as in the others."""
         if self.config.condition != "distractor":
             return
         sim, cid = self.env.sim, self.env.sim.client_id

@@ -14,6 +14,11 @@ ABLATIONS = ("none", "no_relative_xy", "theta_frame_t_only", "rgb_only", "no_det
              "no_point_votes", "no_vote_heading")
 #: ``kukapick sanet dataset --condition``: the robustness sets of the thesis's Tables 4.5 and 4.6.
 CONDITIONS = ("normal", "distractor", "occlusion", "dim")
+#: How a ``distractor`` set's look-alike lies (its ``dataset.json`` records this): sets recorded before it was
+#: placed so had it 7-33 cm above the tray floor, floating (or falling, in the episodes the DQN drives); a set
+#: recorded with an earlier placement is not resumed with this one, and the report tells such sets apart.
+DISTRACTOR_PLACEMENT = ("static, its visual shapes lowered onto the table or tray, clear of the duck and the ball;"
+                        " out of the scene while each reset settles them")
 
 #: The approach axis's loss weight. The MSE of a unit vector is small (10 degrees off: 0.01): at weight 1
 #: the axis came out 10.6 degrees off on average (fold 1 of 3000 episodes of 12 frames), at 100 5.6

@@ -915,6 +915,34 @@ def test_centroid_rows_come_from_the_baseline_s_own_scoring_where_it_scored_a_se
             f"{robustness[distractor]['samples']})") in page
 
 
+def test_a_later_run_s_centroid_row_is_on_the_frames_its_sanet_row_was_scored_on(root: Path):
+    from kukapick.sanet.settings import DISTRACTOR_PLACEMENT
+
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    main_name, heads = main_json["main_run"], report.SANET_HEADS
+
+    def recording(placement: str) -> dict:
+        return {"seed": 2, "distractor": placement, "config": {"condition": "distractor", "frames_per_episode": 40}}
+    baseline = {"calibration": {"data": "runs/quick30", "episodes": 30, "recording": {"seed": 0, "config": {
+        "frames_per_episode": 12}}}, "seed": 0, "robustness": {"test_distractor_resting": {
+            "samples": 884, "recording": recording(DISTRACTOR_PLACEMENT), "centroid": {head: [42.0] for head in heads}}}}
+    (root / "docs" / "results" / "sanet_centroid.json").write_text(json.dumps(baseline))
+    for placement, centroid, pushed in (("static, on the furniture", "11.1", True), (DISTRACTOR_PLACEMENT, "42.0", False)):
+        def add(data):
+            again = json.loads(json.dumps(data["runs"][main_name]))
+            again["robustness"] = {"test_distractor_resting": {
+                "samples": 883, "episodes": 40, "sanet": {head: [97.0] for head in heads},
+                "centroid": {head: [11.1] for head in heads}, "recording": recording(placement)}}
+            data["runs"]["runs/again"] = again
+        _edit(root, "sanet_quick.json", add)
+        section = report.results_markdown(root)
+        section = section[section.index("--out runs/again"):]
+        section = section[:section.index("###")]
+        assert f"| centroid tracking, test_distractor_resting ({'883' if pushed else '884'} samples) | {centroid} |" in section
+        assert ("`test_distractor_resting` was scored here as recorded before each reset took the last episode's"
+                " look-alike out of the scene" in section) is pushed
+
+
 def test_the_observer_s_peak_memory_is_in_mb_and_an_older_report_s_mib_converted(root: Path):
     def observed(**memory):
         def edit(data):

@@ -24,7 +24,7 @@ from kukapick.sanet.labels import GRID, HEAD_NAMES, HEADING_NAMES, heading_label
 from kukapick.sanet.model import ConvLSTM, ConvLSTMCell, PointVotes, SANet, SANetConfig
 from kukapick.sanet.recording import (
     LABEL_FIELDS, SANET_CAMERA, SHARD_FIELDS, EpisodeRecorder, RecordingConfig, SANetDataError, dataset_camera,
-    dataset_settings, dqn_action, list_shards, load_shard, occlude_gripper, orientation_for, record_dataset, visible_action,
+    dataset_settings, dqn_action, episode_seed, list_shards, load_shard, occlude_gripper, orientation_for, record_dataset, visible_action,
     write_shard,
 )
 from kukapick.io import settings_changes
@@ -511,6 +511,17 @@ def test_a_distractor_episode_does_not_depend_on_the_episodes_recorded_before_it
     for seed in range(100, 106):  # each leaves the loose gripper's fingers where its physics put them
         used.record(seed)
     a, b = used.record(30), fresh.record(30)  # without the fingers' reset, 18 of episode 30's RGB values differ
+    used.close(), fresh.close()
+    assert all(np.array_equal(a[name], b[name]) for name in a)
+
+
+def test_the_last_episodes_look_alike_is_gone_while_the_next_episodes_objects_settle():
+    config = RecordingConfig(frames_per_episode=5, dqn_fraction=0.0, condition="distractor")
+    camera = replace(SANET_CAMERA, width=80, height=60)
+    used, fresh = EpisodeRecorder(config, camera=camera), EpisodeRecorder(config, camera=camera)
+    # Episodes 20 and 21 of --seed 2: the look-alike of 20 lies where the duck of 21 settles (it pushed it 4 mm).
+    used.record(episode_seed(2, 20))
+    a, b = used.record(episode_seed(2, 21)), fresh.record(episode_seed(2, 21))
     used.close(), fresh.close()
     assert all(np.array_equal(a[name], b[name]) for name in a)
 
@@ -1060,6 +1071,28 @@ def test_sanet_baseline_scores_the_centroid_alone_on_each_set(tiny_dataset, tiny
     monkeypatch.setattr("kukapick.sanet.recording.EPISODE_SEED_STRIDE", 3)
     assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(tiny_test_set)]) == 2
     assert f"{tiny_test_set} (--seed 4) holds 1 of the episodes of {root} (--seed 3): episode seed(s) 12, driven" in capsys.readouterr().err
+
+
+def test_sanet_baseline_merge_adds_sets_to_the_scores_of_the_same_calibration(tiny_dataset, tiny_test_set, tmp_path, capsys):
+    from kukapick.cli import main
+
+    root, _ = tiny_dataset
+    path = tmp_path / "baseline.json"
+    assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(tiny_test_set), "--json", str(path)]) == 0
+    first = json.loads(path.read_text())
+    renamed = tmp_path / "test_dim"  # the same frames under another set's name
+    shutil.copytree(tiny_test_set, renamed)
+    assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(renamed), "--json", str(path), "--merge"]) == 0
+    merged = json.loads(path.read_text())
+    assert merged["robustness"]["test_normal"] == first["robustness"]["test_normal"]
+    assert merged["robustness"]["test_dim"]["centroid"] == first["robustness"]["test_normal"]["centroid"]
+    capsys.readouterr()
+    assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(renamed), "--json", str(path), "--merge",
+                 "--seed", "1"]) == 2
+    assert f"{path} holds a baseline calibrated otherwise (--seed 0 against 1)" in capsys.readouterr().err
+    assert json.loads(path.read_text()) == merged  # refused before scoring: nothing written
+    assert main(["sanet", "baseline", "--data", str(root), "--test-data", str(renamed), "--merge"]) == 2
+    assert "--merge adds to the --json file of an earlier sanet baseline" in capsys.readouterr().err
 
 
 def test_a_confusion_row_without_samples_is_nan_not_zeros():
