@@ -175,12 +175,18 @@ def _eval(args: argparse.Namespace) -> int:
     hidden = payload["runs"][first]["hidden_gripper"] = hidden_gripper_errors(Path(first))  # reads every mask
     print(f"gripper hidden (under {hidden['max_visible_px']} px in frame t) in {hidden['hidden']['percent_of_samples']:.1f}%"
           f" of the samples: {_xyz_text(hidden['hidden'])}; where it shows: {_xyz_text(hidden['visible'])}")
+    if args.keep_main:  # the main run's scores stay; a later run keeps its own beside them
+        kept = _kept_set_scores(earlier, first, reports[first])
+        if unscored := sorted(set(kept) - {Path(test_set).name for test_set in args.test_data or ()}):
+            print(f"keeping {first}'s scores on {', '.join(unscored)} from {args.json} (the same fold models)")
     if args.test_data:
         results = robustness(Path(first), [Path(path) for path in args.test_data], device=args.device)
-        if args.keep_main:  # the main run's scores stay; a later run keeps its own beside them
-            payload["runs"][first]["robustness"] = results
+        if args.keep_main:
+            payload["runs"][first]["robustness"] = kept | results
         else:
             payload["robustness"], payload["robustness_run"] = results, first
+    elif args.keep_main and kept:
+        payload["runs"][first]["robustness"] = kept
         rows = {}
         for name, result in results.items():
             rows[f"SA-Net, {name} ({result['samples']} samples)"] = result["sanet"]
@@ -198,6 +204,15 @@ def _eval(args: argparse.Namespace) -> int:
                 payload |= {key: earlier[key] for key in ("main_run", "state_errors") if key in earlier}
         write_json_atomic(Path(args.json), payload)
     return 0
+
+
+def _kept_set_scores(earlier: dict | None, run: str, report: dict) -> dict:
+    """``run``'s robustness scores in the earlier eval JSON it is merged into, where its fold models are the ones
+    scored then (its settings, folds and held-out accuracy per fold the same), or {}: a set it is not scored on
+    again keeps them."""
+    before = ((earlier or {}).get("runs") or {}).get(run) or {}
+    same_models = all(before.get(key) == report.get(key) for key in ("settings", "folds_run", "per_fold_accuracy_percent"))
+    return dict(before.get("robustness") or {}) if same_models else {}
 
 
 def _xyz_text(scores: dict) -> str:

@@ -1262,6 +1262,18 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tiny_test_set, tmp
     assert kept["main_run"] == "gone/main" and kept["state_errors"] == {"x": "kept"} and set(kept["runs"]) == {"gone/main", str(run)}
     assert (kept["robustness"], kept["robustness_run"]) == ({"kept": {}}, "gone/main")
     assert kept["runs"][str(run)]["robustness"] == payload["robustness"]  # the same fold models on the same set
+    renamed = tmp_path / "sets" / "test_dim"  # scored alone: the set scored before keeps its scores
+    shutil.copytree(tiny_test_set, renamed)
+    capsys.readouterr()
+    assert main([*keep_main, "--merge", "--test-data", str(renamed)]) == 0
+    assert f"keeping {run}'s scores on test_normal from {tmp_path / 'main.json'} (the same fold models)" in capsys.readouterr().out
+    both = json.loads((tmp_path / "main.json").read_text())["runs"][str(run)]["robustness"]
+    assert both["test_normal"] == payload["robustness"]["test_normal"] and set(both) == {"test_normal", "test_dim"}
+    retrained = json.loads((tmp_path / "main.json").read_text())
+    retrained["runs"][str(run)]["per_fold_accuracy_percent"]["x"][0] += 1.0  # other fold models scored those
+    (tmp_path / "main.json").write_text(json.dumps(retrained))
+    assert main([*keep_main, "--merge", "--test-data", str(renamed)]) == 0
+    assert set(json.loads((tmp_path / "main.json").read_text())["runs"][str(run)]["robustness"]) == {"test_dim"}
     (tmp_path / "no_main.json").write_text(json.dumps({"runs": {"gone/run": {"folds_run": 1}}}))
     assert main(["sanet", "eval", "--run", str(run), "--json", str(tmp_path / "no_main.json"), "--merge", "--keep-main"]) == 2
     assert "no_main.json names no main run among its runs" in capsys.readouterr().err
