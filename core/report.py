@@ -1112,9 +1112,9 @@ def _later_run_robustness(run: dict[str, Any], main_run: dict[str, Any], main_ro
             rows.append(_robustness_row("SA-Net, the main run", name, main_robustness[name], "sanet"))
         # A set the main run was not scored on has no main-run frames to match: the baseline's rows where it scored
         # the same recording
-        own_frames = same_data and name not in main_robustness and _baseline_recording(baseline, name) == result.get("recording")
-        rows.append(_robustness_row("centroid tracking", name, result, "centroid",
-                                    baseline if same_sets or own_frames else None))
+        baseline_frames = same_sets if name in main_robustness else (
+            same_data and _baseline_recording(baseline, name) == result.get("recording"))
+        rows.append(_robustness_row("centroid tracking", name, result, "centroid", baseline if baseline_frames else None))
     new = [name for name in sorted(scores, key=_condition_order) if name not in main_robustness]
     pushed = [name for name in new if _distractor_at_rest(scores[name])
               and scores[name]["recording"]["distractor"] != DISTRACTOR_PLACEMENT]
@@ -1513,10 +1513,11 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
     # Times from two CPUs say more about the CPUs than about the runs: each says where it ran.
     machine, main_machine = (("", "") if _sanet_same_machine(run, main_run)
                              else (_sanet_trained_on(run), _sanet_trained_on(main_run)))
-    # How it differs from the main run, e.g. "on 12000 episodes of 12 frames with `--max-epochs 10`"
-    # "again" alone would head two sections alike where the command ran again on two CPUs
-    label = " ".join(([f"on {_sanet_data_text(run, main_run)}"] if other_data else [])
-                     + ([f"with `{flags}`"] if flags else [])) or f"again{',' + machine if machine else ''}"
+    label = _sanet_run_label(name, run, main_run)
+    # Two sections headed alike where the same command ran on two CPUs: each heading says where it ran
+    shared = any(_sanet_run_label(other_name, other, main_run) == label
+                 for other_name, other in (later_runs or {}).items() if other_name != name)
+    label = f"{label or 'again'}{',' + machine if machine and (shared or not label) else ''}"
     # a run that stopped short of its folds was trained so (its command alone would train them all)
     only_folds = f" --only-folds {run['folds_run']}" if run["folds_run"] < run["settings"]["folds"] else ""
     test_sets = sorted(run.get("robustness", ()), key=_condition_order)
@@ -1544,6 +1545,14 @@ def _sanet_later_run(name: str, run: dict[str, Any], main_run: dict[str, Any],
         + _sanet_epochs_for_episodes(name, run, main_run, {main_name: main_run} | (later_runs or {})) \
         + _later_run_robustness(run, main_run, main_robustness, baseline) \
         + (_sanet_like_for_like(name, run, main_run, later_runs) if flags and machine else "")
+
+
+def _sanet_run_label(name: str, run: dict[str, Any], main_run: dict[str, Any]) -> str:
+    """How a later run differs from the main run, e.g. "on 12000 episodes of 12 frames with `--max-epochs 10`";
+    "" where neither its data nor its flags do."""
+    flags = _sanet_overrides(name, run, main_run)
+    return " ".join(([f"on {_sanet_data_text(run, main_run)}"] if _sanet_data(run) != _sanet_data(main_run) else [])
+                    + ([f"with `{flags}`"] if flags else []))
 
 
 def _sanet_like_for_like(name: str, run: dict[str, Any], main_run: dict[str, Any],

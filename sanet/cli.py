@@ -81,8 +81,9 @@ def _baseline(args: argparse.Namespace) -> int:
     from kukapick.sanet.evaluate import CENTROID_CALIBRATION_EPISODES, centroid_robustness, format_table
     from kukapick.sanet.recording import dataset_settings, list_shards
 
+    recording = dataset_settings(Path(args.data))  # first: it names a file or a missing folder as such
     calibrated_on = min(CENTROID_CALIBRATION_EPISODES, len(list_shards(Path(args.data))))
-    calibration = {"data": args.data, "episodes": calibrated_on, "recording": dataset_settings(Path(args.data))}
+    calibration = {"data": args.data, "episodes": calibrated_on, "recording": recording}
     earlier = _earlier_baseline(args, calibration)  # before minutes of scoring
     results = centroid_robustness(Path(args.data), [Path(path) for path in args.test_data], args.seed)
     print(format_table({f"centroid, {name} ({result['samples']} samples)": result["centroid"]

@@ -204,7 +204,8 @@ def test_a_later_run_at_another_frame_size_and_cpu_shows_its_flag_and_where_each
         data["runs"]["runs/smaller"] = smaller
     _edit(root, "sanet_quick.json", add)
     page = report.results_markdown(root)
-    assert "### The main run's command with `--frame-size 80x60`\n" in page
+    # the committed results hold a run with that flag too: each heading says where its run ran
+    assert "### The main run's command with `--frame-size 80x60`, on Intel(R) Xeon(R) Processor @ 2.00GHz, in float32\n" in page
     assert "--out runs/smaller --folds 5 --preset quick --frame-size 80x60\n" in page
     assert ("for the 5 folds on Intel(R) Xeon(R) Processor @ 2.00GHz, in float32, against "
             in page)
@@ -440,11 +441,13 @@ def test_a_distractor_set_with_the_look_alike_in_the_air_says_so_and_names_the_s
     floating = f"`{distractor}` was also recorded with the look-alike placed 7-33 cm above the tray floor"
     assert floating in report.results_markdown(root)
 
+    baseline = json.loads((root / "docs" / "results" / "sanet_centroid.json").read_text())["robustness"]
+
     def add(data):
         again = json.loads(json.dumps(data["runs"][main_name]))
         again["robustness"] = {"test_distractor_resting": {
             "samples": 12, "sanet": {head: [70.0, 80.0] for head in heads}, "centroid": {head: [11.1] for head in heads},
-            "recording": {"seed": 2, "config": {"condition": "distractor"}, "distractor": "static"}}}
+            "recording": baseline["test_distractor_resting"]["recording"]}}  # the frames the baseline scored
         data["runs"]["runs/again"] = again
     _edit(root, "sanet_quick.json", add)
     page = report.results_markdown(root)
@@ -457,7 +460,6 @@ def test_a_distractor_set_with_the_look_alike_in_the_air_says_so_and_names_the_s
             " distractor condition's command as it now records, the look-alike at rest):") in section
     assert "| SA-Net, this run, test_distractor_resting (12 samples) | 75.0 ± 7.1 |" in section
     assert "SA-Net, the main run, test_distractor_resting" not in section
-    baseline = json.loads((root / "docs" / "results" / "sanet_centroid.json").read_text())["robustness"]
     # the baseline's row (the committed sanet_centroid.json scored the set): calibrated on this run's data
     assert f"| centroid tracking, test_distractor_resting ({baseline['test_distractor_resting']['samples']} samples)" in section
 
