@@ -46,11 +46,15 @@ def test_without_cpuinfo_the_model_is_platforms_and_bfloat16_is_not_assumed(cpui
 
 
 # 10 rounds of four 12 MiB arrays, allocated, touched and freed, as a training step's activations are;
-# prints the minor page faults they cost.
+# prints the minor page faults they cost. Transparent huge pages are off for the process (prctl
+# PR_SET_THP_DISABLE): NumPy asks for them on large arrays, and how many a fault maps depends on how
+# fragmented the machine's memory is (with a training run beside it, the kept memory faulted 8199 times
+# against the default's 26057; without huge pages, 12287 against 122618 every time).
 ALLOCATIONS = """
-import resource, sys
+import ctypes, resource, sys
 import numpy as np
 from kukapick.machine import keep_freed_memory
+ctypes.CDLL(None).prctl(41, 1, 0, 0, 0)
 if sys.argv[1] == "keep":
     assert keep_freed_memory()
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
