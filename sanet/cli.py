@@ -176,24 +176,24 @@ def _eval(args: argparse.Namespace) -> int:
     hidden = payload["runs"][first]["hidden_gripper"] = hidden_gripper_errors(Path(first))  # reads every mask
     print(f"gripper hidden (under {hidden['max_visible_px']} px in frame t) in {hidden['hidden']['percent_of_samples']:.1f}%"
           f" of the samples: {_xyz_text(hidden['hidden'])}; where it shows: {_xyz_text(hidden['visible'])}")
-    if args.keep_main:  # the main run's scores stay; a later run keeps its own beside them
-        kept = _kept_set_scores(earlier, first, reports[first])
-        if unscored := sorted(set(kept) - {Path(test_set).name for test_set in args.test_data or ()}):
-            print(f"keeping {first}'s scores on {', '.join(unscored)} from {args.json} (the same fold models)")
+    # the main run's scores stay; a later run keeps its own beside them
+    kept = _kept_set_scores(earlier, first, reports[first]) if args.keep_main else {}
+    if unscored := sorted(set(kept) - {Path(test_set).name for test_set in args.test_data or ()}):
+        print(f"keeping {first}'s scores on {', '.join(unscored)} from {args.json} (the same fold models)")
     if args.test_data:
         results = robustness(Path(first), [Path(path) for path in args.test_data], device=args.device)
         if args.keep_main:
             payload["runs"][first]["robustness"] = kept | results
         else:
             payload["robustness"], payload["robustness_run"] = results, first
-    elif args.keep_main and kept:
-        payload["runs"][first]["robustness"] = kept
         rows = {}
         for name, result in results.items():
             rows[f"SA-Net, {name} ({result['samples']} samples)"] = result["sanet"]
             rows[f"centroid, {name}"] = result["centroid"]
         print()
         print(format_table(rows, f"robustness: accuracy (%) of {first}'s fold models and the centroid baseline"))
+    elif kept:
+        payload["runs"][first]["robustness"] = kept
     if args.json:
         if earlier is not None:
             # Runs evaluated earlier whose folders are gone keep their rows (and the robustness sets their

@@ -1266,9 +1266,13 @@ def test_cross_validation_run_eval_and_observer(tiny_dataset, tiny_test_set, tmp
     shutil.copytree(tiny_test_set, renamed)
     capsys.readouterr()
     assert main([*keep_main, "--merge", "--test-data", str(renamed)]) == 0
-    assert f"keeping {run}'s scores on test_normal from {tmp_path / 'main.json'} (the same fold models)" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert f"keeping {run}'s scores on test_normal from {tmp_path / 'main.json'} (the same fold models)" in printed
+    assert f"robustness: accuracy (%) of {run}'s fold models and the centroid baseline" in printed
     both = json.loads((tmp_path / "main.json").read_text())["runs"][str(run)]["robustness"]
     assert both["test_normal"] == payload["robustness"]["test_normal"] and set(both) == {"test_normal", "test_dim"}
+    assert main([*keep_main, "--merge"]) == 0  # no set scored: both keep their scores
+    assert json.loads((tmp_path / "main.json").read_text())["runs"][str(run)]["robustness"] == both
     retrained = json.loads((tmp_path / "main.json").read_text())
     retrained["runs"][str(run)]["per_fold_accuracy_percent"]["x"][0] += 1.0  # other fold models scored those
     (tmp_path / "main.json").write_text(json.dumps(retrained))
