@@ -1566,9 +1566,15 @@ def _sanet_like_for_like(name: str, run: dict[str, Any], main_run: dict[str, Any
     if not twins:
         return ""
     twin_name, twin = twins[0]
+    # per fold: the two may have trained different numbers of folds (an --only-folds run beside a whole one)
+    fold_seconds, twin_fold_seconds = run["train_seconds"] / run["folds_run"], twin["train_seconds"] / twin["folds_run"]
+    caches = [report.get("input_cache", {}).get("bytes") for report in (run, twin)]
+    # a cache larger than the machine's memory is read from disk each epoch, which the time then holds
+    cache_sizes = (f" (its input cache {caches[0] / 1e9:.1f} GB against {caches[1] / 1e9:.1f})"
+                   if all(caches) and f"{caches[0] / 1e9:.1f}" != f"{caches[1] / 1e9:.1f}" else "")
     return (f"\n- Beside the main command on the same data, CPU and precision (`{twin_name}`): X / Y / Z / theta /"
-            f" action {_mean_accuracy_text(run)} against {_mean_accuracy_text(twin)}; its epochs took {minutes(run['train_seconds'])} against"
-            f" {minutes(twin['train_seconds'])} ({twin['train_seconds'] / run['train_seconds']:.2f}x as fast).")
+            f" action {_mean_accuracy_text(run)} against {_mean_accuracy_text(twin)}; a fold's epochs took {minutes(fold_seconds)}"
+            f" against {minutes(twin_fold_seconds)} ({twin_fold_seconds / fold_seconds:.2f}x as fast){cache_sizes}.")
 
 
 def _sanet_same_recipe(run: dict[str, Any], other: dict[str, Any], but_epochs: bool = False) -> bool:

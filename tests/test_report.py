@@ -271,8 +271,15 @@ def test_a_flagged_run_trained_elsewhere_sits_beside_the_main_command_on_its_cpu
     _edit(root, "sanet_quick.json", only(("runs/longer", flagged), ("runs/there", elsewhere)))
     means = " / ".join(f"{main_run['mean_accuracy_percent'][head]:.2f}" for head in report.SANET_HEADS)
     assert ("- Beside the main command on the same data, CPU and precision (`runs/there`): X / Y / Z / theta /"
-            f" action 90.00 / 90.00 / 90.00 / 90.00 / 90.00 against {means}; its epochs took 16 min 40 s against"
-            " 25 min 0 s (1.50x as fast).") in report.results_markdown(root)
+            f" action 90.00 / 90.00 / 90.00 / 90.00 / 90.00 against {means}; a fold's epochs took 3 min 20 s against"
+            " 5 min 0 s (1.50x as fast).") in report.results_markdown(root)
+    # a one-fold run beside a whole one compares a fold's time; caches of other sizes are named
+    flagged["folds_run"], flagged["train_seconds"] = 1, 200.0
+    flagged["input_cache"], elsewhere["input_cache"] = ({"bytes": size, "folders": ["120x160_75x50_box"], "samples": 100}
+                                                        for size in (13.4e9, 25.5e9))
+    _edit(root, "sanet_quick.json", only(("runs/longer", flagged), ("runs/there", elsewhere)))
+    assert ("a fold's epochs took 3 min 20 s against 5 min 0 s (1.50x as fast) (its input cache 13.4 GB against 25.5)."
+            in report.results_markdown(root))
 
 
 def test_a_run_on_more_episodes_for_fewer_epochs_sits_beside_the_same_steps_and_its_own_folds_for_longer(root: Path):
