@@ -1291,7 +1291,7 @@ Held-out accuracy (%), the shape of the thesis's Table 4.3 (± the folds' sample
 
 {table(["fold", *SANET_HEADS], _sanet_fold_rows(run, thesis))}
 
-- Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}
+- Goals, at least the thesis's arm figures: {_sanet_heads_reached(run, thesis)}{_sanet_every_head_elsewhere(run, later_runs, thesis)}
 - {time_text}; goal under 45 minutes for the quick preset: {time_goal_text}.{_sanet_cache_text(run)}"""
              + _sanet_step_benchmarks(results)
              + _sanet_allocator_comparison(results.get("sanet_allocator.json"))
@@ -1453,6 +1453,20 @@ def _sanet_heads_reached(run: dict[str, Any], thesis: dict[str, Any]) -> str:
     missed = [name for name in SANET_HEADS if name not in reached]
     return (("met for " + ", ".join(reached) if reached else "met for no head")
             + (f"; **not met** for {', '.join(missed)}." if missed else "."))
+
+
+def _sanet_every_head_elsewhere(run: dict[str, Any], later_runs: list[tuple[str, dict[str, Any]]],
+                                thesis: dict[str, Any]) -> str:
+    """For a main run short of the thesis on some head: " ``RUN`` (below) reaches them on every head." for the
+    later runs, all their folds trained, that do; "" where the main run does, or none does."""
+    def every_head(report: dict[str, Any]) -> bool:
+        return all(report["mean_accuracy_percent"][head] >= thesis["arm_percent"][head] for head in SANET_HEADS)
+
+    names = [name for name, later in later_runs
+             if later["folds_run"] == later["settings"]["folds"] and every_head(later)]
+    if every_head(run) or not names:
+        return ""
+    return f" {', '.join(f'`{name}`' for name in names)} (below) {'reaches' if len(names) == 1 else 'reach'} them on every head."
 
 
 def _sanet_size_flag(run: dict[str, Any]) -> str:

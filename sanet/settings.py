@@ -85,7 +85,10 @@ class TrainPreset:
 #: --run RUN --test-data test_normal500``), fold 1's models 97.7 / 91.9 / 94.0 / 99.4 against 97.1 / 93.7 / 94.3 /
 #: 98.8. Doubling again does not pay: fold 1 of 12000 episodes at 3 epochs against 6000 at 6, on one CPU in
 #: bfloat16, X / Y / Z 96.52 / 94.00 / 94.78 against 97.29 / 95.10 / 95.36, its epochs 1.7 times as long (its 25.5 GB
-#: input cache does not fit in that machine's 24 GiB of memory; ``docs/RESULTS.md``). On 3000 episodes, fold 1 at 8,
+#: input cache does not fit in that machine's 24 GiB of memory; ``docs/RESULTS.md``). What does pay, beyond the
+#: 45 minutes: 12000 episodes with ``--frame-size 80x60 --max-epochs 8`` (its input cache 13.4 GB, which fits) reached
+#: the thesis's figures on every head over the 5 folds, X / Y / Z 97.66 / 96.16 / 96.58, in 88 min 16 s on that AMD EPYC
+#: in bfloat16 (``docs/RESULTS.md``). On 3000 episodes, fold 1 at 8,
 #: 10 and 12 epochs had scored X / Y / Z 97.5 / 93.9 / 95.0, 97.9 / 94.8 / 94.9
 #: and 97.8 / 94.9 / 94.8: more epochs gave less each time. Its learning rate (chosen at 8 epochs) is the one of
 #: 1e-3, 2e-3, 3e-3, 5e-3, 8e-3 and 1.5e-2 that scored best on fold 1's validation slice (``--lr``; the test fold

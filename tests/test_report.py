@@ -252,6 +252,26 @@ def test_a_one_fold_run_is_counted_in_the_singular(root: Path):
     assert table.count("(1 fold, 6000 episodes") == 1 and "1 folds" not in table
 
 
+def test_the_main_tables_goals_name_a_later_run_of_all_its_folds_that_reaches_the_thesis_on_every_head(root: Path):
+    main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
+    main_run = main_json["runs"][main_json["main_run"]]
+    main_run["mean_accuracy_percent"] = {head: 90.0 for head in report.SANET_HEADS}  # short of the thesis
+    better = json.loads(json.dumps(main_run)) | {"mean_accuracy_percent": {head: 99.99 for head in report.SANET_HEADS}}
+    better["settings"]["train"]["max_epochs"] = 10
+    one_fold = json.loads(json.dumps(better)) | {"folds_run": 1}
+
+    def only(*runs):
+        def edit(data):
+            data["runs"] = {data["main_run"]: main_run, **dict(runs)}
+        return edit
+    _edit(root, "sanet_quick.json", only(("runs/better", better), ("runs/one_fold", one_fold)))
+    goals = next(line for line in report.results_markdown(root).splitlines() if line.startswith("- Goals, at least"))
+    assert goals.endswith("**not met** for x, y, z, theta, action. `runs/better` (below) reaches them on every head.")
+    _edit(root, "sanet_quick.json", only(("runs/one_fold", one_fold)))  # one fold of five is no cross-validation
+    goals = next(line for line in report.results_markdown(root).splitlines() if line.startswith("- Goals, at least"))
+    assert goals.endswith("theta, action.")
+
+
 def test_a_flagged_run_trained_elsewhere_sits_beside_the_main_command_on_its_cpu(root: Path):
     main_json = json.loads((root / "docs" / "results" / "sanet_quick.json").read_text())
     main_run = main_json["runs"][main_json["main_run"]]
