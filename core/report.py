@@ -1449,22 +1449,24 @@ def _sanet_fold_rows(run: dict[str, Any], thesis: dict[str, Any]) -> list[list[s
 
 def _sanet_heads_reached(run: dict[str, Any], thesis: dict[str, Any]) -> str:
     """Which heads' mean held-out accuracy reaches the thesis's arm figure: "met for ...; **not met** for ..."."""
-    reached = [name for name in SANET_HEADS if run["mean_accuracy_percent"][name] >= thesis["arm_percent"][name]]
-    missed = [name for name in SANET_HEADS if name not in reached]
+    missed = _sanet_heads_missed(run, thesis)
+    reached = [name for name in SANET_HEADS if name not in missed]
     return (("met for " + ", ".join(reached) if reached else "met for no head")
             + (f"; **not met** for {', '.join(missed)}." if missed else "."))
+
+
+def _sanet_heads_missed(run: dict[str, Any], thesis: dict[str, Any]) -> list[str]:
+    """The heads whose mean held-out accuracy is below the thesis's arm figure, in :data:`SANET_HEADS` order."""
+    return [name for name in SANET_HEADS if run["mean_accuracy_percent"][name] < thesis["arm_percent"][name]]
 
 
 def _sanet_every_head_elsewhere(run: dict[str, Any], later_runs: list[tuple[str, dict[str, Any]]],
                                 thesis: dict[str, Any]) -> str:
     """For a main run short of the thesis on some head: " ``RUN`` (below) reaches them on every head." for the
     later runs, all their folds trained, that do; "" where the main run does, or none does."""
-    def every_head(report: dict[str, Any]) -> bool:
-        return all(report["mean_accuracy_percent"][head] >= thesis["arm_percent"][head] for head in SANET_HEADS)
-
     names = [name for name, later in later_runs
-             if later["folds_run"] == later["settings"]["folds"] and every_head(later)]
-    if every_head(run) or not names:
+             if later["folds_run"] == later["settings"]["folds"] and not _sanet_heads_missed(later, thesis)]
+    if not _sanet_heads_missed(run, thesis) or not names:
         return ""
     return f" {', '.join(f'`{name}`' for name in names)} (below) {'reaches' if len(names) == 1 else 'reach'} them on every head."
 

@@ -99,14 +99,9 @@ def _earlier_baseline(args: argparse.Namespace, calibration: dict) -> dict | Non
     """``sanet baseline --json PATH --merge``: the earlier baseline scores in PATH that this call adds to, or None
     when there are none (no ``--merge``, or no file yet); a file of another calibration or seed is refused, since
     its sets' scores would sit beside scores of another tracker."""
-    if args.merge and not args.json:
-        raise ValueError("--merge adds to the --json file of an earlier sanet baseline: give --json PATH")
-    if not (args.merge and Path(args.json).is_file()):
+    earlier = _earlier_json(args, "sanet baseline", {"calibration": dict, "seed": int, "robustness": dict})
+    if earlier is None:
         return None
-    earlier = read_json(Path(args.json))
-    if not isinstance(earlier, dict) or not {"calibration", "seed", "robustness"} <= earlier.keys():
-        raise ValueError(f"{args.json} holds no 'calibration', 'seed' and 'robustness' of an earlier sanet baseline:"
-                         " --merge adds to such a file")
     was = earlier["calibration"]
     differences = [f"{key} {was.get(key)!r} against {calibration[key]!r}" for key in ("data", "episodes")
                    if was.get(key) != calibration[key]]
@@ -226,13 +221,21 @@ def _xyz_text(scores: dict) -> str:
 def _earlier_eval(args: argparse.Namespace) -> dict | None:
     """``sanet eval --json PATH --merge``: the earlier eval in PATH it adds to, or None when there is none
     (no ``--merge``, or no file yet); a file that is not one is refused."""
+    return _earlier_json(args, "sanet eval", {"runs": dict})
+
+
+def _earlier_json(args: argparse.Namespace, command: str, fields: dict[str, type]) -> dict | None:
+    """``COMMAND --json PATH --merge``: the JSON an earlier ``command`` wrote to PATH, which this call adds to, or
+    None when there is none (no ``--merge``, or no file yet); a file without ``fields`` of their types is refused."""
     if args.merge and not args.json:
-        raise ValueError("--merge adds to the --json file of an earlier sanet eval: give --json PATH")
-    if not (args.merge and args.json and Path(args.json).is_file()):
+        raise ValueError(f"--merge adds to the --json file of an earlier {command}: give --json PATH")
+    if not (args.merge and Path(args.json).is_file()):
         return None
     earlier = read_json(Path(args.json))
-    if not isinstance(earlier.get("runs"), dict):
-        raise ValueError(f"{args.json} holds no 'runs' of an earlier sanet eval: --merge adds to such a file")
+    if not (isinstance(earlier, dict) and all(isinstance(earlier.get(name), kind) for name, kind in fields.items())):
+        names = [f"'{name}'" for name in fields]
+        listed = " and ".join([", ".join(names[:-1]), names[-1]] if len(names) > 1 else names)
+        raise ValueError(f"{args.json} holds no {listed} of an earlier {command}: --merge adds to such a file")
     return earlier
 
 
